@@ -1,0 +1,1 @@
+"""Safe-RL intersection vehicle controller."""

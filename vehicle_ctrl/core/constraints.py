@@ -1,0 +1,73 @@
+"""Safety constraints h(s) <= 0 (safe), the GCBF condition and the paper's violation metric.
+
+Every vehicle (the ego included) is covered by two circles whose centres sit
++-(L - W)/2 = 1.4 m along its heading. Vehicle constraints: the 4
+centre-pair distances per surrounding vehicle must stay above d_safe (32 for
+8 vehicles). Road constraints: both ego centres keep `ROAD_MARGIN` from the
+road edges.
+
+Distances used (centre to centre):
+- `D_SAFE_TRAIN` 3.5 m: the training and monitor constraint (the authors'
+  training term);
+- `D_SAFE_COUNT` 2.5 m: what counts as a violation (cost and the paper's
+  violation distance);
+- `D_COLLISION` 2.0 m: two circles of the vehicle's half width overlap,
+  the episode ends as a collision.
+"""
+from __future__ import annotations
+
+import torch
+
+from .geometry import road_edge_distance
+
+VEHICLE_LENGTH = 4.8
+VEHICLE_WIDTH = 2.0
+CIRCLE_OFFSET = (VEHICLE_LENGTH - VEHICLE_WIDTH) / 2.0
+D_SAFE_TRAIN = 3.5
+D_SAFE_COUNT = 2.5
+D_COLLISION = 2.0
+ROAD_MARGIN = 1.0
+
+
+def circle_centres(x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+    """[..., 2 circles, 2 (x, y)]: front and rear circle centres."""
+    dx, dy = CIRCLE_OFFSET * torch.cos(phi), CIRCLE_OFFSET * torch.sin(phi)
+    front = torch.stack([x + dx, y + dy], dim=-1)
+    rear = torch.stack([x - dx, y - dy], dim=-1)
+    return torch.stack([front, rear], dim=-2)
+
+
+def pair_distances(ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
+    """Centre-pair distances [..., N * 4] between the ego state [..., 6] and vehicles [..., N, 4]."""
+    ego_c = circle_centres(ego[..., 3], ego[..., 4], ego[..., 5])  # [..., 2, 2]
+    veh_c = circle_centres(vehicles[..., 0], vehicles[..., 1], vehicles[..., 3])  # [..., N, 2, 2]
+    diff = ego_c.unsqueeze(-3).unsqueeze(-2) - veh_c.unsqueeze(-3)  # [..., N, 2 ego, 2 veh, 2]
+    # A tiny floor keeps the gradient of the norm finite at coincident centres.
+    dist = (diff.pow(2).sum(-1) + 1e-9).sqrt()
+    return dist.flatten(-3)
+
+
+def vehicle_constraints(ego: torch.Tensor, vehicles: torch.Tensor, d_safe: float = D_SAFE_TRAIN) -> torch.Tensor:
+    """h = d_safe - distance for every centre pair: [..., N * 4]."""
+    return d_safe - pair_distances(ego, vehicles)
+
+
+def road_constraints(ego: torch.Tensor, margin: float = ROAD_MARGIN) -> torch.Tensor:
+    """h = margin - signed distance of each ego circle centre to the road edge: [..., 2]."""
+    c = circle_centres(ego[..., 3], ego[..., 4], ego[..., 5])
+    return margin - road_edge_distance(c[..., 0], c[..., 1])
+
+
+def all_constraints(ego: torch.Tensor, vehicles: torch.Tensor, d_safe: float = D_SAFE_TRAIN) -> torch.Tensor:
+    """Vehicle then road constraints: [..., N * 4 + 2]."""
+    return torch.cat([vehicle_constraints(ego, vehicles, d_safe), road_constraints(ego)], dim=-1)
+
+
+def gcbf_value(h_now: torch.Tensor, h_future: torch.Tensor, alpha: float | torch.Tensor, m: int) -> torch.Tensor:
+    """J = h(s_{t+m}) - (1 - alpha)^m h(s_t); the GCBF condition holds where J <= 0."""
+    return h_future - (1.0 - alpha) ** m * h_now
+
+
+def violation_distance(distances: torch.Tensor, d_safe: float = D_SAFE_COUNT) -> torch.Tensor:
+    """The paper's metric for one step: sum over pairs of [d_safe^2 - dist^2]^+."""
+    return torch.relu(d_safe**2 - distances.pow(2)).sum(-1)

@@ -1,0 +1,51 @@
+"""Surrounding-vehicle predictor: constant speed, turning on an arc inside the junction.
+
+Paper (Sec. IV): x' = x + v cos(phi) T, y' = y + v sin(phi) T; the heading is
+constant when going straight and changes by +-v/R T when turning inside the
+junction. Radii follow the geometry of this intersection (the authors' code):
+a left turn from the innermost lane is a quarter circle of 26.875 m, a right
+turn from the outer lane one of 15.625 m. The heading stops turning at the
+exit heading, so a prediction never spins a vehicle past its exit.
+"""
+from __future__ import annotations
+
+import torch
+
+from .geometry import JUNCTION_HALF, exit_heading, wrap_angle
+
+R_LEFT = 26.875
+R_RIGHT = 15.625
+VEHICLE_STATE_DIM = 4  # x, y, v, phi
+
+
+def turn_curvature(movement: str) -> float:
+    """Signed curvature of the movement's arc: + left (counter-clockwise), - right."""
+    return {"left": 1.0 / R_LEFT, "straight": 0.0, "right": -1.0 / R_RIGHT}[movement]
+
+
+def route_descriptor(approach: str, movement: str) -> tuple[float, float]:
+    """(curvature, exit heading) for a vehicle's movement, the predictor's per-vehicle input."""
+    return turn_curvature(movement), exit_heading(approach, movement)
+
+
+def predict_step(vehicles: torch.Tensor, route: torch.Tensor, dt: float = 0.1) -> torch.Tensor:
+    """One step for vehicles [..., N, 4] with route [..., N, 2] = (curvature, exit heading)."""
+    x, y, v, phi = vehicles.unbind(-1)
+    kappa, phi_exit = route.unbind(-1)
+    inside = (x.abs() <= JUNCTION_HALF) & (y.abs() <= JUNCTION_HALF)
+    remaining = wrap_angle(phi_exit - phi)
+    turn = v * kappa * dt
+    # Never turn past the exit heading (remaining has the sign of the turn while turning).
+    turn = torch.where(kappa >= 0, torch.minimum(turn, remaining.clamp(min=0.0)), torch.maximum(turn, remaining.clamp(max=0.0)))
+    phi_next = torch.where(inside, phi + turn, phi)
+    return torch.stack([x + v * torch.cos(phi) * dt, y + v * torch.sin(phi) * dt, v, phi_next], dim=-1)
+
+
+def predict(vehicles: torch.Tensor, route: torch.Tensor, steps: int, dt: float = 0.1) -> torch.Tensor:
+    """Predicted vehicles after 1..steps steps: [..., steps, N, 4]."""
+    out = []
+    s = vehicles
+    for _ in range(steps):
+        s = predict_step(s, route, dt)
+        out.append(s)
+    return torch.stack(out, dim=-3)
