@@ -1,0 +1,265 @@
+"""CAN matrix, codec, rx validation, tx guard and the can CLI tools."""
+import json
+import subprocess
+import sys
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vehicle_ctrl.can.codec import CanCodec, DbcError, FrameError, crc8
+from vehicle_ctrl.can.parser import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, MAX_BAD_COUNTER, CanParser, EgoStateReader
+from vehicle_ctrl.can.tools import check_log, encode_frame
+from vehicle_ctrl.can.tx import GuardedSender, Packer, TxGuard, TxRefused
+
+
+@pytest.fixture(scope="module")
+def codec():
+    return CanCodec()
+
+
+def _crc8_bitwise(data: bytes) -> int:
+    """Reference CRC-8/SAE-J1850, bit by bit, independent of the library used by the codec."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def test_crc_vectors():
+    assert crc8(b"123456789") == 0x4B  # the catalogued check value of CRC-8/SAE-J1850
+    assert crc8(b"\x00\x00\x00\x00") == 0x59  # AUTOSAR SWS CRC library example
+    for data in (b"", b"\xff", bytes(range(7)), b"\xe8\x03\x38\x1f\x00\x00\x30"):
+        assert crc8(data) == _crc8_bitwise(data)
+
+
+def test_dbc_has_the_required_matrix(codec):
+    cycles = {n: round(s.cycle_time_s * 1000) for n, s in codec.by_name.items()}
+    assert cycles == {"EGO_MOTION": 10, "EGO_POSE": 10, "VEHICLE_STATUS": 20, "CONTROL_CMD": 20, "CONTROLLER_STATUS": 100}
+    pose = codec.spec("EGO_POSE").message
+    assert pose.get_signal_by_name("POS_X").scale == 0.01 and pose.get_signal_by_name("HEADING").scale <= 1e-4
+    assert codec.spec("CONTROL_CMD").message.get_signal_by_name("STEER_ANGLE_CMD").scale <= 1e-4
+
+
+def test_golden_control_frame(codec):
+    # Hand-checked: steer 0.1 rad = 1000 = E8 03; accel -1 = -200 -> 12-bit 0xF38 at bit 16;
+    # ENABLE at bit 28; COUNTER 3 in the high nibble of byte 6; CRC over bytes 0..6.
+    frame_id, data = codec.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.1, "ACCEL_CMD": -1.0, "ENABLE": 1}, counter=3)
+    assert frame_id == 0x200
+    assert data[:7] == bytes.fromhex("E803381F000030")
+    assert data[7] == _crc8_bitwise(data[:7]) == 0x5D
+
+
+def test_golden_pose_frame(codec):
+    _, data = codec.pack("EGO_POSE", {"POS_X": 1.0, "POS_Y": -1.0, "HEADING": 0.0}, counter=0)
+    # X = 100 (18 bits from bit 0); Y = -100 -> 0x3FF9C from bit 18.
+    raw = int.from_bytes(data[:7], "little")
+    assert raw & 0x3FFFF == 100 and (raw >> 18) & 0x3FFFF == 0x3FF9C and (raw >> 36) & 0xFFFF == 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(x=st.floats(-1000, 1000), y=st.floats(-1000, 1000), h=st.floats(-3.14159, 3.14159), counter=st.integers(0, 100))
+def test_round_trip_pose(codec, x, y, h, counter):
+    frame_id, data = codec.pack("EGO_POSE", {"POS_X": x, "POS_Y": y, "HEADING": h}, counter)
+    _, values = codec.unpack(frame_id, data)
+    assert values["POS_X"] == pytest.approx(x, abs=0.005 + 1e-9)
+    assert values["HEADING"] == pytest.approx(h, abs=5e-5 + 1e-9)
+    assert values["COUNTER"] == counter % 16
+
+
+def test_pack_clamps_to_dbc_range(codec):
+    frame_id, data = codec.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 3.0, "ACCEL_CMD": -99.0, "ENABLE": 1}, 0)
+    _, v = codec.unpack(frame_id, data)
+    assert v["STEER_ANGLE_CMD"] == pytest.approx(0.5) and v["ACCEL_CMD"] == pytest.approx(-5.0)
+    with pytest.raises(KeyError):
+        codec.pack("CONTROL_CMD", {"NOT_A_SIGNAL": 1.0}, 0)
+
+
+def test_checksum_flip_detected(codec):
+    frame_id, data = codec.pack("EGO_MOTION", {"VX": 5.0}, 0)
+    for bit in range(64):
+        bad = bytearray(data)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        with pytest.raises(FrameError):
+            codec.unpack(frame_id, bytes(bad))
+
+
+def test_bad_dbc_is_refused_with_location(tmp_path):
+    bad = tmp_path / "bad.dbc"
+    bad.write_text('VERSION ""\nBU_: A\nBO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0) [0|255] "" A\n')
+    with pytest.raises(DbcError, match="bad.dbc: message M"):
+        CanCodec(bad)
+    with pytest.raises(DbcError, match="cannot load"):
+        CanCodec(tmp_path / "missing.dbc")
+
+
+def _feed_valid(reader, codec, t0, n, period=0.01):
+    packers = Packer(codec)
+    for k in range(n):
+        t = t0 + k * period
+        for name, values in (
+            ("EGO_MOTION", {"VX": 5.0}),
+            ("EGO_POSE", {"POS_X": 1.875, "POS_Y": -60.0, "HEADING": 1.5708}),
+            ("VEHICLE_STATUS", {"AUTO_MODE": 1, "GEAR": 3}),
+        ):
+            fid, data = packers.pack(name, values)
+            reader.update(t, fid, data)
+    return packers
+
+
+def test_ego_state_valid_then_times_out(codec):
+    reader = EgoStateReader(codec)
+    assert not reader.ego_state(0.0).valid
+    _feed_valid(reader, codec, 0.0, 10)
+    ego = reader.ego_state(0.095)
+    assert ego.valid and ego.v_x == pytest.approx(5.0) and ego.auto_mode and ego.gear == 3
+    assert ego.y == pytest.approx(-60.0)
+    # Injected time only: 5 periods of silence for the 100 Hz messages is the limit.
+    assert reader.ego_state(0.09 + 0.049).valid
+    late = reader.ego_state(0.09 + 0.051)
+    assert not late.valid and late.reason == "EGO_MOTION:timeout"
+
+
+def test_counter_skips_leak_then_fail(codec):
+    parser = CanParser(codec, ["EGO_MOTION"])
+    t = 0.0
+    counter = 0
+    for _ in range(3):
+        fid, data = codec.pack("EGO_MOTION", {"VX": 1.0}, counter)
+        parser.update(t, fid, data)
+        counter += 1
+        t += 0.01
+    assert parser.invalid_reason("EGO_MOTION", t) is None
+    # Skip the counter every frame: each wrong counter leaks +1, fails at MAX_BAD_COUNTER.
+    for k in range(MAX_BAD_COUNTER):
+        counter += 2
+        fid, data = codec.pack("EGO_MOTION", {"VX": 9.0}, counter)
+        parser.update(t, fid, data)
+        t += 0.01
+    assert parser.invalid_reason("EGO_MOTION", t - 0.01) in ("bad_counter", "timeout")
+    assert parser.values("EGO_MOTION")["VX"] == pytest.approx(1.0)  # bad frames never updated values
+    assert parser.errors["bad_counter"] == MAX_BAD_COUNTER
+    # One skip among good frames leaks back to valid.
+    parser2 = CanParser(codec, ["EGO_MOTION"])
+    for k, c in enumerate([0, 1, 2, 4, 5, 6, 7]):
+        fid, data = codec.pack("EGO_MOTION", {"VX": float(c)}, c)
+        parser2.update(k * 0.01, fid, data)
+    assert parser2.invalid_reason("EGO_MOTION", 0.06) is None
+    assert parser2.errors["bad_counter"] == 1
+
+
+def test_bad_checksum_never_updates(codec):
+    parser = CanParser(codec, ["EGO_MOTION"])
+    fid, data = codec.pack("EGO_MOTION", {"VX": 2.0}, 0)
+    parser.update(0.0, fid, data)
+    fid, data = codec.pack("EGO_MOTION", {"VX": 7.0}, 1)
+    parser.update(0.01, fid, data[:7] + bytes([data[7] ^ 0xFF]))
+    assert parser.values("EGO_MOTION")["VX"] == pytest.approx(2.0)
+    assert parser.errors["bad_checksum"] == 1
+    # The corrupt frame does not refresh the timeout either.
+    assert parser.last_good_t("EGO_MOTION") == 0.0
+
+
+def test_unknown_ids_counted_and_error_frames_surface_bus_off(codec):
+    reader = EgoStateReader(codec)
+    reader.update(0.0, 0x7FF, b"\x00" * 8)
+    assert reader.parser.errors["unknown_id"] == 1
+    _feed_valid(reader, codec, 0.0, 5)
+    reader.update(0.045, CAN_ERR_BUSOFF, b"\x00" * 8, is_error_frame=True)
+    ego = reader.ego_state(0.045)
+    assert not ego.valid and ego.reason == "bus_off"
+    reader.update(0.046, CAN_ERR_RESTARTED, b"\x00" * 8, is_error_frame=True)
+    assert reader.parser.health.bus_off is False
+
+
+@settings(max_examples=300, deadline=None)
+@given(frames=st.lists(st.tuples(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8)), max_size=60))
+def test_fuzzed_rx_never_raises_and_never_validates_garbage(codec, frames):
+    reader = EgoStateReader(codec)
+    for k, (fid, data) in enumerate(frames):
+        reader.update(k * 0.001, fid, data)
+    # Random bytes pass an 8-bit CRC by chance 1 in 256 times and would then also need
+    # consistent counters on all three messages: a valid state from garbage is impossible here.
+    assert not reader.ego_state(len(frames) * 0.001).valid
+
+
+def test_tx_guard_refuses_out_of_range_and_foreign_frames(codec):
+    guard = TxGuard(codec)
+    ok_id, ok = codec.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.2, "ACCEL_CMD": -2.0, "ENABLE": 1}, 0)
+    guard.check(ok_id, ok)
+    _, too_far = codec.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.49, "ACCEL_CMD": 0.0, "ENABLE": 1}, 0)
+    with pytest.raises(TxRefused, match="steer"):
+        guard.check(ok_id, too_far)
+    _, too_hard = codec.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": -4.9, "ENABLE": 1}, 0)
+    with pytest.raises(TxRefused, match="accel"):
+        guard.check(ok_id, too_hard)
+    _, inactive_accel = codec.pack("CONTROL_CMD", {"ACCEL_CMD": 1.0, "ENABLE": 0}, 0)
+    with pytest.raises(TxRefused, match="inactive"):
+        guard.check(ok_id, inactive_accel)
+    pose_id, pose = codec.pack("EGO_POSE", {"POS_X": 0.0}, 0)
+    with pytest.raises(TxRefused, match="whitelist"):
+        guard.check(pose_id, pose)
+    with pytest.raises(TxRefused, match="decode"):
+        guard.check(ok_id, ok[:7] + bytes([ok[7] ^ 1]))
+
+
+def test_guarded_sender_on_virtual_bus(codec):
+    with can.Bus(interface="virtual", channel="tx_test") as tx, can.Bus(interface="virtual", channel="tx_test") as rx:
+        sender = GuardedSender(tx, codec)
+        assert sender.send("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.1, "ACCEL_CMD": 0.5, "ENABLE": 1}) is not None
+        assert sender.send("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.48, "ENABLE": 1}) is None
+        got = rx.recv(1.0)
+        assert got.arbitration_id == 0x200 and rx.recv(0.05) is None
+        assert sender.stats["sent"] == 1 and sender.stats["refused"] == 1
+
+
+def _write_log(path, frames):
+    with can.Logger(str(path)) as log:
+        for t, fid, data in frames:
+            log.on_message_received(can.Message(timestamp=t, arbitration_id=fid, data=data, is_extended_id=False, channel="vcan0"))
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_check_log_clean_and_with_errors(codec, tmp_path, suffix):
+    packer = Packer(codec)
+    frames = [(1000.0 + k * 0.02, *packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.01 * k, "ENABLE": 1})) for k in range(50)]
+    clean = tmp_path / f"clean{suffix}"
+    _write_log(clean, frames)
+    report = check_log(codec, clean)
+    assert report["ok"], report
+    cmd = report["messages"]["CONTROL_CMD"]
+    assert cmd["frames"] == 50 and cmd["cycle_mean_ms"] == pytest.approx(20.0, abs=0.01)
+    bad_frames = list(frames)
+    t, fid, data = bad_frames[10]
+    bad_frames[10] = (t, fid, data[:7] + bytes([data[7] ^ 0x55]))
+    del bad_frames[20]  # a counter gap
+    bad_frames.append((1002.0, 0x123, b"\x00" * 8))
+    bad = tmp_path / f"bad{suffix}"
+    _write_log(bad, bad_frames)
+    report = check_log(codec, bad)
+    cmd = report["messages"]["CONTROL_CMD"]
+    assert not report["ok"] and cmd["checksum_errors"] == 1 and cmd["counter_errors"] >= 1
+    assert report["unknown_ids"] == {"0x123": 1}
+
+
+def test_cli_encode_and_check(tmp_path, codec):
+    out = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "can", "encode", "CONTROL_CMD", "STEER_ANGLE_CMD=0.1", "ACCEL_CMD=-1", "ENABLE=1", "--counter", "3"],
+        capture_output=True, text=True, check=True,
+    )
+    assert out.stdout.strip() == "200#E803381F0000305D"
+    assert encode_frame(codec, "CONTROL_CMD", ["ENABLE=1"]) .startswith("200#")
+    bad = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "encode", "CONTROL_CMD", "NOPE=1"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "NOPE" in bad.stderr
+    log = tmp_path / "drive.log"
+    packer = Packer(codec)
+    _write_log(log, [(k * 0.01, *packer.pack("EGO_MOTION", {"VX": 3.0})) for k in range(20)])
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(log), "--json"], capture_output=True, text=True)
+    assert res.returncode == 0 and json.loads(res.stdout)["messages"]["EGO_MOTION"]["frames"] == 20
+    with open(log, "a") as f:
+        f.write("(1.000000) vcan0 100#0000000000000000\n")
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(log)], capture_output=True, text=True)
+    assert res.returncode == 1 and "ERRORS" in res.stdout

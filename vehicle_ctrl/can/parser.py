@@ -1,0 +1,192 @@
+"""Rx validation in the style of opendbc's CANParser, and the validated ego state.
+
+A message is valid only while its last good frame is younger than
+`TIMEOUT_PERIODS` cycle times, its rolling counter keeps advancing by one
+(a leaky bad-counter count that fails at `MAX_BAD_COUNTER`), and its
+checksum holds. A bad frame never updates values. Time is always passed in,
+never read from a clock here, so replay is deterministic.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from .codec import COUNTER, CanCodec, FrameError
+
+TIMEOUT_PERIODS = 5
+MAX_BAD_COUNTER = 5
+
+# linux/can/error.h: the error class lives in the id of an error frame.
+CAN_ERR_CRTL = 0x004
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_RESTARTED = 0x100
+
+
+@dataclass
+class MessageState:
+    """Validity bookkeeping for one rx message."""
+
+    period_s: float
+    counter_modulo: int
+    values: dict[str, float] = field(default_factory=dict)
+    last_good_t: float | None = None
+    last_counter: int | None = None
+    bad_counter: int = 0
+
+    def accept(self, t: float, values: dict[str, float]) -> str | None:
+        """Take a frame whose checksum held; returns an error kind or None."""
+        counter = int(values[COUNTER])
+        expected = None if self.last_counter is None else (self.last_counter + 1) % self.counter_modulo
+        self.last_counter = counter
+        if expected is not None and counter != expected:
+            self.bad_counter = min(self.bad_counter + 1, MAX_BAD_COUNTER)
+            return "bad_counter"
+        self.bad_counter = max(self.bad_counter - 1, 0)
+        self.values = values
+        self.last_good_t = t
+        return None
+
+    def reject(self) -> None:
+        self.bad_counter = min(self.bad_counter + 1, MAX_BAD_COUNTER)
+
+    def invalid_reason(self, now: float) -> str | None:
+        if self.last_good_t is None:
+            return "never_received"
+        if now - self.last_good_t > TIMEOUT_PERIODS * self.period_s:
+            return "timeout"
+        if self.bad_counter >= MAX_BAD_COUNTER:
+            return "bad_counter"
+        return None
+
+
+@dataclass
+class BusHealth:
+    """Error frames and bus-off as reported by the bus (python-can does not track them)."""
+
+    error_frames: int = 0
+    bus_off: bool = False
+
+    def on_error_frame(self, arbitration_id: int) -> None:
+        self.error_frames += 1
+        if arbitration_id & CAN_ERR_BUSOFF:
+            self.bus_off = True
+        if arbitration_id & CAN_ERR_RESTARTED:
+            self.bus_off = False
+
+
+class CanParser:
+    """Validates the frames of the listed rx messages."""
+
+    def __init__(self, codec: CanCodec, messages: list[str]) -> None:
+        self.codec = codec
+        self.states = {}
+        for name in messages:
+            spec = codec.spec(name)
+            self.states[spec.frame_id] = (name, MessageState(spec.cycle_time_s, spec.counter_modulo))
+        self.errors: Counter[str] = Counter()
+        self.health = BusHealth()
+
+    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
+        """Feed one received frame; never raises on bad input, counts it instead."""
+        if is_error_frame:
+            self.health.on_error_frame(frame_id)
+            self.errors["error_frame"] += 1
+            return
+        entry = self.states.get(frame_id)
+        if entry is None:
+            self.errors["unknown_id"] += 1
+            return
+        name, state = entry
+        try:
+            _, values = self.codec.unpack(frame_id, data)
+        except FrameError as exc:
+            self.errors[exc.kind] += 1
+            state.reject()
+            return
+        except Exception:  # cantools may raise on bit patterns it cannot map; count, never crash
+            self.errors["decode_error"] += 1
+            state.reject()
+            return
+        kind = state.accept(t, values)
+        if kind:
+            self.errors[kind] += 1
+
+    def values(self, name: str) -> dict[str, float]:
+        return self.states[self.codec.spec(name).frame_id][1].values
+
+    def invalid_reason(self, name: str, now: float) -> str | None:
+        return self.states[self.codec.spec(name).frame_id][1].invalid_reason(now)
+
+    def last_good_t(self, name: str) -> float | None:
+        return self.states[self.codec.spec(name).frame_id][1].last_good_t
+
+
+@dataclass(frozen=True)
+class EgoState:
+    """The validated ego state the controller uses; `reason` says why when not valid."""
+
+    valid: bool
+    reason: str
+    stamp: float  # newest good frame among the three messages
+    v_x: float = 0.0
+    v_y: float = 0.0
+    yaw_rate: float = 0.0
+    a_x: float = 0.0
+    x: float = 0.0
+    y: float = 0.0
+    phi: float = 0.0
+    steer_meas: float = 0.0
+    auto_mode: bool = False
+    auto_active: bool = False
+    brake_pressed: bool = False
+    steer_override: bool = False
+    gear: int = 0
+
+    def state_vector(self) -> list[float]:
+        return [self.v_x, self.v_y, self.yaw_rate, self.x, self.y, self.phi]
+
+
+EGO_MESSAGES = ("EGO_MOTION", "EGO_POSE", "VEHICLE_STATUS")
+
+
+class EgoStateReader:
+    """CanParser for the three vehicle messages, combined into one EgoState."""
+
+    def __init__(self, codec: CanCodec) -> None:
+        self.parser = CanParser(codec, list(EGO_MESSAGES))
+
+    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
+        self.parser.update(t, frame_id, data, is_error_frame)
+
+    def ego_state(self, now: float) -> EgoState:
+        p = self.parser
+        reason = ""
+        if p.health.bus_off:
+            reason = "bus_off"
+        for name in EGO_MESSAGES:
+            why = p.invalid_reason(name, now)
+            if why and not reason:
+                reason = f"{name}:{why}"
+        stamps = [p.last_good_t(n) for n in EGO_MESSAGES]
+        stamp = max((s for s in stamps if s is not None), default=float("-inf"))
+        if reason and any(s is None for s in stamps):
+            return EgoState(False, reason, stamp)
+        m, q, st = p.values("EGO_MOTION"), p.values("EGO_POSE"), p.values("VEHICLE_STATUS")
+        return EgoState(
+            valid=not reason,
+            reason=reason,
+            stamp=stamp,
+            v_x=m["VX"],
+            v_y=m["VY"],
+            yaw_rate=m["YAW_RATE"],
+            a_x=m["AX"],
+            x=q["POS_X"],
+            y=q["POS_Y"],
+            phi=q["HEADING"],
+            steer_meas=st["STEER_ANGLE_MEAS"],
+            auto_mode=bool(st["AUTO_MODE"]),
+            auto_active=bool(st["AUTO_ACTIVE"]),
+            brake_pressed=bool(st["BRAKE_PRESSED"]),
+            steer_override=bool(st["STEER_OVERRIDE"]),
+            gear=int(st["GEAR"]),
+        )

@@ -1,0 +1,98 @@
+"""Tx: packer with per-message counters, an independent guard, and the guarded sender.
+
+The guard is the panda-style double check: it decodes the packed bytes again
+and re-checks them against bounds slightly looser than the limiter chain's,
+so it never trips on a correct command but stops anything the layers before
+it got wrong. Only whitelisted ids are ever sent.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import can
+
+from .codec import CanCodec, FrameError
+
+TX_WHITELIST = ("CONTROL_CMD", "CONTROLLER_STATUS")
+
+
+class TxRefused(Exception):
+    """The guard refused a frame; it was not sent."""
+
+
+@dataclass(frozen=True)
+class TxBounds:
+    """Looser than the limiter chain on purpose (the guard re-checks, it does not shape)."""
+
+    max_steer: float = 0.45  # rad, front wheel
+    accel_min: float = -4.5  # m/s^2
+    accel_max: float = 2.5
+
+
+class Packer:
+    """Packs messages by name with an automatic rolling counter per message (opendbc style)."""
+
+    def __init__(self, codec: CanCodec) -> None:
+        self.codec = codec
+        self.counters: Counter[str] = Counter()
+
+    def pack(self, name: str, values: dict[str, float]) -> tuple[int, bytes]:
+        frame = self.codec.pack(name, values, self.counters[name])
+        self.counters[name] += 1
+        return frame
+
+
+class TxGuard:
+    def __init__(self, codec: CanCodec, bounds: TxBounds = TxBounds(), whitelist: tuple[str, ...] = TX_WHITELIST) -> None:
+        self.codec = codec
+        self.bounds = bounds
+        self.allowed_ids = {codec.spec(n).frame_id for n in whitelist}
+
+    def check(self, frame_id: int, data: bytes) -> None:
+        """Raise TxRefused unless the frame may go on the bus."""
+        if frame_id not in self.allowed_ids:
+            raise TxRefused(f"id 0x{frame_id:X} is not on the tx whitelist")
+        try:
+            spec, v = self.codec.unpack(frame_id, data)
+        except FrameError as exc:
+            raise TxRefused(f"frame does not decode: {exc}") from exc
+        if spec.name != "CONTROL_CMD":
+            return
+        b = self.bounds
+        steer, accel, enable = v["STEER_ANGLE_CMD"], v["ACCEL_CMD"], v["ENABLE"]
+        if abs(steer) > b.max_steer:
+            raise TxRefused(f"steer {steer:.4f} rad outside +-{b.max_steer}")
+        if not b.accel_min <= accel <= b.accel_max:
+            raise TxRefused(f"accel {accel:.3f} m/s^2 outside [{b.accel_min}, {b.accel_max}]")
+        if not enable and accel != 0.0:
+            raise TxRefused("inactive frame (ENABLE=0) must request zero acceleration")
+
+
+class GuardedSender:
+    """The only way the controller puts frames on the bus: pack, guard, send, count."""
+
+    def __init__(self, bus: can.BusABC, codec: CanCodec, guard: TxGuard | None = None) -> None:
+        self.bus = bus
+        self.packer = Packer(codec)
+        self.guard = guard or TxGuard(codec)
+        self.stats: Counter[str] = Counter()
+        self.last_error: str = ""
+
+    def send(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message | None:
+        frame_id, data = self.packer.pack(name, values)
+        try:
+            self.guard.check(frame_id, data)
+        except TxRefused as exc:
+            self.stats["refused"] += 1
+            self.last_error = str(exc)
+            return None
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp)
+        try:
+            self.bus.send(msg, timeout=0.005)
+        except can.CanError as exc:  # ENOBUFS, bus-off: surfaced as state, never queued for later
+            self.stats["send_error"] += 1
+            self.last_error = f"send failed: {exc}"
+            return None
+        self.stats["sent"] += 1
+        return msg
