@@ -1,0 +1,169 @@
+"""`vehicle-twin`: the SUMO digital twin as a ZeroMQ service.
+
+Real-time mode: steps SUMO on an absolute schedule (0.1 s), publishes traffic
+on a PUB socket and takes ego poses from a SUB socket (latest only).
+Lock-step mode: a REP socket; each request (optionally carrying an ego pose)
+advances one step and is answered with the traffic after it, so closed-loop
+runs go faster than real time and deterministically. Endpoints and settings
+come from a TOML config (see twin/twin.toml); defaults are loopback.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from dataclasses import dataclass, field, replace
+
+import zmq
+
+from vehicle_ctrl.tomlconfig import ConfigError, load
+from vehicle_ctrl.twin_link import schema
+
+from .cases import CaseError, load_case
+from .session import SessionConfig, TwinSession
+from .world import SumoError, WorldConfig
+
+log = logging.getLogger("vehicle_twin")
+
+
+@dataclass(frozen=True)
+class TwinSection:
+    mode: str = "realtime"  # realtime | lockstep
+    step: float = 0.1  # s of simulated time per step (the SUMO step)
+    traffic_endpoint: str = "tcp://127.0.0.1:5555"  # PUB, real-time mode
+    ego_endpoint: str = "tcp://127.0.0.1:5556"  # SUB for ego poses, real-time mode
+    lockstep_endpoint: str = "tcp://127.0.0.1:5557"  # REP, lock-step mode
+    ego_timeout: float = 0.5
+    case: str = ""  # a shipped case name or a case file; empty: random traffic
+    seed: int = 0
+    flow_vph: float = 800.0
+    warmup_s: float = 100.0
+    light: str = "green"
+    max_steps: int = 0  # 0: run until stopped
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("realtime", "lockstep"):
+            raise ValueError(f"mode must be 'realtime' or 'lockstep', got {self.mode!r}")
+        if abs(self.step - 0.1) > 1e-9:
+            raise ValueError("step must be 0.1 s (the SUMO step the networks and policies use)")
+        if self.light not in ("green", "cycle"):
+            raise ValueError(f"light must be 'green' or 'cycle', got {self.light!r}")
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    twin: TwinSection = field(default_factory=TwinSection)
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.requested = False
+        signal.signal(signal.SIGTERM, self._handle)
+        signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, *_: object) -> None:
+        self.requested = True
+
+
+def make_session(cfg: TwinSection) -> TwinSession:
+    case = load_case(cfg.case) if cfg.case else None
+    world = WorldConfig(flow_vph=cfg.flow_vph, warmup_s=cfg.warmup_s, light=cfg.light)
+    return TwinSession(SessionConfig(ego_timeout=cfg.ego_timeout, seed=cfg.seed, world=world), case)
+
+
+def run_realtime(cfg: TwinSection, session: TwinSession, stop: _Stop) -> None:
+    ctx = zmq.Context.instance()
+    pub = ctx.socket(zmq.PUB)
+    pub.setsockopt(zmq.SNDHWM, 10)
+    pub.bind(cfg.traffic_endpoint)
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.setsockopt(zmq.RCVHWM, 100)
+    sub.bind(cfg.ego_endpoint)
+    poller = zmq.Poller()
+    poller.register(sub, zmq.POLLIN)
+    log.info("realtime: publishing on %s, ego poses on %s", cfg.traffic_endpoint, cfg.ego_endpoint)
+    next_step = time.monotonic()
+    steps = 0
+    while not stop.requested and (cfg.max_steps == 0 or steps < cfg.max_steps):
+        # Take ego poses until the step deadline (absolute schedule: no drift).
+        while True:
+            timeout_ms = max(0.0, (next_step - time.monotonic()) * 1000.0)
+            if not poller.poll(timeout_ms):
+                break
+            while True:
+                try:
+                    session.on_ego_message(sub.recv(zmq.NOBLOCK), time.monotonic())
+                except zmq.Again:
+                    break
+        now = time.monotonic()
+        pub.send(session.advance(now, now), zmq.NOBLOCK)
+        steps += 1
+        next_step += cfg.step
+        if now - next_step > 1.0:  # far behind (suspended?): restart the schedule
+            next_step = now + cfg.step
+    pub.close(0)
+    sub.close(0)
+
+
+def run_lockstep(cfg: TwinSection, session: TwinSession, stop: _Stop) -> None:
+    ctx = zmq.Context.instance()
+    rep = ctx.socket(zmq.REP)
+    rep.bind(cfg.lockstep_endpoint)
+    log.info("lockstep: serving steps on %s", cfg.lockstep_endpoint)
+    steps = 0
+    while not stop.requested and (cfg.max_steps == 0 or steps < cfg.max_steps):
+        if not rep.poll(100):
+            continue
+        data = rep.recv()
+        now = time.monotonic()
+        try:
+            _, ego = schema.decode_step(data)
+            if ego is not None:
+                session.on_ego_pose(ego, now)
+        except schema.SchemaError:
+            session.counts["step_malformed"] += 1
+        rep.send(session.advance(now, now))
+        steps += 1
+    rep.close(0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="vehicle-twin", description="SUMO digital twin publishing virtual vehicles over ZeroMQ")
+    parser.add_argument("--config", help="TOML config (see twin/twin.toml); defaults are embedded")
+    parser.add_argument("--case", help="start with a scripted case (name or file) instead of random traffic")
+    parser.add_argument("--mode", choices=("realtime", "lockstep"))
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--max-steps", type=int)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s vehicle-twin %(levelname)s %(message)s")
+    try:
+        cfg = load(TwinConfig, args.config).twin
+        overrides = {k: v for k, v in (("case", args.case), ("mode", args.mode), ("seed", args.seed), ("max_steps", args.max_steps)) if v is not None}
+        cfg = replace(cfg, **overrides)
+        session = make_session(cfg)
+    except (ConfigError, CaseError, ValueError) as exc:
+        print(f"vehicle-twin: {exc}", file=sys.stderr)
+        return 2
+    except SumoError as exc:
+        print(f"vehicle-twin: {exc}", file=sys.stderr)
+        return 3
+    stop = _Stop()
+    try:
+        (run_lockstep if cfg.mode == "lockstep" else run_realtime)(cfg, session, stop)
+    except SumoError as exc:
+        print(f"vehicle-twin: {exc}", file=sys.stderr)
+        return 3
+    except zmq.ZMQError as exc:
+        print(f"vehicle-twin: ZeroMQ error: {exc}", file=sys.stderr)
+        return 4
+    finally:
+        log.info("stopping: %s", dict(session.counts))
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

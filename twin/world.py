@@ -1,0 +1,292 @@
+"""The SUMO world through libsumo: one in-process API for the twin service and the training env.
+
+reset (random traffic or a scripted case) -> place_ego -> step -> vehicles /
+light. SUMO reports front-bumper positions and angles clockwise from north
+in degrees; everything leaving this module is in the intersection frame
+(vehicle centre, heading from +x counter-clockwise, radians). libsumo holds
+one simulation per process, hence one SumoWorld per process.
+"""
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import libsumo as traci
+import numpy as np
+
+from vehicle_ctrl.core.geometry import APPROACHES, MOVEMENTS
+from vehicle_ctrl.core.observation import TrafficArrays
+
+from .cases import Case
+from .network import network_file
+
+STEP_LENGTH = 0.1
+EGO_ID = "ego"
+EGO_LENGTH, EGO_WIDTH = 4.8, 2.0
+VEHICLE_LENGTH, VEHICLE_WIDTH = 4.8, 2.0
+LEFT_OF = {"south": "west", "west": "north", "north": "east", "east": "south"}
+RIGHT_OF = {v: k for k, v in LEFT_OF.items()}
+OPPOSITE = {"south": "north", "north": "south", "east": "west", "west": "east"}
+SUMO_LANE = {"left": 2, "straight": 1, "right": 0}  # SUMO lane 0 is the outer lane
+_VAR_POS, _VAR_ANGLE, _VAR_SPEED = traci.constants.VAR_POSITION, traci.constants.VAR_ANGLE, traci.constants.VAR_SPEED
+
+
+class SumoError(RuntimeError):
+    """SUMO failed; the twin ends with a clear message and a non-zero exit code."""
+
+
+def exit_arm(approach: str, movement: str) -> str:
+    return {"left": LEFT_OF, "straight": OPPOSITE, "right": RIGHT_OF}[movement][approach]
+
+
+def sumo_to_frame(x_front: float, y_front: float, angle_deg: float, length: float) -> tuple[float, float, float]:
+    """SUMO front bumper + angle (clockwise from north, deg) -> centre + heading (from +x, CCW, rad)."""
+    phi = math.pi - (math.pi - math.radians(90.0 - angle_deg)) % (2.0 * math.pi)  # wrapped to (-pi, pi]
+    return x_front - 0.5 * length * math.cos(phi), y_front - 0.5 * length * math.sin(phi), phi
+
+
+def frame_to_sumo(x: float, y: float, phi: float, length: float) -> tuple[float, float, float]:
+    """Centre + heading -> SUMO front bumper + angle in [0, 360)."""
+    return x + 0.5 * length * math.cos(phi), y + 0.5 * length * math.sin(phi), (90.0 - math.degrees(phi)) % 360.0
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    id: str
+    x: float
+    y: float
+    v: float
+    phi: float
+    length: float
+    width: float
+    approach: str
+    movement: str
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    flow_vph: float = 800.0  # random traffic, vehicles/hour per origin-destination pair (12 pairs)
+    warmup_s: float = 100.0  # random traffic runs this long before the ego enters
+    light: str = "green"  # "green": held green for the ego's (south) approach; "cycle": the 4-phase program
+    max_speed: float = 8.0  # random traffic's vType maxSpeed (the authors' value)
+
+
+def _routes_xml(flow_vph: float, max_speed: float) -> str:
+    lines = [
+        "<routes>",
+        f'  <vType id="car" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" minGap="2.5" maxSpeed="{max_speed}" carFollowModel="Krauss"/>',
+        f'  <vType id="scripted" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0" tau="1" minGap="2.5" maxSpeed="20"/>',
+        f'  <vType id="ego" length="{EGO_LENGTH}" width="{EGO_WIDTH}" maxSpeed="35" color="1,0,0"/>',
+    ]
+    for a in APPROACHES:
+        for m in MOVEMENTS:
+            lines.append(f'  <route id="{a}_{m}" edges="{a}_in {exit_arm(a, m)}_out"/>')
+    if flow_vph > 0:
+        p = min(flow_vph / 3600.0, 1.0)
+        for a in APPROACHES:
+            for m in MOVEMENTS:
+                lines.append(
+                    f'  <flow id="f_{a}_{m}" type="car" route="{a}_{m}" begin="0" end="1e7" probability="{p:.6f}" '
+                    f'departLane="{SUMO_LANE[m]}" departPos="base" departSpeed="random"/>'
+                )
+    lines.append("</routes>")
+    return "\n".join(lines)
+
+
+class SumoWorld:
+    """A libsumo simulation of the intersection with the ego placed from its pose every step."""
+
+    def __init__(self, config: WorldConfig = WorldConfig()) -> None:
+        self.config = config
+        self._tmp = tempfile.TemporaryDirectory(prefix="vehicle_twin_")
+        self._started = False
+        self._case: Case | None = None
+        self._released: set[str] = set()
+        self._known: set[str] = set()
+        self._light_index: dict[str, int] = {}
+        self.ego_travelled = 0.0
+        self._last_ego: tuple[float, float] | None = None
+        self.time = 0.0
+
+    # -- life cycle -------------------------------------------------------
+    def _args(self, seed: int, flow_vph: float) -> list[str]:
+        routes = Path(self._tmp.name) / f"routes_{flow_vph:g}.rou.xml"
+        routes.write_text(_routes_xml(flow_vph, self.config.max_speed))
+        return [
+            "sumo", "-n", str(network_file()), "-r", str(routes),
+            "--step-length", str(STEP_LENGTH), "--seed", str(seed),
+            "--no-step-log", "true", "--no-warnings", "true",
+            "--collision.action", "none",  # collisions are judged by our constraint model
+            "--time-to-teleport", "-1",
+            "--default.speeddev", "0.1",
+        ]
+
+    def _load(self, seed: int, flow_vph: float) -> None:
+        args = self._args(seed, flow_vph)
+        try:
+            if self._started:
+                traci.load(args[1:])
+            else:
+                traci.start(args)
+                self._started = True
+        except traci.TraCIException as exc:
+            raise SumoError(f"SUMO failed to start: {exc}") from exc
+        self._known.clear()
+        self._released.clear()
+        self._light_index = self._straight_link_index()
+        self.time = 0.0
+        self.ego_travelled = 0.0
+        self._last_ego = None
+
+    def close(self) -> None:
+        if self._started:
+            traci.close()
+            self._started = False
+        self._tmp.cleanup()
+
+    def reset(self, seed: int = 0, case: Case | None = None) -> None:
+        """Restart SUMO: a scripted case, or random traffic warmed up for `warmup_s`."""
+        self._case = case
+        flow = case.background_flow if case else self.config.flow_vph
+        self._load(seed if case is None else case.seed, flow)
+        self._apply_light(case.light if case else self.config.light)
+        if case:
+            for v in case.vehicles:
+                self._add_scripted(v)
+            warmup = 0.0
+        else:
+            warmup = self.config.warmup_s
+        for _ in range(int(round(warmup / STEP_LENGTH))):
+            self._simulation_step()
+
+    # -- ego --------------------------------------------------------------
+    def add_ego(self, movement: str, exit_lane: int) -> None:
+        """Insert the ego vehicle on its route; place_ego positions it from then on."""
+        if EGO_ID in traci.vehicle.getIDList() or EGO_ID in traci.simulation.getPendingVehicles():
+            traci.vehicle.remove(EGO_ID)
+        traci.vehicle.add(EGO_ID, f"south_{movement}", typeID="ego", depart="now", departLane=str(SUMO_LANE[movement]), departPos="0")
+        traci.vehicle.setSpeedMode(EGO_ID, 0)
+        traci.vehicle.setLaneChangeMode(EGO_ID, 0)
+        self.ego_travelled = 0.0
+        self._last_ego = None
+
+    def remove_ego(self) -> None:
+        if EGO_ID in traci.vehicle.getIDList() or EGO_ID in traci.simulation.getPendingVehicles():
+            traci.vehicle.remove(EGO_ID)
+        self._last_ego = None
+
+    def place_ego(self, x: float, y: float, phi: float, v: float) -> None:
+        """Place the ego (centre, heading) before the next step, so SUMO vehicles react to it."""
+        fx, fy, angle = frame_to_sumo(x, y, phi, EGO_LENGTH)
+        try:
+            traci.vehicle.moveToXY(EGO_ID, "", -1, fx, fy, angle, keepRoute=1)
+        except traci.TraCIException:
+            traci.vehicle.moveToXY(EGO_ID, "", -1, fx, fy, angle, keepRoute=2)  # off its route: free placement
+        traci.vehicle.setPreviousSpeed(EGO_ID, max(v, 0.0))
+        if self._last_ego is not None:
+            self.ego_travelled += math.hypot(x - self._last_ego[0], y - self._last_ego[1])
+        self._last_ego = (x, y)
+
+    # -- stepping and reading ----------------------------------------------
+    def _simulation_step(self) -> None:
+        try:
+            traci.simulationStep()
+        except traci.TraCIException as exc:
+            raise SumoError(f"SUMO step failed at t={self.time:.1f}s: {exc}") from exc
+        self.time += STEP_LENGTH
+        for vid in traci.simulation.getDepartedIDList():
+            if vid != EGO_ID:
+                traci.vehicle.subscribe(vid, (_VAR_POS, _VAR_ANGLE, _VAR_SPEED))
+                self._known.add(vid)
+
+    def step(self) -> None:
+        self._release_scripted()
+        self._simulation_step()
+
+    def vehicles(self) -> list[Vehicle]:
+        out = []
+        for vid, res in traci.vehicle.getAllSubscriptionResults().items():
+            if vid == EGO_ID or not res:
+                continue
+            (fx, fy), angle, speed = res[_VAR_POS], res[_VAR_ANGLE], res[_VAR_SPEED]
+            x, y, phi = sumo_to_frame(fx, fy, angle, VEHICLE_LENGTH)
+            approach, movement = self._route_of(vid)
+            out.append(Vehicle(vid, x, y, speed, phi, VEHICLE_LENGTH, VEHICLE_WIDTH, approach, movement))
+        return out
+
+    def traffic_arrays(self) -> TrafficArrays:
+        return traffic_arrays(self.vehicles())
+
+    def ego_sumo_pose(self) -> tuple[float, float, float]:
+        """The ego as SUMO holds it, converted back to the frame (tests the round trip)."""
+        (fx, fy), angle = traci.vehicle.getPosition(EGO_ID), traci.vehicle.getAngle(EGO_ID)
+        return sumo_to_frame(fx, fy, angle, EGO_LENGTH)
+
+    @staticmethod
+    def _route_of(vid: str) -> tuple[str, str]:
+        # Flow vehicles are "f_<approach>_<movement>.<n>"; scripted ones carry their route id.
+        approach, movement = traci.vehicle.getRouteID(vid).split("_")
+        return approach, movement
+
+    # -- traffic light ----------------------------------------------------
+    def _straight_link_index(self) -> dict[str, int]:
+        index = {}
+        for i, links in enumerate(traci.trafficlight.getControlledLinks("C")):
+            for from_lane, _to, _via in links:
+                edge, lane = from_lane.rsplit("_", 1)
+                if int(lane) == SUMO_LANE["straight"]:
+                    index.setdefault(edge.removesuffix("_in"), i)
+        return index
+
+    def _apply_light(self, mode: str) -> None:
+        traci.trafficlight.setPhase("C", 0)  # phase 0: green north-south
+        if mode == "green":
+            traci.trafficlight.setPhaseDuration("C", 1e7)
+
+    def light(self) -> dict[str, str]:
+        """Signal per approach for its straight movement: 'green', 'yellow' or 'red'."""
+        state = traci.trafficlight.getRedYellowGreenState("C")
+        name = {"G": "green", "g": "green", "y": "yellow", "Y": "yellow"}
+        return {a: name.get(state[i], "red") for a, i in self._light_index.items()}
+
+    # -- scripted vehicles ------------------------------------------------
+    def _add_scripted(self, v) -> None:
+        lane_length = traci.lane.getLength(f"{v.approach}_in_{SUMO_LANE[v.movement]}")
+        held = v.release_at_ego_s > 0.0
+        traci.vehicle.add(
+            v.id, f"{v.approach}_{v.movement}", typeID="scripted", depart="now",
+            departLane=str(SUMO_LANE[v.movement]), departPos=f"{lane_length - v.s:.2f}",
+            departSpeed="0" if held else f"{v.v:.2f}",
+        )
+        traci.vehicle.setLaneChangeMode(v.id, 0)
+        if v.aggressive:
+            traci.vehicle.setSpeedMode(v.id, 0)  # no yielding, no car following: keeps its speed
+        traci.vehicle.setMaxSpeed(v.id, max(v.v, 0.1))
+        traci.vehicle.setSpeed(v.id, 0.0 if held else v.v)
+        if not held:
+            self._release(v)
+
+    def _release(self, v) -> None:
+        self._released.add(v.id)
+        traci.vehicle.setSpeed(v.id, v.v if v.aggressive else -1)
+
+    def _release_scripted(self) -> None:
+        if not self._case:
+            return
+        for v in self._case.vehicles:
+            if v.id not in self._released and self.ego_travelled >= v.release_at_ego_s and v.id in self._known:
+                self._release(v)
+
+
+def traffic_arrays(vehicles: list[Vehicle]) -> TrafficArrays:
+    return TrafficArrays(
+        x=np.array([v.x for v in vehicles], dtype=np.float64),
+        y=np.array([v.y for v in vehicles], dtype=np.float64),
+        v=np.array([v.v for v in vehicles], dtype=np.float64),
+        phi=np.array([v.phi for v in vehicles], dtype=np.float64),
+        approach=np.array([APPROACHES.index(v.approach) for v in vehicles], dtype=np.int64),
+        movement=np.array([MOVEMENTS.index(v.movement) for v in vehicles], dtype=np.int64),
+    )
+
