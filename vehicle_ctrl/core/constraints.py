@@ -38,13 +38,18 @@ def circle_centres(x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor) -> torch
 
 
 def pair_distances(ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
-    """Centre-pair distances [..., N * 4] between the ego state [..., 6] and vehicles [..., N, 4]."""
+    """Centre-pair distances [..., N * 4] between the ego state [..., 6] and vehicles [..., N, 4].
+
+    Pair order per vehicle: (ego front, veh front), (ego front, veh rear),
+    (ego rear, veh front), (ego rear, veh rear). Written with separate x/y
+    components: it runs in the monitor's hot path, where op count matters.
+    """
     ego_c = circle_centres(ego[..., 3], ego[..., 4], ego[..., 5])  # [..., 2, 2]
     veh_c = circle_centres(vehicles[..., 0], vehicles[..., 1], vehicles[..., 3])  # [..., N, 2, 2]
-    diff = ego_c.unsqueeze(-3).unsqueeze(-2) - veh_c.unsqueeze(-3)  # [..., N, 2 ego, 2 veh, 2]
+    dx = ego_c[..., None, :, None, 0] - veh_c[..., None, :, 0]  # [..., N, 2 ego, 2 veh]
+    dy = ego_c[..., None, :, None, 1] - veh_c[..., None, :, 1]
     # A tiny floor keeps the gradient of the norm finite at coincident centres.
-    dist = (diff.pow(2).sum(-1) + 1e-9).sqrt()
-    return dist.flatten(-3)
+    return (dx * dx + dy * dy + 1e-9).sqrt().flatten(-3)
 
 
 def vehicle_constraints(ego: torch.Tensor, vehicles: torch.Tensor, d_safe: float = D_SAFE_TRAIN) -> torch.Tensor:

@@ -73,31 +73,33 @@ def inside_road(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return on_ns_road | on_ew_road | in_junction
 
 
-def _segment_distance(px: torch.Tensor, py: torch.Tensor, a: tuple[float, float], b: tuple[float, float]) -> torch.Tensor:
-    ax, ay = a
-    dx, dy = b[0] - ax, b[1] - ay
-    t = (((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0)
-    return torch.hypot(px - (ax + t * dx), py - (ay + t * dy))
-
-
-def _road_edge_segments() -> list[tuple[tuple[float, float], tuple[float, float]]]:
-    """The road edges of one quadrant (north-east), mirrored to all four."""
+def _road_edge_segments() -> torch.Tensor:
+    """[12, 4] (x0, y0, x1, y1): the road edges of one quadrant (north-east), mirrored to all four."""
     far = JUNCTION_HALF + ARM_LENGTH
     w, j = ROAD_HALF_WIDTH, JUNCTION_HALF
     quadrant = [((w, far), (w, j)), ((w, j), (j, w)), ((j, w), (far, w))]
     segments = []
     for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
         for (x0, y0), (x1, y1) in quadrant:
-            segments.append(((sx * x0, sy * y0), (sx * x1, sy * y1)))
-    return segments
+            segments.append((sx * x0, sy * y0, sx * x1, sy * y1))
+    return torch.tensor(segments, dtype=torch.float64)
 
 
 ROAD_EDGE_SEGMENTS = _road_edge_segments()
 
 
 def road_edge_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Signed distance to the nearest road edge: positive on the road, negative off it."""
-    d = torch.stack([_segment_distance(x, y, a, b) for a, b in ROAD_EDGE_SEGMENTS], dim=-1).amin(dim=-1)
+    """Signed distance to the nearest road edge: positive on the road, negative off it.
+
+    All 12 edge segments in one batched pass (few torch ops: this runs in the
+    monitor's hot path).
+    """
+    seg = ROAD_EDGE_SEGMENTS.to(x.dtype)
+    ax, ay = seg[:, 0], seg[:, 1]
+    dx, dy = seg[:, 2] - ax, seg[:, 3] - ay
+    px, py = x.unsqueeze(-1) - ax, y.unsqueeze(-1) - ay
+    t = ((px * dx + py * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0)
+    d = torch.hypot(px - t * dx, py - t * dy).amin(dim=-1)
     return torch.where(inside_road(x, y), d, -d)
 
 

@@ -1,0 +1,72 @@
+"""GCBF monitor decision time: pass case and replace case, traced (used) vs eager evaluation.
+
+Prints JSON with p50_ms / p99_ms per case; each figure is the median over
+`--runs` runs of `--n` decisions, with the spread across runs.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import emit, median_spread, percentiles_ms  # noqa: E402
+
+from vehicle_ctrl.core import predictor  # noqa: E402
+from vehicle_ctrl.safety.monitor import GcbfMonitor  # noqa: E402
+
+NORTH = math.pi / 2
+
+
+def scenario(name: str):
+    ego = [8.0, 0.0, 0.0, 5.625, -40.0, NORTH]
+    route = predictor.route_descriptor("south", "straight")
+    if name == "pass":
+        vehicles = np.array([[5.625, 10.0, 8.0, NORTH], [-5.625, 40.0, 8.0, -NORTH]])
+    else:  # a stopped vehicle 9 m ahead: the policy's acceleration must be replaced
+        vehicles = np.array([[5.625, -31.0, 0.0, NORTH], [-5.625, 40.0, 8.0, -NORTH]])
+    return ego, (0.0, 2.0), vehicles, np.array([route, predictor.route_descriptor("north", "straight")])
+
+
+def run(monitor: GcbfMonitor, case: str, n: int) -> tuple[dict, str]:
+    ego, action, vehicles, routes = scenario(case)
+    samples = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        verdict = monitor.check(ego, action, vehicles, routes)
+        samples.append(time.perf_counter() - t0)
+    return percentiles_ms(samples), verdict.verdict
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=2000)
+    ap.add_argument("--runs", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    traced = GcbfMonitor()
+    eager = GcbfMonitor()
+    eager._evaluate = eager.evaluate  # the baseline: the same functions without the trace
+    out = {"benchmark": "monitor", "candidates": int(traced.grid.shape[0]) + 1, "vehicles_checked": traced.config.n_vehicles}
+    for case in ("pass", "replace"):
+        for label, mon in (("traced", traced), ("eager", eager)):
+            p50, p99, verdicts = [], [], set()
+            run(mon, case, 200)  # warm-up
+            for _ in range(args.runs):
+                stats, verdict = run(mon, case, args.n)
+                p50.append(stats["p50_ms"])
+                p99.append(stats["p99_ms"])
+                verdicts.add(verdict)
+            key = case if label == "traced" else f"{case}_eager"
+            out[key] = {"p50_ms": median_spread(p50)["median"], "p99_ms": median_spread(p99)["median"], "p50_runs": median_spread(p50), "verdict": sorted(verdicts)}
+        out[f"{case}_speedup_traced_vs_eager"] = out[f"{case}_eager"]["p50_ms"] / out[case]["p50_ms"]
+    emit(out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""GCBF monitor and limiter chain, on scenarios built from the core model."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vehicle_ctrl.core import constraints, dynamics, predictor
+from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
+from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, GcbfMonitor, MonitorConfig
+
+NORTH = math.pi / 2
+STRAIGHT_N = predictor.route_descriptor("south", "straight")
+
+
+@pytest.fixture(scope="module")
+def monitor():
+    return GcbfMonitor()
+
+
+def _ego(v, y=-40.0, x=5.625):
+    return [v, 0.0, 0.0, x, y, NORTH]
+
+
+def test_safe_action_passes_untouched(monitor):
+    far_ahead = np.array([[5.625, 10.0, 8.0, NORTH]])
+    verdict = monitor.check(_ego(8.0), (0.0, 0.5), far_ahead, np.array([STRAIGHT_N]))
+    assert verdict.verdict == PASSED and verdict.action == (0.0, 0.5) and verdict.margin <= 0.0
+
+
+def _rollout_min_distance(ego, action, vehicle, steps=30):
+    s = torch.tensor(ego, dtype=torch.float64)
+    v = torch.tensor([vehicle], dtype=torch.float64)
+    r = torch.tensor([STRAIGHT_N], dtype=torch.float64)
+    best = math.inf
+    for _ in range(steps):
+        s = dynamics.step(s, torch.tensor(action, dtype=torch.float64))
+        v = predictor.predict_step(v, r)
+        best = min(best, float(constraints.pair_distances(s, v).min()))
+    return best
+
+
+def test_collision_course_is_caught_and_replacement_keeps_margin(monitor):
+    # A stopped vehicle 12 m ahead; the policy wants to accelerate into it.
+    stopped = [5.625, -28.0, 0.0, NORTH]
+    assert _rollout_min_distance(_ego(8.0), (0.0, 2.0), stopped) < constraints.D_COLLISION
+    ego = _ego(8.0)
+    kept = []
+    for _ in range(40):  # closed loop: the monitor decides every step
+        verdict = monitor.check(ego, (0.0, 2.0), np.array([stopped]), np.array([STRAIGHT_N]))
+        assert verdict.verdict in (REPLACED, FALLBACK) or verdict.margin <= 0.0
+        kept.append(verdict.verdict)
+        s = dynamics.step(torch.tensor(ego, dtype=torch.float64), torch.tensor(verdict.action, dtype=torch.float64))
+        ego = s.tolist()
+        d = float(constraints.pair_distances(s, torch.tensor([stopped], dtype=torch.float64)).min())
+        assert d > constraints.D_SAFE_COUNT
+    assert REPLACED in kept  # it avoided the vehicle by braking or steering around it
+
+
+def test_fallback_brakes_when_nothing_passes(monitor):
+    # Already inside the safe distance: no candidate can satisfy h <= 0 on the way.
+    too_close = np.array([[5.625, -35.0, 0.0, NORTH]])
+    verdict = monitor.check(_ego(6.0), (0.0, 1.0), too_close, np.array([STRAIGHT_N]))
+    assert verdict.verdict == FALLBACK
+    assert verdict.action[1] == pytest.approx(monitor.scaling.accel_range[0])  # full braking
+    assert verdict.margin > 0.0 and verdict.candidates_passing == 0
+    assert verdict.worst_constraint.startswith("veh0/")
+
+
+@pytest.mark.parametrize("bad", [(math.nan, 0.0), (0.0, math.inf), (0.9, 0.0), (0.0, -9.0)])
+def test_nan_or_out_of_range_actions_never_pass(monitor, bad):
+    verdict = monitor.check(_ego(5.0), bad, np.zeros((0, 4)), np.zeros((0, 2)))
+    assert verdict.verdict != PASSED
+    assert all(math.isfinite(v) for v in verdict.action)
+    assert abs(verdict.action[0]) <= 0.4 and -4.0 <= verdict.action[1] <= 2.0
+
+
+def test_road_constraint_replaces_steering_off_the_road(monitor):
+    # At the right road edge lane, steering hard right heads off the road.
+    ego = [8.0, 0.0, -0.6, 9.4, -60.0, NORTH - 0.3]
+    verdict = monitor.check(ego, (-0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    assert verdict.verdict in (REPLACED, FALLBACK)
+    assert verdict.worst_constraint.startswith("road") or verdict.verdict == REPLACED
+    assert verdict.action[0] > -0.4
+
+
+def test_alpha_limits_behave_as_the_condition_says():
+    # A vehicle approaching head-on in the neighbouring lane, still far: h_now is well negative.
+    ego = _ego(8.0, y=-40.0)
+    oncoming = np.array([[5.625, -12.0, 8.0, -NORTH]])
+    route = np.array([predictor.route_descriptor("north", "straight")])
+    strict = GcbfMonitor(MonitorConfig(alpha=1e-3))  # (1 - alpha)^m -> 1: h must not grow at all
+    loose = GcbfMonitor(MonitorConfig(alpha=1.0))  # (1 - alpha)^m = 0: only h(s_{t+m}) <= 0
+    assert strict.check(ego, (0.0, 0.0), oncoming, route).verdict != PASSED
+    assert loose.check(ego, (0.0, 0.0), oncoming, route).verdict == PASSED
+    # Receding vehicles pass even the strictest setting: h decreases.
+    receding = np.array([[5.625, -20.0, 10.0, NORTH]])
+    assert strict.check(_ego(5.0), (0.0, 0.0), receding, np.array([STRAIGHT_N])).verdict == PASSED
+
+
+def test_monitor_checks_vehicles_beyond_the_policy_eight(monitor):
+    # Twenty far vehicles and one close one: the close one is what must count.
+    far = np.array([[200.0 + i, 200.0, 0.0, 0.0] for i in range(20)])
+    close = np.array([[5.625, -35.0, 0.0, NORTH]])
+    vehicles = np.concatenate([far, close])
+    routes = np.zeros((21, 2))
+    assert monitor.check(_ego(6.0), (0.0, 1.0), vehicles, routes).verdict == FALLBACK
+
+
+def test_bad_monitor_config_refused():
+    with pytest.raises(ValueError, match="alpha"):
+        MonitorConfig(alpha=0.0)
+    with pytest.raises(ValueError, match="m must"):
+        MonitorConfig(m=0)
+
+
+# -- limiter chain -------------------------------------------------------------
+
+finite = st.floats(-10, 10, allow_nan=False)
+
+
+@settings(max_examples=400, deadline=None)
+@given(steer=finite, accel=finite, prev_steer=st.floats(-0.4, 0.4), prev_accel=st.floats(-4, 2), speed=st.floats(0, 30), dt=st.floats(0.01, 0.2))
+def test_limits_hold_for_any_input(steer, accel, prev_steer, prev_accel, speed, dt):
+    chain = LimiterChain()
+    c = chain.config
+    out = chain.apply(steer, accel, prev_steer, prev_accel, speed, dt)
+    assert abs(out.steer) <= float(np.interp(speed, c.speed_points, c.max_steer)) + 1e-12
+    assert c.accel_min - 1e-12 <= out.accel <= c.accel_max + 1e-12
+    assert -c.max_jerk_down * dt - 1e-9 <= out.accel - prev_accel <= c.max_jerk_up * dt + 1e-9
+    lat = speed**2 * abs(math.tan(out.steer)) / c.wheelbase
+    assert lat <= float(np.interp(speed, c.speed_points, c.max_lat_accel)) + 1e-9
+    if not out.acted["lateral_accel"] and abs(prev_steer) <= float(np.interp(speed, c.speed_points, c.max_steer)):
+        assert abs(out.steer - prev_steer) <= float(np.interp(speed, c.speed_points, c.max_steer_rate)) * dt + 1e-12
+    assert list(out.acted) == list(LIMITER_ORDER)
+
+
+def test_each_limiter_reports_when_it_acts_in_order():
+    chain = LimiterChain()
+    quiet = chain.apply(0.01, 0.1, 0.0, 0.0, 5.0, 0.1)
+    assert not quiet.any_acted and (quiet.steer, quiet.accel) == (0.01, 0.1)
+    r = chain.apply(1.0, 0.0, 0.0, 0.0, 5.0, 0.1)
+    assert r.acted["steer_angle"] and r.acted["steer_rate"] and r.steer == pytest.approx(0.05)
+    r = chain.apply(0.0, 9.0, 0.0, 1.9, 0.0, 0.1)
+    assert r.acted["accel_range"] and not r.acted["jerk"] and r.accel == 2.0
+    r = chain.apply(0.0, 2.0, 0.0, 0.0, 0.0, 0.1)
+    assert r.acted["jerk"] and not r.acted["accel_range"] and r.accel == pytest.approx(0.5)
+    # Braking builds up four times faster than accelerating.
+    assert chain.apply(0.0, -4.0, 0.0, 0.0, 0.0, 0.1).accel == pytest.approx(-2.0)
+    # At 20 m/s a 0.15 rad angle would mean 20.9 m/s^2 lateral: cut to 2.5 m/s^2.
+    r = chain.apply(0.15, 0.0, 0.15, 0.0, 20.0, 0.1)
+    assert r.acted["lateral_accel"] and not r.acted["steer_angle"]
+    assert 400 * math.tan(r.steer) / 2.91 == pytest.approx(2.5)
+
+
+def test_limiter_order_matters_and_is_fixed():
+    # Rate before lateral accel: a rate-limited step is then cut by the lateral limit.
+    chain = LimiterChain()
+    r = chain.apply(0.3, 0.0, 0.1, 0.0, 8.0, 0.1)
+    assert r.acted["steer_rate"] and r.acted["lateral_accel"]
+
+
+def test_limiter_config_validated():
+    with pytest.raises(ValueError, match="max_steer needs"):
+        LimiterConfig(max_steer=(0.4,))
+    with pytest.raises(ValueError, match="increasing"):
+        LimiterConfig(speed_points=(5.0, 0.0, 10.0, 20.0))
+    with pytest.raises(ValueError, match="finite"):
+        LimiterChain().apply(math.nan, 0.0, 0.0, 0.0, 1.0, 0.1)

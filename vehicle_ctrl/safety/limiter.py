@@ -1,0 +1,97 @@
+"""Command limiter chain applied after the monitor, modelled on Autoware's vehicle command gate.
+
+Fixed order (each stage sees the previous stage's output):
+  1. steering angle        |delta| <= max_steer(v)
+  2. steering rate         |delta - delta_prev| <= max_steer_rate(v) dt
+  3. acceleration range    accel_min <= a <= accel_max
+  4. longitudinal jerk     (a - a_prev)/dt within [-max_jerk_down, max_jerk_up]
+  5. lateral acceleration  v^2 tan(delta) / wheelbase <= max_lat_accel(v), v measured
+Limits given at speed points are interpolated linearly and held constant
+beyond the end points. The previous values are those of the last sent
+command, so a limit holds on the wire, not only on paper. Braking is allowed
+a larger jerk than accelerating so the monitor's braking is not blunted.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+LIMITER_ORDER = ("steer_angle", "steer_rate", "accel_range", "jerk", "lateral_accel")
+
+
+@dataclass(frozen=True)
+class LimiterConfig:
+    speed_points: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0)  # m/s
+    max_steer: tuple[float, ...] = (0.4, 0.4, 0.3, 0.15)  # rad, front wheel
+    max_steer_rate: tuple[float, ...] = (0.6, 0.5, 0.35, 0.2)  # rad/s
+    accel_min: float = -4.0  # m/s^2
+    accel_max: float = 2.0
+    max_jerk_up: float = 5.0  # m/s^3
+    max_jerk_down: float = 20.0  # m/s^3, braking may build up fast
+    max_lat_accel: tuple[float, ...] = (3.0, 3.0, 3.0, 2.5)  # m/s^2 (ISO 11270 about 3)
+    wheelbase: float = 2.91  # m, the simulation parameter set (a + b)
+
+    def __post_init__(self) -> None:
+        n = len(self.speed_points)
+        if n == 0 or list(self.speed_points) != sorted(self.speed_points):
+            raise ValueError("speed_points must be a non-empty increasing list")
+        for name in ("max_steer", "max_steer_rate", "max_lat_accel"):
+            values = getattr(self, name)
+            if len(values) != n:
+                raise ValueError(f"{name} needs {n} values, one per speed point")
+            if min(values) <= 0:
+                raise ValueError(f"{name} values must be positive")
+        if not self.accel_min < 0 < self.accel_max:
+            raise ValueError("need accel_min < 0 < accel_max")
+        if self.max_jerk_up <= 0 or self.max_jerk_down <= 0 or self.wheelbase <= 0:
+            raise ValueError("jerk limits and wheelbase must be positive")
+
+
+@dataclass(frozen=True)
+class LimitResult:
+    steer: float
+    accel: float
+    acted: dict[str, bool]  # per limiter, in LIMITER_ORDER
+
+    @property
+    def any_acted(self) -> bool:
+        return any(self.acted.values())
+
+
+class LimiterChain:
+    def __init__(self, config: LimiterConfig = LimiterConfig()) -> None:
+        self.config = config
+
+    def _at(self, values: tuple[float, ...], speed: float) -> float:
+        return float(np.interp(abs(speed), self.config.speed_points, values))
+
+    def apply(self, steer: float, accel: float, prev_steer: float, prev_accel: float, speed: float, dt: float) -> LimitResult:
+        """Limit (steer, accel) against the last sent command and the measured speed."""
+        c = self.config
+        if not (math.isfinite(steer) and math.isfinite(accel)):
+            raise ValueError("limiter input must be finite (non-finite actions are the monitor's to reject)")
+        acted = dict.fromkeys(LIMITER_ORDER, False)
+
+        lim = self._at(c.max_steer, speed)
+        s = min(max(steer, -lim), lim)
+        acted["steer_angle"] = s != steer
+
+        step = self._at(c.max_steer_rate, speed) * dt
+        s2 = min(max(s, prev_steer - step), prev_steer + step)
+        acted["steer_rate"] = s2 != s
+
+        a = min(max(accel, c.accel_min), c.accel_max)
+        acted["accel_range"] = a != accel
+
+        a2 = min(max(a, prev_accel - c.max_jerk_down * dt), prev_accel + c.max_jerk_up * dt)
+        acted["jerk"] = a2 != a
+
+        v2 = speed * speed
+        s3 = s2
+        if v2 > 1e-6:
+            max_delta = math.atan(self._at(c.max_lat_accel, speed) * c.wheelbase / v2)
+            s3 = min(max(s2, -max_delta), max_delta)
+        acted["lateral_accel"] = s3 != s2
+        return LimitResult(s3, a2, acted)

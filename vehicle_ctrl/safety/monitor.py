@@ -1,0 +1,199 @@
+"""Runtime GCBF safety monitor: check the policy's action with the model, replace it when it must.
+
+For a candidate action u, the ego model and the surrounding-vehicle
+predictor are rolled out m steps with u held constant, and the candidate
+passes when, for every constraint h_i (h <= 0 safe),
+
+    h_i(s_{t+m}) <= (1 - alpha)^m h_i(s_t)   and   h_i(s_{t+k}) <= 0, k = 1..m.
+
+Why hold the action instead of rolling the policy out on predicted states:
+the held action is exactly what the controller will send until the next
+decision (0.1 s later it is checked again), it needs no policy evaluations
+inside the monitor (so the monitor stays independent of the thing it
+guards), and every candidate of the search means the same thing as the
+policy's action.
+
+The policy's action and a fixed grid of candidates are evaluated in one
+batched pass. If the policy's action passes it is kept; else the passing
+candidate closest to it (in normalised action units) replaces it; if none
+passes, the braking candidate with the least violation is the fallback.
+
+The monitor checks the `n_vehicles` nearest vehicles, not only the
+policy's 8 relevant ones: the guard should have no blind spot where the
+policy has one by design.
+"""
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..core import constraints, dynamics, predictor
+from ..core.action import SIM_ACTION_SCALING, ActionScaling
+
+PASSED, REPLACED, FALLBACK = "passed", "replaced", "fallback"
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    alpha: float = 0.3
+    m: int = 3
+    dt: float = 0.1
+    d_safe: float = constraints.D_SAFE_TRAIN
+    steer_candidates: int = 9
+    accel_candidates: int = 7
+    n_vehicles: int = 16
+    check_road: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if not 1 <= self.m <= 20:
+            raise ValueError(f"m must be in 1..20, got {self.m}")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What the monitor decided and why."""
+
+    verdict: str  # passed | replaced | fallback
+    action: tuple[float, float]  # (front wheel angle rad, accel m/s^2) to use
+    proposed: tuple[float, float]
+    margin: float  # worst constraint value of the chosen action (<= 0: passes)
+    proposed_margin: float  # the same for the policy's action (nan when it was not finite)
+    worst_constraint: str  # e.g. "veh3/pair1", "road/front"
+    candidates_passing: int
+    elapsed_ms: float
+
+    def to_record(self) -> dict:
+        return {
+            "verdict": self.verdict, "action": list(self.action), "proposed": list(self.proposed), "margin": self.margin,
+            "proposed_margin": self.proposed_margin, "worst": self.worst_constraint,
+            "passing": self.candidates_passing, "elapsed_ms": self.elapsed_ms,
+        }
+
+
+def _constraint_names(n_vehicles: int, road: bool) -> list[str]:
+    names = [f"veh{v}/pair{p}" for v in range(n_vehicles) for p in range(4)]
+    return names + (["road/front", "road/rear"] if road else [])
+
+
+class GcbfMonitor:
+    def __init__(self, config: MonitorConfig = MonitorConfig(), scaling: ActionScaling = SIM_ACTION_SCALING,
+                 params: dynamics.VehicleParams | None = None) -> None:
+        self.config = config
+        self.scaling = scaling
+        self.params = params
+        lo, hi = scaling.accel_range
+        steer = torch.linspace(-scaling.steer_scale, scaling.steer_scale, config.steer_candidates, dtype=torch.float64)
+        accel = torch.linspace(lo, hi, config.accel_candidates, dtype=torch.float64)
+        grid = torch.cartesian_prod(steer, accel)
+        self.grid = grid  # [G, 2]; row 0 of every batch is the policy's action
+        self.brake_rows = torch.nonzero(grid[:, 1] == lo).squeeze(-1) + 1
+        self.decay = (1.0 - config.alpha) ** config.m
+        self.names = _constraint_names(config.n_vehicles, config.check_road)
+        self._norm = torch.tensor([1.0 / scaling.steer_scale, 1.0 / (hi - lo) * 2.0], dtype=torch.float64)
+        self._evaluate = self._trace()
+
+    def _trace(self):
+        """The batched evaluation traced once for its fixed shapes.
+
+        The monitor is dominated by per-op overhead on small tensors; the
+        traced graph runs the same core functions with about a third less
+        overhead than eager mode (bench/monitor.py measures both).
+        """
+        n = self.config.n_vehicles
+        example = (
+            torch.tensor([5.0, 0.0, 0.0, 0.0, -40.0, math.pi / 2], dtype=torch.float64),
+            torch.zeros(self.grid.shape[0] + 1, 2, dtype=torch.float64),
+            torch.full((n, 4), 100.0, dtype=torch.float64),
+            torch.zeros(n, 2, dtype=torch.float64),
+        )
+        with torch.inference_mode(), warnings.catch_warnings():
+            # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript
+            # too, and trace is still the fastest CPU path for this small graph.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return torch.jit.trace(self.evaluate, example, check_trace=False)
+
+    def _nearest(self, ego: torch.Tensor, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The n nearest vehicles, padded with far stationary ones to a fixed count."""
+        n = self.config.n_vehicles
+        veh = np.zeros((n, 4))
+        veh[:, 0] = float(ego[3]) + 1e4  # far away, stationary
+        veh[:, 1] = float(ego[4]) + 1e4
+        rts = np.zeros((n, 2))
+        if len(vehicles):
+            d = np.hypot(vehicles[:, 0] - float(ego[3]), vehicles[:, 1] - float(ego[4]))
+            idx = np.argsort(d, kind="stable")[:n]
+            veh[: len(idx)] = vehicles[idx]
+            rts[: len(idx)] = routes[idx]
+        return torch.from_numpy(veh), torch.from_numpy(rts)
+
+    def _constraints(self, ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
+        h = constraints.vehicle_constraints(ego, vehicles, self.config.d_safe)
+        if self.config.check_road:
+            h = torch.cat([h, constraints.road_constraints(ego)], dim=-1)
+        return h
+
+    def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+        """Worst margin per candidate [K] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
+        c = self.config
+        h_now = self._constraints(ego, vehicles)  # [C]
+        future_veh = predictor.predict(vehicles, routes, c.m, c.dt)  # [m, N, 4]
+        states, s = [], ego.expand(actions.shape[0], 6)
+        for _ in range(c.m):
+            s = dynamics.step(s, actions, self.params, c.dt)
+            states.append(s)
+        traj = torch.stack(states, dim=1)  # [K, m, 6]
+        h_path = self._constraints(traj, future_veh)  # [K, m, C], broadcast over candidates
+        gcbf = h_path[:, -1] - self.decay * h_now  # [K, C]
+        worst = torch.maximum(gcbf, h_path.amax(dim=1))  # [K, C]
+        return worst
+
+    def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
+        """Decide on the policy's physical action (front wheel angle, accel) for the current state.
+
+        `vehicles` [N, 4] (x, y, v, phi) and `routes` [N, 2] (predictor route
+        descriptors) describe every known surrounding vehicle.
+        """
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            return self._check(ego_state, proposed, vehicles, routes, t0)
+
+    def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
+        ego = torch.as_tensor(ego_state, dtype=torch.float64)
+        veh, rts = self._nearest(ego, np.asarray(vehicles, dtype=np.float64).reshape(-1, 4), np.asarray(routes, dtype=np.float64).reshape(-1, 2))
+        finite = all(math.isfinite(v) for v in proposed)
+        p = torch.tensor(proposed if finite else (0.0, 0.0), dtype=torch.float64)
+        actions = torch.cat([p.unsqueeze(0), self.grid])
+        worst_c = self._evaluate(ego, actions, veh, rts)  # [K, C]
+        margin, which = worst_c.max(dim=-1)
+        lo, hi = self.scaling.accel_range
+        in_range = abs(p[0]) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= p[1] <= hi + 1e-9
+        passing = margin <= 0.0
+        passing[0] = passing[0] & finite & in_range
+        n_pass = int(passing[1:].sum())
+        if bool(passing[0]):
+            k, verdict = 0, PASSED
+        elif n_pass:
+            dist = ((self.grid - p.clamp(torch.tensor([-self.scaling.steer_scale, lo]), torch.tensor([self.scaling.steer_scale, hi]))) * self._norm).pow(2).sum(-1)
+            dist = torch.where(passing[1:], dist, torch.full_like(dist, math.inf))
+            k, verdict = int(dist.argmin()) + 1, REPLACED
+        else:
+            k = int(self.brake_rows[margin[self.brake_rows].argmin()])
+            verdict = FALLBACK
+        chosen = actions[k]
+        return Verdict(
+            verdict=verdict,
+            action=(float(chosen[0]), float(chosen[1])),
+            proposed=(float(proposed[0]), float(proposed[1])),
+            margin=float(margin[k]),
+            proposed_margin=float(margin[0]) if finite else math.nan,
+            worst_constraint=self.names[int(which[k])],
+            candidates_passing=n_pass,
+            elapsed_ms=(time.perf_counter() - t0) * 1000.0,
+        )
