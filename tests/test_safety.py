@@ -87,17 +87,29 @@ def test_road_constraint_replaces_steering_off_the_road(monitor):
 
 
 def test_alpha_limits_behave_as_the_condition_says():
-    # A vehicle approaching head-on in the neighbouring lane, still far: h_now is well negative.
+    # A vehicle approaching in an oncoming lane, still far: h_now is well negative.
     ego = _ego(8.0, y=-40.0)
-    oncoming = np.array([[5.625, -12.0, 8.0, -NORTH]])
+    oncoming = np.array([[-1.875, -12.0, 8.0, -NORTH]])
     route = np.array([predictor.route_descriptor("north", "straight")])
-    strict = GcbfMonitor(MonitorConfig(alpha=1e-3))  # (1 - alpha)^m -> 1: h must not grow at all
-    loose = GcbfMonitor(MonitorConfig(alpha=1.0))  # (1 - alpha)^m = 0: only h(s_{t+m}) <= 0
+    strict = GcbfMonitor(MonitorConfig(alpha=1e-3, backup_horizon=0.0))  # (1 - alpha)^m -> 1: h must not grow at all
+    loose = GcbfMonitor(MonitorConfig(alpha=1.0, backup_horizon=0.0))  # (1 - alpha)^m = 0: only h(s_{t+m}) <= 0
     assert strict.check(ego, (0.0, 0.0), oncoming, route).verdict != PASSED
     assert loose.check(ego, (0.0, 0.0), oncoming, route).verdict == PASSED
     # Receding vehicles pass even the strictest setting: h decreases.
     receding = np.array([[5.625, -20.0, 10.0, NORTH]])
     assert strict.check(_ego(5.0), (0.0, 0.0), receding, np.array([STRAIGHT_N])).verdict == PASSED
+
+
+def test_backup_check_sees_a_crossing_vehicle_the_short_horizon_misses():
+    # A vehicle crossing 14 m ahead from the west, 1.8 s from the ego's lane at 10 m/s.
+    ego = _ego(8.0, y=-30.0)
+    crossing = np.array([[-12.0, -16.0, 10.0, 0.0]])
+    route = np.array([predictor.route_descriptor("west", "straight")])
+    gcbf_only = GcbfMonitor(MonitorConfig(backup_horizon=0.0))
+    assert gcbf_only.check(ego, (0.0, 2.0), crossing, route).verdict == PASSED
+    with_backup = GcbfMonitor()
+    verdict = with_backup.check(ego, (0.0, 2.0), crossing, route)
+    assert verdict.verdict in (REPLACED, FALLBACK) and verdict.action[1] < 0.0  # it brakes now
 
 
 def test_monitor_checks_vehicles_beyond_the_policy_eight(monitor):

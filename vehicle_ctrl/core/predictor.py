@@ -49,3 +49,28 @@ def predict(vehicles: torch.Tensor, route: torch.Tensor, steps: int, dt: float =
         s = predict_step(s, route, dt)
         out.append(s)
     return torch.stack(out, dim=-3)
+
+
+def predict_closed_form(vehicles: torch.Tensor, route: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+    """Positions at times `taus` [T] in one pass: [T, N, 4].
+
+    The same model as `predict`, in closed form for long horizons (the
+    monitor's braking check): vehicles inside the junction on a turning
+    route follow their arc until the exit heading, then go straight; all
+    others go straight at constant speed. (Vehicles that enter the junction
+    later are extrapolated straight, a simplification over a few seconds.)
+    """
+    x, y, v, phi = vehicles.unbind(-1)
+    kappa, phi_exit = route.unbind(-1)
+    inside = (x.abs() <= JUNCTION_HALF) & (y.abs() <= JUNCTION_HALF) & (kappa != 0)
+    k = torch.where(inside, kappa, torch.full_like(kappa, 1e-9))
+    remaining = wrap_angle(phi_exit - phi).abs()
+    rate = (v * k).abs().clamp(min=1e-9)
+    tau = taus[:, None]
+    t_arc = torch.minimum(tau, torch.where(inside, remaining / rate, tau))
+    theta = v * k * t_arc
+    heading = phi + theta
+    ax = x + (torch.sin(heading) - torch.sin(phi)) / k
+    ay = y - (torch.cos(heading) - torch.cos(phi)) / k
+    rest = v * (tau - t_arc)
+    return torch.stack([ax + rest * torch.cos(heading), ay + rest * torch.sin(heading), v.expand_as(ax), heading], dim=-1)

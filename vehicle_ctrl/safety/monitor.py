@@ -18,6 +18,16 @@ batched pass. If the policy's action passes it is kept; else the passing
 candidate closest to it (in normalised action units) replaces it; if none
 passes, the braking candidate with the least violation is the fallback.
 
+Backup-braking check (ours, on top of the paper's condition): a candidate
+also needs a full stop to remain possible after it: from s_{t+m}, braking
+at `backup_decel` in a straight line, the vehicle constraints must hold
+(h <= 0) at `backup_points` instants up to `backup_horizon`, against the
+closed-form predictor. The GCBF condition alone, with its 0.3 s horizon,
+only limits the closing rate relative to the current distance; it cannot
+see a crossing vehicle that is 2 s away, and would leave the car nothing
+but a too-late fallback. Vehicles behind the ego moving its way are left
+out of this check: braking cannot be blamed for a follower.
+
 The monitor checks the `n_vehicles` nearest vehicles, not only the
 policy's 8 relevant ones: the guard should have no blind spot where the
 policy has one by design.
@@ -48,12 +58,18 @@ class MonitorConfig:
     accel_candidates: int = 7
     n_vehicles: int = 16
     check_road: bool = True
+    backup_horizon: float = 3.0  # s; 0 disables the backup-braking check
+    backup_points: int = 6
+    backup_decel: float = 4.0  # m/s^2
+    backend: str = "trace"  # trace | compile (torch.compile: ~4x faster, ~30 s first start, needs a C++ compiler) | eager
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not 1 <= self.m <= 20:
             raise ValueError(f"m must be in 1..20, got {self.m}")
+        if self.backend not in ("trace", "compile", "eager"):
+            raise ValueError(f"backend must be trace, compile or eager, got {self.backend!r}")
 
 
 @dataclass(frozen=True)
@@ -95,17 +111,22 @@ class GcbfMonitor:
         self.grid = grid  # [G, 2]; row 0 of every batch is the policy's action
         self.brake_rows = torch.nonzero(grid[:, 1] == lo).squeeze(-1) + 1
         self.decay = (1.0 - config.alpha) ** config.m
+        self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self._norm = torch.tensor([1.0 / scaling.steer_scale, 1.0 / (hi - lo) * 2.0], dtype=torch.float64)
         self._evaluate = self._trace()
 
     def _trace(self):
-        """The batched evaluation traced once for its fixed shapes.
+        """The batched evaluation, traced (or compiled) once for its fixed shapes.
 
-        The monitor is dominated by per-op overhead on small tensors; the
-        traced graph runs the same core functions with about a third less
-        overhead than eager mode (bench/monitor.py measures both).
+        The monitor is dominated by per-op overhead on small tensors: the
+        traced graph runs the same core functions with less overhead than
+        eager mode; torch.compile fuses them (bench/monitor.py measures all three).
         """
+        if self.config.backend == "eager":
+            return self.evaluate
+        if self.config.backend == "compile":
+            return torch.compile(self.evaluate, dynamic=False, fullgraph=True)
         n = self.config.n_vehicles
         example = (
             torch.tensor([5.0, 0.0, 0.0, 0.0, -40.0, math.pi / 2], dtype=torch.float64),
@@ -152,7 +173,31 @@ class GcbfMonitor:
         h_path = self._constraints(traj, future_veh)  # [K, m, C], broadcast over candidates
         gcbf = h_path[:, -1] - self.decay * h_now  # [K, C]
         worst = torch.maximum(gcbf, h_path.amax(dim=1))  # [K, C]
+        if c.backup_horizon > 0:
+            tail = self._backup(ego, traj[:, -1], future_veh[-1], routes)  # [K, N * 4]
+            worst = torch.cat([torch.maximum(worst[:, : tail.shape[1]], tail), worst[:, tail.shape[1]:]], dim=-1)
         return worst
+
+    def _backup(self, ego: torch.Tensor, s_m: torch.Tensor, veh_m: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+        """Worst vehicle-constraint value while braking to a stop from s_{t+m}: [K, N * 4]."""
+        c = self.config
+        taus = self.taus.to(s_m.dtype)  # [T]
+        v0 = s_m[:, 0:1].clamp(min=0.0)
+        t_stop = v0 / c.backup_decel
+        tt = torch.minimum(taus[None, :], t_stop)  # [K, T]
+        travel = v0 * tt - 0.5 * c.backup_decel * tt * tt
+        phi = s_m[:, 5:6]
+        x = s_m[:, 3:4] + torch.cos(phi) * travel
+        y = s_m[:, 4:5] + torch.sin(phi) * travel
+        ego_tail = torch.stack([torch.zeros_like(x), torch.zeros_like(x), torch.zeros_like(x), x, y, phi.expand_as(x)], dim=-1)
+        veh_tail = predictor.predict_closed_form(veh_m, routes, taus)  # [T, N, 4]
+        h = constraints.vehicle_constraints(ego_tail, veh_tail, c.d_safe).amax(dim=1)  # [K, N * 4]
+        # Followers: behind the ego and heading within 60 degrees of it.
+        rel_x, rel_y = veh_m[:, 0] - ego[3], veh_m[:, 1] - ego[4]
+        behind = rel_x * torch.cos(ego[5]) + rel_y * torch.sin(ego[5]) < 0
+        same_way = torch.cos(veh_m[:, 3] - ego[5]) > 0.5
+        follower = (behind & same_way).repeat_interleave(4)
+        return torch.where(follower, torch.full_like(h, -1e3), h)
 
     def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
         """Decide on the policy's physical action (front wheel angle, accel) for the current state.

@@ -26,6 +26,7 @@ class TrafficSubscriber:
         self.sock.connect(endpoint)
         self.counts: Counter[str] = Counter()
         self.last_seq: int | None = None
+        self.last_raw: bytes = b""  # the bytes of the last accepted message (for the recording)
 
     def accept(self, data: bytes) -> Traffic | None:
         try:
@@ -37,6 +38,7 @@ class TrafficSubscriber:
             self.counts["out_of_order"] += 1
             return None
         self.last_seq = traffic.seq
+        self.last_raw = data
         self.counts["accepted"] += 1
         return traffic
 

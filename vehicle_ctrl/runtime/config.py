@@ -1,0 +1,115 @@
+"""The controller's TOML configuration (systemd/vehicle-ctrl.toml documents every key)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..core.geometry import MOVEMENTS
+from ..safety.limiter import LimiterConfig
+from ..tomlconfig import load
+
+INTERFACES = ("socketcan", "virtual", "udp_multicast")
+
+
+@dataclass(frozen=True)
+class CanSection:
+    interface: str = "socketcan"
+    channel: str = "can0"
+    dbc: str = ""  # empty: the project's dbc/vehicle.dbc
+
+    def __post_init__(self) -> None:
+        if self.interface not in INTERFACES:
+            raise ValueError(f"interface must be one of {', '.join(INTERFACES)}, got {self.interface!r}")
+
+
+@dataclass(frozen=True)
+class TwinSection:
+    traffic_endpoint: str = "tcp://127.0.0.1:5555"
+    ego_endpoint: str = "tcp://127.0.0.1:5556"
+    traffic_timeout: float = 0.3  # s: 3 twin steps without a message -> stale
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.traffic_timeout <= 5.0:
+            raise ValueError(f"traffic_timeout must be in [0.05, 5] s, got {self.traffic_timeout}")
+
+
+@dataclass(frozen=True)
+class PolicySection:
+    path: str = "models/tracker_baseline"  # NAME or NAME.pt, with NAME.json beside it
+
+
+@dataclass(frozen=True)
+class RouteSection:
+    movement: str = "left"
+    exit_lane: int = 0
+
+    def __post_init__(self) -> None:
+        if self.movement not in MOVEMENTS or self.exit_lane not in (0, 1, 2):
+            raise ValueError(f"route must be left/straight/right with exit_lane 0..2, got {self.movement!r}/{self.exit_lane!r}")
+
+
+@dataclass(frozen=True)
+class MonitorSection:
+    enabled: bool = True
+    alpha: float = 0.0  # 0: take alpha from the policy metadata
+    m: int = 0  # 0: take m from the policy metadata
+    n_vehicles: int = 16
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64):
+            raise ValueError("alpha in [0, 1], m in 0..20, n_vehicles in 1..64")
+
+
+@dataclass(frozen=True)
+class FallbackSection:
+    decel: float = -3.0  # m/s^2 controlled stop
+    stop_hold: float = -1.5  # m/s^2 once stopped (Autoware's stop_hold_acceleration)
+
+    def __post_init__(self) -> None:
+        if not (-4.0 <= self.decel < 0.0 and -4.0 <= self.stop_hold < 0.0):
+            raise ValueError("fallback decel and stop_hold must be in [-4, 0) m/s^2")
+
+
+@dataclass(frozen=True)
+class LoopSection:
+    command_rate_hz: float = 50.0
+    status_rate_hz: float = 10.0
+    deadline_tolerance: float = 0.05  # s a decision may start late before it counts as missed
+    sched_fifo_priority: int = 0  # 0: no real-time priority; 1..99 SCHED_FIFO when permitted
+    cpu_affinity: tuple[int, ...] = ()
+    gc_freeze: bool = True
+    route_complete_margin: float = 10.0  # m before the path end where the drive is complete
+
+    def __post_init__(self) -> None:
+        if self.command_rate_hz not in (50.0, 100.0) or self.status_rate_hz != 10.0:
+            raise ValueError("command_rate_hz must be 50 or 100 and status_rate_hz 10 (the DBC cycle times)")
+        if not 0 <= self.sched_fifo_priority <= 99:
+            raise ValueError("sched_fifo_priority must be in 0..99")
+
+
+@dataclass(frozen=True)
+class RecordingSection:
+    enabled: bool = True
+    folder: str = "recordings"
+    max_bytes: int = 50_000_000  # per file before rotation
+    flush_interval: float = 0.2  # s: a crash loses at most this much
+
+    def __post_init__(self) -> None:
+        if self.max_bytes < 10_000 or not 0.01 <= self.flush_interval <= 1.0:
+            raise ValueError("max_bytes >= 10000 and flush_interval in [0.01, 1] s")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    can: CanSection = field(default_factory=CanSection)
+    twin: TwinSection = field(default_factory=TwinSection)
+    policy: PolicySection = field(default_factory=PolicySection)
+    route: RouteSection = field(default_factory=RouteSection)
+    monitor: MonitorSection = field(default_factory=MonitorSection)
+    limits: LimiterConfig = field(default_factory=LimiterConfig)
+    fallback: FallbackSection = field(default_factory=FallbackSection)
+    loop: LoopSection = field(default_factory=LoopSection)
+    recording: RecordingSection = field(default_factory=RecordingSection)
+
+
+def load_config(path: str | None) -> ControllerConfig:
+    return load(ControllerConfig, path)

@@ -1,0 +1,210 @@
+"""The controller's logic, free of I/O and clocks: frames and traffic in, frames and poses out.
+
+The real-time service and the lock-step case runner both drive this class
+with explicit timestamps, so a recorded drive replays to the same decisions.
+One `tick(t)` per command period (20 ms): validate inputs, decide every
+model step (policy -> GCBF monitor -> limiter chain), step the state
+machine, and emit the CONTROL_CMD frame (and CONTROLLER_STATUS at 10 Hz).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..can.codec import CanCodec
+from ..can.parser import EgoState, EgoStateReader
+from ..core.geometry import APPROACHES, MOVEMENTS
+from ..core.observation import build_observation, select_relevant, speed_error
+from ..core.paths import PathTracker, get_path, path_index
+from ..core.predictor import route_descriptor
+from ..safety.limiter import LimiterChain
+from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
+from ..twin_link.schema import EgoPose, Traffic
+from .config import ControllerConfig
+from .policy import LoadedPolicy
+from .state_machine import Health, Reason, State, StateMachine, Transition
+
+# Predictor route descriptors for every (approach, movement) code pair: [4, 3, 2].
+ROUTE_TABLE = np.array([[route_descriptor(a, m) for m in MOVEMENTS] for a in APPROACHES])
+MONITOR_CODES = {PASSED: 0, "replaced": 1, FALLBACK: 2}
+
+
+@dataclass
+class Command:
+    steer: float = 0.0
+    accel: float = 0.0
+    enable: bool = False
+
+
+@dataclass
+class TickOutput:
+    frames: list[tuple[str, dict[str, float]]] = field(default_factory=list)
+    ego_pose: EgoPose | None = None
+    decision: dict | None = None
+    transition: Transition | None = None
+
+
+class Controller:
+    def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, start: float) -> None:
+        self.config = config
+        self.policy = policy
+        meta = policy.metadata
+        self.scaling = meta.scaling
+        self.model_step = meta.model_step
+        mcfg = config.monitor
+        self.monitor = (
+            GcbfMonitor(MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles), scaling=meta.scaling)
+            if mcfg.enabled else None
+        )
+        self.limiter = LimiterChain(config.limits)
+        self.reader = EgoStateReader(codec)
+        self.sm = StateMachine()
+        self.route = (config.route.movement, config.route.exit_lane)
+        self.path_index = path_index(*self.route)
+        self.path_length = get_path(*self.route).length
+        self.tracker = PathTracker(torch.float64)
+        self.traffic: Traffic | None = None
+        self.traffic_rx_t = -math.inf
+        self.tick_period = 1.0 / config.loop.command_rate_hz
+        self.status_every = int(round(config.loop.command_rate_hz / config.loop.status_rate_hz))
+        self.next_decision = start
+        self.ticks = 0
+        self.pose_seq = 0
+        self.sent = Command()  # the last command put in a frame
+        self.planned = Command()  # the engaged command from the last decision
+        self.last_verdict = "none"
+        self.last_lag = 0.0
+        self.counts = {"decisions": 0, "interventions": 0, "monitor_fallbacks": 0, "fallbacks": 0, "deadline_misses": 0, "policy_nan": 0}
+        self._flags = {"policy_nan": False, "monitor_fallback": False, "deadline_missed": False, "route_complete": False}
+
+    # -- inputs ---------------------------------------------------------------
+    def on_can(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
+        self.reader.update(t, frame_id, data, is_error_frame)
+
+    def on_traffic(self, traffic: Traffic, t: float) -> None:
+        self.traffic, self.traffic_rx_t = traffic, t
+
+    def traffic_state(self, t: float) -> tuple[bool, bool]:
+        """(valid, stale) of the newest traffic message at time t."""
+        stale = t - self.traffic_rx_t > self.config.twin.traffic_timeout
+        return (not stale and self.traffic is not None and self.traffic.valid), stale
+
+    # -- one tick -------------------------------------------------------------
+    def tick(self, t: float, lag: float = 0.0) -> TickOutput:
+        """Everything for one command period at time t; `lag` is how late this tick started."""
+        out = TickOutput()
+        ego = self.reader.ego_state(t)
+        traffic_ok, traffic_stale = self.traffic_state(t)
+        if t + 1e-9 >= self.next_decision:
+            late = lag > self.config.loop.deadline_tolerance
+            self._flags["deadline_missed"] = late
+            self.counts["deadline_misses"] += int(late)
+            self.last_lag = lag
+            out.decision = self._decide(t, ego, traffic_ok)
+            if ego.valid:
+                self.pose_seq += 1
+                out.ego_pose = EgoPose(self.pose_seq, t, ego.x, ego.y, ego.phi, max(ego.v_x, 0.0), *self.route)
+            self.next_decision += self.model_step
+            if self.next_decision < t:  # far behind (suspended?): restart the schedule
+                self.next_decision = t + self.model_step
+        health = Health(
+            ego_valid=ego.valid, traffic_valid=traffic_ok, traffic_stale=traffic_stale, auto_mode=ego.auto_mode,
+            brake=ego.brake_pressed, steer_override=ego.steer_override, **self._flags,
+        )
+        out.transition = self.sm.update(t, health)
+        if out.transition and out.transition.new == State.FALLBACK:
+            self.counts["fallbacks"] += 1
+        cmd = self._command(ego)
+        out.frames.append(("CONTROL_CMD", {"STEER_ANGLE_CMD": cmd.steer, "ACCEL_CMD": cmd.accel, "ENABLE": int(cmd.enable)}))
+        if self.ticks % self.status_every == 0:
+            out.frames.append(("CONTROLLER_STATUS", {
+                "CTRL_STATE": int(self.sm.state), "MONITOR_ACTIVE": int(self.monitor is not None),
+                "MONITOR_VERDICT": MONITOR_CODES.get(self.last_verdict, 3), "FAULT_CODE": int(self.sm.reason),
+                "LOOP_LAG": min(max(self.last_lag * 1000.0, 0.0), 25.5),
+            }))
+        self.ticks += 1
+        self.sent = cmd
+        return out
+
+    def fault(self, t: float, reason: Reason) -> Transition | None:
+        return self.sm.fault(t, reason)
+
+    def inactive_frame(self) -> tuple[str, dict[str, float]]:
+        ego = self.reader.parser.values("VEHICLE_STATUS")
+        return "CONTROL_CMD", {"STEER_ANGLE_CMD": ego.get("STEER_ANGLE_MEAS", 0.0), "ACCEL_CMD": 0.0, "ENABLE": 0}
+
+    # -- decision -------------------------------------------------------------
+    def _vehicles(self) -> tuple[np.ndarray, np.ndarray]:
+        tr = self.traffic.arrays
+        vehicles = np.stack([tr.x, tr.y, tr.v, tr.phi], axis=-1) if len(tr) else np.zeros((0, 4))
+        routes = ROUTE_TABLE[tr.approach, tr.movement] if len(tr) else np.zeros((0, 2))
+        return vehicles, routes
+
+    def observation(self, ego: EgoState) -> np.ndarray:
+        state = torch.tensor(ego.state_vector(), dtype=torch.float64)
+        lat, head, s = self.tracker.track(state[3], state[4], state[5], self.path_index)
+        veh8, _, _ = select_relevant(ego.x, ego.y, self.route[0], self.traffic.arrays)
+        tracking = torch.stack([lat, head, speed_error(state[0])])
+        obs = build_observation(state, tracking, torch.from_numpy(veh8))
+        self._progress = float(s)
+        return obs.numpy().astype(np.float32)
+
+    def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:
+        self._flags["policy_nan"] = self._flags["monitor_fallback"] = False
+        if not (ego.valid and traffic_ok):
+            return None
+        t0 = time.perf_counter()
+        obs = self.observation(ego)
+        a0, a1 = self.policy.act(obs)
+        proposed = (self.scaling.steer_scale * a0, self.scaling.accel_scale * a1 + self.scaling.accel_offset)
+        nan = not (math.isfinite(a0) and math.isfinite(a1))
+        self._flags["policy_nan"] = nan
+        self.counts["policy_nan"] += int(nan)
+        self._flags["route_complete"] = self._progress >= self.path_length - self.config.loop.route_complete_margin
+        if self.monitor is not None:
+            vehicles, routes = self._vehicles()
+            verdict = self.monitor.check(ego.state_vector(), proposed, vehicles, routes)
+            action, vrec = verdict.action, verdict.to_record()
+            self.last_verdict = verdict.verdict
+        else:
+            action = proposed if not nan else (self.sent.steer, self.config.fallback.decel)
+            vrec = {"verdict": "off"}
+            self.last_verdict = "none"
+        self._flags["monitor_fallback"] = self.last_verdict == FALLBACK
+        self.counts["decisions"] += 1
+        self.counts["interventions"] += int(self.last_verdict not in (PASSED, "none"))
+        self.counts["monitor_fallbacks"] += int(self.last_verdict == FALLBACK)
+        prev = self._previous_for_limiter(ego)
+        limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, self.model_step)
+        self.planned = Command(limited.steer, limited.accel, True)
+        return {
+            "t": t, "state": self.sm.state.name, "ego": ego.state_vector(), "obs": [round(float(x), 6) for x in obs],
+            "policy_action": [a0, a1], "proposed": list(proposed), "monitor": vrec,
+            "limiter": limited.acted, "command": [limited.steer, limited.accel], "progress": self._progress,
+            "traffic_seq": self.traffic.seq, "compute_ms": (time.perf_counter() - t0) * 1000.0,
+        }
+
+    def _previous_for_limiter(self, ego: EgoState) -> Command:
+        """The last sent command while active; the vehicle's own state while inactive (no jump on engagement)."""
+        if self.sent.enable:
+            return self.sent
+        return Command(ego.steer_meas, ego.a_x, False)
+
+    # -- command per state --------------------------------------------------
+    def _command(self, ego: EgoState) -> Command:
+        state = self.sm.state
+        override = ego.brake_pressed or ego.steer_override or not ego.auto_mode
+        if state == State.ENGAGED:
+            return self.planned
+        if state == State.FALLBACK and not override:
+            # Latched controlled stop: steering held, deceleration built up through the jerk limit.
+            fb = self.config.fallback
+            target = fb.stop_hold if ego.valid and ego.v_x < 0.1 else fb.decel
+            prev = self.sent if self.sent.enable else Command(ego.steer_meas, ego.a_x, True)
+            lim = self.limiter.apply(prev.steer, target, prev.steer, prev.accel, ego.v_x, self.tick_period)
+            return Command(prev.steer, lim.accel, True)
+        return Command(ego.steer_meas if ego.valid else 0.0, 0.0, False)

@@ -1,0 +1,85 @@
+"""The controller's I/O around `Controller`: CAN rx/tx through the guard, recording, bus health.
+
+Shared by the real-time service (wall clock) and the closed-loop case
+runner (injected clock), so a case run records exactly what the car would.
+"""
+from __future__ import annotations
+
+import logging
+
+import can
+
+from ..can.tx import GuardedSender
+from ..logs import event
+from ..twin_link.schema import Traffic
+from .controller import Controller, TickOutput
+from .recorder import Recorder
+from .state_machine import Reason
+
+log = logging.getLogger("vehicle_ctrl.run")
+BUS_GONE_AFTER = 0.5  # s of continuous bus errors before FAULT
+MAX_RX_PER_TICK = 500
+
+
+class ControllerHost:
+    def __init__(self, controller: Controller, bus: can.BusABC, sender: GuardedSender, recorder: Recorder | None) -> None:
+        self.controller = controller
+        self.bus = bus
+        self.sender = sender
+        self.recorder = recorder
+        self.error_since: dict[str, float | None] = {"rx": None, "tx": None}  # first of a run of bus errors
+
+    def drain_can(self, now: float) -> None:
+        for _ in range(MAX_RX_PER_TICK):
+            try:
+                msg = self.bus.recv(0.0)
+            except can.CanError as exc:
+                self.error_since["rx"] = self.error_since["rx"] or now
+                event(log, "can receive error", logging.WARNING, error=str(exc))
+                return
+            if msg is None:
+                break
+            data = bytes(msg.data)
+            self.controller.on_can(now, msg.arbitration_id, data, msg.is_error_frame)
+            if self.recorder:
+                self.recorder.frame(now, msg.arbitration_id, data, True, msg.is_error_frame)
+        else:
+            event(log, "rx backlog: more frames than one tick drains", logging.WARNING)
+        self.error_since["rx"] = None
+
+    def take_traffic(self, traffic: Traffic, raw: dict, now: float) -> None:
+        self.controller.on_traffic(traffic, now)
+        if self.recorder:
+            self.recorder.event("traffic", now, msg=raw)
+
+    def step(self, now: float, lag: float = 0.0) -> TickOutput:
+        """One controller tick: decide, send the frames through the guard, record, check bus health."""
+        out = self.controller.tick(now, lag)
+        self.emit(now, lag, out)
+        if any(since is not None and now - since > BUS_GONE_AFTER for since in self.error_since.values()):
+            self.emit(now, lag, TickOutput(transition=self.controller.fault(now, Reason.BUS_GONE)))
+        return out
+
+    def emit(self, now: float, lag: float, out: TickOutput) -> None:
+        errors_before = self.sender.stats["send_error"]
+        for name, values in out.frames:
+            msg = self.sender.send(name, values, now)
+            if msg is not None and self.recorder:
+                self.recorder.frame(now, msg.arbitration_id, bytes(msg.data), False)
+        failed = self.sender.stats["send_error"] > errors_before
+        self.error_since["tx"] = (self.error_since["tx"] or now) if failed else None
+        if self.recorder:
+            if out.frames:
+                self.recorder.event("tick", now, lag=lag)
+            if out.decision is not None:
+                self.recorder.event("decision", now, **out.decision)
+        if out.transition is not None:
+            tr = out.transition.to_record()
+            event(log, "state transition", **tr)
+            if self.recorder:
+                self.recorder.event("transition", now, **tr)
+
+    def stop_record(self, now: float, **extra) -> None:
+        if self.recorder:
+            self.recorder.event("stop", now, counts=self.controller.counts, tx=dict(self.sender.stats),
+                                rx_errors=dict(self.controller.reader.parser.errors), **extra)

@@ -1,0 +1,58 @@
+"""Real-time hygiene: an absolute-deadline rate keeper and the process set-up openpilot uses."""
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import time
+
+log = logging.getLogger("vehicle_ctrl")
+
+
+class Ratekeeper:
+    """Keeps an absolute schedule (next deadline += period), so the rate never drifts.
+
+    `keep_time()` sleeps until the next deadline and returns how late this
+    frame started (its lag, seconds); a frame far behind restarts the
+    schedule instead of bursting to catch up.
+    """
+
+    def __init__(self, rate_hz: float, clock=time.monotonic, sleep=time.sleep) -> None:
+        self.period = 1.0 / rate_hz
+        self.clock, self.sleep = clock, sleep
+        self.next_deadline = clock() + self.period
+        self.frame = 0
+
+    def keep_time(self) -> float:
+        remaining = self.next_deadline - self.clock()
+        if remaining > 0:
+            self.sleep(remaining)
+        lag = self.clock() - self.next_deadline
+        self.next_deadline += self.period
+        if lag > 10 * self.period:
+            self.next_deadline = self.clock() + self.period
+        self.frame += 1
+        return max(lag, 0.0)
+
+
+def configure_process(priority: int, cpus: tuple[int, ...], freeze_gc: bool) -> list[str]:
+    """SCHED_FIFO, CPU affinity and a frozen GC where permitted; returns what could not be applied."""
+    problems = []
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except OSError as exc:
+            problems.append(f"cpu_affinity {cpus}: {exc.strerror}")
+    if priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as exc:  # EPERM without CAP_SYS_NICE / LimitRTPRIO
+            problems.append(f"SCHED_FIFO {priority}: {exc.strerror}")
+    if freeze_gc:
+        # Everything allocated during start-up goes to the permanent generation, and automatic
+        # collection is off: no GC pause in the loop. The loop allocates little; the recorder
+        # thread's garbage is collected explicitly off the hot path.
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    return problems

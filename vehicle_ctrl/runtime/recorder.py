@@ -1,0 +1,146 @@
+"""Recording of every drive: CAN traffic as candump .log, everything else as JSON lines.
+
+A drive folder holds `can.log` (python-can's SizedRotatingLogger: candump -L
+format with R/T direction, read by can.LogReader and can-utils; rotated
+files are `can_<time>_#NNN.log`) and `events-NNNN.jsonl` (one record per
+line: meta, tick, traffic, decision, transition, stop). Every timestamp is
+the controller's monotonic clock. Writing happens on a separate thread fed
+by a queue, so the control loop never waits on the disk; the writer
+flushes every `flush_interval`, so a crash loses at most that much.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import threading
+import time
+from pathlib import Path
+from typing import Iterator
+
+import can
+
+_STOP = object()
+
+
+class _JsonlRotator:
+    def __init__(self, folder: Path, max_bytes: int) -> None:
+        self.folder, self.max_bytes, self.index = folder, max_bytes, 0
+        self.file = self._open()
+
+    def _open(self):
+        return open(self.folder / f"events-{self.index:04d}.jsonl", "w", encoding="utf-8")
+
+    def write(self, record: dict) -> None:
+        self.file.write(json.dumps(record, separators=(",", ":"), allow_nan=True) + "\n")
+        if self.file.tell() >= self.max_bytes:
+            self.file.close()
+            self.index += 1
+            self.file = self._open()
+
+    def flush(self) -> None:
+        self.file.flush()
+        os.fsync(self.file.fileno())
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class Recorder:
+    """Non-blocking drive recorder; call `close()` to drain and flush."""
+
+    def __init__(self, folder: str | Path, max_bytes: int = 50_000_000, flush_interval: float = 0.2, channel: str = "can0",
+                 new_drive_folder: bool = True) -> None:
+        """Record into `folder/<date-time>-<pid>/` (one folder per drive), or into `folder` itself."""
+        base = Path(folder)
+        self.path = base / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}" if new_drive_folder else base
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.channel = channel
+        self.flush_interval = flush_interval
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._can = can.SizedRotatingLogger(str(self.path / "can.log"), max_bytes=max_bytes)
+        self._events = _JsonlRotator(self.path, max_bytes)
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    # -- hot path: only queue puts --------------------------------------------
+    def frame(self, t: float, frame_id: int, data: bytes, is_rx: bool, is_error_frame: bool = False) -> None:
+        self._queue.put(("can", can.Message(timestamp=t, arbitration_id=frame_id, data=data, is_extended_id=False,
+                                            is_rx=is_rx, is_error_frame=is_error_frame, channel=self.channel)))
+
+    def event(self, kind: str, t: float, **body) -> None:
+        self._queue.put(("event", {"k": kind, "t": t, **body}))
+
+    # -- writer thread --------------------------------------------------------
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            try:
+                item = self._queue.get(timeout=self.flush_interval)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                break
+            if item is not None:
+                kind, payload = item
+                if kind == "can":
+                    self._can.on_message_received(payload)
+                else:
+                    self._events.write(payload)
+            if time.monotonic() - last_flush >= self.flush_interval:
+                self._flush()
+                last_flush = time.monotonic()
+        self._flush()
+
+    def _flush(self) -> None:
+        writer = getattr(self._can, "writer", None)
+        if writer is not None and hasattr(writer, "file"):
+            writer.file.flush()
+        self._events.flush()
+
+    def close(self) -> None:
+        self._queue.put(_STOP)
+        self._thread.join(timeout=10)
+        self._can.stop()
+        self._events.close()
+
+
+# -- reading back -------------------------------------------------------------
+
+def _rollover_index(p: Path) -> int:
+    m = re.search(r"#(\d+)", p.name)
+    return int(m.group(1)) if m else 1 << 30  # the live can.log is the newest
+
+
+def find_recording(folder: str | Path) -> Path:
+    """The recording folder itself, or the one recording folder inside `folder` (e.g. a case run's --out)."""
+    base = Path(folder)
+    if not base.is_dir():
+        raise FileNotFoundError(f"{base}: no such recording folder")
+    if (base / "events-0000.jsonl").exists():
+        return base
+    found = sorted(p.parent for p in base.rglob("events-0000.jsonl"))
+    if len(found) != 1:
+        raise FileNotFoundError(f"{base}: expected one recording (events-0000.jsonl) inside, found {len(found)}")
+    return found[0]
+
+
+def read_events(folder: str | Path) -> Iterator[dict]:
+    path = find_recording(folder)
+    for f in sorted(path.glob("events-*.jsonl")):
+        with open(f, encoding="utf-8") as fh:
+            for n, line in enumerate(fh, 1):
+                if not line.strip():
+                    continue
+                try:
+                    yield json.loads(line)
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{f}:{n}: not a JSON record: {exc}") from None
+
+
+def read_can(folder: str | Path) -> Iterator[can.Message]:
+    path = find_recording(folder)
+    for f in sorted(path.glob("can*.log"), key=_rollover_index):
+        yield from can.LogReader(str(f))

@@ -1,0 +1,172 @@
+"""`vehicle-ctrl run --config FILE`: the real-time controller service on the car PC.
+
+One thread runs the loop on an absolute 50 Hz schedule: drain CAN rx, take
+the newest twin message, `Controller.tick`, send frames through the tx
+guard, publish the ego pose, ping the watchdog only when healthy. Logging
+and recording go through queues to their own threads.
+
+Exit codes: 0 after SIGTERM (inactive frames sent, recording flushed);
+1 on FAULT (bus gone, policy unusable: inactive frames first when the bus
+is up) so systemd restarts the service; 2 on a bad configuration.
+"""
+from __future__ import annotations
+
+import dataclasses
+import gc
+import logging
+import signal
+import time
+from pathlib import Path
+
+import can
+import msgpack
+import torch
+import zmq
+
+from ..can.codec import DEFAULT_DBC, CanCodec, DbcError
+from ..can.tx import GuardedSender
+from ..logs import event
+from ..tomlconfig import ConfigError
+from ..twin_link.client import EgoPublisher, TrafficSubscriber
+from .config import ControllerConfig, load_config
+from .controller import Controller
+from .host import ControllerHost
+from .policy import LoadedPolicy, PolicyError, load_policy
+from .realtime import Ratekeeper, configure_process
+from .recorder import Recorder
+from .sdnotify import Notifier
+from .state_machine import Reason, State
+
+log = logging.getLogger("vehicle_ctrl.run")
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+
+def resolve(path: str) -> Path:
+    """A path as given, else relative to the project root (where dbc/ and models/ live)."""
+    p = Path(path)
+    return p if p.is_absolute() or p.exists() or p.with_suffix(".pt").exists() else PROJECT_ROOT / p
+
+
+def open_bus(cfg: ControllerConfig) -> can.BusABC:
+    kwargs = {"receive_own_messages": False} if cfg.can.interface == "virtual" else {}
+    return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kwargs)
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.requested = False
+        signal.signal(signal.SIGTERM, self._set)
+        signal.signal(signal.SIGINT, self._set)
+
+    def _set(self, *_: object) -> None:
+        self.requested = True
+
+
+def send_inactive(sender: GuardedSender, controller: Controller | None, periods: int = 5, period: float = 0.02) -> None:
+    """A few explicit inactive frames (ENABLE=0, no acceleration) before going away."""
+    for _ in range(periods):
+        name, values = controller.inactive_frame() if controller else ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
+        sender.send(name, values, time.monotonic())
+        time.sleep(period)
+
+
+class Service:
+    def __init__(self, cfg: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, bus: can.BusABC) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.sender = GuardedSender(bus, codec)
+        self.ctx = zmq.Context()
+        self.sub = TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx)
+        self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx)
+        now = time.monotonic()
+        self.controller = Controller(cfg, policy, codec, now)
+        self.recorder = Recorder(resolve(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
+        self.host = ControllerHost(self.controller, bus, self.sender, self.recorder)
+        self.notifier = Notifier()
+        self.ready = False
+        self.last_watchdog = 0.0
+        if self.recorder:
+            self.recorder.event("meta", now, config=dataclasses.asdict(cfg), policy=str(policy.path), policy_metadata=policy.metadata.raw,
+                                dbc=str(codec.path))
+
+    def _healthy(self, now: float) -> bool:
+        """Fresh ego input and deadlines met. Twin outages are handled states, not reasons to restart."""
+        return self.controller.reader.ego_state(now).valid and not self.controller._flags["deadline_missed"]
+
+    def loop(self, stop: _Stop) -> int:
+        rk = Ratekeeper(self.cfg.loop.command_rate_hz)
+        last_gc = time.monotonic()
+        while not stop.requested:
+            lag = rk.keep_time()
+            now = time.monotonic()
+            self.host.drain_can(now)
+            traffic = self.sub.poll()
+            if traffic is not None:
+                self.host.take_traffic(traffic, msgpack.unpackb(self.sub.last_raw, raw=False), now)
+            out = self.host.step(now, lag)
+            if out.ego_pose is not None:
+                self.pub.publish(out.ego_pose)
+            if out.transition is not None:
+                self.notifier.status(f"{out.transition.new.name} ({out.transition.reason.name})")
+            if self.controller.sm.state == State.FAULT:
+                return 1
+            if not self.ready and self.controller.reader.ego_state(now).valid:
+                self.ready = self.notifier.ready("CAN and policy up, ego state valid") or True
+                event(log, "ready", policy=self.controller.policy.metadata.name)
+            interval = self.notifier.watchdog_interval
+            if interval and now - self.last_watchdog >= interval and self._healthy(now):
+                self.notifier.watchdog()
+                self.last_watchdog = now
+            if now - last_gc > 1.0 and rk.next_deadline - time.monotonic() > 0.005:
+                gc.collect(0)  # young generation only, and only with time to spare before the deadline
+                last_gc = now
+        return 0
+
+    def close(self) -> None:
+        self.notifier.stopping()
+        send_inactive(self.sender, self.controller)
+        self.host.stop_record(time.monotonic(), twin=dict(self.sub.counts))
+        if self.recorder:
+            self.recorder.close()
+        self.sub.close()
+        self.pub.close()
+        self.ctx.term()
+
+
+def run(config_path: str | None) -> int:
+    try:
+        cfg = load_config(config_path)
+        codec = CanCodec(resolve(cfg.can.dbc) if cfg.can.dbc else DEFAULT_DBC)
+    except (ConfigError, DbcError) as exc:
+        event(log, f"configuration error: {exc}", logging.ERROR)
+        print(f"vehicle-ctrl run: {exc}", flush=True)
+        return 2
+    torch.set_num_threads(1)
+    try:
+        bus = open_bus(cfg)
+    except (can.CanError, OSError, ValueError) as exc:
+        event(log, f"cannot open CAN bus {cfg.can.interface}:{cfg.can.channel}: {exc}", logging.ERROR, reason=Reason.BUS_GONE.name)
+        return 1
+    try:
+        try:
+            policy = load_policy(resolve(cfg.policy.path))
+        except PolicyError as exc:
+            event(log, f"policy unusable: {exc}", logging.ERROR, reason=Reason.POLICY_UNUSABLE.name)
+            send_inactive(GuardedSender(bus, codec), None)
+            return 1
+        service = Service(cfg, policy, codec, bus)
+        problems = configure_process(cfg.loop.sched_fifo_priority, cfg.loop.cpu_affinity, cfg.loop.gc_freeze)
+        for p in problems:
+            event(log, f"real-time set-up not applied: {p}", logging.WARNING)
+        event(log, "started", policy=str(policy.path), interface=cfg.can.interface, channel=cfg.can.channel,
+              recording=str(service.recorder.path) if service.recorder else None)
+        stop = _Stop()
+        code = 1
+        try:
+            code = service.loop(stop)
+        finally:
+            service.close()
+            event(log, "stopped", code=code, counts=service.controller.counts)
+        return code
+    finally:
+        bus.shutdown()

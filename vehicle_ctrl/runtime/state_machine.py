@@ -1,0 +1,141 @@
+"""The controller's state machine: what it may command, and why it changed.
+
+STARTUP  -> STANDBY   inputs valid and the policy loaded
+STANDBY  -> ENGAGED   the vehicle reports autonomous mode, inputs valid, no
+                      driver action, and the mode switch was seen off since
+                      the last disengagement (engaging is always an explicit act)
+ENGAGED  -> STANDBY   driver override: brake, steering override, mode off
+                      (inactive frames at once)
+ENGAGED  -> FALLBACK  stale/invalid input, monitor fallback, policy NaN,
+                      missed deadline, route complete: latched controlled stop
+FALLBACK -> STANDBY   only when inputs are valid again AND the driver has
+                      switched the mode off (the explicit acknowledgement);
+                      a new engagement then needs the mode switched on again
+any      -> FAULT     what cannot be recovered (policy unusable, bus gone):
+                      inactive frames, then the service exits non-zero
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+
+class State(IntEnum):
+    STARTUP = 0
+    STANDBY = 1
+    ENGAGED = 2
+    FALLBACK = 3
+    FAULT = 4
+
+
+class Reason(IntEnum):
+    """Transition reasons; the value goes out as CONTROLLER_STATUS.FAULT_CODE."""
+
+    NONE = 0
+    EGO_INVALID = 1
+    TRAFFIC_STALE = 2
+    TRAFFIC_INVALID = 3
+    MONITOR_FALLBACK = 4
+    POLICY_NAN = 5
+    DEADLINE_MISSED = 6
+    DRIVER_BRAKE = 7
+    DRIVER_STEER = 8
+    MODE_OFF = 9
+    POLICY_UNUSABLE = 10
+    BUS_GONE = 11
+    ROUTE_COMPLETE = 12
+    INPUTS_VALID = 13
+    ENGAGE_REQUEST = 14
+    ACKNOWLEDGED = 15
+    SHUTDOWN = 16
+
+
+@dataclass(frozen=True)
+class Health:
+    """Everything the state machine looks at on one tick."""
+
+    ego_valid: bool
+    traffic_valid: bool
+    traffic_stale: bool
+    auto_mode: bool
+    brake: bool
+    steer_override: bool
+    policy_nan: bool = False
+    monitor_fallback: bool = False
+    deadline_missed: bool = False
+    route_complete: bool = False
+
+    @property
+    def inputs_valid(self) -> bool:
+        return self.ego_valid and self.traffic_valid
+
+    def input_fault(self) -> Reason | None:
+        if not self.ego_valid:
+            return Reason.EGO_INVALID
+        if self.traffic_stale:
+            return Reason.TRAFFIC_STALE
+        if not self.traffic_valid:
+            return Reason.TRAFFIC_INVALID
+        return None
+
+    def override(self) -> Reason | None:
+        if self.brake:
+            return Reason.DRIVER_BRAKE
+        if self.steer_override:
+            return Reason.DRIVER_STEER
+        if not self.auto_mode:
+            return Reason.MODE_OFF
+        return None
+
+
+@dataclass(frozen=True)
+class Transition:
+    t: float
+    old: State
+    new: State
+    reason: Reason
+
+    def to_record(self) -> dict:
+        return {"t": self.t, "from": self.old.name, "to": self.new.name, "reason": self.reason.name}
+
+
+class StateMachine:
+    def __init__(self) -> None:
+        self.state = State.STARTUP
+        self.reason = Reason.NONE
+        self.armed = False  # mode switch seen off since the last disengagement
+
+    def _go(self, t: float, new: State, reason: Reason) -> Transition:
+        tr = Transition(t, self.state, new, reason)
+        self.state, self.reason = new, reason
+        return tr
+
+    def fault(self, t: float, reason: Reason) -> Transition | None:
+        return None if self.state == State.FAULT else self._go(t, State.FAULT, reason)
+
+    def update(self, t: float, h: Health) -> Transition | None:
+        """Advance one tick; returns the transition if the state changed."""
+        if ego_mode_seen_off := (h.ego_valid and not h.auto_mode):
+            self.armed = True
+        s = self.state
+        if s == State.STARTUP:
+            return self._go(t, State.STANDBY, Reason.INPUTS_VALID) if h.inputs_valid else None
+        if s == State.STANDBY:
+            if h.inputs_valid and h.override() is None and self.armed:
+                self.armed = False
+                return self._go(t, State.ENGAGED, Reason.ENGAGE_REQUEST)
+            return None
+        if s == State.ENGAGED:
+            if h.ego_valid and (why := h.override()) is not None:
+                return self._go(t, State.STANDBY, why)
+            why = h.input_fault()
+            for flag, reason in ((h.policy_nan, Reason.POLICY_NAN), (h.monitor_fallback, Reason.MONITOR_FALLBACK),
+                                 (h.deadline_missed, Reason.DEADLINE_MISSED), (h.route_complete, Reason.ROUTE_COMPLETE)):
+                if why is None and flag:
+                    why = reason
+            return self._go(t, State.FALLBACK, why) if why is not None else None
+        if s == State.FALLBACK:
+            if ego_mode_seen_off and h.inputs_valid:  # engaging again needs the mode switched on
+                return self._go(t, State.STANDBY, Reason.ACKNOWLEDGED)
+            return None
+        return None

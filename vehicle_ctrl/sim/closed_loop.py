@@ -1,0 +1,143 @@
+"""In-process closed loop with an injected clock: controller + CAN on a virtual bus + simulated ECU + twin.
+
+Every component is the real one (the Controller and its host with the tx
+guard and recorder, the CAN codec on python-can `virtual` buses, the
+SimulatedVehicle, the TwinSession on libsumo); only the clock is injected,
+so a run goes faster than real time and the same inputs give the same
+result, bit for bit. Order within one 10 ms step: ECU physics and frames,
+ECU reads commands, twin step (10 Hz), controller tick (50 Hz).
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import can
+import msgpack
+import numpy as np
+import torch
+
+from ..can.codec import CanCodec
+from ..can.tx import GuardedSender
+from ..core import constraints
+from ..runtime.config import ControllerConfig
+from ..runtime.controller import Controller
+from ..runtime.host import ControllerHost
+from ..runtime.policy import LoadedPolicy
+from ..runtime.recorder import Recorder
+from ..twin_link import schema
+from .ecu import EcuConfig, SimulatedVehicle
+
+T0 = 1000.0  # injected clock start (any value; tests use relative times)
+STEP = 0.01
+_channels = itertools.count()
+
+
+@dataclass
+class Snapshot:
+    """One 0.1 s sample of the run: the true ego state (ECU) and the twin's vehicles."""
+
+    t: float
+    ego: list[float]  # v_x, v_y, r, x, y, phi
+    vehicles: list[tuple[str, float, float, float, float]]  # id, x, y, v, phi
+    state: str
+    verdict: str
+    min_distance: float
+
+
+@dataclass
+class LoopResult:
+    snapshots: list[Snapshot] = field(default_factory=list)
+    transitions: list[dict] = field(default_factory=list)
+
+
+TrafficFilter = Callable[[float, bytes], "bytes | None"]
+
+
+class ClosedLoop:
+    def __init__(self, ctrl_config: ControllerConfig, policy: LoadedPolicy, ecu_config: EcuConfig, session,
+                 recorder: Recorder | None = None, traffic_filter: TrafficFilter | None = None) -> None:
+        self.codec = CanCodec()
+        channel = f"closed_loop_{next(_channels)}"
+        self.ctrl_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.controller = Controller(ctrl_config, policy, self.codec, T0)
+        self.sender = GuardedSender(self.ctrl_bus, self.codec)
+        self.host = ControllerHost(self.controller, self.ctrl_bus, self.sender, recorder)
+        self.ecu = SimulatedVehicle(ecu_config, self.codec, T0)
+        self.session = session
+        self.recorder = recorder
+        self.traffic_filter = traffic_filter
+        self.pose = None
+        self.k = 0
+        self.result = LoopResult()
+        if recorder:
+            recorder.event("meta", T0, config=dataclasses.asdict(ctrl_config), policy=str(policy.path),
+                           policy_metadata=policy.metadata.raw, dbc=str(self.codec.path), clock="injected")
+
+    @property
+    def t(self) -> float:
+        return T0 + self.k * STEP
+
+    def close(self) -> None:
+        self.host.stop_record(self.t, ecu=self.ecu.stats.to_dict())
+        self.ctrl_bus.shutdown()
+        self.ecu_bus.shutdown()
+
+    def _ecu_io(self, t: float) -> None:
+        for frame_id, data, is_err in self.ecu.step(t):
+            self.ecu_bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_error_frame=is_err))
+        while (msg := self.ecu_bus.recv(0.0)) is not None:
+            self.ecu.on_frame(t, msg.arbitration_id, bytes(msg.data), msg.is_error_frame)
+
+    def _twin_step(self, t: float) -> None:
+        if self.pose is not None:
+            self.session.on_ego_pose(self.pose, t)
+        raw = self.session.advance(t, t)
+        if self.traffic_filter is not None:
+            raw = self.traffic_filter(t - T0, raw)
+            if raw is None:
+                return
+        try:
+            traffic = schema.decode_traffic(raw)
+        except schema.SchemaError:
+            return
+        self.host.take_traffic(traffic, msgpack.unpackb(raw, raw=False), t)
+        self._snapshot(t)
+
+    def _snapshot(self, t: float) -> None:
+        ego = self.ecu.state.tolist()
+        vehicles = [(v.id, v.x, v.y, v.v, v.phi) for v in self.session.world.vehicles()]
+        d = math.inf
+        if vehicles:
+            veh = torch.tensor([[v[1], v[2], v[3], v[4]] for v in vehicles], dtype=torch.float64)
+            d = float(constraints.pair_distances(torch.tensor(ego, dtype=torch.float64), veh).min())
+        self.result.snapshots.append(Snapshot(t - T0, ego, vehicles, self.controller.sm.state.name, self.controller.last_verdict, d))
+
+    def step(self) -> None:
+        t = self.t
+        self._ecu_io(t)
+        if self.k % 10 == 0:
+            self._twin_step(t)
+        if self.k % 2 == 0:
+            self.host.drain_can(t)
+            out = self.host.step(t)
+            if out.ego_pose is not None:
+                self.pose = out.ego_pose
+            if out.transition is not None:
+                self.result.transitions.append(out.transition.to_record() | {"t": t - T0})
+        self.k += 1
+
+    def run(self, duration: float, until: Callable[["ClosedLoop"], bool] | None = None) -> LoopResult:
+        for _ in range(int(round(duration / STEP))):
+            self.step()
+            if until is not None and self.k % 10 == 0 and until(self):
+                break
+        return self.result
+
+
+def min_distances(result: LoopResult) -> np.ndarray:
+    return np.array([s.min_distance for s in result.snapshots])
