@@ -47,6 +47,23 @@ def _cmd_can_check(args: argparse.Namespace) -> int:
     return 0 if report["ok"] else 1
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from . import logs
+    from .runtime.service import run
+
+    listener = logs.setup()
+    try:
+        return run(args.config)
+    finally:
+        listener.stop()
+
+
+def _cmd_ecu_sim(args: argparse.Namespace) -> int:
+    from .sim.ecu_service import run
+
+    return run(args.config, args.fault, args.duration)
+
+
 def _add_can(sub: argparse._SubParsersAction) -> None:
     from .can.codec import DEFAULT_DBC
 
@@ -68,7 +85,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vehicle-ctrl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_can(sub)
-    for name in ("run", "ecu-sim", "case", "replay", "demo", "train", "evaluate", "export"):
+    run = sub.add_parser("run", help="the real-time controller service (what runs on the car PC)")
+    run.add_argument("--config", help="TOML config (see systemd/vehicle-ctrl.toml); embedded defaults without it")
+    run.set_defaults(func=_cmd_run)
+    ecu = sub.add_parser("ecu-sim", help="simulated vehicle ECU on a CAN bus (HIL)")
+    ecu.add_argument("--config", help="TOML config (see systemd/ecu-sim.toml)")
+    ecu.add_argument("--fault", action="append", default=[], metavar="KIND:MESSAGE:START:END",
+                     help="inject a fault, e.g. drop:EGO_POSE:5:6, corrupt_checksum:EGO_MOTION:3:4, silence::8:9, freeze_counter:VEHICLE_STATUS:2:3, error_frames::1:2")
+    ecu.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until SIGTERM)")
+    ecu.set_defaults(func=_cmd_ecu_sim)
+    for name in ("case", "replay", "demo", "train", "evaluate", "export"):
         sub.add_parser(name, help="not yet available").set_defaults(func=_not_available(name))
     return parser
 

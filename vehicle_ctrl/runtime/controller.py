@@ -182,7 +182,7 @@ class Controller:
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, self.model_step)
         self.planned = Command(limited.steer, limited.accel, True)
         return {
-            "t": t, "state": self.sm.state.name, "ego": ego.state_vector(), "obs": [round(float(x), 6) for x in obs],
+            "state": self.sm.state.name, "ego": ego.state_vector(), "obs": [round(float(x), 6) for x in obs],
             "policy_action": [a0, a1], "proposed": list(proposed), "monitor": vrec,
             "limiter": limited.acted, "command": [limited.steer, limited.accel], "progress": self._progress,
             "traffic_seq": self.traffic.seq, "compute_ms": (time.perf_counter() - t0) * 1000.0,

@@ -77,7 +77,7 @@ class ControllerHost:
             tr = out.transition.to_record()
             event(log, "state transition", **tr)
             if self.recorder:
-                self.recorder.event("transition", now, **tr)
+                self.recorder.event("transition", now, **{k: v for k, v in tr.items() if k != "t"})
 
     def stop_record(self, now: float, **extra) -> None:
         if self.recorder:

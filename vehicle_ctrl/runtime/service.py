@@ -29,7 +29,7 @@ from ..logs import event
 from ..tomlconfig import ConfigError
 from ..twin_link.client import EgoPublisher, TrafficSubscriber
 from .config import ControllerConfig, load_config
-from .controller import Controller
+from .controller import Controller, TickOutput
 from .host import ControllerHost
 from .policy import LoadedPolicy, PolicyError, load_policy
 from .realtime import Ratekeeper, configure_process
@@ -62,11 +62,13 @@ class _Stop:
         self.requested = True
 
 
-def send_inactive(sender: GuardedSender, controller: Controller | None, periods: int = 5, period: float = 0.02) -> None:
-    """A few explicit inactive frames (ENABLE=0, no acceleration) before going away."""
+INACTIVE = ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
+
+
+def send_inactive(send, frame=lambda: INACTIVE, periods: int = 5, period: float = 0.02) -> None:
+    """A few explicit inactive frames (ENABLE=0, no acceleration) at the command rate before going away."""
     for _ in range(periods):
-        name, values = controller.inactive_frame() if controller else ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
-        sender.send(name, values, time.monotonic())
+        send(frame(), time.monotonic())
         time.sleep(period)
 
 
@@ -124,7 +126,7 @@ class Service:
 
     def close(self) -> None:
         self.notifier.stopping()
-        send_inactive(self.sender, self.controller)
+        send_inactive(lambda f, now: self.host.emit(now, 0.0, TickOutput(frames=[f])), self.controller.inactive_frame)
         self.host.stop_record(time.monotonic(), twin=dict(self.sub.counts))
         if self.recorder:
             self.recorder.close()
@@ -152,7 +154,8 @@ def run(config_path: str | None) -> int:
             policy = load_policy(resolve(cfg.policy.path))
         except PolicyError as exc:
             event(log, f"policy unusable: {exc}", logging.ERROR, reason=Reason.POLICY_UNUSABLE.name)
-            send_inactive(GuardedSender(bus, codec), None)
+            sender = GuardedSender(bus, codec)
+            send_inactive(lambda f, now: sender.send(*f, now))
             return 1
         service = Service(cfg, policy, codec, bus)
         problems = configure_process(cfg.loop.sched_fifo_priority, cfg.loop.cpu_affinity, cfg.loop.gc_freeze)

@@ -232,7 +232,7 @@ class SimulatedVehicle:
         if name == "EGO_POSE":
             heading = math.atan2(math.sin(phi + c.noise_heading * n[3]), math.cos(phi + c.noise_heading * n[3]))
             return {"POS_X": x + c.noise_position * n[1], "POS_Y": y + c.noise_position * n[2], "HEADING": heading}
-        return {"STEER_ANGLE_MEAS": self.act.steer, "AUTO_MODE": int(self.auto_mode),
+        return {"STEER_ANGLE_MEAS": self.act.steer, "AUTO_MODE": int(self.mode_switch and not self.brake and not self.steer_override),
                 "BRAKE_PRESSED": int(self.brake), "STEER_OVERRIDE": int(self.steer_override), "AUTO_ACTIVE": int(active), "GEAR": 3}
 
     def _frames(self, t: float, rel: float, active: bool) -> list[tuple[int, bytes, bool]]:

@@ -1,0 +1,355 @@
+"""The controller on a python-can virtual bus with an injected clock, against the simulated ECU and the real twin."""
+import dataclasses
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from twin.cases import parse_case
+from twin.session import TwinSession
+from vehicle_ctrl.can.codec import CanCodec
+from vehicle_ctrl.core.paths import PathTracker, path_index
+from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, RouteSection, load_config
+from vehicle_ctrl.runtime.controller import Controller
+from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy
+from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
+from vehicle_ctrl.runtime.sdnotify import Notifier
+from vehicle_ctrl.runtime.state_machine import Health, Reason, State, StateMachine
+from vehicle_ctrl.sim.closed_loop import ClosedLoop
+from vehicle_ctrl.sim.ecu import DriverAction, EcuConfig, Fault
+from vehicle_ctrl.tomlconfig import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+BASELINE = REPO / "models" / "tracker_baseline"
+
+
+def empty_case(route="straight", lane=1):
+    return parse_case({"name": "empty", "route": route, "exit_lane": lane, "duration": 20.0, "ego": {"s": 10.0, "v": 6.0}}, "test")
+
+
+def make_loop(driver=(("mode_on", 0.3),), faults=(), route="straight", lane=1, traffic_filter=None, policy=BASELINE, monitor=True, recorder=None):
+    case = empty_case(route, lane)
+    cfg = ControllerConfig(route=RouteSection(route, lane), monitor=MonitorSection(enabled=monitor))
+    ecu = EcuConfig(route=route, exit_lane=lane, start_s=10.0, start_v=6.0,
+                    driver=tuple(DriverAction(t, a) for a, t in driver), faults=tuple(faults))
+    return ClosedLoop(cfg, load_policy(policy), ecu, TwinSession(case=case), recorder=recorder, traffic_filter=traffic_filter)
+
+
+def run_until(loop, t_end):
+    loop.run(t_end - loop.k * 0.01)
+    return loop
+
+
+def states(loop):
+    return [(round(tr["t"], 2), tr["to"], tr["reason"]) for tr in loop.result.transitions]
+
+
+def test_engage_and_track_the_path():
+    loop = run_until(make_loop(), 8.0)
+    try:
+        assert states(loop)[:2] == [(0.1, "STANDBY", "INPUTS_VALID"), (0.32, "ENGAGED", "ENGAGE_REQUEST")]  # the next tick after the switch
+        assert loop.controller.sm.state == State.ENGAGED
+        tracker = PathTracker(torch.float64)
+        v_x, _, _, x, y, phi = loop.ecu.state.tolist()
+        lat, head, _ = tracker.track(torch.tensor(x), torch.tensor(y), torch.tensor(phi), path_index("straight", 1))
+        assert abs(float(lat)) < 0.3 and abs(float(head)) < 0.05
+        assert 7.0 < v_x < 9.0  # speed kept near the 8 m/s target
+        assert loop.ecu.stats.counts["cmd_valid"] == 400 and not any(k.startswith("cmd_bad") for k in loop.ecu.stats.counts)
+    finally:
+        loop.close()
+
+
+def test_engaging_needs_the_mode_switched_on_after_start():
+    # The car reports autonomous mode from the start: never engage without a fresh explicit act.
+    loop = make_loop(driver=())
+    loop.ecu.mode_switch = True
+    run_until(loop, 2.0)
+    try:
+        assert loop.controller.sm.state == State.STANDBY
+    finally:
+        loop.close()
+
+
+@pytest.mark.parametrize(
+    "fault,reason,budget",
+    [
+        (Fault("silence", 3.0, 9.0), "EGO_INVALID", 0.1),
+        (Fault("drop", 3.0, 9.0, "EGO_POSE"), "EGO_INVALID", 0.1),
+        (Fault("corrupt_checksum", 3.0, 9.0, "EGO_MOTION"), "EGO_INVALID", 0.1),
+        (Fault("freeze_counter", 3.0, 9.0, "VEHICLE_STATUS"), "EGO_INVALID", 0.15),
+        (Fault("error_frames", 3.0, 9.0), "EGO_INVALID", 0.05),
+    ],
+)
+def test_fallback_on_stale_or_invalid_ego_input(fault, reason, budget):
+    loop = run_until(make_loop(faults=(fault,)), 5.0)
+    try:
+        fb = [s for s in states(loop) if s[1] == "FALLBACK"]
+        assert fb and fb[0][2] == reason
+        assert 3.0 - 1e-6 < fb[0][0] <= 3.0 + budget + 1e-6
+    finally:
+        loop.close()
+
+
+def test_fallback_on_stale_twin_traffic_and_controlled_stop():
+    drop_after_3s = lambda t, raw: None if t >= 3.0 else raw
+    loop = run_until(make_loop(traffic_filter=drop_after_3s), 9.0)
+    try:
+        fb = [s for s in states(loop) if s[1] == "FALLBACK"]
+        assert fb[0][2] == "TRAFFIC_STALE" and fb[0][0] <= 3.0 + 0.3 + 0.1
+        # Latched controlled stop: the car has stopped and the steering is held.
+        assert loop.ecu.state[0] < 0.05
+        assert loop.controller.sm.state == State.FALLBACK and loop.controller.sent.enable
+        assert loop.controller.sent.accel == pytest.approx(-1.5)
+    finally:
+        loop.close()
+
+
+def test_fallback_on_traffic_flagged_invalid_by_the_twin():
+    def invalidate(t, raw):
+        if t < 3.0:
+            return raw
+        msg = msgpack.unpackb(raw, raw=False)
+        msg["valid"], msg["reason"] = False, "sumo_error"
+        return msgpack.packb(msg)
+
+    loop = run_until(make_loop(traffic_filter=invalidate), 4.0)
+    try:
+        fb = [s for s in states(loop) if s[1] == "FALLBACK"]
+        assert fb[0][2] == "TRAFFIC_INVALID" and fb[0][0] <= 3.0 + 0.1 + 1e-6
+    finally:
+        loop.close()
+
+
+def test_driver_override_goes_inactive_at_once_then_re_engage():
+    loop = run_until(make_loop(driver=(("mode_on", 0.3), ("brake_on", 3.0), ("brake_off", 3.5), ("mode_on", 4.0))), 5.0)
+    try:
+        seq = states(loop)
+        assert (3.02, "STANDBY", "DRIVER_BRAKE") in seq or any(s[1] == "STANDBY" and s[2] == "DRIVER_BRAKE" and s[0] <= 3.04 for s in seq)
+        assert seq[-1][1] == "ENGAGED" and seq[-1][0] >= 4.0
+        assert not any(s[1] == "FALLBACK" for s in seq)
+    finally:
+        loop.close()
+
+
+def test_re_engage_after_fallback_needs_valid_inputs_and_mode_cycle():
+    drop = lambda t, raw: None if 2.0 <= t < 3.0 else raw
+    loop = run_until(make_loop(driver=(("mode_on", 0.3), ("mode_off", 4.0), ("mode_on", 5.0)), traffic_filter=drop), 6.0)
+    try:
+        seq = [s[1:] for s in states(loop)]
+        assert ("FALLBACK", "TRAFFIC_STALE") in seq
+        # Inputs came back at 3 s, but FALLBACK stays latched until the driver switches the mode off.
+        fb_end = [s for s in states(loop) if s[2] == "ACKNOWLEDGED"]
+        assert fb_end and fb_end[0][0] >= 4.0
+        assert seq[-1] == ("ENGAGED", "ENGAGE_REQUEST")
+    finally:
+        loop.close()
+
+
+def test_ecu_drops_to_manual_when_commands_stop():
+    loop = run_until(make_loop(), 2.0)
+    try:
+        assert loop.ecu.auto_mode
+        for _ in range(30):  # controller silent: only the ECU runs
+            loop.k += 1
+            loop._ecu_io(loop.t)
+        assert not loop.ecu.auto_mode and loop.ecu.stats.counts["command_timeout"] == 1
+    finally:
+        loop.close()
+
+
+def _nan_policy(tmp_path):
+    class Nan(torch.nn.Module):
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            out = torch.cat([torch.zeros(obs.shape[0], 1), torch.full((obs.shape[0], 1), 0.6)], dim=1)  # straight, +0.8 m/s^2
+            y = obs[:, 4:5]
+            return torch.where((y > -1.0) & (y < -0.01), torch.full_like(out, float("nan")), out)  # NaN once y > -30 m
+
+    from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+
+    return save_policy(Nan(), tmp_path / "nan_policy", name="nan", algorithm="test", alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
+
+
+@pytest.mark.parametrize("monitor", [True, False])
+def test_policy_nan_leads_to_fallback(tmp_path, monitor):
+    loop = run_until(make_loop(policy=_nan_policy(tmp_path), monitor=monitor), 6.0)
+    try:
+        fb = [s for s in states(loop) if s[1] == "FALLBACK"]
+        assert fb and fb[0][2] == "POLICY_NAN"
+        assert loop.controller.counts["policy_nan"] >= 1
+        assert not any(k.startswith("cmd_bad") for k in loop.ecu.stats.counts)
+    finally:
+        loop.close()
+
+
+def test_missed_deadline_leads_to_fallback():
+    loop = run_until(make_loop(), 2.0)
+    try:
+        c = loop.controller
+        t = loop.t
+        while t + 1e-9 < c.next_decision:
+            t += 0.02
+        out = c.tick(t, lag=0.2)
+        assert out.transition and out.transition.new == State.FALLBACK and out.transition.reason == Reason.DEADLINE_MISSED
+    finally:
+        loop.close()
+
+
+def test_state_machine_table():
+    sm = StateMachine()
+    ok = dict(ego_valid=True, traffic_valid=True, traffic_stale=False, brake=False, steer_override=False)
+    assert sm.update(0, Health(auto_mode=False, **ok)).new == State.STANDBY
+    assert sm.update(0, Health(auto_mode=True, **ok)).new == State.ENGAGED
+    assert sm.update(0, Health(auto_mode=True, **(ok | {"steer_override": True}))).reason == Reason.DRIVER_STEER
+    assert sm.update(0, Health(auto_mode=True, **ok)) is None  # needs the mode switched off first
+    sm.update(0, Health(auto_mode=False, **ok))
+    assert sm.update(0, Health(auto_mode=True, **ok)).new == State.ENGAGED
+    assert sm.update(0, Health(auto_mode=True, monitor_fallback=True, **ok)).reason == Reason.MONITOR_FALLBACK
+    assert sm.update(0, Health(auto_mode=True, **ok)) is None  # latched
+    assert sm.update(0, Health(auto_mode=False, **(ok | {"ego_valid": False}))) is None  # inputs still invalid
+    assert sm.update(0, Health(auto_mode=False, **ok)).reason == Reason.ACKNOWLEDGED
+    assert sm.fault(0, Reason.BUS_GONE).new == State.FAULT
+
+
+def test_recording_reads_back_complete(tmp_path):
+    rec = Recorder(tmp_path / "rec", flush_interval=0.05, new_drive_folder=False)
+    loop = run_until(make_loop(recorder=rec), 3.0)
+    loop.close()
+    rec.close()
+    events = list(read_events(tmp_path / "rec"))
+    kinds = {e["k"] for e in events}
+    assert {"meta", "tick", "traffic", "decision", "transition", "stop"} <= kinds
+    assert sum(e["k"] == "tick" for e in events) == 150
+    assert sum(e["k"] == "decision" for e in events) == loop.controller.counts["decisions"]
+    frames = list(read_can(tmp_path / "rec"))
+    tx = [f for f in frames if not f.is_rx and f.arbitration_id == 0x200]
+    rx = [f for f in frames if f.is_rx]
+    assert len(tx) == 150 and len(rx) > 500
+    ts = [e["t"] for e in events]
+    assert ts == sorted(ts)
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(next((tmp_path / "rec").glob("can*.log")))], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout
+
+
+def test_sd_notify_over_a_real_unix_datagram_socket(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(path)
+    server.settimeout(2.0)
+    try:
+        n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"})
+        assert n.watchdog_interval == pytest.approx(1.0)
+        assert n.ready("up") and server.recv(100) == b"READY=1\nSTATUS=up"
+        assert n.watchdog() and server.recv(100) == b"WATCHDOG=1"
+        n.close()
+    finally:
+        server.close()
+    assert Notifier({}).ready() is False  # not under systemd: a no-op
+    assert Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "5", "WATCHDOG_PID": "1"}).watchdog_interval is None
+
+
+def test_config_errors_name_the_key(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[monitor]\nenabld = true\n')
+    with pytest.raises(ConfigError, match=r"c.toml.monitor.enabld: unknown key"):
+        load_config(str(f))
+    f.write_text('[limits]\nmax_steer = [0.4]\n')
+    with pytest.raises(ConfigError, match="max_steer needs 4 values"):
+        load_config(str(f))
+    f.write_text('[route]\nmovement = "up"\n')
+    with pytest.raises(ConfigError, match="route"):
+        load_config(str(f))
+    f.write_text('[loop]\ncommand_rate_hz = "fast"\n')
+    with pytest.raises(ConfigError, match="loop.command_rate_hz: must be a number"):
+        load_config(str(f))
+    assert load_config(str(REPO / "systemd" / "vehicle-ctrl.toml")).can.channel == "can0"
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(f)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "command_rate_hz" in res.stdout
+
+
+def test_metadata_mismatch_refused(tmp_path):
+    for name in ("tracker_baseline.pt", "tracker_baseline.json"):
+        (tmp_path / name).write_bytes((BASELINE.parent / name).read_bytes())
+    meta = json.loads((tmp_path / "tracker_baseline.json").read_text())
+    meta["observation"]["digest"] = "0000000000000000"
+    (tmp_path / "tracker_baseline.json").write_text(json.dumps(meta))
+    with pytest.raises(PolicyError, match="observation digest .* another observation layout"):
+        load_policy(tmp_path / "tracker_baseline.pt")
+    (tmp_path / "tracker_baseline.json").write_text("{not json")
+    with pytest.raises(PolicyError, match="not valid JSON"):
+        load_policy(tmp_path / "tracker_baseline")
+    (tmp_path / "tracker_baseline.json").unlink()
+    with pytest.raises(PolicyError, match="metadata file not found"):
+        load_policy(tmp_path / "tracker_baseline")
+    (tmp_path / "junk.pt").write_bytes(b"not torchscript")
+    (tmp_path / "junk.json").write_text(json.dumps(json.loads((BASELINE.with_suffix(".json")).read_text())))
+    with pytest.raises(PolicyError, match="not a loadable TorchScript"):
+        load_policy(tmp_path / "junk")
+
+
+def _service_config(tmp_path, policy="models/tracker_baseline"):
+    cfg = tmp_path / "ctrl.toml"
+    cfg.write_text(f'[can]\ninterface = "virtual"\nchannel = "svc"\n[policy]\npath = "{policy}"\n'
+                   f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:1"\nego_endpoint = "tcp://127.0.0.1:2"\n'
+                   f'[recording]\nfolder = "{tmp_path / "rec"}"\nflush_interval = 0.05\n')
+    return cfg
+
+
+def test_sigterm_sends_inactive_frames_flushes_and_exits_zero(tmp_path):
+    notify = str(tmp_path / "n.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(notify)
+    server.settimeout(10)
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(_service_config(tmp_path))],
+                            env=os.environ | {"NOTIFY_SOCKET": notify}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list((tmp_path / "rec").glob("*/events-0000.jsonl")):
+            time.sleep(0.2)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        assert server.recv(100) == b"STOPPING=1"
+    finally:
+        server.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    logs = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+    assert any(l["msg"] == "stopped" for l in logs)
+    events = list(read_events(next((tmp_path / "rec").iterdir())))
+    assert events[-1]["k"] == "stop"
+    tx = [f for f in read_can(next((tmp_path / "rec").iterdir())) if not f.is_rx and f.arbitration_id == 0x200]
+    _, last = CanCodec().unpack(0x200, bytes(tx[-1].data))
+    assert len(tx) > 20 and last["ENABLE"] == 0 and last["ACCEL_CMD"] == 0.0
+
+
+def test_unusable_policy_is_a_fault_exit(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(_service_config(tmp_path, "models/missing"))],
+                         capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert res.returncode == 1
+    assert "policy unusable" in res.stderr and "missing.pt" in res.stderr
+
+
+def test_systemd_units_verify(tmp_path):
+    units = tmp_path / "units"
+    units.mkdir()
+    venv_root = Path(sys.executable).parent.parent
+    for name in ("vehicle-ctrl.service", "vehicle-twin.service", "can0-setup.service"):
+        text = (REPO / "systemd" / name).read_text().replace("/opt/vehicle-ctrl/.venv", str(venv_root)).replace("/opt/vehicle-ctrl", str(REPO))
+        (units / name).write_text(text)
+    res = subprocess.run(["systemd-analyze", "verify", "--man=no", *map(str, sorted(units.iterdir()))], capture_output=True, text=True,
+                         env=os.environ | {"SYSTEMD_LOG_LEVEL": "warning"})
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.strip() == "", res.stderr
+    network = (REPO / "systemd" / "80-can0.network").read_text()
+    assert "[CAN]" in network and "BitRate=500000" in network and "RestartSec=" in network
