@@ -49,10 +49,10 @@ class MessageState:
     def reject(self) -> None:
         self.bad_counter = min(self.bad_counter + 1, MAX_BAD_COUNTER)
 
-    def invalid_reason(self, now: float) -> str | None:
+    def invalid_reason(self, now: float, timeout_periods: int = TIMEOUT_PERIODS) -> str | None:
         if self.last_good_t is None:
             return "never_received"
-        if now - self.last_good_t > TIMEOUT_PERIODS * self.period_s:
+        if now - self.last_good_t > timeout_periods * self.period_s:
             return "timeout"
         if self.bad_counter >= MAX_BAD_COUNTER:
             return "bad_counter"
@@ -77,8 +77,9 @@ class BusHealth:
 class CanParser:
     """Validates the frames of the listed rx messages."""
 
-    def __init__(self, codec: CanCodec, messages: list[str]) -> None:
+    def __init__(self, codec: CanCodec, messages: list[str], timeout_periods: int = TIMEOUT_PERIODS) -> None:
         self.codec = codec
+        self.timeout_periods = timeout_periods
         self.states = {}
         for name in messages:
             spec = codec.spec(name)
@@ -94,7 +95,8 @@ class CanParser:
             return
         entry = self.states.get(frame_id)
         if entry is None:
-            self.errors["unknown_id"] += 1
+            # Known ids we do not receive (our own tx echoed back by the bus) are not errors.
+            self.errors["not_rx" if frame_id in self.codec.by_id else "unknown_id"] += 1
             return
         name, state = entry
         try:
@@ -115,7 +117,7 @@ class CanParser:
         return self.states[self.codec.spec(name).frame_id][1].values
 
     def invalid_reason(self, name: str, now: float) -> str | None:
-        return self.states[self.codec.spec(name).frame_id][1].invalid_reason(now)
+        return self.states[self.codec.spec(name).frame_id][1].invalid_reason(now, self.timeout_periods)
 
     def last_good_t(self, name: str) -> float | None:
         return self.states[self.codec.spec(name).frame_id][1].last_good_t
@@ -152,8 +154,8 @@ EGO_MESSAGES = ("EGO_MOTION", "EGO_POSE", "VEHICLE_STATUS")
 class EgoStateReader:
     """CanParser for the three vehicle messages, combined into one EgoState."""
 
-    def __init__(self, codec: CanCodec) -> None:
-        self.parser = CanParser(codec, list(EGO_MESSAGES))
+    def __init__(self, codec: CanCodec, timeout_periods: int = TIMEOUT_PERIODS) -> None:
+        self.parser = CanParser(codec, list(EGO_MESSAGES), timeout_periods)
 
     def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
         self.parser.update(t, frame_id, data, is_error_frame)

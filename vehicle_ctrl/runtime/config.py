@@ -15,10 +15,13 @@ class CanSection:
     interface: str = "socketcan"
     channel: str = "can0"
     dbc: str = ""  # empty: the project's dbc/vehicle.dbc
+    timeout_periods: int = 5  # an rx message is stale after this many cycle times without a good frame
 
     def __post_init__(self) -> None:
         if self.interface not in INTERFACES:
             raise ValueError(f"interface must be one of {', '.join(INTERFACES)}, got {self.interface!r}")
+        if not 2 <= self.timeout_periods <= 100:
+            raise ValueError(f"timeout_periods must be in 2..100, got {self.timeout_periods}")
 
 
 @dataclass(frozen=True)

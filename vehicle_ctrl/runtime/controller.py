@@ -61,7 +61,7 @@ class Controller:
             if mcfg.enabled else None
         )
         self.limiter = LimiterChain(config.limits)
-        self.reader = EgoStateReader(codec)
+        self.reader = EgoStateReader(codec, config.can.timeout_periods)
         self.sm = StateMachine()
         self.route = (config.route.movement, config.route.exit_lane)
         self.path_index = path_index(*self.route)

@@ -112,7 +112,8 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     module.eval()
     policy = LoadedPolicy(module, metadata, pt)
     try:
-        probe = policy.act(np.zeros(OBS_DIM, dtype=np.float32))
+        for _ in range(3):  # also warms the JIT up, so the first decisions are not slow
+            probe = policy.act(np.zeros(OBS_DIM, dtype=np.float32))
     except Exception as exc:
         raise PolicyError(f"{pt}: the module does not map a [1, {OBS_DIM}] observation to an action: {exc}") from None
     if not all(math.isfinite(v) for v in probe):

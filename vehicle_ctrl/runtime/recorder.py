@@ -128,16 +128,20 @@ def find_recording(folder: str | Path) -> Path:
 
 
 def read_events(folder: str | Path) -> Iterator[dict]:
+    """Every record in order. A last line cut short by a crash is dropped; a bad line elsewhere is an error."""
     path = find_recording(folder)
-    for f in sorted(path.glob("events-*.jsonl")):
-        with open(f, encoding="utf-8") as fh:
-            for n, line in enumerate(fh, 1):
-                if not line.strip():
-                    continue
-                try:
-                    yield json.loads(line)
-                except json.JSONDecodeError as exc:
-                    raise ValueError(f"{f}:{n}: not a JSON record: {exc}") from None
+    files = sorted(path.glob("events-*.jsonl"))
+    for i, f in enumerate(files):
+        lines = f.read_text(encoding="utf-8").split("\n")
+        for n, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                yield json.loads(line)
+            except json.JSONDecodeError as exc:
+                if i == len(files) - 1 and n == len(lines):  # unterminated tail of the newest file
+                    return
+                raise ValueError(f"{f}:{n}: not a JSON record: {exc}") from None
 
 
 def read_can(folder: str | Path) -> Iterator[can.Message]:

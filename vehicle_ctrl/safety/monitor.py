@@ -115,6 +115,7 @@ class GcbfMonitor:
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self._norm = torch.tensor([1.0 / scaling.steer_scale, 1.0 / (hi - lo) * 2.0], dtype=torch.float64)
         self._evaluate = self._trace()
+        self.warm_up()
 
     def _trace(self):
         """The batched evaluation, traced (or compiled) once for its fixed shapes.
@@ -139,6 +140,19 @@ class GcbfMonitor:
             # too, and trace is still the fastest CPU path for this small graph.
             warnings.simplefilter("ignore", DeprecationWarning)
             return torch.jit.trace(self.evaluate, example, check_trace=False)
+
+    def warm_up(self) -> None:
+        """Run `check` a few times on a typical scene through the same input path as the loop.
+
+        The JIT profiles its first calls and then optimises for the inputs it
+        saw (over 100 ms here): that must happen at start-up, not in the loop.
+        """
+        ego = [6.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2]
+        vehicles = np.array([[1.875, -20.0, 5.0, math.pi / 2], [-5.625, 30.0, 8.0, -math.pi / 2]])
+        routes = np.array([[0.0, math.pi / 2], [0.0, -math.pi / 2]])
+        for _ in range(4):
+            self.check(ego, (0.0, 0.0), vehicles, routes)
+            self.check(ego, (0.3, 2.0), vehicles[:1], routes[:1])
 
     def _nearest(self, ego: torch.Tensor, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The n nearest vehicles, padded with far stationary ones to a fixed count."""

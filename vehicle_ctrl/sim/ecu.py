@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..can.codec import CanCodec, FrameError
-from ..can.parser import CAN_ERR_BUSOFF, MessageState
+from ..can.parser import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, MessageState
 from ..core import dynamics
 from ..core.paths import get_path
 
@@ -142,6 +142,7 @@ class SimulatedVehicle:
         self.driver = sorted(config.driver, key=lambda d: d.t)
         self.driver_index = 0
         self.last_physics_t = t0
+        self._bus_off = False
         self.trace: list[tuple[float, ...]] = []  # (t, x, y, phi, v, steer, accel, auto_active)
 
     # -- rx -------------------------------------------------------------------
@@ -242,6 +243,10 @@ class SimulatedVehicle:
         frames = []
         if any(f.kind == "error_frames" and f.active(rel) for f in faults):
             frames.append((CAN_ERR_BUSOFF, bytes(8), True))
+            self._bus_off = True
+        elif self._bus_off:  # the controller chip recovered (restart-ms): report it once
+            frames.append((CAN_ERR_RESTARTED, bytes(8), True))
+            self._bus_off = False
         for name in ECU_MESSAGES:
             if t + 1e-9 < self.next_send[name]:
                 continue

@@ -63,6 +63,6 @@ def run(config_path: str | None, faults: list[str], duration: float) -> int:
     finally:
         bus.shutdown()
     v = ecu.state.tolist()
-    print(json.dumps({"ecu": ecu.stats.to_dict(), "final": {"v_x": v[0], "x": v[3], "y": v[4], "phi": v[5], "auto_mode": ecu.auto_mode},
+    print(json.dumps({"ecu": ecu.stats.to_dict(), "start_monotonic": start, "final": {"v_x": v[0], "x": v[3], "y": v[4], "phi": v[5], "auto_mode": ecu.auto_mode},
                       "runtime_s": time.monotonic() - start}), flush=True)
     return 0
