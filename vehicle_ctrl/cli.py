@@ -64,6 +64,67 @@ def _cmd_ecu_sim(args: argparse.Namespace) -> int:
     return run(args.config, args.fault, args.duration)
 
 
+DEFAULT_POLICY = "models/tracker_baseline"
+
+
+def _policy(path: str | None):
+    from .runtime.policy import load_policy
+    from .runtime.service import resolve
+
+    return load_policy(resolve(path or DEFAULT_POLICY))
+
+
+def _cmd_case_list(_args: argparse.Namespace) -> int:
+    from twin.cases import case_names, load_case
+
+    for name in case_names():
+        c = load_case(name)
+        print(f"{name:<12} {c.route:<9} exit {c.exit_lane}  {len(c.vehicles)} vehicles  {Path(c.source).read_text().splitlines()[0].lstrip('# ')}")
+    return 0
+
+
+def _cmd_case_run(args: argparse.Namespace) -> int:
+    from twin.cases import CaseError, load_case
+
+    from .runtime.policy import PolicyError
+    from .sim.case_run import run_case
+
+    try:
+        case = load_case(args.case)
+        policy = _policy(args.policy)
+    except (CaseError, PolicyError) as exc:
+        print(f"vehicle-ctrl case run: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    summary = run_case(case, policy, monitor=not args.no_monitor, out=out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(" ".join(f"{k}={v}" for k, v in summary.items()))
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from .runtime.policy import PolicyError
+    from .runtime.replay import RecordingError, format_report, replay
+
+    try:
+        report = replay(args.recording, args.policy)
+    except (RecordingError, PolicyError) as exc:
+        print(f"vehicle-ctrl replay: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(report.to_dict(), indent=2) if args.json else format_report(report))
+    return 0 if report.match else 1
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .sim.demo import run_demo
+
+    return run_demo(_policy(args.policy), Path(args.out))
+
+
 def _add_can(sub: argparse._SubParsersAction) -> None:
     from .can.codec import DEFAULT_DBC
 
@@ -94,7 +155,26 @@ def build_parser() -> argparse.ArgumentParser:
                      help="inject a fault, e.g. drop:EGO_POSE:5:6, corrupt_checksum:EGO_MOTION:3:4, silence::8:9, freeze_counter:VEHICLE_STATUS:2:3, error_frames::1:2")
     ecu.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until SIGTERM)")
     ecu.set_defaults(func=_cmd_ecu_sim)
-    for name in ("case", "replay", "demo", "train", "evaluate", "export"):
+    case = sub.add_parser("case", help="closed-loop runs of scripted cases (twin case format)")
+    case_sub = case.add_subparsers(dest="case_command", required=True)
+    case_sub.add_parser("list", help="the shipped cases").set_defaults(func=_cmd_case_list)
+    crun = case_sub.add_parser("run", help="run one case through the real stack, faster than real time")
+    crun.add_argument("case", metavar="NAME_OR_FILE")
+    crun.add_argument("--policy", help=f"policy file (default: {DEFAULT_POLICY})")
+    crun.add_argument("--no-monitor", action="store_true", help="run without the GCBF monitor (limiters stay)")
+    crun.add_argument("--out", help="folder for summary.json, birdseye.png and the recording")
+    crun.add_argument("--json", action="store_true", help="print the summary as JSON")
+    crun.set_defaults(func=_cmd_case_run)
+    rep = sub.add_parser("replay", help="replay a recorded drive through the controller and compare decisions")
+    rep.add_argument("recording", help="a recording folder, or a case run's --out folder")
+    rep.add_argument("--policy", help="another policy: what would it have done on the same inputs?")
+    rep.add_argument("--json", action="store_true")
+    rep.set_defaults(func=_cmd_replay)
+    demo = sub.add_parser("demo", help="the nine typical cases with the default policy and the monitor")
+    demo.add_argument("--policy", help=f"policy file (default: {DEFAULT_POLICY})")
+    demo.add_argument("--out", default="out/demo", help="folder for the figures, summaries and table (default out/demo)")
+    demo.set_defaults(func=_cmd_demo)
+    for name in ("train", "evaluate", "export"):
         sub.add_parser(name, help="not yet available").set_defaults(func=_not_available(name))
     return parser
 

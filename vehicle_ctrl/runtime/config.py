@@ -64,12 +64,13 @@ class MonitorSection:
 
 @dataclass(frozen=True)
 class FallbackSection:
-    decel: float = -3.0  # m/s^2 controlled stop
+    decel: float = -3.0  # m/s^2 controlled stop (stale input, deadline, route complete)
+    emergency_decel: float = -4.0  # m/s^2 when the monitor found no safe action: the braking it assumed
     stop_hold: float = -1.5  # m/s^2 once stopped (Autoware's stop_hold_acceleration)
 
     def __post_init__(self) -> None:
-        if not (-4.0 <= self.decel < 0.0 and -4.0 <= self.stop_hold < 0.0):
-            raise ValueError("fallback decel and stop_hold must be in [-4, 0) m/s^2")
+        if not all(-4.0 <= a < 0.0 for a in (self.decel, self.emergency_decel, self.stop_hold)):
+            raise ValueError("fallback decel, emergency_decel and stop_hold must be in [-4, 0) m/s^2")
 
 
 @dataclass(frozen=True)

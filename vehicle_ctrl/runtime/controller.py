@@ -203,7 +203,8 @@ class Controller:
         if state == State.FALLBACK and not override:
             # Latched controlled stop: steering held, deceleration built up through the jerk limit.
             fb = self.config.fallback
-            target = fb.stop_hold if ego.valid and ego.v_x < 0.1 else fb.decel
+            decel = fb.emergency_decel if self.sm.reason == Reason.MONITOR_FALLBACK else fb.decel
+            target = fb.stop_hold if ego.valid and ego.v_x < 0.1 else decel
             prev = self.sent if self.sent.enable else Command(ego.steer_meas, ego.a_x, True)
             lim = self.limiter.apply(prev.steer, target, prev.steer, prev.accel, ego.v_x, self.tick_period)
             return Command(prev.steer, lim.accel, True)

@@ -61,6 +61,7 @@ class MonitorConfig:
     backup_horizon: float = 3.0  # s; 0 disables the backup-braking check
     backup_points: int = 6
     backup_decel: float = 4.0  # m/s^2
+    backup_delay: float = 0.3  # s before the braking acts (actuator lag and transport delay of the car)
     backend: str = "trace"  # trace | compile (torch.compile: ~4x faster, ~30 s first start, needs a C++ compiler) | eager
 
     def __post_init__(self) -> None:
@@ -198,8 +199,8 @@ class GcbfMonitor:
         taus = self.taus.to(s_m.dtype)  # [T]
         v0 = s_m[:, 0:1].clamp(min=0.0)
         t_stop = v0 / c.backup_decel
-        tt = torch.minimum(taus[None, :], t_stop)  # [K, T]
-        travel = v0 * tt - 0.5 * c.backup_decel * tt * tt
+        tt = torch.minimum((taus[None, :] - c.backup_delay).clamp(min=0.0), t_stop)  # [K, T] braking time
+        travel = v0 * torch.minimum(taus[None, :], torch.full_like(taus[None, :], c.backup_delay)) + v0 * tt - 0.5 * c.backup_decel * tt * tt
         phi = s_m[:, 5:6]
         x = s_m[:, 3:4] + torch.cos(phi) * travel
         y = s_m[:, 4:5] + torch.sin(phi) * travel

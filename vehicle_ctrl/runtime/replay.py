@@ -1,0 +1,161 @@
+"""Replay of recorded drives in lock-step, openpilot process-replay style.
+
+The recorded inputs (rx CAN frames, twin messages) are fed to a fresh
+Controller at their recorded times, ticks happen at the recorded tick times,
+and every decision and transition is compared with the recorded one, field
+by field with tolerances; timing fields are ignored. Same policy: the run
+must match. Another policy: the same inputs show what it would have done.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgpack
+
+from ..can.codec import CanCodec
+from ..runtime.config import ControllerConfig
+from ..tomlconfig import from_dict
+from ..twin_link import schema
+from .controller import Controller
+from .policy import LoadedPolicy, load_policy
+from .recorder import find_recording, read_can, read_events
+
+IGNORED = {"compute_ms", "elapsed_ms"}  # wall-clock timing: never compared
+TOLERANCE = 1e-7  # relative, with the same absolute floor (openpilot's NUMPY_TOLERANCE)
+
+
+class RecordingError(ValueError):
+    """A recording is missing or malformed; the message says what and where."""
+
+
+@dataclass
+class ReplayReport:
+    decisions: int = 0
+    transitions: int = 0
+    mismatched_decisions: int = 0
+    field_mismatches: dict[str, int] = field(default_factory=dict)
+    first_divergence: dict | None = None
+    transition_mismatch: list = field(default_factory=list)
+    policy: str = ""
+    recorded_policy: str = ""
+
+    @property
+    def match(self) -> bool:
+        return self.mismatched_decisions == 0 and not self.transition_mismatch
+
+    def to_dict(self) -> dict:
+        return {"match": self.match, "decisions": self.decisions, "transitions": self.transitions,
+                "mismatched_decisions": self.mismatched_decisions, "field_mismatches": self.field_mismatches,
+                "first_divergence": self.first_divergence, "transition_mismatch": self.transition_mismatch[:5],
+                "policy": self.policy, "recorded_policy": self.recorded_policy}
+
+
+def _diff(a, b, path: str, out: list[tuple[str, object, object]]) -> None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if k in IGNORED:
+                continue
+            if k not in a or k not in b:
+                out.append((f"{path}.{k}", a.get(k), b.get(k)))
+            else:
+                _diff(a[k], b[k], f"{path}.{k}", out)
+    elif isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            out.append((path, a, b))
+        for i, (x, y) in enumerate(zip(a, b)):
+            _diff(x, y, f"{path}[{i}]", out)
+    elif isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        fa, fb = float(a), float(b)
+        if math.isnan(fa) and math.isnan(fb):
+            return
+        if abs(fa - fb) > max(TOLERANCE, TOLERANCE * max(abs(fa), abs(fb))):
+            out.append((path, a, b))
+    elif a != b:
+        out.append((path, a, b))
+
+
+def _load(folder: Path):
+    try:
+        path = find_recording(folder)
+        events = list(read_events(path))
+        frames = [m for m in read_can(path) if m.is_rx]
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        raise RecordingError(str(exc)) from None
+    if not events or events[0].get("k") != "meta":
+        raise RecordingError(f"{path}: the recording does not start with a meta record")
+    return path, events, frames
+
+
+def replay(recording: str | Path, policy_path: str | Path | None = None) -> ReplayReport:
+    path, events, frames = _load(Path(recording))
+    meta = events[0]
+    try:
+        config = from_dict(ControllerConfig, meta["config"], f"{path} meta.config")
+    except (KeyError, ValueError) as exc:
+        raise RecordingError(f"{path}: meta record has no usable config: {exc}") from None
+    policy: LoadedPolicy = load_policy(policy_path or meta["policy"])
+    controller = Controller(config, policy, CanCodec(), meta["t"])
+    report = ReplayReport(policy=policy.metadata.name, recorded_policy=meta.get("policy_metadata", {}).get("name", "?"))
+    # Inputs before ticks at equal times, in recorded order otherwise.
+    stream = [(m.timestamp, 0, i, ("can", m)) for i, m in enumerate(frames)]
+    stream += [(e["t"], 0 if e["k"] == "traffic" else 1, len(frames) + i, (e["k"], e)) for i, e in enumerate(events)
+               if e["k"] in ("traffic", "tick")]
+    # The CAN log keeps microseconds, the events full precision: compare times at 10 us.
+    stream.sort(key=lambda x: (round(x[0], 5), x[1], x[2]))
+    recorded_decisions = [e for e in events if e["k"] == "decision"]
+    recorded_transitions = [(round(e["t"], 6), e["to"], e["reason"]) for e in events if e["k"] == "transition"]
+    replayed_transitions = []
+    di = 0
+    for t, _, _, (kind, item) in stream:
+        if kind == "can":
+            controller.on_can(t, item.arbitration_id, bytes(item.data), item.is_error_frame)
+        elif kind == "traffic":
+            try:
+                controller.on_traffic(schema.decode_traffic(msgpack.packb(item["msg"])), t)
+            except schema.SchemaError as exc:
+                raise RecordingError(f"{path}: recorded traffic at t={t} does not decode: {exc}") from None
+        else:
+            out = controller.tick(t, item.get("lag", 0.0))
+            if out.transition:
+                replayed_transitions.append((round(t, 6), out.transition.new.name, out.transition.reason.name))
+            if out.decision is not None:
+                report.decisions += 1
+                rec = recorded_decisions[di] if di < len(recorded_decisions) else None
+                di += 1
+                rec_body = {k: v for k, v in rec.items() if k not in ("k", "t")} if rec else None
+                diffs: list = []
+                if rec_body is None:
+                    diffs.append(("decision", None, "extra"))
+                else:
+                    _diff(rec_body, json.loads(json.dumps(out.decision)), "decision", diffs)
+                if diffs:
+                    report.mismatched_decisions += 1
+                    for p, _, _ in diffs:
+                        key = p.split("[")[0]
+                        report.field_mismatches[key] = report.field_mismatches.get(key, 0) + 1
+                    if report.first_divergence is None:
+                        report.first_divergence = {"t": t - meta["t"], "fields": [{"field": p, "recorded": a, "replayed": b} for p, a, b in diffs[:6]]}
+    if di < len(recorded_decisions):
+        report.mismatched_decisions += len(recorded_decisions) - di
+    report.transitions = len(recorded_transitions)
+    if replayed_transitions != recorded_transitions:
+        report.transition_mismatch = [{"recorded": r, "replayed": p} for r, p in zip(recorded_transitions + [None] * 99, replayed_transitions + [None] * 99)
+                                      if r != p][:5]
+    return report
+
+
+def format_report(r: ReplayReport) -> str:
+    lines = [f"replay: {'MATCH' if r.match else 'DIVERGED'}: {r.decisions} decisions, {r.mismatched_decisions} differ; "
+             f"{r.transitions} recorded transitions (policy {r.policy}, recorded with {r.recorded_policy})"]
+    for k, n in sorted(r.field_mismatches.items(), key=lambda kv: -kv[1]):
+        lines.append(f"  {k}: {n} decisions differ")
+    if r.first_divergence:
+        lines.append(f"  first divergence at t={r.first_divergence['t']:.2f}s:")
+        for f in r.first_divergence["fields"]:
+            lines.append(f"    {f['field']}: recorded {f['recorded']!r}, replayed {f['replayed']!r}")
+    for m in r.transition_mismatch:
+        lines.append(f"  transition: recorded {m['recorded']}, replayed {m['replayed']}")
+    return "\n".join(lines)
