@@ -16,6 +16,7 @@ from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
 from vehicle_ctrl.core import constraints
 from vehicle_ctrl.runtime.recorder import read_can, read_events
+from vehicle_ctrl.runtime.replay import replay
 
 from hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
 
@@ -128,6 +129,9 @@ def test_typical_case_end_to_end_then_controller_killed(transport, tmp_path):
     assert np.all(np.diff(ticks) > 0) and len(ticks) > 15 * 50 * 0.9
     tx = [m for m in read_can(rec) if not m.is_rx and m.arbitration_id == 0x200]
     assert abs(len(tx) - len(ticks)) <= 2
+    # The real-time drive replays to a match in lock-step.
+    report = replay(rec)
+    assert report.match and report.decisions > 100, report.to_dict()
 
 
 def read_can_log(path):

@@ -99,19 +99,21 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
     policy: LoadedPolicy = load_policy(policy_path or meta["policy"])
     controller = Controller(config, policy, CanCodec(), meta["t"])
     report = ReplayReport(policy=policy.metadata.name, recorded_policy=meta.get("policy_metadata", {}).get("name", "?"))
-    # Inputs before ticks at equal times, in recorded order otherwise.
-    stream = [(m.timestamp, 0, i, ("can", m)) for i, m in enumerate(frames)]
+    # Inputs before ticks at equal times, in recorded order otherwise. The CAN log keeps
+    # microseconds (rounded), the events full precision: a frame is put 2 us early so it
+    # always lands before the tick that took it (ticks are 20 ms apart).
+    stream = [(m.timestamp - 2e-6, 0, i, ("can", m)) for i, m in enumerate(frames)]
     stream += [(e["t"], 0 if e["k"] == "traffic" else 1, len(frames) + i, (e["k"], e)) for i, e in enumerate(events)
                if e["k"] in ("traffic", "tick")]
-    # The CAN log keeps microseconds, the events full precision: compare times at 10 us.
-    stream.sort(key=lambda x: (round(x[0], 5), x[1], x[2]))
+    stream.sort(key=lambda x: (x[0], x[1], x[2]))
     recorded_decisions = [e for e in events if e["k"] == "decision"]
+    truncated = events[-1]["k"] != "stop"  # a crash (SIGKILL) may cut the recording between a tick and its decision
     recorded_transitions = [(round(e["t"], 6), e["to"], e["reason"]) for e in events if e["k"] == "transition"]
     replayed_transitions = []
     di = 0
     for t, _, _, (kind, item) in stream:
         if kind == "can":
-            controller.on_can(t, item.arbitration_id, bytes(item.data), item.is_error_frame)
+            controller.on_can(item.timestamp, item.arbitration_id, bytes(item.data), item.is_error_frame)
         elif kind == "traffic":
             try:
                 controller.on_traffic(schema.decode_traffic(msgpack.packb(item["msg"])), t)
@@ -125,6 +127,8 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
                 report.decisions += 1
                 rec = recorded_decisions[di] if di < len(recorded_decisions) else None
                 di += 1
+                if rec is None and truncated:
+                    continue
                 rec_body = {k: v for k, v in rec.items() if k not in ("k", "t")} if rec else None
                 diffs: list = []
                 if rec_body is None:
@@ -141,6 +145,8 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
     if di < len(recorded_decisions):
         report.mismatched_decisions += len(recorded_decisions) - di
     report.transitions = len(recorded_transitions)
+    if truncated:
+        replayed_transitions = replayed_transitions[: len(recorded_transitions)]
     if replayed_transitions != recorded_transitions:
         report.transition_mismatch = [{"recorded": r, "replayed": p} for r, p in zip(recorded_transitions + [None] * 99, replayed_transitions + [None] * 99)
                                       if r != p][:5]

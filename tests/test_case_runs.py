@@ -1,0 +1,114 @@
+"""Case runs, replay and the demo, as a test engineer uses them (through the CLI where it matters)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from twin.cases import load_case
+from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+from vehicle_ctrl.runtime.policy import load_policy, save_policy
+from vehicle_ctrl.runtime.recorder import read_events
+from vehicle_ctrl.runtime.replay import RecordingError, replay
+from vehicle_ctrl.sim.case_run import OUTCOMES, deterministic_part, run_case
+
+REPO = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "vehicle_ctrl.cli"]
+SUMMARY_KEYS = {"case", "policy", "monitor", "outcome", "min_distance_m", "violation", "monitor_interventions", "fallbacks", "duration_s", "behaviors"}
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    return load_policy(REPO / "models" / "tracker_baseline")
+
+
+def test_case_run_cli_writes_summary_figure_and_recording(tmp_path):
+    out = tmp_path / "run"
+    res = subprocess.run([*CLI, "case", "run", "straight_0", "--out", str(out), "--json"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert SUMMARY_KEYS <= set(summary) and summary["outcome"] in OUTCOMES and summary["monitor"] == "on"
+    assert (out / "birdseye.png").stat().st_size > 10_000
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert {e["k"] for e in read_events(out)} >= {"meta", "tick", "decision", "traffic", "stop"}
+
+
+def test_same_case_same_result_bit_for_bit(tmp_path, baseline):
+    a = run_case(load_case("right_1"), baseline, out=tmp_path / "a", figure=False)
+    b = run_case(load_case("right_1"), baseline, out=tmp_path / "b", figure=False)
+    assert deterministic_part(a) == deterministic_part(b)
+    strip = lambda evs: [{k: v for k, v in e.items() if k not in ("compute_ms", "monitor")} for e in evs if e["k"] == "decision"]
+    da, db = strip(read_events(tmp_path / "a")), strip(read_events(tmp_path / "b"))
+    assert da == db and len(da) > 20
+
+
+def test_monitor_prevents_the_collision_the_policy_alone_makes(tmp_path, baseline):
+    off = run_case(load_case("left_0"), baseline, monitor=False)
+    on = run_case(load_case("left_0"), baseline, monitor=True)
+    assert off["outcome"] == "collision" and off["monitor_interventions"] == 0
+    assert on["outcome"] != "collision" and on["min_distance_m"] > 2.5 and on["monitor_interventions"] > 0
+    assert "decelerating" in on["behaviors"]
+
+
+def test_any_case_file_runs(tmp_path):
+    f = tmp_path / "mine.toml"
+    f.write_text((REPO / "twin" / "cases" / "straight_1.toml").read_text().replace('name = "straight_1"', 'name = "mine"').replace("duration = 25.0", "duration = 3.0"))
+    res = subprocess.run([*CLI, "case", "run", str(f), "--json"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and json.loads(res.stdout)["case"] == "mine"
+    assert json.loads(res.stdout)["duration_s"] <= 3.0
+
+
+def test_malformed_case_file_refused(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('name = "bad"\nroute = "sideways"\nexit_lane = 0\nduration = 5.0\n[ego]\ns = 1.0\nv = 1.0\n')
+    res = subprocess.run([*CLI, "case", "run", str(f)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "bad.toml: route: 'sideways' is not one of" in res.stderr
+
+
+def test_replay_matches_then_detects_a_forced_mismatch(tmp_path, baseline):
+    run_case(load_case("left_2"), baseline, out=tmp_path / "run", figure=False)
+    res = subprocess.run([*CLI, "replay", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "MATCH" in res.stdout, res.stdout + res.stderr
+    # Tamper with one recorded command: replay must say where it diverged.
+    events = tmp_path / "run" / "recording" / "events-0000.jsonl"
+    lines = events.read_text().splitlines()
+    k = [i for i, l in enumerate(lines) if '"k":"decision"' in l][10]
+    rec = json.loads(lines[k])
+    rec["command"][1] += 0.5
+    lines[k] = json.dumps(rec)
+    events.write_text("\n".join(lines) + "\n")
+    report = replay(tmp_path / "run")
+    assert not report.match and report.mismatched_decisions == 1
+    assert report.first_divergence["fields"][0]["field"] == "decision.command[1]"
+    res = subprocess.run([*CLI, "replay", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 1 and "DIVERGED" in res.stdout and "decision.command" in res.stdout
+
+
+def test_replay_with_another_policy_shows_what_it_would_have_done(tmp_path, baseline):
+    class Brake(torch.nn.Module):
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            return torch.cat([torch.zeros(obs.shape[0], 1), torch.full((obs.shape[0], 1), -1.0)], dim=1)
+
+    other = save_policy(Brake(), tmp_path / "brake", name="always_brake", algorithm="test", alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
+    run_case(load_case("straight_1"), baseline, out=tmp_path / "run", figure=False)
+    report = replay(tmp_path / "run", other)
+    assert not report.match and report.policy == "always_brake" and report.recorded_policy == "tracker_baseline"
+    assert report.field_mismatches.get("decision.policy_action", 0) > 0
+
+
+def test_malformed_recordings_refused(tmp_path):
+    with pytest.raises(RecordingError, match="no such recording"):
+        replay(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RecordingError, match="expected one recording"):
+        replay(tmp_path / "empty")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "events-0000.jsonl").write_text('{"k":"meta","t":0}\n{broken\n{"k":"stop","t":1}\n')
+    (bad / "can.log").write_text("")
+    with pytest.raises(RecordingError, match=r"events-0000.jsonl:2: not a JSON record"):
+        replay(bad)
+    res = subprocess.run([*CLI, "replay", str(bad)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "not a JSON record" in res.stderr
