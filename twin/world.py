@@ -105,6 +105,7 @@ class SumoWorld:
         self._case: Case | None = None
         self._released: set[str] = set()
         self._known: set[str] = set()
+        self._routes: dict[str, tuple[str, str]] = {}
         self._light_index: dict[str, int] = {}
         self.ego_travelled = 0.0
         self._last_ego: tuple[float, float] | None = None
@@ -134,6 +135,7 @@ class SumoWorld:
         except traci.TraCIException as exc:
             raise SumoError(f"SUMO failed to start: {exc}") from exc
         self._known.clear()
+        self._routes.clear()
         self._released.clear()
         self._light_index = self._straight_link_index()
         self.time = 0.0
@@ -200,6 +202,7 @@ class SumoWorld:
             if vid != EGO_ID:
                 traci.vehicle.subscribe(vid, (_VAR_POS, _VAR_ANGLE, _VAR_SPEED))
                 self._known.add(vid)
+                self._routes[vid] = self._route_of(vid)  # routes never change: ask SUMO once
 
     def step(self) -> None:
         self._release_scripted()
@@ -212,12 +215,28 @@ class SumoWorld:
                 continue
             (fx, fy), angle, speed = res[_VAR_POS], res[_VAR_ANGLE], res[_VAR_SPEED]
             x, y, phi = sumo_to_frame(fx, fy, angle, VEHICLE_LENGTH)
-            approach, movement = self._route_of(vid)
+            approach, movement = self._routes[vid]
             out.append(Vehicle(vid, x, y, speed, phi, VEHICLE_LENGTH, VEHICLE_WIDTH, approach, movement))
         return out
 
     def traffic_arrays(self) -> TrafficArrays:
-        return traffic_arrays(self.vehicles())
+        """All vehicles as arrays, converted in one vectorised pass (the training env's hot path)."""
+        results = [(vid, r) for vid, r in traci.vehicle.getAllSubscriptionResults().items() if vid != EGO_ID and r]
+        if not results:
+            return TrafficArrays.empty()
+        pos = np.array([r[_VAR_POS] for _, r in results], dtype=np.float64)
+        angle = np.array([r[_VAR_ANGLE] for _, r in results], dtype=np.float64)
+        phi = np.pi - (np.pi - np.radians(90.0 - angle)) % (2 * np.pi)
+        codes = np.array([self._route_codes(vid) for vid, _ in results], dtype=np.int64)
+        return TrafficArrays(
+            x=pos[:, 0] - 0.5 * VEHICLE_LENGTH * np.cos(phi), y=pos[:, 1] - 0.5 * VEHICLE_LENGTH * np.sin(phi),
+            v=np.array([r[_VAR_SPEED] for _, r in results], dtype=np.float64), phi=phi,
+            approach=codes[:, 0], movement=codes[:, 1],
+        )
+
+    def _route_codes(self, vid: str) -> tuple[int, int]:
+        approach, movement = self._routes[vid]
+        return APPROACHES.index(approach), MOVEMENTS.index(movement)
 
     def ego_sumo_pose(self) -> tuple[float, float, float]:
         """The ego as SUMO holds it, converted back to the frame (tests the round trip)."""

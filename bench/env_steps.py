@@ -1,0 +1,54 @@
+"""Environment steps per second, 1 and 2 worker processes (Gymnasium AsyncVectorEnv), random actions.
+
+Prints JSON: steps_per_s per worker count (median of runs with spread), and
+the vehicles SUMO simulates. Target: 2,000 steps/s with 2 workers.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import emit, median_spread  # noqa: E402
+
+from vehicle_ctrl.learn.env import EnvConfig, make_vector_env  # noqa: E402
+
+
+def measure(workers: int, steps: int, runs: int, config: EnvConfig) -> dict:
+    envs = make_vector_env(workers, config)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    rates = []
+    try:
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            for _ in range(steps // workers):
+                envs.step(rng.uniform(-0.2, 1.0, (workers, 2)).astype(np.float32))
+            rates.append(steps / (time.perf_counter() - t0))
+    finally:
+        envs.close()
+    return median_spread(rates)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--flow", type=float, default=EnvConfig().flow_vph)
+    args = ap.parse_args()
+    config = EnvConfig(flow_vph=args.flow)
+    out = {"benchmark": "env_steps", "flow_vph": args.flow, "steps_per_s": {}, "target_2_workers": 2000}
+    for workers in (1, 2):
+        r = measure(workers, args.steps, args.runs, config)
+        out["steps_per_s"][str(workers)] = r["median"]
+        out[f"runs_{workers}"] = r
+    out["speedup_2_vs_1"] = out["steps_per_s"]["2"] / out["steps_per_s"]["1"]
+    emit(out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,116 @@
+"""Trust-region functions on problems with known answers."""
+import math
+
+import numpy as np
+import pytest
+import scipy.optimize
+import torch
+
+from vehicle_ctrl.learn import trust_region as tr
+from vehicle_ctrl.learn.networks import GaussianPolicy, gaussian_kl
+
+
+def test_conjugate_gradient_solves_spd_system():
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(12, 12))
+    a = torch.tensor(m @ m.T + 12 * np.eye(12))
+    b = torch.tensor(rng.normal(size=12))
+    x = tr.conjugate_gradient(lambda v: a @ v, b, iters=30, tol=1e-24)
+    assert torch.allclose(x, torch.linalg.solve(a, b), atol=1e-8)
+
+
+def test_fisher_vector_product_matches_explicit_kl_hessian():
+    torch.manual_seed(0)
+    pol = GaussianPolicy(obs_dim=3, act_dim=2, hidden=(4,)).double()
+    obs = torch.randn(16, 3, dtype=torch.float64)
+    params = list(pol.parameters())
+    with torch.no_grad():
+        mu_old, ls_old = pol.mean(obs), pol.log_std.clone()
+    fvp = tr.fisher_vector_product(lambda: gaussian_kl(mu_old, ls_old, pol.mean(obs), pol.log_std), params, damping=0.1)
+    flat0 = tr.get_flat(params)
+
+    names = [n for n, _ in pol.named_parameters()]
+    shapes = [p.shape for p in params]
+
+    def kl_of(flat):
+        """The same KL as an explicit function of the flat parameter vector."""
+        chunks = dict(zip(names, (c.view(sh) for c, sh in zip(flat.split([math.prod(sh) for sh in shapes]), shapes))))
+        net = {k.removeprefix("net."): v for k, v in chunks.items() if k.startswith("net.")}
+        mu = torch.tanh(torch.func.functional_call(pol.net, net, (obs,)))
+        return gaussian_kl(mu_old, ls_old, mu, chunks["log_std"])
+
+    hess = torch.autograd.functional.hessian(kl_of, flat0)
+    v = torch.randn_like(flat0)
+    assert torch.allclose(fvp(v), hess @ v + 0.1 * v, atol=1e-8)
+
+
+def _solve_direct(g, b, c, delta):
+    """The linearised problem over the step d = -x with H = I, by SLSQP."""
+    cons = [{"type": "ineq", "fun": lambda d: -(c + b @ d)}, {"type": "ineq", "fun": lambda d: delta - 0.5 * d @ d}]
+    res = scipy.optimize.minimize(lambda d: g @ d, np.zeros_like(g), constraints=cons, method="SLSQP", options={"ftol": 1e-12, "maxiter": 500})
+    return res.x
+
+
+@pytest.mark.parametrize(
+    "g,b,c,case",
+    [
+        ([1.0, 0.0], [0.0, 0.0], -1.0, 4),  # no constraint gradient: plain TRPO
+        ([1.0, 0.0], [0.0, 1.0], -5.0, 3),  # the whole trust region is feasible
+        ([1.0, 0.0], [-1.0, 0.2], -0.05, 2),  # the constraint cuts the trust region
+        ([1.0, 0.5], [0.3, 1.0], 0.05, 1),  # infeasible now, recovery possible
+        ([1.0, 0.0], [0.0, 1.0], 3.0, 0),  # infeasible everywhere in the region
+    ],
+)
+def test_cpo_cases_and_steps_match_a_direct_solution(g, b, c, case):
+    g, b, delta = np.array(g), np.array(b), 0.1
+    q, r, s = g @ g, g @ b, b @ b
+    step = tr.cpo_dual(q, r, s, c, delta, s)
+    assert step.case == case
+    x = tr.cpo_direction(torch.tensor(g), torch.tensor(b), step).numpy()
+    d = -x
+    if case == 0:
+        # Recovery: the largest constraint decrease inside the trust region.
+        assert np.allclose(d, -math.sqrt(2 * delta / s) * b)
+        assert 0.5 * d @ d == pytest.approx(delta)
+        return
+    assert np.allclose(d, _solve_direct(g, b, c, delta), atol=2e-4)
+    assert 0.5 * d @ d <= delta + 1e-6 and c + b @ d <= 1e-6
+
+
+def test_multi_constraint_dual_agrees_with_single_formula_and_direct_solution():
+    g, b, c, delta = np.array([1.0, 0.0]), np.array([-1.0, 0.2]), -0.05, 0.1
+    step = tr.cpo_dual(g @ g, g @ b, b @ b, c, delta, b @ b)
+    x_single = tr.cpo_direction(torch.tensor(g), torch.tensor(b), step).numpy()
+    x_multi, lam, nu = tr.multi_constraint_dual(g, b[:, None], np.array([c]), np.eye(2), delta)
+    assert np.allclose(-x_multi * 1.0, -x_single, atol=1e-4)
+    assert lam == pytest.approx(step.lam, rel=1e-3) and nu[0] == pytest.approx(step.nu, rel=1e-3, abs=1e-6)
+    # Two constraints in 3-D, with a non-identity metric.
+    rng = np.random.default_rng(1)
+    g3 = rng.normal(size=3)
+    B = rng.normal(size=(3, 2))
+    cs = np.array([-0.05, -0.1])
+    H = np.diag([1.0, 2.0, 0.5])
+    x, _, _ = tr.multi_constraint_dual(g3, B, cs, H, delta)
+    d = -x
+    cons = [{"type": "ineq", "fun": lambda d, i=i: -(cs[i] + B[:, i] @ d)} for i in range(2)]
+    cons.append({"type": "ineq", "fun": lambda d: delta - 0.5 * d @ H @ d})
+    direct = scipy.optimize.minimize(lambda d: g3 @ d, np.zeros(3), constraints=cons, method="SLSQP", options={"ftol": 1e-12}).x
+    assert np.allclose(d, direct, atol=2e-3)
+
+
+def test_line_search_accepts_first_good_fraction_or_restores():
+    calls = []
+
+    def apply(frac):
+        calls.append(frac)
+        # Objective improves only for small steps; KL grows with the step.
+        return (1.0 - frac + 2 * frac**2, 0.0, 0.02 * frac**2)
+
+    res = tr.line_search(apply, loss_old=1.0, surr_c_old=0.0, c=-1.0, delta=0.01, case=3)
+    assert res.accepted and res.fraction == pytest.approx(0.8**4) and res.iterations == 5
+    calls.clear()
+    res = tr.line_search(lambda f: (2.0, 0.0, 0.0) if f else (1.0, 0.0, 0.0), 1.0, 0.0, -1.0, 0.01, case=3)
+    assert not res.accepted and res.fraction == 0.0
+    # In recovery (case 1) the objective test is dropped; the constraint must not rise.
+    res = tr.line_search(lambda f: (5.0, -f, 0.001), 1.0, 0.0, 0.5, 0.01, case=1)
+    assert res.accepted and res.fraction == 1.0
