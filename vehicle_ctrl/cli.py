@@ -67,6 +67,43 @@ def _cmd_ecu_sim(args: argparse.Namespace) -> int:
 DEFAULT_POLICY = "models/tracker_baseline"
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .learn.train import TrainConfig, train
+
+    try:
+        cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter)
+    except ValueError as exc:
+        print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
+        return 2
+    last = train(cfg, Path(args.out), resume=args.resume)
+    print(json.dumps({k: last.get(k) for k in ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")}))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .learn.evaluate import evaluate
+
+    print(json.dumps(evaluate(args.policy, args.episodes, args.seed), indent=2))
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .learn.evaluate import evaluate
+    from .learn.export import export
+
+    ckpt = Path(args.checkpoint)
+    ckpt = ckpt / "checkpoint.pt" if ckpt.is_dir() else ckpt
+    evaluation = evaluate(ckpt, args.evaluate) if args.evaluate else None
+    print(export(ckpt, args.out, evaluation))
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from .learn.compare import run_comparison
+
+    return run_comparison(args.steps, args.seeds, Path(args.out), Path(args.report), args.report_only)
+
+
 def _policy(path: str | None):
     from .runtime.policy import load_policy
     from .runtime.service import resolve
@@ -174,8 +211,32 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--policy", help=f"policy file (default: {DEFAULT_POLICY})")
     demo.add_argument("--out", default="out/demo", help="folder for the figures, summaries and table (default out/demo)")
     demo.set_defaults(func=_cmd_demo)
-    for name in ("train", "evaluate", "export"):
-        sub.add_parser(name, help="not yet available").set_defaults(func=_not_available(name))
+    tr = sub.add_parser("train", help="train a policy (GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO)")
+    tr.add_argument("--algo", choices=("gcbf", "ada-gcbf", "mbpo", "cpo"), default="gcbf")
+    tr.add_argument("--steps", type=int, default=100_000, help="environment interactions (the paper: 2000000)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--envs", type=int, default=2, help="environment worker processes")
+    tr.add_argument("--steps-per-iter", type=int, default=1000)
+    tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
+    tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    tr.set_defaults(func=_cmd_train)
+    ev = sub.add_parser("evaluate", help="evaluate an exported policy or a checkpoint on the environment (JSON)")
+    ev.add_argument("policy", metavar="POLICY_OR_CHECKPOINT")
+    ev.add_argument("--episodes", type=int, default=18)
+    ev.add_argument("--seed", type=int, default=1000)
+    ev.set_defaults(func=_cmd_evaluate)
+    ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
+    ex.add_argument("checkpoint")
+    ex.add_argument("--out", required=True, help="models/NAME (writes NAME.pt and NAME.json)")
+    ex.add_argument("--evaluate", type=int, default=0, metavar="EPISODES", help="also evaluate and store the metrics")
+    ex.set_defaults(func=_cmd_export)
+    cmp_ = sub.add_parser("compare", help="the paper's comparison: all four algorithms, same budget and seeds, report and plots")
+    cmp_.add_argument("--steps", type=int, default=100_000)
+    cmp_.add_argument("--seeds", type=int, nargs="+", default=[0])
+    cmp_.add_argument("--out", default="runs/compare")
+    cmp_.add_argument("--report", default="docs/results.md")
+    cmp_.add_argument("--report-only", action="store_true", help="rewrite the report from existing runs")
+    cmp_.set_defaults(func=_cmd_compare)
     return parser
 
 

@@ -157,4 +157,5 @@ def make_env(config: EnvConfig = EnvConfig(), route: tuple[str, int] | None = No
 
 def make_vector_env(n: int, config: EnvConfig = EnvConfig()) -> gym.vector.VectorEnv:
     """n environments in n processes (each libsumo instance needs its own process)."""
-    return gym.vector.AsyncVectorEnv([lambda: IntersectionEnv(config) for _ in range(n)], context="spawn")
+    return gym.vector.AsyncVectorEnv([lambda: IntersectionEnv(config) for _ in range(n)], context="spawn",
+                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)

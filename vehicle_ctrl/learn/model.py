@@ -1,0 +1,85 @@
+"""Differentiable model rollouts from sampled states: the core model, the policy, back-propagation.
+
+From a batch of `model_state`s (ego, route, the 8 relevant vehicles and
+their predictor routes) the policy's mean action is rolled out `horizon`
+steps through the ego bicycle model and the surrounding-vehicle predictor;
+rewards, states and constraint values along the way are differentiable in
+the policy parameters.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..core import constraints, dynamics, predictor
+from ..core.action import SIM_ACTION_SCALING
+from ..core.observation import build_observation, speed_error
+from ..core.paths import PathTracker
+from ..core.reward import reward
+from .env import split_model_state
+
+
+@dataclass
+class Rollout:
+    rewards: torch.Tensor  # [B, H]
+    egos: torch.Tensor  # [B, H + 1, 6]
+    vehicles: torch.Tensor  # [B, H + 1, 8, 4]
+    final_obs: torch.Tensor  # [B, 41]: observation at s_H, for the critic
+    path: torch.Tensor  # [B] reference path index
+
+    def observation_at(self, k: int) -> torch.Tensor:
+        """The policy/critic observation at step k of the rollout: [B, 41]."""
+        return _observe(self.egos[:, k], self.path, self.vehicles[:, k])[0]
+
+
+_TRACKERS: dict[torch.dtype, PathTracker] = {}
+
+
+def tracker(dtype: torch.dtype) -> PathTracker:
+    if dtype not in _TRACKERS:
+        _TRACKERS[dtype] = PathTracker(dtype)
+    return _TRACKERS[dtype]
+
+
+def _observe(ego: torch.Tensor, path: torch.Tensor, veh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    lat, head, _ = tracker(ego.dtype).track(ego[:, 3], ego[:, 4], ego[:, 5], path)
+    return build_observation(ego, torch.stack([lat, head, speed_error(ego[:, 0])], dim=-1), veh), lat, head
+
+
+def rollout(policy_mean, model_states: torch.Tensor, horizon: int) -> Rollout:
+    ego, path, veh, routes = split_model_state(model_states)
+    egos, vehs, rewards = [ego], [veh], []
+    for _ in range(horizon):
+        obs, lat, head = _observe(ego, path, veh)
+        u = SIM_ACTION_SCALING.to_physical(policy_mean(obs))
+        rewards.append(reward(ego[:, 0], lat, head, ego[:, 2], u[:, 0], u[:, 1]))
+        ego = dynamics.step(ego, u)
+        veh = predictor.predict_step(veh, routes)
+        egos.append(ego)
+        vehs.append(veh)
+    final_obs, _, _ = _observe(ego, path, veh)
+    return Rollout(torch.stack(rewards, 1), torch.stack(egos, 1), torch.stack(vehs, 1), final_obs, path)
+
+
+def constraint_values(r: Rollout, d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
+    """h_i(s_k) for every step of the rollout: [B, H + 1, 34] (32 vehicle pairs + 2 road)."""
+    return constraints.all_constraints(r.egos, r.vehicles, d_safe)
+
+
+def gcbf_constraints(r: Rollout, alpha: float, m: int) -> torch.Tensor:
+    """J_i = h_i(s_{t+m}) - (1 - alpha)^m h_i(s_t) per state and constraint: [B, 34]."""
+    h = constraint_values(r)
+    return constraints.gcbf_value(h[:, 0], h[:, m], alpha, m)
+
+
+def pointwise_constraints(r: Rollout) -> torch.Tensor:
+    """The MBPO baseline's max_k h_i(s_{t+k}), k = 1..H: [B, 34]."""
+    return constraint_values(r)[:, 1:].amax(dim=1)
+
+
+def discounted_return(r: Rollout, final_value: torch.Tensor, gamma: float) -> torch.Tensor:
+    """sum_j gamma^j r_j + gamma^H V(s_H): [B]."""
+    h = r.rewards.shape[1]
+    weights = gamma ** torch.arange(h, dtype=r.rewards.dtype)
+    return (r.rewards * weights).sum(1) + gamma**h * final_value

@@ -1,0 +1,122 @@
+"""Training loop for every algorithm: sample, update, log, checkpoint, resume.
+
+Writes to OUT: config.json (the exact configuration), metrics.jsonl (one
+record per iteration: environment interactions, episode return/cost/
+violation/collision and success rates, and the update's CPO diagnostics:
+case, lambda, nu, q, r, s, A, B, KL, accepted step fraction), TensorBoard
+events under tb/, and checkpoint.pt (latest; `--resume` continues from it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from .cpo import CpoConfig, CpoLearner
+from .env import EnvConfig, make_vector_env
+from .gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
+from .sampler import Sampler
+from .update import TrustRegionConfig
+
+ALGORITHMS = ("gcbf", "ada-gcbf", "mbpo", "cpo")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    algo: str = "gcbf"
+    steps: int = 100_000  # environment interactions (the paper: 2 M)
+    seed: int = 0
+    envs: int = 2  # worker processes
+    steps_per_iter: int = 1000  # interactions per policy update (all workers)
+    checkpoint_every: int = 10  # iterations
+    env: EnvConfig = field(default_factory=EnvConfig)
+    trust_region: TrustRegionConfig = field(default_factory=TrustRegionConfig)
+    model_based: ModelBasedConfig = field(default_factory=ModelBasedConfig)
+    cpo: CpoConfig = field(default_factory=CpoConfig)
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
+        if self.steps_per_iter % self.envs:
+            raise ValueError("steps_per_iter must be a multiple of envs")
+
+
+def make_learner(cfg: TrainConfig):
+    if cfg.algo == "cpo":
+        return CpoLearner(cfg.cpo, cfg.trust_region, cfg.seed)
+    return ModelBasedLearner(dataclasses.replace(cfg.model_based, variant=cfg.algo), cfg.trust_region, cfg.seed)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    seed_everything(cfg.seed)
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+    learner = make_learner(cfg)
+    iteration, steps_done, wall_before = 0, 0, 0.0
+    ckpt = out / "checkpoint.pt"
+    if resume and ckpt.exists():
+        state = torch.load(ckpt, weights_only=False)
+        learner.load_state_dict(state["learner"])
+        iteration, steps_done, wall_before = state["iteration"], state["steps"], state.get("wall_s", 0.0)
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+    envs = make_vector_env(cfg.envs, cfg.env)
+    writer = SummaryWriter(str(out / "tb"))
+    metrics = open(out / "metrics.jsonl", "a" if resume else "w")
+    start = time.perf_counter()
+    last: dict = {}
+    try:
+        sampler = Sampler(envs, cfg.seed + iteration * 1000)
+        per_env = cfg.steps_per_iter // cfg.envs
+        bar = tqdm(total=cfg.steps, initial=steps_done, unit="step", desc=cfg.algo, disable=not progress)
+        while steps_done < cfg.steps:
+            t0 = time.perf_counter()
+            batch, stats = sampler.collect(learner.policy, per_env)
+            t_sample = time.perf_counter() - t0
+            summary = stats.summary()
+            frac = steps_done / cfg.steps
+            t1 = time.perf_counter()
+            if cfg.algo == "cpo":
+                upd = learner.update(batch, frac, summary.get("ep_cost"))
+            else:
+                upd = learner.update(batch, frac)
+            t_update = time.perf_counter() - t1
+            steps_done += cfg.steps_per_iter
+            iteration += 1
+            step_cost = float(batch.costs.mean())
+            last = {"iteration": iteration, "env_steps": steps_done, "step_cost_rate": step_cost, **summary,
+                    **{k: (float(v) if isinstance(v, (int, float, bool)) else v) for k, v in upd.items()},
+                    "sample_s": t_sample, "update_s": t_update, "wall_s": wall_before + time.perf_counter() - start}
+            metrics.write(json.dumps(last) + "\n")
+            metrics.flush()
+            for k, v in last.items():
+                if isinstance(v, (int, float)) and k not in ("iteration",):
+                    writer.add_scalar(f"{'charts' if k.startswith(('ep_', 'collision', 'success', 'left', 'step_cost')) else 'update'}/{k}", v, steps_done)
+            bar.update(cfg.steps_per_iter)
+            bar.set_postfix(ret=f"{summary.get('ep_return', float('nan')):.2f}", viol=f"{summary.get('ep_violation', float('nan')):.2f}",
+                            case=int(upd["case"]))
+            if iteration % cfg.checkpoint_every == 0 or steps_done >= cfg.steps:
+                torch.save({"learner": learner.state_dict(), "iteration": iteration, "steps": steps_done, "config": dataclasses.asdict(cfg),
+                            "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(), "metrics": last,
+                            "wall_s": last["wall_s"]}, ckpt)
+        bar.close()
+    finally:
+        metrics.close()
+        writer.close()
+        envs.close()
+    return last
