@@ -156,7 +156,7 @@ class SumoWorld:
         self._apply_light(case.light if case else self.config.light)
         if case:
             for v in case.vehicles:
-                self._add_scripted(v)
+                self.add_scripted(v)
             warmup = 0.0
         else:
             warmup = self.config.warmup_s
@@ -271,7 +271,8 @@ class SumoWorld:
         return {a: name.get(state[i], "red") for a, i in self._light_index.items()}
 
     # -- scripted vehicles ------------------------------------------------
-    def _add_scripted(self, v) -> None:
+    def add_scripted(self, v) -> None:
+        """Insert a case vehicle (twin.cases.CaseVehicle) now."""
         lane_length = traci.lane.getLength(f"{v.approach}_in_{SUMO_LANE[v.movement]}")
         held = v.release_at_ego_s > 0.0
         traci.vehicle.add(

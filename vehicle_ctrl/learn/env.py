@@ -59,7 +59,7 @@ class IntersectionEnv(gym.Env):
     def __init__(self, config: EnvConfig = EnvConfig(), route: tuple[str, int] | None = None) -> None:
         self.config = config
         self.fixed_route = route
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.observation_space = gym.spaces.Box(-1e4, 1e4, (OBS_DIM,), np.float32)  # scaled: O(1) in practice
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.world = SumoWorld(WorldConfig(flow_vph=config.flow_vph, warmup_s=config.warmup_s, light=config.light))
         self.tracker = PathTracker(torch.float64)

@@ -46,6 +46,11 @@ class ModelBasedConfig:
             raise ValueError(f"variant must be gcbf, ada-gcbf or mbpo, got {self.variant!r}")
 
 
+def adapt_alpha(alpha: float, xi: float, xi_tolerance: float, rate: float) -> float:
+    """Algorithm 2: if the predicted violation xi exceeds its tolerance, alpha <- alpha + rate * xi (kept <= 1)."""
+    return min(1.0, alpha + rate * xi) if xi > xi_tolerance else alpha
+
+
 def fit_critic(critic: torch.nn.Module, opt: torch.optim.Optimizer, obs: torch.Tensor, targets: torch.Tensor, epochs: int, batch: int, lr: float) -> float:
     for group in opt.param_groups:
         group["lr"] = lr
@@ -120,8 +125,8 @@ class ModelBasedLearner:
             j = self._constraint(self._rollout(ms))
             xi = float(torch.relu(j).sum(-1).mean())
             violating = float((j.amax(-1) > 0).float().mean())
-        if cfg.variant == "ada-gcbf" and xi > cfg.xi_tolerance:
-            self.alpha = min(1.0, self.alpha + cfg.alpha_lr * xi)
+        if cfg.variant == "ada-gcbf":
+            self.alpha = adapt_alpha(self.alpha, xi, cfg.xi_tolerance, cfg.alpha_lr)
         # Critic on discounted returns of the sampled trajectories.
         with torch.no_grad():
             T, N = batch.rewards.shape

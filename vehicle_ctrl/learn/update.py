@@ -46,7 +46,7 @@ def constrained_update(policy: GaussianPolicy, kl_obs: torch.Tensor, evaluate: C
     step = tr.cpo_dual(float(g @ v), float(g @ w), float(b @ w), c, cfg.target_kl, float(b @ b))
     x = tr.cpo_direction(v, w, step)
     flat0 = tr.get_flat(params)
-    loss_old = float(loss)
+    loss_old = float(loss.detach())
 
     def apply(frac: float) -> tuple[float, float, float]:
         tr.set_flat(params, flat0 - frac * x)

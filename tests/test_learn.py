@@ -1,0 +1,203 @@
+"""Training: environment conformance and safety signals, model rollouts, algorithms end to end, export."""
+import json
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+import vehicle_ctrl.learn  # noqa: F401  (registers the environment)
+from twin.cases import CaseVehicle
+from vehicle_ctrl.learn import model
+from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
+from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv, make_vector_env
+from vehicle_ctrl.learn.export import export
+from vehicle_ctrl.learn.gcbf_mbpo import adapt_alpha
+from vehicle_ctrl.learn.networks import GaussianPolicy
+from vehicle_ctrl.learn.sampler import Batch
+from vehicle_ctrl.learn.train import TrainConfig, train
+from vehicle_ctrl.learn.update import TrustRegionConfig
+from vehicle_ctrl.runtime.policy import load_policy
+
+FAST = EnvConfig(flow_vph=200.0, warmup_s=20.0)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = IntersectionEnv(FAST)
+    yield e
+    e.close()
+
+
+def test_registered_and_passes_gymnasium_checker():
+    e = gym.make("vehicle_ctrl/Intersection-v0", config=FAST)
+    try:
+        check_env(e.unwrapped, skip_render_check=True)
+        obs, info = e.reset(seed=3)
+        assert obs.shape == (41,) and info["model_state"].shape == (55,)
+    finally:
+        e.close()
+
+
+def _trajectory(env, seed, route=None, n=30):
+    obs, _ = env.reset(seed=seed, options={"route": route} if route else None)
+    out = [obs]
+    for k in range(n):
+        obs, r, term, trunc, info = env.step(np.array([0.05 * math.sin(k), 0.5], dtype=np.float32))
+        out.append(obs)
+        if term or trunc:
+            break
+    return np.stack(out), env.route
+
+
+def test_same_seed_same_episode(env):
+    a, ra = _trajectory(env, 7)
+    b, rb = _trajectory(env, 7)
+    assert ra == rb and np.array_equal(a, b)
+    c, _ = _trajectory(env, 8)
+    assert not np.array_equal(a[: len(c)], c[: len(a)])
+
+
+def test_route_fixed_by_option(env):
+    _, route = _trajectory(env, 1, ("right", 2), n=1)
+    assert route == ("right", 2)
+
+
+def test_constructed_collision_costs_and_ends_the_episode(env):
+    env.reset(seed=2, options={"route": ("straight", 1)})
+    x, y = float(env.state[3]), float(env.state[4])
+    # A stopped vehicle 15 m ahead in the ego's lane (s metres before the stop line).
+    env.world.add_scripted(CaseVehicle("blocker", "south", "straight", s=abs(y + 15.0) - 25.0, v=0.0))
+    seen = []
+    for _ in range(80):
+        _, _, term, trunc, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
+        seen.append((info["min_distance"], info["cost"], info["violation"], info["outcome"]))
+        if term or trunc:
+            break
+    assert seen[-1][3] == "collision"
+    close = [s for s in seen if s[0] < 2.5]
+    assert close and all(s[1] == 1.0 and s[2] > 0.0 for s in close)
+    assert all(s[1] == 0.0 for s in seen if s[0] > 3.0 and max(info["h"][-2:]) <= 0)
+
+
+def test_leaving_the_road_ends_the_episode(env):
+    env.reset(seed=4, options={"route": ("straight", 1)})
+    for _ in range(100):
+        _, _, term, trunc, info = env.step(np.array([-1.0, 0.7], dtype=np.float32))
+        if term or trunc:
+            break
+    assert info["outcome"] == "left_road" and info["cost"] == 1.0
+
+
+def test_vector_env_in_processes():
+    envs = make_vector_env(2, FAST)
+    try:
+        obs, info = envs.reset(seed=0)
+        assert obs.shape == (2, 41)
+        obs, r, term, trunc, info = envs.step(np.zeros((2, 2), dtype=np.float32))
+        assert r.shape == (2,) and "cost" in info
+    finally:
+        envs.close()
+
+
+def _model_states(env, n=6):
+    env.reset(seed=5, options={"route": ("left", 0)})
+    states = []
+    for _ in range(n):
+        _, _, term, trunc, info = env.step(np.array([0.0, 0.6], dtype=np.float32))
+        states.append(info["model_state"])
+    return torch.tensor(np.stack(states), dtype=torch.float64)
+
+
+def test_model_rollout_gradient_matches_finite_differences(env):
+    torch.manual_seed(0)
+    ms = _model_states(env)
+    pol = GaussianPolicy(hidden=(8,)).double()
+    params = list(pol.net.parameters())  # the mean network; log_std does not enter the model rollout
+    obj = lambda: model.rollout(pol.mean, ms, 3).rewards.sum()
+    grads = torch.autograd.grad(obj(), params)
+    direction = [torch.randn_like(p) for p in params]
+    analytic = sum((g * d).sum() for g, d in zip(grads, direction))
+    eps = 1e-6
+    with torch.no_grad():
+        for p, d in zip(params, direction):
+            p += eps * d
+        up = obj()
+        for p, d in zip(params, direction):
+            p -= 2 * eps * d
+        down = obj()
+    assert float(analytic) == pytest.approx(float((up - down) / (2 * eps)), rel=1e-4)
+
+
+def test_proposition_1_constraint_gradient_zero_below_relative_degree(env):
+    ms = _model_states(env)
+    pol = GaussianPolicy(hidden=(8,)).double()
+    params = list(pol.parameters())
+
+    def grad_norm(m):
+        r = model.rollout(pol.mean, ms, m)
+        j = model.gcbf_constraints(r, 0.3, m).sum()
+        gs = torch.autograd.grad(j, params, allow_unused=True)
+        return sum(float(g.abs().sum()) for g in gs if g is not None)
+
+    # Positions answer the action two steps later in this discrete model, so the relative degree is 2:
+    # a 1-step GCBF constraint carries no gradient; the paper's m = 3 (>= 2) does.
+    assert grad_norm(1) == 0.0
+    assert grad_norm(2) > 0.0 and grad_norm(3) > 0.0
+
+
+def test_adaptive_alpha_rule():
+    assert adapt_alpha(0.1, 0.5, 0.3, 1e-3) == pytest.approx(0.1005)
+    assert adapt_alpha(0.1, 0.2, 0.3, 1e-3) == 0.1
+    assert adapt_alpha(0.9999, 500.0, 0.3, 1e-3) == 1.0
+
+
+def test_cpo_improves_its_objective_on_a_small_problem():
+    # One-step bandit: reward -(a0 - 0.5)^2 - a1^2, no cost: CPO must move the mean towards (0.5, 0).
+    torch.manual_seed(0)
+    learner = CpoLearner(CpoConfig(critic_epochs=1), TrustRegionConfig(target_kl=0.02), seed=0)
+    obs = torch.zeros(512, 41)
+    target = torch.tensor([0.5, 0.0])
+    errors = []
+    for _ in range(6):
+        with torch.no_grad():
+            d = learner.policy.distribution(obs)
+            act = d.sample()
+            logp = d.log_prob(act).sum(-1)
+            errors.append(float((learner.policy.mean(obs[:1])[0] - target).pow(2).sum()))
+        rew = -(act - target).pow(2).sum(-1)
+        ones = torch.ones(512, 1)
+        batch = Batch(obs=obs[:, None], actions=act[:, None], logp=logp[:, None], rewards=rew[:, None], costs=torch.zeros(512, 1),
+                      dones=ones, terminated=ones, model_states=torch.zeros(512, 1, 55), next_obs=obs[:, None])
+        log = learner.update(batch, 0.0, ep_cost=0.0)
+        assert log["case"] in (3, 4)
+    assert errors[-1] < 0.5 * errors[0]
+
+
+REQUIRED = {"case", "lam", "nu", "q", "r", "s", "A", "B", "kl", "step_fraction", "ep_return", "ep_violation", "ep_cost", "env_steps"}
+
+
+@pytest.mark.parametrize("algo", ["gcbf", "ada-gcbf", "mbpo", "cpo"])
+def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo):
+    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=FAST)
+    last = train(cfg, tmp_path, progress=False)
+    rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and REQUIRED <= set(rows[-1]), set(REQUIRED) - set(rows[-1])
+    assert (tmp_path / "config.json").exists() and list((tmp_path / "tb").iterdir())
+    if algo == "ada-gcbf":
+        assert "alpha" in last and last["alpha"] >= 0.1
+    resumed = train(TrainConfig(algo=algo, steps=600, steps_per_iter=200, env=FAST), tmp_path, resume=True, progress=False)
+    assert resumed["env_steps"] == 600 and resumed["iteration"] == 3
+
+
+def test_export_then_load_in_the_runtime(tmp_path):
+    train(TrainConfig(algo="gcbf", steps=200, steps_per_iter=200, env=FAST), tmp_path / "run", progress=False)
+    pt = export(tmp_path / "run" / "checkpoint.pt", tmp_path / "models" / "gcbf_test")
+    policy = load_policy(pt)
+    assert policy.metadata.algorithm == "GCBF-MBPO" and policy.metadata.m == 3 and policy.metadata.alpha == pytest.approx(0.3)
+    a = policy.act(np.zeros(41, dtype=np.float32))
+    assert all(-1.0 <= v <= 1.0 for v in a)
+    meta = json.loads(pt.with_suffix(".json").read_text())
+    assert meta["metrics"]["env_steps"] == 200 and meta["config"]["algo"] == "gcbf"
