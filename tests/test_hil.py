@@ -18,7 +18,7 @@ from vehicle_ctrl.core import constraints
 from vehicle_ctrl.runtime.recorder import read_can, read_events
 from vehicle_ctrl.runtime.replay import replay
 
-from hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
+from vehicle_ctrl.sim.hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
 
 pytestmark = pytest.mark.hil
 

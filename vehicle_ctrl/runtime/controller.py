@@ -185,7 +185,8 @@ class Controller:
             "state": self.sm.state.name, "ego": ego.state_vector(), "obs": [round(float(x), 6) for x in obs],
             "policy_action": [a0, a1], "proposed": list(proposed), "monitor": vrec,
             "limiter": limited.acted, "command": [limited.steer, limited.accel], "progress": self._progress,
-            "traffic_seq": self.traffic.seq, "compute_ms": (time.perf_counter() - t0) * 1000.0,
+            "traffic_seq": self.traffic.seq, "ego_age_ms": (t - ego.stamp) * 1000.0, "traffic_age_ms": (t - self.traffic_rx_t) * 1000.0,
+            "compute_ms": (time.perf_counter() - t0) * 1000.0,
         }
 
     def _previous_for_limiter(self, ego: EgoState) -> Command:

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MULTICAST_GROUP = "239.74.163.2"
 ROBUST_TIMEOUT_PERIODS = 25  # 250 ms at 100 Hz
 DEADLINE_TOLERANCE = 0.3
@@ -92,7 +92,8 @@ class Hil:
         self.procs[name] = subprocess.Popen(self.t.wrap(cmd), cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True,
                                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
 
-    def write_configs(self, case_file: Path, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = ()) -> None:
+    def write_configs(self, case_file: Path | None, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = ()) -> None:
+        """Configs for the three processes; without a case file the twin runs random traffic."""
         f = self.folder
         can_section = f'[can]\ninterface = "{self.t.interface}"\nchannel = "{self.t.channel}"\n'
         # This VM stalls processes for 100-160 ms even when idle (tests/test_hil.py measures it);
@@ -101,7 +102,8 @@ class Hil:
         ctrl_can = can_section + f"timeout_periods = {ROBUST_TIMEOUT_PERIODS}\n"
         (f / "twin.toml").write_text(
             f'[twin]\nmode = "realtime"\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\n'
-            f'ego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\ncase = "{case_file}"\n')
+            f'ego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
+            + (f'case = "{case_file}"\n' if case_file else "flow_vph = 200.0\nwarmup_s = 30.0\n"))
         (f / "ctrl.toml").write_text(
             ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
             f'[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n')

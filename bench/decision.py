@@ -1,0 +1,117 @@
+"""Decision compute on the hot path: validated inputs -> observation -> policy -> monitor -> limiters -> encoded frame.
+
+Variants measured side by side in one process: the 2 x 256 MLP policy as
+TorchScript (what the runtime loads) and eager; with and without the GCBF
+monitor; the rule-based baseline. Each figure: median over --runs runs of
+--n decisions (p50 / p99 / max per run), with the spread across runs.
+Targets (issue): p50 <= 0.3 ms, p99 <= 1 ms.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import emit, median_spread, percentiles_ms  # noqa: E402
+
+from vehicle_ctrl.can.codec import CanCodec  # noqa: E402
+from vehicle_ctrl.can.tx import Packer  # noqa: E402
+from vehicle_ctrl.core.action import SIM_ACTION_SCALING  # noqa: E402
+from vehicle_ctrl.learn.networks import DeployedPolicy, GaussianPolicy  # noqa: E402
+from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, RouteSection  # noqa: E402
+from vehicle_ctrl.runtime.controller import Controller  # noqa: E402
+from vehicle_ctrl.runtime.policy import LoadedPolicy, load_policy, save_policy  # noqa: E402
+from vehicle_ctrl.twin_link import schema  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass
+class _V:
+    id: str
+    x: float
+    y: float
+    v: float
+    phi: float
+    length: float = 4.8
+    width: float = 2.0
+    approach: str = "north"
+    movement: str = "straight"
+
+
+def traffic(n: int = 20) -> schema.Traffic:
+    rng = np.random.default_rng(0)
+    vehicles = [_V(f"v{i}", float(rng.uniform(-40, 40)), float(rng.uniform(-40, 40)), float(rng.uniform(0, 10)), float(rng.uniform(-3, 3)),
+                   approach=("south", "east", "north", "west")[i % 4], movement=("left", "straight", "right")[i % 3]) for i in range(n)]
+    return schema.decode_traffic(schema.encode_traffic(1, 0.0, 0.0, True, "", {"south": "green"}, vehicles))
+
+
+def make_controller(policy: LoadedPolicy, monitor: bool) -> tuple[Controller, float]:
+    codec = CanCodec()
+    cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor))
+    c = Controller(cfg, policy, codec, 0.0)
+    packer = Packer(codec)
+    for k in range(5):
+        t = k * 0.01
+        for name, values in (("EGO_MOTION", {"VX": 7.0}), ("EGO_POSE", {"POS_X": 1.875, "POS_Y": -45.0, "HEADING": math.pi / 2}),
+                             ("VEHICLE_STATUS", {"AUTO_MODE": 1, "GEAR": 3})):
+            c.on_can(t, *packer.pack(name, values))
+    c.on_traffic(traffic(), 0.04)
+    return c, 0.045
+
+
+def run(controller: Controller, t: float, n: int) -> dict:
+    packer = Packer(controller.reader.parser.codec)
+    ego = controller.reader.ego_state(t)
+    samples = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        controller._decide(t, ego, True)
+        cmd = controller.planned
+        packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": cmd.steer, "ACCEL_CMD": cmd.accel, "ENABLE": 1})
+        samples.append(time.perf_counter() - t0)
+    return percentiles_ms(samples)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--runs", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        mlp_pt = save_policy(DeployedPolicy(GaussianPolicy()), Path(tmp) / "mlp", name="mlp_2x256", algorithm="untrained (timing only)",
+                             alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
+        scripted = load_policy(mlp_pt)
+        eager = load_policy(mlp_pt)
+        eager.module = DeployedPolicy(GaussianPolicy()).eval()
+        baseline = load_policy(REPO / "models" / "tracker_baseline")
+        variants = {
+            "mlp_torchscript_monitor": (scripted, True),
+            "mlp_torchscript_no_monitor": (scripted, False),
+            "mlp_eager_no_monitor": (eager, False),
+            "baseline_torchscript_monitor": (baseline, True),
+        }
+        out: dict = {"benchmark": "decision", "vehicles_in_traffic": 20, "target": {"p50_ms": 0.3, "p99_ms": 1.0}}
+        for name, (pol, mon) in variants.items():
+            c, t = make_controller(pol, mon)
+            run(c, t, 100)  # warm-up
+            res = [run(c, t, args.n) for _ in range(args.runs)]
+            out[name] = {k: median_spread([r[k] for r in res])["median"] for k in ("p50_ms", "p99_ms", "max_ms")}
+            out[name]["p50_runs"] = median_spread([r["p50_ms"] for r in res])
+        out["monitor_share_of_p50"] = 1 - out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_torchscript_monitor"]["p50_ms"]
+        out["torchscript_vs_eager_p50_ratio"] = out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_eager_no_monitor"]["p50_ms"]
+    emit(out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,111 @@
+"""Soak: vehicle-twin, ecu-sim and vehicle-ctrl run as processes on a real bus for --minutes.
+
+Measures on the bus (a logger process): the CONTROL_CMD period (p50, p99
+|period - 20 ms|, max, share of gaps over 2 periods); from the controller's
+recording: decision deadline misses, ticks, the age of the newest ego state
+and twin message at each decision; from /proc: the controller's RSS at
+start and end (growth). Prints JSON. Needs vcan0, or root for the private
+network namespace (udp_multicast), like the HIL tests. The machine's own
+wake-up latency (a plain 10 ms sleep loop) is measured in the same run as
+the baseline the bus figures should be read against.
+
+    .venv/bin/python bench/soak.py --minutes 1
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import emit  # noqa: E402
+
+from vehicle_ctrl.runtime.recorder import read_events  # noqa: E402
+from vehicle_ctrl.sim.hil import DEADLINE_TOLERANCE, Hil, close_transport, open_transport  # noqa: E402
+
+
+
+def rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def sleep_latency(seconds: float, out: list) -> None:
+    t = time.monotonic()
+    end = t + seconds
+    while t < end:
+        time.sleep(0.01)
+        n = time.monotonic()
+        out.append(n - t)
+        t = n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--minutes", type=float, default=1.0)
+    ap.add_argument("--keep", help="keep the run folder here (logs, recording) instead of a temporary one")
+    args = ap.parse_args()
+    transport = open_transport()
+    if transport is None:
+        sys.exit("soak: no transport (needs vcan0, or root for a network namespace)")
+    seconds = args.minutes * 60.0
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = Path(args.keep or tmp)
+            folder.mkdir(parents=True, exist_ok=True)
+            hil = Hil(transport, folder, 45000 + os.getpid() % 10000)
+            # Random traffic; the ego drives the straight route, then stands still once the route is complete.
+            hil.write_configs(None, "straight", 1, [(1.0, "mode_on")])
+            try:
+                hil.start()
+                pid = hil.procs["ctrl"].pid
+                time.sleep(5.0)  # past start-up and engagement
+                rss_start = rss_kib(pid)
+                base: list[float] = []
+                probe = threading.Thread(target=sleep_latency, args=(min(60.0, seconds), base), daemon=True)
+                probe.start()
+                time.sleep(seconds)
+                rss_end = rss_kib(pid)
+                drive = hil.stop()
+            finally:
+                hil.kill_all()
+            frames = [m for m in can.LogReader(str(drive.bus_log)) if m.arbitration_id == 0x200]
+            stamps = np.array([m.timestamp for m in frames])
+            periods = np.diff(stamps)
+            events = list(read_events(drive.recording()))
+            if not [e for e in events if e["k"] == "decision"]:
+                sys.exit(f"soak: the controller made no decision; see {folder}/*.stderr\n{drive.twin_stderr[-1500:]}")
+            ticks = [e for e in events if e["k"] == "tick"]
+            decisions = [e for e in events if e["k"] == "decision"]
+            lags = np.array([e["lag"] for e in ticks])
+            base_a = np.array(base)
+            emit({
+                "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
+                "command_frames": len(frames),
+                "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
+                              "p99_abs_dev": float(np.percentile(np.abs(periods - 0.02), 99) * 1e3), "max": float(periods.max() * 1e3)},
+                "gaps_over_2_periods": int((periods > 0.04).sum()), "gap_share": float((periods > 0.04).mean()),
+                "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},
+                "decisions": len(decisions),
+                "ego_age_ms": {"p50": float(np.median([d["ego_age_ms"] for d in decisions])), "p99": float(np.percentile([d["ego_age_ms"] for d in decisions], 99))},
+                "traffic_age_ms": {"p50": float(np.median([d["traffic_age_ms"] for d in decisions])), "p99": float(np.percentile([d["traffic_age_ms"] for d in decisions], 99))},
+                "decision_compute_ms": {"p50": float(np.median([d["compute_ms"] for d in decisions])), "p99": float(np.percentile([d["compute_ms"] for d in decisions], 99))},
+                "controller_rss_kib": {"start": rss_start, "end": rss_end, "growth": rss_end - rss_start},
+                "machine_sleep_10ms_latency_ms": {"p50": float(np.median(base_a) * 1e3), "p99": float(np.percentile(base_a, 99) * 1e3), "max": float(base_a.max() * 1e3)},
+                "ecu": drive.ecu_summary.get("ecu", {}),
+            })
+    finally:
+        close_transport(transport)
+
+
+if __name__ == "__main__":
+    main()
