@@ -23,7 +23,7 @@ from .controller import Controller
 from .policy import LoadedPolicy, load_policy
 from .recorder import find_recording, read_can, read_events
 
-IGNORED = {"compute_ms", "elapsed_ms"}  # wall-clock timing: never compared
+IGNORED = {"compute_ms", "elapsed_ms", "ego_age_ms", "traffic_age_ms"}  # timing (the CAN log keeps microseconds): not compared
 TOLERANCE = 1e-7  # relative, with the same absolute floor (openpilot's NUMPY_TOLERANCE)
 
 
