@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import time
 from dataclasses import dataclass, field, replace
 
 import zmq
 
+from vehicle_ctrl.signals import StopFlag
 from vehicle_ctrl.tomlconfig import ConfigError, load
 from vehicle_ctrl.twin_link import schema
 
@@ -57,23 +57,13 @@ class TwinConfig:
     twin: TwinSection = field(default_factory=TwinSection)
 
 
-class _Stop:
-    def __init__(self) -> None:
-        self.requested = False
-        signal.signal(signal.SIGTERM, self._handle)
-        signal.signal(signal.SIGINT, self._handle)
-
-    def _handle(self, *_: object) -> None:
-        self.requested = True
-
-
 def make_session(cfg: TwinSection) -> TwinSession:
     case = load_case(cfg.case) if cfg.case else None
     world = WorldConfig(flow_vph=cfg.flow_vph, warmup_s=cfg.warmup_s, light=cfg.light)
     return TwinSession(SessionConfig(ego_timeout=cfg.ego_timeout, seed=cfg.seed, world=world), case)
 
 
-def run_realtime(cfg: TwinSection, session: TwinSession, stop: _Stop) -> None:
+def run_realtime(cfg: TwinSection, session: TwinSession, stop: StopFlag) -> None:
     ctx = zmq.Context.instance()
     pub = ctx.socket(zmq.PUB)
     pub.setsockopt(zmq.SNDHWM, 10)
@@ -108,7 +98,7 @@ def run_realtime(cfg: TwinSection, session: TwinSession, stop: _Stop) -> None:
     sub.close(0)
 
 
-def run_lockstep(cfg: TwinSection, session: TwinSession, stop: _Stop) -> None:
+def run_lockstep(cfg: TwinSection, session: TwinSession, stop: StopFlag) -> None:
     ctx = zmq.Context.instance()
     rep = ctx.socket(zmq.REP)
     rep.bind(cfg.lockstep_endpoint)
@@ -150,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     except SumoError as exc:
         print(f"vehicle-twin: {exc}", file=sys.stderr)
         return 3
-    stop = _Stop()
+    stop = StopFlag()
     try:
         (run_lockstep if cfg.mode == "lockstep" else run_realtime)(cfg, session, stop)
     except SumoError as exc:

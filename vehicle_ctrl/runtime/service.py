@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import gc
 import logging
-import signal
 import time
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import zmq
 from ..can.codec import DEFAULT_DBC, CanCodec, DbcError
 from ..can.tx import GuardedSender
 from ..logs import event
+from ..signals import StopFlag
 from ..tomlconfig import ConfigError
 from ..twin_link.client import EgoPublisher, TrafficSubscriber
 from .config import ControllerConfig, load_config
@@ -50,16 +50,6 @@ def resolve(path: str) -> Path:
 def open_bus(cfg: ControllerConfig) -> can.BusABC:
     kwargs = {"receive_own_messages": False} if cfg.can.interface == "virtual" else {}
     return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kwargs)
-
-
-class _Stop:
-    def __init__(self) -> None:
-        self.requested = False
-        signal.signal(signal.SIGTERM, self._set)
-        signal.signal(signal.SIGINT, self._set)
-
-    def _set(self, *_: object) -> None:
-        self.requested = True
 
 
 INACTIVE = ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
@@ -95,7 +85,7 @@ class Service:
         """Fresh ego input and deadlines met. Twin outages are handled states, not reasons to restart."""
         return self.controller.reader.ego_state(now).valid and not self.controller._flags["deadline_missed"]
 
-    def loop(self, stop: _Stop) -> int:
+    def loop(self, stop: StopFlag) -> int:
         rk = Ratekeeper(self.cfg.loop.command_rate_hz)
         last_gc = time.monotonic()
         while not stop.requested:
@@ -163,7 +153,7 @@ def run(config_path: str | None) -> int:
             event(log, f"real-time set-up not applied: {p}", logging.WARNING)
         event(log, "started", policy=str(policy.path), interface=cfg.can.interface, channel=cfg.can.channel,
               recording=str(service.recorder.path) if service.recorder else None)
-        stop = _Stop()
+        stop = StopFlag()
         code = 1
         try:
             code = service.loop(stop)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ import can
 from ..can.codec import CanCodec
 from ..runtime.config import CanSection
 from ..runtime.realtime import Ratekeeper
+from ..signals import StopFlag
 from ..tomlconfig import ConfigError, load
 from .ecu import EcuConfig, Fault, SimulatedVehicle
 
@@ -37,9 +37,7 @@ def run(config_path: str | None, faults: list[str], duration: float) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"vehicle-ctrl ecu-sim: {exc}", file=sys.stderr)
         return 2
-    stop = {"now": False}
-    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
-    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    stop = StopFlag()
     codec = CanCodec()
     try:
         bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
@@ -50,7 +48,7 @@ def run(config_path: str | None, faults: list[str], duration: float) -> int:
     ecu = SimulatedVehicle(vehicle_cfg, codec, start)
     rk = Ratekeeper(1.0 / ecu.PHYSICS_DT)
     try:
-        while not stop["now"] and (duration <= 0 or time.monotonic() - start < duration):
+        while not stop.requested and (duration <= 0 or time.monotonic() - start < duration):
             rk.keep_time()
             now = time.monotonic()
             while (msg := bus.recv(0.0)) is not None:
