@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median_spread, percentiles_ms  # noqa: E402
 
 from vehicle_ctrl.core import predictor  # noqa: E402
-from vehicle_ctrl.safety.monitor import GcbfMonitor  # noqa: E402
+from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig  # noqa: E402
 
 NORTH = math.pi / 2
 
@@ -47,14 +47,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--compile", action="store_true", help="also measure backend='compile' (torch.compile; ~30 s to build)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     traced = GcbfMonitor()
     eager = GcbfMonitor()
     eager._evaluate = eager.evaluate  # the baseline: the same functions without the trace
+    variants = [("traced", traced), ("eager", eager)]
     out = {"benchmark": "monitor", "candidates": int(traced.grid.shape[0]) + 1, "vehicles_checked": traced.config.n_vehicles}
+    if args.compile:
+        t0 = time.perf_counter()
+        variants.append(("compile", GcbfMonitor(MonitorConfig(backend="compile"))))
+        out["compile_start_up_s"] = time.perf_counter() - t0
     for case in ("pass", "replace"):
-        for label, mon in (("traced", traced), ("eager", eager)):
+        for label, mon in variants:
             p50, p99, verdicts = [], [], set()
             run(mon, case, 200)  # warm-up
             for _ in range(args.runs):
@@ -62,9 +68,11 @@ def main() -> None:
                 p50.append(stats["p50_ms"])
                 p99.append(stats["p99_ms"])
                 verdicts.add(verdict)
-            key = case if label == "traced" else f"{case}_eager"
+            key = case if label == "traced" else f"{case}_{label}"
             out[key] = {"p50_ms": median_spread(p50)["median"], "p99_ms": median_spread(p99)["median"], "p50_runs": median_spread(p50), "verdict": sorted(verdicts)}
         out[f"{case}_speedup_traced_vs_eager"] = out[f"{case}_eager"]["p50_ms"] / out[case]["p50_ms"]
+        if args.compile:
+            out[f"{case}_speedup_compile_vs_traced"] = out[case]["p50_ms"] / out[f"{case}_compile"]["p50_ms"]
     emit(out)
 
 

@@ -112,3 +112,12 @@ def test_malformed_recordings_refused(tmp_path):
         replay(bad)
     res = subprocess.run([*CLI, "replay", str(bad)], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "not a JSON record" in res.stderr
+
+
+def test_demo_runs_the_nine_cases_and_writes_figures(tmp_path):
+    res = subprocess.run([*CLI, "demo", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    assert [r["case"] for r in rows] == sorted(f"{r}_{i}" for r in ("left", "right", "straight") for i in range(3))
+    collided = [r["case"] for r in rows if r["outcome"] == "collision"]
+    assert res.returncode == (1 if collided else 0), res.stdout + res.stderr
+    assert "min dist m" in res.stdout and all((tmp_path / r["case"] / "birdseye.png").exists() for r in rows)

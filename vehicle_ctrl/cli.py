@@ -159,7 +159,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .sim.demo import run_demo
 
-    return run_demo(_policy(args.policy), Path(args.out))
+    return run_demo(_policy(args.policy), Path(args.out), monitor=not args.no_monitor)
 
 
 def _add_can(sub: argparse._SubParsersAction) -> None:
@@ -210,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the nine typical cases with the default policy and the monitor")
     demo.add_argument("--policy", help=f"policy file (default: {DEFAULT_POLICY})")
     demo.add_argument("--out", default="out/demo", help="folder for the figures, summaries and table (default out/demo)")
+    demo.add_argument("--no-monitor", action="store_true", help="the same cases without the GCBF monitor (to see what the policy does alone)")
     demo.set_defaults(func=_cmd_demo)
     tr = sub.add_parser("train", help="train a policy (GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO)")
     tr.add_argument("--algo", choices=("gcbf", "ada-gcbf", "mbpo", "cpo"), default="gcbf")

@@ -23,13 +23,13 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_demo(policy: LoadedPolicy, out: Path) -> int:
+def run_demo(policy: LoadedPolicy, out: Path, monitor: bool = True) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for name in tqdm(case_names(), desc="typical cases", unit="case"):
-        rows.append(run_case(load_case(name), policy, monitor=True, out=out / name))
+        rows.append(run_case(load_case(name), policy, monitor=monitor, out=out / name))
     text = table(rows)
-    print(f"policy: {policy.metadata.name} ({policy.metadata.algorithm}), GCBF monitor on")
+    print(f"policy: {policy.metadata.name} ({policy.metadata.algorithm}), GCBF monitor {'on' if monitor else 'OFF'}")
     print(text)
     (out / "table.txt").write_text(text + "\n")
     (out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
