@@ -118,6 +118,9 @@ def test_demo_runs_the_nine_cases_and_writes_figures(tmp_path):
     res = subprocess.run([*CLI, "demo", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert [r["case"] for r in rows] == sorted(f"{r}_{i}" for r in ("left", "right", "straight") for i in range(3))
-    collided = [r["case"] for r in rows if r["outcome"] == "collision"]
-    assert res.returncode == (1 if collided else 0), res.stdout + res.stderr
+    assert res.returncode == 0 and not [r for r in rows if r["outcome"] == "collision"], res.stdout + res.stderr
     assert "min dist m" in res.stdout and all((tmp_path / r["case"] / "birdseye.png").exists() for r in rows)
+    # Without the monitor the rule-based baseline collides, and the demo says so with its exit code.
+    off = subprocess.run([*CLI, "demo", "--no-monitor", "--policy", "models/tracker_baseline", "--out", str(tmp_path / "off")],
+                         capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert off.returncode == 1 and "collision" in off.stdout
