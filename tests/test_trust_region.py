@@ -77,6 +77,12 @@ def test_cpo_cases_and_steps_match_a_direct_solution(g, b, c, case):
     assert 0.5 * d @ d <= delta + 1e-6 and c + b @ d <= 1e-6
 
 
+def test_constraint_exactly_on_the_boundary_is_feasible():
+    g, b, delta = np.array([1.0, 0.0]), np.array([-1.0, 0.2]), 0.1
+    step = tr.cpo_dual(g @ g, g @ b, b @ b, 0.0, delta, b @ b)
+    assert step.case in (2, 3) and math.isfinite(step.lam) and math.isfinite(step.nu)
+
+
 def test_multi_constraint_dual_agrees_with_single_formula_and_direct_solution():
     g, b, c, delta = np.array([1.0, 0.0]), np.array([-1.0, 0.2]), -0.05, 0.1
     step = tr.cpo_dual(g @ g, g @ b, b @ b, c, delta, b @ b)

@@ -99,6 +99,8 @@ def _proj(x: float, lo: float, hi: float) -> float:
 
 def cpo_dual(q: float, r: float, s: float, c: float, delta: float, b_norm_sq: float) -> CpoStep:
     """Case analysis and the closed-form dual solution (lambda, nu) of the single-constraint problem."""
+    if c == 0.0:  # exactly on the boundary (integer episode costs make this common): count it as feasible
+        c = -EPS
     case = cpo_case(q, r, s, c, delta, b_norm_sq)
     A = q - r * r / (s + EPS)
     B = 2 * delta - c * c / (s + EPS)
