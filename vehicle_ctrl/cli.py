@@ -64,7 +64,7 @@ def _cmd_ecu_sim(args: argparse.Namespace) -> int:
     return run(args.config, args.fault, args.duration)
 
 
-DEFAULT_POLICY = "models/tracker_baseline"
+DEFAULT_POLICY = "models/gcbf_mbpo"
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

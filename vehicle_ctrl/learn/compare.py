@@ -96,8 +96,8 @@ def write_report(out: Path, report: Path, steps: int, seeds: list[int]) -> None:
         "",
         "## Table (the paper's Table II columns)",
         "",
-        "Training columns: mean over the last 20 % of iterations and over seeds. Evaluation columns: the final deterministic policy, "
-        "18 episodes (two per route, random traffic, seed 1000).",
+        f"Training columns: mean over the last 20 % of iterations and over seeds. Evaluation columns: the final deterministic policy "
+        f"of seed {seeds[0]}, 18 episodes (two per route, random traffic, seed 1000).",
         "",
         "| algorithm | avg episode violation (training) | avg episode return (training) | violation during all training | eval violation | eval return | eval collision rate | eval success rate | wall time |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -119,8 +119,9 @@ def write_report(out: Path, report: Path, steps: int, seeds: list[int]) -> None:
         for base in ("mbpo", "cpo"):
             if base in viol:
                 a, b = viol[algo][1].mean(), viol[base][1].mean()
-                lines.append(f"- {ALGORITHM_NAMES[algo]} vs {ALGORITHM_NAMES[base]}: {100 * (1 - a / b):+.1f} % lower mean episode violation over training"
-                             if b > 0 else f"- {ALGORITHM_NAMES[algo]} vs {ALGORITHM_NAMES[base]}: baseline had no violation")
+                change = 100 * (1 - a / b) if b > 0 else 0.0
+                word = "lower" if change >= 0 else "higher"
+                lines.append(f"- {ALGORITHM_NAMES[algo]} vs {ALGORITHM_NAMES[base]}: {abs(change):.1f} % {word} mean episode violation over training")
     thresholds = _thresholds(ret)
     lines += ["", "## Sample efficiency: interactions to reach return thresholds", "",
               "Thresholds: the paper's -20/-10/-5 are on its reward scale; ours (-0.01 x tracking cost per step, 200-step episodes) "
@@ -134,7 +135,9 @@ def write_report(out: Path, report: Path, steps: int, seeds: list[int]) -> None:
             x, y = ret[algo]
             cells = [_steps_to(x, y.mean(0), t) for t in thresholds]
             lines.append(f"| {ALGORITHM_NAMES[algo]} | " + " | ".join(f"{c:,.0f}" if c is not None else "not reached" for c in cells) + " |")
-    lines += ["", "## Curves", "", "![violation](figures/training_violation.png)", "", "![return](figures/training_return.png)", ""]
+    lines += ["", "## Curves", "", "![violation](figures/training_violation.png)", "", "![return](figures/training_return.png)", "",
+              "The policy exported from these runs and shipped as the controller's default, with its nine-case results with and "
+              "without the monitor: [shipped-policy.md](shipped-policy.md).", ""]
     report.write_text("\n".join(lines) + "\n")
 
 

@@ -37,7 +37,7 @@ class TwinSection:
 
 @dataclass(frozen=True)
 class PolicySection:
-    path: str = "models/tracker_baseline"  # NAME or NAME.pt, with NAME.json beside it
+    path: str = "models/gcbf_mbpo"  # NAME or NAME.pt, with NAME.json beside it (the shipped GCBF-MBPO policy)
 
 
 @dataclass(frozen=True)
