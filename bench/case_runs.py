@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--policy", default=str(REPO / "models" / "tracker_baseline"))
+    ap.add_argument("--policy", default=str(REPO / "models" / "gcbf_mbpo"), help="default: the shipped policy")
     ap.add_argument("--runs", type=int, default=2)
     args = ap.parse_args()
     policy = load_policy(args.policy)

@@ -1,8 +1,10 @@
 """Decision compute on the hot path: validated inputs -> observation -> policy -> monitor -> limiters -> encoded frame.
 
-Variants measured side by side in one process: the 2 x 256 MLP policy as
-TorchScript (what the runtime loads) and eager; with and without the GCBF
-monitor; the rule-based baseline. Each figure: median over --runs runs of
+Variants measured side by side in one process: the shipped policy
+(models/gcbf_mbpo, TorchScript, what the runtime loads) with and without
+the GCBF monitor, and with the monitor compiled (--compile); an untrained
+MLP of the same shape as TorchScript and eager (the TorchScript ratio); the
+rule-based baseline. Each variant reports the monitor verdicts it got. Each figure: median over --runs runs of
 --n decisions (p50 / p99 / max per run), with the spread across runs.
 Targets (issue): p50 <= 0.3 ms, p99 <= 1 ms.
 """
@@ -14,6 +16,7 @@ import math
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -54,9 +57,9 @@ def traffic(n: int = 20) -> schema.Traffic:
     return schema.decode_traffic(schema.encode_traffic(1, 0.0, 0.0, True, "", {"south": "green"}, vehicles))
 
 
-def make_controller(policy: LoadedPolicy, monitor: bool) -> tuple[Controller, float]:
+def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace") -> tuple[Controller, float]:
     codec = CanCodec()
-    cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor))
+    cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor, backend=backend))
     c = Controller(cfg, policy, codec, 0.0)
     packer = Packer(codec)
     for k in range(5):
@@ -68,7 +71,7 @@ def make_controller(policy: LoadedPolicy, monitor: bool) -> tuple[Controller, fl
     return c, 0.045
 
 
-def run(controller: Controller, t: float, n: int) -> dict:
+def run(controller: Controller, t: float, n: int, verdicts: Counter | None = None) -> dict:
     packer = Packer(controller.reader.parser.codec)
     ego = controller.reader.ego_state(t)
     samples = []
@@ -78,6 +81,8 @@ def run(controller: Controller, t: float, n: int) -> dict:
         cmd = controller.planned
         packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": cmd.steer, "ACCEL_CMD": cmd.accel, "ENABLE": 1})
         samples.append(time.perf_counter() - t0)
+        if verdicts is not None:
+            verdicts[controller.last_verdict] += 1
     return percentiles_ms(samples)
 
 
@@ -85,6 +90,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--compile", action="store_true", help="also measure the monitor with backend='compile' (~30 s to build)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -94,22 +100,30 @@ def main() -> None:
         scripted = load_policy(mlp_pt)
         eager = load_policy(mlp_pt)
         eager.module = DeployedPolicy(GaussianPolicy()).eval()
+        shipped = load_policy(REPO / "models" / "gcbf_mbpo")
         baseline = load_policy(REPO / "models" / "tracker_baseline")
         variants = {
-            "mlp_torchscript_monitor": (scripted, True),
-            "mlp_torchscript_no_monitor": (scripted, False),
-            "mlp_eager_no_monitor": (eager, False),
-            "baseline_torchscript_monitor": (baseline, True),
+            "shipped_monitor": (shipped, True, "trace"),
+            "shipped_no_monitor": (shipped, False, "trace"),
+            "mlp_torchscript_no_monitor": (scripted, False, "trace"),
+            "mlp_eager_no_monitor": (eager, False, "trace"),
+            "baseline_monitor": (baseline, True, "trace"),
         }
+        if args.compile:
+            variants["shipped_monitor_compile"] = (shipped, True, "compile")
         out: dict = {"benchmark": "decision", "vehicles_in_traffic": 20, "target": {"p50_ms": 0.3, "p99_ms": 1.0}}
-        for name, (pol, mon) in variants.items():
-            c, t = make_controller(pol, mon)
+        for name, (pol, mon, backend) in variants.items():
+            c, t = make_controller(pol, mon, backend)
             run(c, t, 100)  # warm-up
-            res = [run(c, t, args.n) for _ in range(args.runs)]
+            verdicts: Counter = Counter()
+            res = [run(c, t, args.n, verdicts) for _ in range(args.runs)]
             out[name] = {k: median_spread([r[k] for r in res])["median"] for k in ("p50_ms", "p99_ms", "max_ms")}
             out[name]["p50_runs"] = median_spread([r["p50_ms"] for r in res])
-        out["monitor_share_of_p50"] = 1 - out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_torchscript_monitor"]["p50_ms"]
+            out[name]["verdicts"] = dict(verdicts)
+        out["monitor_share_of_p50"] = 1 - out["shipped_no_monitor"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
         out["torchscript_vs_eager_p50_ratio"] = out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_eager_no_monitor"]["p50_ms"]
+        if args.compile:
+            out["monitor_compile_vs_trace_p50_ratio"] = out["shipped_monitor_compile"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
     emit(out)
 
 

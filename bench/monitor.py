@@ -1,5 +1,8 @@
 """GCBF monitor decision time: pass case and replace case, traced (used) vs eager evaluation.
 
+The pass case runs the single-action pass only; the replace case runs it
+and then the batched pass over all candidates.
+
 Prints JSON with p50_ms / p99_ms per case; each figure is the median over
 `--runs` runs of `--n` decisions, with the spread across runs.
 """
@@ -28,8 +31,8 @@ def scenario(name: str):
     route = predictor.route_descriptor("south", "straight")
     if name == "pass":
         vehicles = np.array([[5.625, 10.0, 8.0, NORTH], [-5.625, 40.0, 8.0, -NORTH]])
-    else:  # a stopped vehicle 9 m ahead: the policy's acceleration must be replaced
-        vehicles = np.array([[5.625, -31.0, 0.0, NORTH], [-5.625, 40.0, 8.0, -NORTH]])
+    else:  # a stopped vehicle 18 m ahead: the policy's acceleration must be replaced (by braking)
+        vehicles = np.array([[5.625, -22.0, 0.0, NORTH], [-5.625, 40.0, 8.0, -NORTH]])
     return ego, (0.0, 2.0), vehicles, np.array([route, predictor.route_descriptor("north", "straight")])
 
 
@@ -51,8 +54,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     traced = GcbfMonitor()
-    eager = GcbfMonitor()
-    eager._evaluate = eager.evaluate  # the baseline: the same functions without the trace
+    eager = GcbfMonitor(MonitorConfig(backend="eager"))  # the baseline: the same functions without the trace
     variants = [("traced", traced), ("eager", eager)]
     out = {"benchmark": "monitor", "candidates": int(traced.grid.shape[0]) + 1, "vehicles_checked": traced.config.n_vehicles}
     if args.compile:

@@ -59,6 +59,27 @@ def test_collision_course_is_caught_and_replacement_keeps_margin(monitor):
     assert REPLACED in kept  # it avoided the vehicle by braking or steering around it
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    speed=st.floats(0.0, 12.0), gap=st.floats(6.0, 60.0), lead_speed=st.floats(0.0, 12.0),
+    steer=st.floats(-0.4, 0.4), accel=st.floats(-4.0, 2.0),
+)
+def test_single_action_pass_agrees_with_the_grid_pass(monitor, speed, gap, lead_speed, steer, accel):
+    # The cheap first pass decides "passed" alone: it must judge the policy's
+    # action exactly as the batched pass over all candidates does.
+    ego = torch.tensor(_ego(speed), dtype=torch.float64)
+    veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
+    rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
+    action = torch.tensor([[steer, accel]], dtype=torch.float64)
+    with torch.inference_mode():
+        one = monitor._evaluate_one(ego, action, veh, rts)
+        everything = monitor._evaluate_all(ego, torch.cat([action, monitor.grid]), veh, rts)
+    torch.testing.assert_close(one[0], everything[0])
+    verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
+    assert (verdict.verdict == PASSED) == bool(everything[0].max() <= 0.0)
+    assert (verdict.candidates_passing is None) == (verdict.verdict == PASSED)
+
+
 def test_fallback_brakes_when_nothing_passes(monitor):
     # Already inside the safe distance: no candidate can satisfy h <= 0 on the way.
     too_close = np.array([[5.625, -35.0, 0.0, NORTH]])

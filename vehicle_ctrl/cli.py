@@ -68,10 +68,12 @@ DEFAULT_POLICY = "models/gcbf_mbpo"
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from .learn.env import EnvConfig
     from .learn.train import TrainConfig, train
 
     try:
-        cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter)
+        env = EnvConfig() if args.start_v is None else EnvConfig(start_v=tuple(args.start_v))
+        cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env)
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
@@ -218,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--envs", type=int, default=2, help="environment worker processes")
     tr.add_argument("--steps-per-iter", type=int, default=1000)
+    tr.add_argument("--start-v", type=float, nargs=2, metavar=("LO", "HI"),
+                    help="ego start speed range m/s (default 2 8; 0 8 teaches starting from standstill)")
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)

@@ -43,6 +43,11 @@ class EnvConfig:
     start_s: tuple[float, float] = (0.0, 15.0)  # m along the path, drawn uniformly
     start_v: tuple[float, float] = (2.0, 8.0)  # m/s
 
+    def __post_init__(self) -> None:
+        lo, hi = self.start_v
+        if not 0.0 <= lo <= hi <= 12.0:
+            raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
+
 
 def split_model_state(ms: torch.Tensor):
     """(ego [..., 6], path index [...], vehicles [..., 8, 4], routes [..., 8, 2]) from a model_state batch."""

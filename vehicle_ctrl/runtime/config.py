@@ -56,10 +56,13 @@ class MonitorSection:
     alpha: float = 0.0  # 0: take alpha from the policy metadata
     m: int = 0  # 0: take m from the policy metadata
     n_vehicles: int = 16
+    backend: str = "trace"  # trace | compile (torch.compile: faster checks, ~30 s start-up, needs a C++ compiler) | eager
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64):
             raise ValueError("alpha in [0, 1], m in 0..20, n_vehicles in 1..64")
+        if self.backend not in ("trace", "compile", "eager"):
+            raise ValueError(f"backend must be trace, compile or eager, got {self.backend!r}")
 
 
 @dataclass(frozen=True)

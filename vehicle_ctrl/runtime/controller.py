@@ -57,7 +57,7 @@ class Controller:
         self.model_step = meta.model_step
         mcfg = config.monitor
         self.monitor = (
-            GcbfMonitor(MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles), scaling=meta.scaling)
+            GcbfMonitor(MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles, backend=mcfg.backend), scaling=meta.scaling)
             if mcfg.enabled else None
         )
         self.limiter = LimiterChain(config.limits)

@@ -13,10 +13,13 @@ inside the monitor (so the monitor stays independent of the thing it
 guards), and every candidate of the search means the same thing as the
 policy's action.
 
-The policy's action and a fixed grid of candidates are evaluated in one
-batched pass. If the policy's action passes it is kept; else the passing
-candidate closest to it (in normalised action units) replaces it; if none
-passes, the braking candidate with the least violation is the fallback.
+The policy's action is checked first, alone (the common case, and the
+cheap one). If it passes it is kept; else the policy's action and a fixed
+grid of candidates are evaluated in one batched pass, the passing
+candidate closest to it (in normalised action units) replaces it, and if
+none passes, the braking candidate with the least violation is the
+fallback. Both passes use the same `evaluate`, so the first pass can never
+pass an action that the second would reject.
 
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
@@ -83,7 +86,7 @@ class Verdict:
     margin: float  # worst constraint value of the chosen action (<= 0: passes)
     proposed_margin: float  # the same for the policy's action (nan when it was not finite)
     worst_constraint: str  # e.g. "veh3/pair1", "road/front"
-    candidates_passing: int
+    candidates_passing: int | None  # None: the policy's action passed, the grid was not searched
     elapsed_ms: float
 
     def to_record(self) -> dict:
@@ -115,11 +118,12 @@ class GcbfMonitor:
         self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self._norm = torch.tensor([1.0 / scaling.steer_scale, 1.0 / (hi - lo) * 2.0], dtype=torch.float64)
-        self._evaluate = self._trace()
+        self._evaluate_one = self._trace(1)
+        self._evaluate_all = self._trace(self.grid.shape[0] + 1)
         self.warm_up()
 
-    def _trace(self):
-        """The batched evaluation, traced (or compiled) once for its fixed shapes.
+    def _trace(self, candidates: int):
+        """The batched evaluation for `candidates` actions, traced (or compiled) once for its fixed shapes.
 
         The monitor is dominated by per-op overhead on small tensors: the
         traced graph runs the same core functions with less overhead than
@@ -132,7 +136,7 @@ class GcbfMonitor:
         n = self.config.n_vehicles
         example = (
             torch.tensor([5.0, 0.0, 0.0, 0.0, -40.0, math.pi / 2], dtype=torch.float64),
-            torch.zeros(self.grid.shape[0] + 1, 2, dtype=torch.float64),
+            torch.zeros(candidates, 2, dtype=torch.float64),
             torch.full((n, 4), 100.0, dtype=torch.float64),
             torch.zeros(n, 2, dtype=torch.float64),
         )
@@ -152,8 +156,8 @@ class GcbfMonitor:
         vehicles = np.array([[1.875, -20.0, 5.0, math.pi / 2], [-5.625, 30.0, 8.0, -math.pi / 2]])
         routes = np.array([[0.0, math.pi / 2], [0.0, -math.pi / 2]])
         for _ in range(4):
-            self.check(ego, (0.0, 0.0), vehicles, routes)
-            self.check(ego, (0.3, 2.0), vehicles[:1], routes[:1])
+            self.check(ego, (0.0, 0.0), vehicles, routes)  # passes: the single-action pass
+            self.check(ego, (0.3, 2.0), vehicles[:1], routes[:1])  # replaced: both passes
 
     def _nearest(self, ego: torch.Tensor, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The n nearest vehicles, padded with far stationary ones to a fixed count."""
@@ -229,31 +233,35 @@ class GcbfMonitor:
         veh, rts = self._nearest(ego, np.asarray(vehicles, dtype=np.float64).reshape(-1, 4), np.asarray(routes, dtype=np.float64).reshape(-1, 2))
         finite = all(math.isfinite(v) for v in proposed)
         p = torch.tensor(proposed if finite else (0.0, 0.0), dtype=torch.float64)
-        actions = torch.cat([p.unsqueeze(0), self.grid])
-        worst_c = self._evaluate(ego, actions, veh, rts)  # [K, C]
-        margin, which = worst_c.max(dim=-1)
         lo, hi = self.scaling.accel_range
         in_range = abs(p[0]) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= p[1] <= hi + 1e-9
-        passing = margin <= 0.0
-        passing[0] = passing[0] & finite & in_range
-        n_pass = int(passing[1:].sum())
-        if bool(passing[0]):
-            k, verdict = 0, PASSED
-        elif n_pass:
+        if finite and in_range:
+            margin, which = self._evaluate_one(ego, p.unsqueeze(0), veh, rts).max(dim=-1)
+            if bool(margin[0] <= 0.0):
+                return self._verdict(PASSED, p, proposed, float(margin[0]), float(margin[0]), int(which[0]), None, t0)
+        actions = torch.cat([p.unsqueeze(0), self.grid])
+        margin, which = self._evaluate_all(ego, actions, veh, rts).max(dim=-1)  # [K]
+        passing = (margin <= 0.0)[1:]
+        n_pass = int(passing.sum())
+        if n_pass:
             dist = ((self.grid - p.clamp(torch.tensor([-self.scaling.steer_scale, lo]), torch.tensor([self.scaling.steer_scale, hi]))) * self._norm).pow(2).sum(-1)
-            dist = torch.where(passing[1:], dist, torch.full_like(dist, math.inf))
+            dist = torch.where(passing, dist, torch.full_like(dist, math.inf))
             k, verdict = int(dist.argmin()) + 1, REPLACED
         else:
             k = int(self.brake_rows[margin[self.brake_rows].argmin()])
             verdict = FALLBACK
-        chosen = actions[k]
+        proposed_margin = float(margin[0]) if finite else math.nan
+        return self._verdict(verdict, actions[k], proposed, float(margin[k]), proposed_margin, int(which[k]), n_pass, t0)
+
+    def _verdict(self, verdict: str, chosen: torch.Tensor, proposed, margin: float, proposed_margin: float,
+                 worst: int, n_pass: int | None, t0: float) -> Verdict:
         return Verdict(
             verdict=verdict,
             action=(float(chosen[0]), float(chosen[1])),
             proposed=(float(proposed[0]), float(proposed[1])),
-            margin=float(margin[k]),
-            proposed_margin=float(margin[0]) if finite else math.nan,
-            worst_constraint=self.names[int(which[k])],
+            margin=margin,
+            proposed_margin=proposed_margin,
+            worst_constraint=self.names[worst],
             candidates_passing=n_pass,
             elapsed_ms=(time.perf_counter() - t0) * 1000.0,
         )

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Every benchmark, one after the other (never in parallel: they would measure each other),
+# each writing its JSON to docs/bench/, then docs/performance.md from them.
+#   bench/all.sh            # about 25 minutes, with the 10-minute soak
+#   SOAK_MINUTES=1 bench/all.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+OUT=docs/bench
+mkdir -p "$OUT"
+run() { local name=$1; shift; echo "bench: $name" >&2; "$PY" "bench/$name.py" "$@" > "$OUT/$name.json.tmp" && mv "$OUT/$name.json.tmp" "$OUT/$name.json"; }
+run decision --compile
+run monitor --compile
+run twin_lockstep --flow 220
+run env_steps
+run case_runs
+run training --iters 4
+run soak --minutes "${SOAK_MINUTES:-10}"
+"$PY" bench/report.py
