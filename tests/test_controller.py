@@ -268,6 +268,9 @@ def test_config_errors_name_the_key(tmp_path):
     f.write_text('[route]\nmovement = "up"\n')
     with pytest.raises(ConfigError, match="route"):
         load_config(str(f))
+    f.write_text('[monitor]\nbackend = "jit"\n')
+    with pytest.raises(ConfigError, match="backend must be trace, compile or eager"):
+        load_config(str(f))
     f.write_text('[loop]\ncommand_rate_hz = "fast"\n')
     with pytest.raises(ConfigError, match="loop.command_rate_hz: must be a number"):
         load_config(str(f))

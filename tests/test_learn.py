@@ -1,4 +1,5 @@
 """Training: environment conformance and safety signals, model rollouts, algorithms end to end, export."""
+import dataclasses
 import json
 import math
 
@@ -63,6 +64,21 @@ def test_same_seed_same_episode(env):
 def test_route_fixed_by_option(env):
     _, route = _trajectory(env, 1, ("right", 2), n=1)
     assert route == ("right", 2)
+
+
+def test_start_speed_range_configurable_and_checked(env):
+    original = env.config
+    try:
+        env.config = dataclasses.replace(FAST, start_v=(0.0, 0.0))  # standstill starts
+        for seed in (1, 2):
+            _, info = env.reset(seed=seed)
+            assert info["model_state"][0] == 0.0
+    finally:
+        env.config = original
+    _, info = env.reset(seed=1)
+    assert 2.0 <= info["model_state"][0] <= 8.0
+    with pytest.raises(ValueError, match="start_v"):
+        EnvConfig(start_v=(5.0, 1.0))
 
 
 def test_constructed_collision_costs_and_ends_the_episode(env):
