@@ -77,7 +77,7 @@ def decision(d: dict) -> list[str]:
                 f"policy network: {d['torchscript_vs_eager_p50_ratio']:.2f}."]
     if "monitor_compile_vs_trace_p50_ratio" in d:
         out.append(f"The compiled monitor takes the hot path's p50 to {d['monitor_compile_vs_trace_p50_ratio']:.2f} of the traced one.")
-    out += ["", "The max column is the VM's scheduling stalls, not compute (see the soak's sleep baseline).", "", _provenance(d)]
+    out += ["", "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).", "", _provenance(d)]
     return out
 
 
@@ -116,11 +116,16 @@ def soak(d: dict) -> list[str]:
             f"| age of newest ego state at decision p50 / p99 | {_ms(d['ego_age_ms']['p50'])} / {_ms(d['ego_age_ms']['p99'])} | |",
             f"| age of newest twin message at decision p50 / p99 | {_ms(d['traffic_age_ms']['p50'])} / {_ms(d['traffic_age_ms']['p99'])} | |",
             f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / {d['controller_rss_kib']['end']} / "
-            f"{d['controller_rss_kib']['growth']} KiB | flat |",
+            f"{d['controller_rss_kib']['growth']} KiB | |",
+            f"| controller RSS growth over the second half | {d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
             f"| baseline: plain 10 ms sleep, p50 / p99 / max wake-up | {_ms(s['p50'])} / {_ms(s['p99'])} / {_ms(s['max'])} | |",
-            "", "The frame schedule is absolute (no drift), so the mean period is 20 ms whatever the stalls; "
-            "the p99 deviation and the gaps follow the machine's own wake-up latency, measured in the same run "
-            "(the baseline row). On this VM the period targets are for the car PC (PREEMPT_RT, isolated core), not for here.",
+            "", "The frame schedule is absolute (no drift), so the mean period is 20 ms whatever the stalls. "
+            "The periods are stamped where the logger process receives the frames (python-can udp_multicast, a normal-priority "
+            "Python process sharing the 2 cores with SUMO and the ECU), so their spread includes the receiver's scheduling; the "
+            "sender's own punctuality is the tick lag (the SCHED_FIFO loop's lateness at each tick). The ego-state age counts "
+            "from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), so it "
+            "cannot see the up-to-one-tick wait in the socket; the twin-message age is measured from its receipt likewise. "
+            "The period targets are for the car PC (PREEMPT_RT, SocketCAN with kernel stamps), not for this VM.",
             "", _provenance(d)]
 
 

@@ -3,8 +3,8 @@
 Measures on the bus (a logger process): the CONTROL_CMD period (p50, p99
 |period - 20 ms|, max, share of gaps over 2 periods); from the controller's
 recording: decision deadline misses, ticks, the age of the newest ego state
-and twin message at each decision; from /proc: the controller's RSS at
-start and end (growth). Prints JSON. Needs vcan0, or root for the private
+and twin message at each decision; from /proc: the controller's RSS every
+5 s (growth overall and over the second half, after warm-up). Prints JSON. Needs vcan0, or root for the private
 network namespace (udp_multicast), like the HIL tests. The machine's own
 wake-up latency (a plain 10 ms sleep loop) is measured in the same run as
 the baseline the bus figures should be read against.
@@ -39,6 +39,14 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
+def rss_summary(rss: list[tuple[float, int]]) -> dict:
+    """Start, end and growth of the RSS, and the growth over the second half of the run (after warm-up)."""
+    half = rss[-1][0] / 2
+    second = [kib for t, kib in rss if t >= half]
+    return {"start": rss[0][1], "end": rss[-1][1], "growth": rss[-1][1] - rss[0][1],
+            "growth_second_half": second[-1] - second[0], "samples": len(rss)}
+
+
 def sleep_latency(seconds: float, out: list) -> None:
     t = time.monotonic()
     end = t + seconds
@@ -69,12 +77,15 @@ def main() -> None:
                 hil.start()
                 pid = hil.procs["ctrl"].pid
                 time.sleep(5.0)  # past start-up and engagement
-                rss_start = rss_kib(pid)
                 base: list[float] = []
                 probe = threading.Thread(target=sleep_latency, args=(min(60.0, seconds), base), daemon=True)
                 probe.start()
-                time.sleep(seconds)
-                rss_end = rss_kib(pid)
+                rss = []  # (s since start, KiB), every 5 s: warm-up growth and a later slope tell apart
+                t_start = time.monotonic()
+                while (elapsed := time.monotonic() - t_start) < seconds:
+                    rss.append((elapsed, rss_kib(pid)))
+                    time.sleep(min(5.0, seconds - elapsed))
+                rss.append((time.monotonic() - t_start, rss_kib(pid)))
                 drive = hil.stop()
             finally:
                 hil.kill_all()
@@ -99,7 +110,7 @@ def main() -> None:
                 "ego_age_ms": {"p50": float(np.median([d["ego_age_ms"] for d in decisions])), "p99": float(np.percentile([d["ego_age_ms"] for d in decisions], 99))},
                 "traffic_age_ms": {"p50": float(np.median([d["traffic_age_ms"] for d in decisions])), "p99": float(np.percentile([d["traffic_age_ms"] for d in decisions], 99))},
                 "decision_compute_ms": {"p50": float(np.median([d["compute_ms"] for d in decisions])), "p99": float(np.percentile([d["compute_ms"] for d in decisions], 99))},
-                "controller_rss_kib": {"start": rss_start, "end": rss_end, "growth": rss_end - rss_start},
+                "controller_rss_kib": rss_summary(rss),
                 "machine_sleep_10ms_latency_ms": {"p50": float(np.median(base_a) * 1e3), "p99": float(np.percentile(base_a, 99) * 1e3), "max": float(base_a.max() * 1e3)},
                 "ecu": drive.ecu_summary.get("ecu", {}),
             })

@@ -92,7 +92,7 @@ class CpoLearner:
                 self.critic_opt.zero_grad()
                 loss.backward()
                 self.critic_opt.step()
-        return float(loss)
+        return float(loss.detach())
 
     def state_dict(self) -> dict:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(), "cost_critic": self.cost_critic.state_dict(),

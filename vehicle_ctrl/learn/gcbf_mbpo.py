@@ -64,7 +64,7 @@ def fit_critic(critic: torch.nn.Module, opt: torch.optim.Optimizer, obs: torch.T
             opt.zero_grad()
             loss.backward()
             opt.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 def returns_to_go(rewards: torch.Tensor, dones: torch.Tensor, terminated: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:

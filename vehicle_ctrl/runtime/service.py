@@ -53,6 +53,7 @@ def open_bus(cfg: ControllerConfig) -> can.BusABC:
 
 
 INACTIVE = ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
+FULL_GC_INTERVAL = 10.0  # s between full collections of what was made after start-up
 
 
 def send_inactive(send, frame=lambda: INACTIVE, periods: int = 5, period: float = 0.02) -> None:
@@ -87,7 +88,7 @@ class Service:
 
     def loop(self, stop: StopFlag) -> int:
         rk = Ratekeeper(self.cfg.loop.command_rate_hz)
-        last_gc = time.monotonic()
+        last_gc = last_full_gc = time.monotonic()
         while not stop.requested:
             lag = rk.keep_time()
             now = time.monotonic()
@@ -109,7 +110,13 @@ class Service:
             if interval and now - self.last_watchdog >= interval and self._healthy(now):
                 self.notifier.watchdog()
                 self.last_watchdog = now
-            if now - last_gc > 1.0 and rk.next_deadline - time.monotonic() > 0.005:
+            spare = rk.next_deadline - time.monotonic()
+            if now - last_full_gc > FULL_GC_INTERVAL and spare > 0.010:
+                # Everything made since start-up (start-up objects are frozen): without this,
+                # cycles that survive a young collection would pile up in the older generations.
+                gc.collect()
+                last_gc = last_full_gc = now
+            elif now - last_gc > 1.0 and spare > 0.005:
                 gc.collect(0)  # young generation only, and only with time to spare before the deadline
                 last_gc = now
         return 0
