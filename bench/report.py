@@ -95,7 +95,7 @@ def monitor(d: dict) -> list[str]:
     ratios = [f"{k.replace('_', ' ')}: {v:.2f}" for k, v in d.items() if "speedup" in k]
     out += ["", "Speed-ups (p50 ratios, same run): " + "; ".join(ratios) + "."]
     if "compile_start_up_s" in d:
-        out.append(f"Compile backend start-up: {d['compile_start_up_s']:.1f} s (within the unit's TimeoutStartSec).")
+        out.append(f"Compile backend start-up: {d['compile_start_up_s']:.1f} s with torch's compile cache warm (a cold first start takes 15-30 s here; TimeoutStartSec is 60 s).")
     return out + ["", _provenance(d)]
 
 
