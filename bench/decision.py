@@ -4,8 +4,9 @@ Variants measured side by side in one process: the shipped policy
 (models/gcbf_mbpo, TorchScript, what the runtime loads) with and without
 the GCBF monitor, and with the monitor compiled (--compile); an untrained
 MLP of the same shape as TorchScript and eager (the TorchScript ratio); the
-rule-based baseline. Each variant reports the monitor verdicts it got. Each figure: median over --runs runs of
---n decisions (p50 / p99 / max per run), with the spread across runs.
+rule-based baseline. Each variant reports the monitor verdicts it got.
+Each figure: median over --runs runs of --n decisions (p50 / p99 / max per
+run), with the spread across runs.
 Targets (issue): p50 <= 0.3 ms, p99 <= 1 ms.
 """
 from __future__ import annotations

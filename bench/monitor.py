@@ -56,7 +56,7 @@ def main() -> None:
     traced = GcbfMonitor()
     eager = GcbfMonitor(MonitorConfig(backend="eager"))  # the baseline: the same functions without the trace
     variants = [("traced", traced), ("eager", eager)]
-    out = {"benchmark": "monitor", "candidates": int(traced.grid.shape[0]) + 1, "vehicles_checked": traced.config.n_vehicles}
+    out = {"benchmark": "monitor", "grid_candidates": int(traced.grid.shape[0]), "vehicles_checked": traced.config.n_vehicles}
     if args.compile:
         t0 = time.perf_counter()
         variants.append(("compile", GcbfMonitor(MonitorConfig(backend="compile"))))

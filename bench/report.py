@@ -83,7 +83,8 @@ def decision(d: dict) -> list[str]:
 
 def monitor(d: dict) -> list[str]:
     out = ["## GCBF monitor alone", "",
-           f"{d['candidates']} candidate actions (the policy's and the grid), {d['vehicles_checked']} nearest vehicles, m = 3, "
+           f"The policy's action, then {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid candidates when it fails; "
+           f"{d['vehicles_checked']} nearest vehicles, m = 3, "
            "backup-braking check on. The pass case runs only the single-action pass; the replace case runs it, then "
            "the batched pass over every candidate. `.venv/bin/python bench/monitor.py --compile`", "",
            "| case | backend | p50 | p99 | p50 over runs | verdict |", "|---|---|---|---|---|---|"]

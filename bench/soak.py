@@ -4,8 +4,9 @@ Measures on the bus (a logger process): the CONTROL_CMD period (p50, p99
 |period - 20 ms|, max, share of gaps over 2 periods); from the controller's
 recording: decision deadline misses, ticks, the age of the newest ego state
 and twin message at each decision; from /proc: the controller's RSS every
-5 s (growth overall and over the second half, after warm-up). Prints JSON. Needs vcan0, or root for the private
-network namespace (udp_multicast), like the HIL tests. The machine's own
+5 s (growth overall and over the second half, after warm-up). Prints JSON.
+Needs vcan0, or root for the private network namespace (udp_multicast),
+like the HIL tests. The machine's own
 wake-up latency (a plain 10 ms sleep loop) is measured in the same run as
 the baseline the bus figures should be read against.
 

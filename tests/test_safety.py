@@ -71,9 +71,11 @@ def test_single_action_pass_agrees_with_the_grid_pass(monitor, speed, gap, lead_
     veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
     rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
     action = torch.tensor([[steer, accel]], dtype=torch.float64)
+    batch = monitor.grid.clone()
+    batch[0] = action[0]  # the action in the batched pass's first row
     with torch.inference_mode():
         one = monitor._evaluate_one(ego, action, veh, rts)
-        everything = monitor._evaluate_all(ego, torch.cat([action, monitor.grid]), veh, rts)
+        everything = monitor._evaluate_grid(ego, batch, veh, rts)
     torch.testing.assert_close(one[0], everything[0])
     verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
     assert (verdict.verdict == PASSED) == bool(everything[0].max() <= 0.0)

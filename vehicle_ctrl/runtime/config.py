@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..core.geometry import MOVEMENTS
+from ..safety import MONITOR_BACKENDS
 from ..safety.limiter import LimiterConfig
 from ..tomlconfig import load
 
@@ -61,7 +62,7 @@ class MonitorSection:
     def __post_init__(self) -> None:
         if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64):
             raise ValueError("alpha in [0, 1], m in 0..20, n_vehicles in 1..64")
-        if self.backend not in ("trace", "compile", "eager"):
+        if self.backend not in MONITOR_BACKENDS:
             raise ValueError(f"backend must be trace, compile or eager, got {self.backend!r}")
 
 

@@ -14,12 +14,11 @@ guards), and every candidate of the search means the same thing as the
 policy's action.
 
 The policy's action is checked first, alone (the common case, and the
-cheap one). If it passes it is kept; else the policy's action and a fixed
-grid of candidates are evaluated in one batched pass, the passing
-candidate closest to it (in normalised action units) replaces it, and if
-none passes, the braking candidate with the least violation is the
-fallback. Both passes use the same `evaluate`, so the first pass can never
-pass an action that the second would reject.
+cheap one). If it passes it is kept; else a fixed grid of candidates is
+evaluated in one batched pass, the passing candidate closest to the
+policy's action (in normalised action units) replaces it, and if none
+passes, the braking candidate with the least violation is the fallback.
+Both passes run the same `evaluate`, traced for their two batch sizes.
 
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
@@ -47,6 +46,7 @@ import torch
 
 from ..core import constraints, dynamics, predictor
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
+from . import MONITOR_BACKENDS
 
 PASSED, REPLACED, FALLBACK = "passed", "replaced", "fallback"
 
@@ -72,7 +72,7 @@ class MonitorConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not 1 <= self.m <= 20:
             raise ValueError(f"m must be in 1..20, got {self.m}")
-        if self.backend not in ("trace", "compile", "eager"):
+        if self.backend not in MONITOR_BACKENDS:
             raise ValueError(f"backend must be trace, compile or eager, got {self.backend!r}")
 
 
@@ -84,7 +84,7 @@ class Verdict:
     action: tuple[float, float]  # (front wheel angle rad, accel m/s^2) to use
     proposed: tuple[float, float]
     margin: float  # worst constraint value of the chosen action (<= 0: passes)
-    proposed_margin: float  # the same for the policy's action (nan when it was not finite)
+    proposed_margin: float  # the same for the policy's action (nan when not finite or out of range: not evaluated)
     worst_constraint: str  # e.g. "veh3/pair1", "road/front"
     candidates_passing: int | None  # None: the policy's action passed, the grid was not searched
     elapsed_ms: float
@@ -112,14 +112,14 @@ class GcbfMonitor:
         steer = torch.linspace(-scaling.steer_scale, scaling.steer_scale, config.steer_candidates, dtype=torch.float64)
         accel = torch.linspace(lo, hi, config.accel_candidates, dtype=torch.float64)
         grid = torch.cartesian_prod(steer, accel)
-        self.grid = grid  # [G, 2]; row 0 of every batch is the policy's action
-        self.brake_rows = torch.nonzero(grid[:, 1] == lo).squeeze(-1) + 1
+        self.grid = grid  # [G, 2]
+        self.brake_rows = torch.nonzero(grid[:, 1] == lo).squeeze(-1)
         self.decay = (1.0 - config.alpha) ** config.m
         self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self._norm = torch.tensor([1.0 / scaling.steer_scale, 1.0 / (hi - lo) * 2.0], dtype=torch.float64)
         self._evaluate_one = self._trace(1)
-        self._evaluate_all = self._trace(self.grid.shape[0] + 1)
+        self._evaluate_grid = self._trace(self.grid.shape[0])
         self.warm_up()
 
     def _trace(self, candidates: int):
@@ -235,23 +235,23 @@ class GcbfMonitor:
         p = torch.tensor(proposed if finite else (0.0, 0.0), dtype=torch.float64)
         lo, hi = self.scaling.accel_range
         in_range = abs(p[0]) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= p[1] <= hi + 1e-9
+        proposed_margin = math.nan
         if finite and in_range:
             margin, which = self._evaluate_one(ego, p.unsqueeze(0), veh, rts).max(dim=-1)
-            if bool(margin[0] <= 0.0):
-                return self._verdict(PASSED, p, proposed, float(margin[0]), float(margin[0]), int(which[0]), None, t0)
-        actions = torch.cat([p.unsqueeze(0), self.grid])
-        margin, which = self._evaluate_all(ego, actions, veh, rts).max(dim=-1)  # [K]
-        passing = (margin <= 0.0)[1:]
+            proposed_margin = float(margin[0])
+            if proposed_margin <= 0.0:
+                return self._verdict(PASSED, p, proposed, proposed_margin, proposed_margin, int(which[0]), None, t0)
+        margin, which = self._evaluate_grid(ego, self.grid, veh, rts).max(dim=-1)  # [G]
+        passing = margin <= 0.0
         n_pass = int(passing.sum())
         if n_pass:
             dist = ((self.grid - p.clamp(torch.tensor([-self.scaling.steer_scale, lo]), torch.tensor([self.scaling.steer_scale, hi]))) * self._norm).pow(2).sum(-1)
             dist = torch.where(passing, dist, torch.full_like(dist, math.inf))
-            k, verdict = int(dist.argmin()) + 1, REPLACED
+            k, verdict = int(dist.argmin()), REPLACED
         else:
             k = int(self.brake_rows[margin[self.brake_rows].argmin()])
             verdict = FALLBACK
-        proposed_margin = float(margin[0]) if finite else math.nan
-        return self._verdict(verdict, actions[k], proposed, float(margin[k]), proposed_margin, int(which[k]), n_pass, t0)
+        return self._verdict(verdict, self.grid[k], proposed, float(margin[k]), proposed_margin, int(which[k]), n_pass, t0)
 
     def _verdict(self, verdict: str, chosen: torch.Tensor, proposed, margin: float, proposed_margin: float,
                  worst: int, n_pass: int | None, t0: float) -> Verdict:
