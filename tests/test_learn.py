@@ -107,6 +107,27 @@ def test_leaving_the_road_ends_the_episode(env):
     assert info["outcome"] == "left_road" and info["cost"] == 1.0
 
 
+def test_traced_step_kernels_agree_with_the_eager_core_functions():
+    """The env's traced graphs must compute what the core functions compute, for any route and vehicle count."""
+    from vehicle_ctrl.learn.env import _Assess, _advance, _traced_kernels
+
+    advance, assess = _traced_kernels()
+    eager = _Assess()
+    rng = np.random.default_rng(3)
+    with torch.inference_mode():
+        for path in (0, 4, 8):
+            for n in (1, 7, 60):
+                state = torch.tensor([rng.uniform(0, 10), 0.3, 0.1, rng.uniform(-5, 5), rng.uniform(-45, 10), 1.4], dtype=torch.float64)
+                action = torch.from_numpy(rng.uniform(-1, 1, 2))
+                assert torch.allclose(advance(state, action), _advance(state, action))
+                veh8 = torch.from_numpy(rng.uniform(-40, 40, (8, 4)))
+                veh_all = torch.from_numpy(rng.uniform(-40, 40, (n, 4)))
+                u = action * 0.5
+                for traced, reference in zip(assess(state, u, torch.tensor(path), veh8, veh_all),
+                                             eager(state, u, torch.tensor(path), veh8, veh_all)):
+                    assert torch.allclose(traced, reference)
+
+
 def test_vector_env_in_processes():
     envs = make_vector_env(2, FAST)
     try:

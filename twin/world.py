@@ -106,6 +106,7 @@ class SumoWorld:
         self._released: set[str] = set()
         self._known: set[str] = set()
         self._routes: dict[str, tuple[str, str]] = {}
+        self._codes: dict[str, tuple[int, int]] = {}  # the same routes as APPROACHES / MOVEMENTS indices
         self._light_index: dict[str, int] = {}
         self.ego_travelled = 0.0
         self._last_ego: tuple[float, float] | None = None
@@ -122,6 +123,7 @@ class SumoWorld:
             "--collision.action", "none",  # collisions are judged by our constraint model
             "--time-to-teleport", "-1",
             "--default.speeddev", "0.1",
+            "--max-depart-delay", "10",  # a vehicle that cannot enter a full lane in 10 s is dropped: no unbounded backlog behind a held red
         ]
 
     def _load(self, seed: int, flow_vph: float) -> None:
@@ -136,6 +138,7 @@ class SumoWorld:
             raise SumoError(f"SUMO failed to start: {exc}") from exc
         self._known.clear()
         self._routes.clear()
+        self._codes.clear()
         self._released.clear()
         self._light_index = self._straight_link_index()
         self.time = 0.0
@@ -198,11 +201,16 @@ class SumoWorld:
         except traci.TraCIException as exc:
             raise SumoError(f"SUMO step failed at t={self.time:.1f}s: {exc}") from exc
         self.time += STEP_LENGTH
+        for vid in traci.simulation.getArrivedIDList():
+            self._routes.pop(vid, None)
+            self._codes.pop(vid, None)
+            self._known.discard(vid)
         for vid in traci.simulation.getDepartedIDList():
             if vid != EGO_ID:
                 traci.vehicle.subscribe(vid, (_VAR_POS, _VAR_ANGLE, _VAR_SPEED))
                 self._known.add(vid)
-                self._routes[vid] = self._route_of(vid)  # routes never change: ask SUMO once
+                self._routes[vid] = approach, movement = self._route_of(vid)  # routes never change: ask SUMO once
+                self._codes[vid] = APPROACHES.index(approach), MOVEMENTS.index(movement)
 
     def step(self) -> None:
         self._release_scripted()
@@ -221,22 +229,18 @@ class SumoWorld:
 
     def traffic_arrays(self) -> TrafficArrays:
         """All vehicles as arrays, converted in one vectorised pass (the training env's hot path)."""
-        results = [(vid, r) for vid, r in traci.vehicle.getAllSubscriptionResults().items() if vid != EGO_ID and r]
-        if not results:
+        codes = self._codes
+        rows = [(*r[_VAR_POS], r[_VAR_ANGLE], r[_VAR_SPEED], *codes[vid])
+                for vid, r in traci.vehicle.getAllSubscriptionResults().items() if r and vid != EGO_ID]
+        if not rows:
             return TrafficArrays.empty()
-        pos = np.array([r[_VAR_POS] for _, r in results], dtype=np.float64)
-        angle = np.array([r[_VAR_ANGLE] for _, r in results], dtype=np.float64)
-        phi = np.pi - (np.pi - np.radians(90.0 - angle)) % (2 * np.pi)
-        codes = np.array([self._route_codes(vid) for vid, _ in results], dtype=np.int64)
+        a = np.array(rows, dtype=np.float64)
+        phi = np.pi - (np.pi - np.radians(90.0 - a[:, 2])) % (2 * np.pi)
+        code = a[:, 4:6].astype(np.int64)
         return TrafficArrays(
-            x=pos[:, 0] - 0.5 * VEHICLE_LENGTH * np.cos(phi), y=pos[:, 1] - 0.5 * VEHICLE_LENGTH * np.sin(phi),
-            v=np.array([r[_VAR_SPEED] for _, r in results], dtype=np.float64), phi=phi,
-            approach=codes[:, 0], movement=codes[:, 1],
+            x=a[:, 0] - 0.5 * VEHICLE_LENGTH * np.cos(phi), y=a[:, 1] - 0.5 * VEHICLE_LENGTH * np.sin(phi),
+            v=a[:, 3], phi=phi, approach=code[:, 0], movement=code[:, 1],
         )
-
-    def _route_codes(self, vid: str) -> tuple[int, int]:
-        approach, movement = self._routes[vid]
-        return APPROACHES.index(approach), MOVEMENTS.index(movement)
 
     def ego_sumo_pose(self) -> tuple[float, float, float]:
         """The ego as SUMO holds it, converted back to the frame (tests the round trip)."""

@@ -13,6 +13,7 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -126,10 +127,32 @@ class TrafficArrays:
         return len(self.x)
 
 
-def _pad_vehicle(group: tuple[tuple[str, str], ...]) -> tuple[list[float], list[float]]:
-    approach, movement = group[0]
-    x, y = lane_point(approach, MOVEMENT_LANE[movement], PAD_DISTANCE)
-    return [x, y, 0.0, APPROACH_HEADING[approach]], list(route_descriptor(approach, movement))
+@dataclass(frozen=True)
+class _Selection:
+    """Per ego movement, what selection needs precomputed: group of each (approach, movement), padding, routes."""
+
+    group_of: np.ndarray  # [approach, movement] -> group index, -1 when not relevant
+    pad_vehicles: np.ndarray  # [8, 4]
+    pad_routes: np.ndarray  # [8, 2]
+
+
+ROUTE_TABLE = np.array([[route_descriptor(a, m) for m in MOVEMENTS] for a in APPROACHES])  # [approach, movement, 2]
+
+
+@lru_cache(maxsize=None)
+def _selection(ego_movement: str) -> _Selection:
+    group_of = np.full((len(APPROACHES), len(MOVEMENTS)), -1, dtype=np.int64)
+    pad_vehicles = np.zeros((N_RELEVANT, 4))
+    pad_routes = np.zeros((N_RELEVANT, 2))
+    for g, group in enumerate(RELEVANT_GROUPS[ego_movement]):
+        for approach, movement in group:
+            group_of[APPROACHES.index(approach), MOVEMENTS.index(movement)] = g
+        approach, movement = group[0]
+        x, y = lane_point(approach, MOVEMENT_LANE[movement], PAD_DISTANCE)
+        rows = slice(g * SLOTS_PER_GROUP, (g + 1) * SLOTS_PER_GROUP)
+        pad_vehicles[rows] = [x, y, 0.0, APPROACH_HEADING[approach]]
+        pad_routes[rows] = route_descriptor(approach, movement)
+    return _Selection(group_of, pad_vehicles, pad_routes)
 
 
 def select_relevant(ego_x: float, ego_y: float, ego_movement: str, traffic: TrafficArrays):
@@ -138,24 +161,22 @@ def select_relevant(ego_x: float, ego_y: float, ego_movement: str, traffic: Traf
     Returns (vehicles [8, 4], route descriptors [8, 2], real mask [8]) as numpy
     float64. In each group the nearest vehicles fill the slots, nearest first;
     empty slots hold a stationary padding vehicle far down that group's lane.
+    Runs on the controller's and the training env's hot paths: one sort, no
+    per-vehicle Python.
     """
-    vehicles = np.zeros((N_RELEVANT, 4))
-    routes = np.zeros((N_RELEVANT, 2))
+    sel = _selection(ego_movement)
+    vehicles = sel.pad_vehicles.copy()
+    routes = sel.pad_routes.copy()
     real = np.zeros(N_RELEVANT, dtype=bool)
+    group = sel.group_of[traffic.approach, traffic.movement]
     dist = np.hypot(traffic.x - ego_x, traffic.y - ego_y)
-    for g, group in enumerate(RELEVANT_GROUPS[ego_movement]):
-        member = np.zeros(len(traffic), dtype=bool)
-        for approach, movement in group:
-            member |= (traffic.approach == APPROACHES.index(approach)) & (traffic.movement == MOVEMENTS.index(movement))
-        idx = np.flatnonzero(member)
-        idx = idx[np.argsort(dist[idx], kind="stable")][:SLOTS_PER_GROUP]
-        for k in range(SLOTS_PER_GROUP):
-            slot = g * SLOTS_PER_GROUP + k
-            if k < len(idx):
-                i = idx[k]
-                vehicles[slot] = (traffic.x[i], traffic.y[i], traffic.v[i], traffic.phi[i])
-                routes[slot] = route_descriptor(APPROACHES[traffic.approach[i]], MOVEMENTS[traffic.movement[i]])
-                real[slot] = True
-            else:
-                vehicles[slot], routes[slot] = _pad_vehicle(group)
+    order = np.lexsort((dist, group))  # by group, nearest first within a group
+    order = order[group[order] >= 0]
+    g = group[order]
+    rank = np.arange(len(order)) - np.searchsorted(g, g)  # position within its group
+    keep = rank < SLOTS_PER_GROUP
+    idx, slots = order[keep], g[keep] * SLOTS_PER_GROUP + rank[keep]
+    vehicles[slots] = np.stack([traffic.x[idx], traffic.y[idx], traffic.v[idx], traffic.phi[idx]], axis=-1)
+    routes[slots] = ROUTE_TABLE[traffic.approach[idx], traffic.movement[idx]]
+    real[slots] = True
     return vehicles, routes, real

@@ -15,6 +15,7 @@ the exit (25 m past the junction), or after `max_steps` (200) steps.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -58,6 +59,53 @@ def split_model_state(ms: torch.Tensor):
     return ego, path, veh, routes
 
 
+def _advance(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The ego's next state under a normalised action; the physical action rides along as [6:8]."""
+    u = SIM_ACTION_SCALING.to_physical(action)
+    return torch.cat([dynamics.step(state, u), u])
+
+
+class _Assess(torch.nn.Module):
+    """Everything the env computes from the ego after a SUMO step, in one graph.
+
+    Returns (observation [41], h [8 * 4 + 2], scalars [5] = reward, the
+    nearest centre-pair distance to any vehicle, the paper's violation, arc
+    length along the path, the worst road h).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tracker = PathTracker(torch.float64)
+
+    def forward(self, state, u, path, veh8, veh_all):
+        lat, head, prog = self.tracker.track(state[3], state[4], state[5], path)
+        obs = build_observation(state, torch.stack([lat, head, speed_error(state[0])]), veh8)
+        r = tracking_reward(state[0], lat, head, state[2], u[0], u[1])
+        dist = constraints.pair_distances(state, veh_all)
+        h_road = constraints.road_constraints(state)
+        h = torch.cat([constraints.vehicle_constraints(state, veh8, constraints.D_SAFE_COUNT), h_road])
+        scalars = torch.stack([r, dist.min(), constraints.violation_distance(dist), prog, h_road.max()])
+        return obs, h, scalars
+
+
+def _traced_kernels():
+    """`_advance` and `_Assess` traced once per process.
+
+    The env is dominated by per-op overhead on tiny tensors (about 150 ops a
+    step); the traced graphs run the same core functions about 5x faster
+    than eager mode (tests/test_learn.py checks they agree with it). The
+    number of vehicles varies per step: every op in the graph is shape-generic.
+    """
+    state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
+    veh = torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 flags TorchScript as deprecated
+        advance = torch.jit.trace(_advance, (state, torch.zeros(2, dtype=torch.float64)), check_trace=False)
+        assess = torch.jit.trace(_Assess(), (state, torch.zeros(2, dtype=torch.float64), torch.tensor(0), veh, veh[:3]),
+                                 check_trace=False)
+    return advance, assess
+
+
 class IntersectionEnv(gym.Env):
     metadata = {"render_modes": []}
 
@@ -67,7 +115,7 @@ class IntersectionEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-1e4, 1e4, (OBS_DIM,), np.float32)  # scaled: O(1) in practice
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.world = SumoWorld(WorldConfig(flow_vph=config.flow_vph, warmup_s=config.warmup_s, light=config.light))
-        self.tracker = PathTracker(torch.float64)
+        self._advance, self._assess = _traced_kernels()
         self._seeded_world = False
         self.route = ROUTES[0]
         self.state = torch.zeros(6, dtype=torch.float64)
@@ -76,19 +124,20 @@ class IntersectionEnv(gym.Env):
         self.world.close()
 
     # -- helpers --------------------------------------------------------------
-    def _relevant(self):
+    def _observe(self, u: torch.Tensor):
+        """Observation, constraint values, scalars (see `_Assess`) and model state after a SUMO step."""
         traffic = self.world.traffic_arrays()
         s = self.state
         veh, routes, _ = select_relevant(float(s[3]), float(s[4]), self.route[0], traffic)
-        return traffic, torch.from_numpy(veh), torch.from_numpy(routes)
-
-    def _observe(self):
-        traffic, veh, routes = self._relevant()
-        s = self.state
-        lat, head, prog = self.tracker.track(s[3], s[4], s[5], self.path_idx)
-        obs = build_observation(s, torch.stack([lat, head, speed_error(s[0])]), veh).numpy().astype(np.float32)
-        model_state = np.concatenate([s.numpy(), [self.path_idx], veh.numpy().ravel(), routes.numpy().ravel()]).astype(np.float32)
-        return obs, traffic, veh, (lat, head, prog), model_state
+        veh8 = torch.from_numpy(veh)
+        if len(traffic):
+            veh_all = torch.from_numpy(np.stack([traffic.x, traffic.y, traffic.v, traffic.phi], axis=-1))
+        else:
+            veh_all = torch.tensor([[1e3, 1e3, 0.0, 0.0]], dtype=torch.float64)  # nobody: far away
+        with torch.inference_mode():
+            obs, h, scalars = self._assess(s, u, self._path_tensor, veh8, veh_all)
+        model_state = np.concatenate([s.numpy(), [self.path_idx], veh.ravel(), routes.ravel()]).astype(np.float32)
+        return obs.numpy().astype(np.float32), h.numpy().astype(np.float32), scalars.tolist(), model_state
 
     # -- gym API --------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -101,6 +150,7 @@ class IntersectionEnv(gym.Env):
         route = options.get("route") or self.fixed_route
         self.route = tuple(route) if route else ROUTES[int(self.np_random.integers(len(ROUTES)))]
         self.path_idx = path_index(*self.route)
+        self._path_tensor = torch.tensor(self.path_idx)
         path = get_path(*self.route)
         x, y, phi = path.point_at(float(self.np_random.uniform(*self.config.start_s)))
         self.state = torch.tensor([self.np_random.uniform(*self.config.start_v), 0.0, 0.0, x, y, phi], dtype=torch.float64)
@@ -109,50 +159,40 @@ class IntersectionEnv(gym.Env):
         self.world.add_ego(*self.route)
         self.world.place_ego(x, y, phi, float(self.state[0]))
         self.world.step()
-        obs, _, _, _, model_state = self._observe()
+        obs, _, _, model_state = self._observe(torch.zeros(2, dtype=torch.float64))
         return obs, {"route": self.route, "model_state": model_state}
 
     def step(self, action):
-        a = torch.as_tensor(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
-        u = SIM_ACTION_SCALING.to_physical(a)
-        self.state = dynamics.step(self.state, u)
-        s = self.state
-        self.world.place_ego(float(s[3]), float(s[4]), float(s[5]), float(s[0]))
+        a = torch.from_numpy(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
+        with torch.inference_mode():
+            advanced = self._advance(self.state, a)
+        self.state, u = advanced[:6].clone(), advanced[6:]
+        x, y, phi, v = self.state[[3, 4, 5, 0]].tolist()
+        self.world.place_ego(x, y, phi, v)
         self.world.step()
         self.steps += 1
-        obs, traffic, veh8, (lat, head, prog), model_state = self._observe()
-        r = float(tracking_reward(s[0], lat, head, s[2], u[0], u[1]))
+        obs, h, (r, min_distance, violation, prog, h_road_max), model_state = self._observe(u)
         # Safety against every vehicle in the world (not only the 8 the policy sees).
-        if len(traffic):
-            veh_all = torch.from_numpy(np.stack([traffic.x, traffic.y, traffic.v, traffic.phi], axis=-1))
-            dist = constraints.pair_distances(s, veh_all)
-        else:
-            dist = torch.full((1,), 1e3, dtype=torch.float64)
-        h_road = constraints.road_constraints(s)
-        h = torch.cat([constraints.vehicle_constraints(s, veh8, constraints.D_SAFE_COUNT), h_road])
-        violation = float(constraints.violation_distance(dist))
-        off_road = bool((h_road > constraints.ROAD_MARGIN).any())  # h = margin - signed distance: off the road past the margin
-        cost = float(float(dist.min()) < constraints.D_SAFE_COUNT or bool((h_road > 0).any()))
+        cost = float(min_distance < constraints.D_SAFE_COUNT or h_road_max > 0.0)
         outcome = "running"
-        if float(dist.min()) < constraints.D_COLLISION:
+        if min_distance < constraints.D_COLLISION:
             outcome = "collision"
-        elif off_road:
+        elif h_road_max > constraints.ROAD_MARGIN:  # h = margin - signed distance: off the road past the margin
             outcome = "left_road"
-        elif self._ran_red_light(s):
+        elif self._ran_red_light(y):
             outcome = "red_light"
-        elif float(prog) >= self.reached_s:
+        elif prog >= self.reached_s:
             outcome = "reached"
         terminated = outcome != "running"
         truncated = not terminated and self.steps >= self.config.max_steps
         if truncated:
             outcome = "time_limit"
-        info = {"cost": cost, "violation": violation, "h": h.numpy().astype(np.float32), "outcome": outcome,
-                "min_distance": float(dist.min()), "model_state": model_state, "route": self.route}
+        info = {"cost": cost, "violation": violation, "h": h, "outcome": outcome,
+                "min_distance": min_distance, "model_state": model_state, "route": self.route}
         return obs, r, terminated, truncated, info
 
-    def _ran_red_light(self, s: torch.Tensor) -> bool:
+    def _ran_red_light(self, y: float) -> bool:
         """Entering the junction from the south while the ego's light is red."""
-        y = float(s[4])
         return -geometry.JUNCTION_HALF < y < -geometry.JUNCTION_HALF + 2.0 and self.world.light().get("south") == "red"
 
 
