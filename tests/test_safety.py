@@ -144,6 +144,19 @@ def test_monitor_checks_vehicles_beyond_the_policy_eight(monitor):
     assert monitor.check(_ego(6.0), (0.0, 1.0), vehicles, routes).verdict == FALLBACK
 
 
+def test_compile_backend_falls_back_to_trace_when_it_cannot_compile(monkeypatch, tmp_path, caplog):
+    # A car PC without a working C++ compiler: a real compile attempt with a compiler that does not exist.
+    import torch._inductor.config as inductor
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))  # no kernels left from earlier compiles
+    monkeypatch.setattr(inductor, "fx_graph_cache", False)
+    monkeypatch.setattr(inductor.cpp, "cxx", (str(tmp_path / "no-such-c++"),))
+    mon = GcbfMonitor(MonitorConfig(backend="compile"))
+    assert mon.backend == "trace"
+    assert "backend 'compile' failed" in caplog.text
+    assert mon.check(_ego(5.0), (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
+
+
 def test_bad_monitor_config_refused():
     with pytest.raises(ValueError, match="alpha"):
         MonitorConfig(alpha=0.0)

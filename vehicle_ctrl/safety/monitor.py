@@ -36,6 +36,7 @@ policy has one by design.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 import warnings
@@ -49,6 +50,7 @@ from ..core.action import SIM_ACTION_SCALING, ActionScaling
 from . import MONITOR_BACKENDS
 
 PASSED, REPLACED, FALLBACK = "passed", "replaced", "fallback"
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -118,9 +120,22 @@ class GcbfMonitor:
         self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self._norm = torch.tensor([1.0 / scaling.steer_scale, 1.0 / (hi - lo) * 2.0], dtype=torch.float64)
+        self.backend = config.backend
+        self._build()
+        try:
+            self.warm_up()
+        except Exception as exc:  # torch.compile fails at its first call (no C++ compiler, unsupported platform)
+            if self.backend != "compile":
+                raise
+            first_line = (str(exc).strip().splitlines() or [""])[0]
+            log.warning("monitor backend 'compile' failed (%s: %s); using 'trace'", type(exc).__name__, first_line)
+            self.backend = "trace"
+            self._build()
+            self.warm_up()
+
+    def _build(self) -> None:
         self._evaluate_one = self._trace(1)
         self._evaluate_grid = self._trace(self.grid.shape[0])
-        self.warm_up()
 
     def _trace(self, candidates: int):
         """The batched evaluation for `candidates` actions, traced (or compiled) once for its fixed shapes.
@@ -129,9 +144,9 @@ class GcbfMonitor:
         traced graph runs the same core functions with less overhead than
         eager mode; torch.compile fuses them (bench/monitor.py measures all three).
         """
-        if self.config.backend == "eager":
+        if self.backend == "eager":
             return self.evaluate
-        if self.config.backend == "compile":
+        if self.backend == "compile":
             return torch.compile(self.evaluate, dynamic=False, fullgraph=True)
         n = self.config.n_vehicles
         example = (
