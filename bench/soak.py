@@ -62,6 +62,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=1.0)
     ap.add_argument("--keep", help="keep the run folder here (logs, recording) instead of a temporary one")
+    ap.add_argument("--send-offset", type=float, default=None,
+                    help="the controller's [loop] send_offset in s (default: its own; 0 sends each tick as soon as it is computed)")
     args = ap.parse_args()
     transport = open_transport()
     if transport is None:
@@ -73,7 +75,7 @@ def main() -> None:
             folder.mkdir(parents=True, exist_ok=True)
             hil = Hil(transport, folder, 45000 + os.getpid() % 10000)
             # Random traffic; the ego drives the straight route, then stands still once the route is complete.
-            hil.write_configs(None, "straight", 1, [(1.0, "mode_on")])
+            hil.write_configs(None, "straight", 1, [(1.0, "mode_on")], send_offset=args.send_offset)
             try:
                 hil.start()
                 pid = hil.procs["ctrl"].pid
@@ -99,6 +101,7 @@ def main() -> None:
             ticks = [e for e in events if e["k"] == "tick"]
             decisions = [e for e in events if e["k"] == "decision"]
             lags = np.array([e["lag"] for e in ticks])
+            stop = next((e for e in events if e["k"] == "stop"), {})
             base_a = np.array(base)
             emit({
                 "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
@@ -106,6 +109,7 @@ def main() -> None:
                 "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
                               "p99_abs_dev": float(np.percentile(np.abs(periods - 0.02), 99) * 1e3), "max": float(periods.max() * 1e3)},
                 "gaps_over_2_periods": int((periods > 0.04).sum()), "gap_share": float((periods > 0.04).mean()),
+                "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"),
                 "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},
                 "decisions": len(decisions),
                 "ego_age_ms": {"p50": float(np.median([d["ego_age_ms"] for d in decisions])), "p99": float(np.percentile([d["ego_age_ms"] for d in decisions], 99))},

@@ -204,6 +204,20 @@ def test_missed_deadline_leads_to_fallback():
         loop.close()
 
 
+def test_frames_leave_at_their_send_slot_and_late_ticks_count():
+    loop = run_until(make_loop(), 0.5)
+    try:
+        host = loop.host
+        t0 = time.monotonic()
+        host.step(loop.t + 0.02, 0.0, send_slot=t0 + 0.03)
+        assert time.monotonic() - t0 >= 0.03 and host.slot_misses == 0
+        t1 = time.monotonic()
+        host.step(loop.t + 0.04, 0.0, send_slot=t1 - 0.001)  # already past: sent at once, counted
+        assert time.monotonic() - t1 < 0.03 and host.slot_misses == 1
+    finally:
+        loop.close()
+
+
 def test_state_machine_table():
     sm = StateMachine()
     ok = dict(ego_valid=True, traffic_valid=True, traffic_stale=False, brake=False, steer_override=False)
@@ -270,6 +284,9 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(str(f))
     f.write_text('[monitor]\nbackend = "jit"\n')
     with pytest.raises(ConfigError, match="backend must be trace, compile or eager"):
+        load_config(str(f))
+    f.write_text('[loop]\nsend_offset = 0.02\n')
+    with pytest.raises(ConfigError, match="send_offset must be in"):
         load_config(str(f))
     f.write_text('[loop]\ncommand_rate_hz = "fast"\n')
     with pytest.raises(ConfigError, match="loop.command_rate_hz: must be a number"):

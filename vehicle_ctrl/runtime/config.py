@@ -86,12 +86,15 @@ class LoopSection:
     cpu_affinity: tuple[int, ...] = ()
     gc_freeze: bool = True
     route_complete_margin: float = 10.0  # m before the path end where the drive is complete
+    send_offset: float = 0.010  # s after each tick when its frames leave (a fixed send slot); 0: as soon as computed
 
     def __post_init__(self) -> None:
         if self.command_rate_hz not in (50.0, 100.0) or self.status_rate_hz != 10.0:
             raise ValueError("command_rate_hz must be 50 or 100 and status_rate_hz 10 (the DBC cycle times)")
         if not 0 <= self.sched_fifo_priority <= 99:
             raise ValueError("sched_fifo_priority must be in 0..99")
+        if not 0.0 <= self.send_offset < 1.0 / self.command_rate_hz:
+            raise ValueError(f"send_offset must be in [0, {1.0 / self.command_rate_hz:g}) s (within one command period)")
 
 
 @dataclass(frozen=True)

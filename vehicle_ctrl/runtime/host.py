@@ -6,6 +6,7 @@ runner (injected clock), so a case run records exactly what the car would.
 from __future__ import annotations
 
 import logging
+import time
 
 import can
 
@@ -28,6 +29,7 @@ class ControllerHost:
         self.sender = sender
         self.recorder = recorder
         self.error_since: dict[str, float | None] = {"rx": None, "tx": None}  # first of a run of bus errors
+        self.slot_misses = 0  # ticks whose frames were ready only after their send slot
 
     def drain_can(self, now: float) -> None:
         for _ in range(MAX_RX_PER_TICK):
@@ -52,9 +54,22 @@ class ControllerHost:
         if self.recorder:
             self.recorder.event("traffic", now, msg=raw)
 
-    def step(self, now: float, lag: float = 0.0) -> TickOutput:
-        """One controller tick: decide, send the frames through the guard, record, check bus health."""
+    def step(self, now: float, lag: float = 0.0, send_slot: float | None = None) -> TickOutput:
+        """One controller tick: decide, send the frames through the guard, record, check bus health.
+
+        `send_slot` (monotonic time): the frames leave at that instant, not
+        as soon as the tick is computed, so the frame period does not carry
+        the decision's compute time (which only every fifth tick has). A tick
+        computed past its slot sends at once and counts a slot miss. None:
+        send at once (the lock-step case runner, whose clock is simulated).
+        """
         out = self.controller.tick(now, lag)
+        if send_slot is not None:
+            wait = send_slot - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                self.slot_misses += 1
         self.emit(now, lag, out)
         if any(since is not None and now - since > BUS_GONE_AFTER for since in self.error_since.values()):
             self.emit(now, lag, TickOutput(transition=self.controller.fault(now, Reason.BUS_GONE)))
@@ -81,5 +96,5 @@ class ControllerHost:
 
     def stop_record(self, now: float, **extra) -> None:
         if self.recorder:
-            self.recorder.event("stop", now, counts=self.controller.counts, tx=dict(self.sender.stats),
+            self.recorder.event("stop", now, counts=self.controller.counts, slot_misses=self.slot_misses, tx=dict(self.sender.stats),
                                 rx_errors=dict(self.controller.reader.parser.errors), **extra)

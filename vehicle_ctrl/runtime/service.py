@@ -96,7 +96,8 @@ class Service:
             traffic = self.sub.poll()
             if traffic is not None:
                 self.host.take_traffic(traffic, msgpack.unpackb(self.sub.last_raw, raw=False), now)
-            out = self.host.step(now, lag)
+            slot = now + self.cfg.loop.send_offset if self.cfg.loop.send_offset > 0 else None
+            out = self.host.step(now, lag, slot)
             if out.ego_pose is not None:
                 self.pub.publish(out.ego_pose)
             if out.transition is not None:

@@ -96,8 +96,12 @@ class Hil:
         self.procs[name] = subprocess.Popen(self.t.wrap(cmd), cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True,
                                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
 
-    def write_configs(self, case_file: Path | None, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = ()) -> None:
-        """Configs for the three processes; without a case file the twin runs random traffic."""
+    def write_configs(self, case_file: Path | None, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = (),
+                      send_offset: float | None = None) -> None:
+        """Configs for the three processes; without a case file the twin runs random traffic.
+
+        `send_offset`: the controller's `[loop] send_offset` (None: its default).
+        """
         f = self.folder
         can_section = f'[can]\ninterface = "{self.t.interface}"\nchannel = "{self.t.channel}"\n'
         # This VM stalls processes for 100-160 ms even when idle (tests/test_hil.py measures it);
@@ -110,7 +114,9 @@ class Hil:
             + (f'case = "{case_file}"\n' if case_file else "flow_vph = 200.0\nwarmup_s = 30.0\n"))
         (f / "ctrl.toml").write_text(
             ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
-            f'[policy]\npath = "{REPO / HIL_POLICY}"\n[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n')
+            f'[policy]\npath = "{REPO / HIL_POLICY}"\n[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n'
+            + (f"send_offset = {send_offset}\n" if send_offset is not None else "")
+            + f'[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n')
         ecu = can_section + f'[vehicle]\nroute = "{route}"\nexit_lane = {lane}\nstart_s = 10.0\nstart_v = 0.0\ncommand_timeout = {COMMAND_TIMEOUT}\n'
         for t, action in driver:
             ecu += f'[[vehicle.driver]]\nt = {t}\naction = "{action}"\n'
