@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 
 from .geometry import APPROACH_HEADING, APPROACHES, MOVEMENTS, MOVEMENT_LANE, lane_point
-from .paths import TARGET_SPEED
+from .paths import TARGET_SPEED, PathTracker
 from .predictor import route_descriptor
 
 N_RELEVANT = 8
@@ -78,6 +79,32 @@ def build_observation(ego: torch.Tensor, tracking: torch.Tensor, vehicles: torch
 
 def speed_error(v_x: torch.Tensor) -> torch.Tensor:
     return v_x - TARGET_SPEED
+
+
+class Observer(torch.nn.Module):
+    """Ego state [6], path index (0-d long tensor), vehicles [8, 4] -> (observation [41], [lateral error, heading error, arc length]).
+
+    What the controller and the training env both compute every step, as one
+    module so it can be traced into one graph (`traced_observer`).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tracker = PathTracker(torch.float64)
+
+    def forward(self, state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lat, head, s = self.tracker.track(state[3], state[4], state[5], path)
+        obs = build_observation(state, torch.stack([lat, head, speed_error(state[0])]), vehicles)
+        return obs, torch.stack([lat, head, s])
+
+
+def traced_observer() -> torch.jit.ScriptModule:
+    """`Observer` traced once: the same functions with a fraction of eager mode's per-op overhead (float64)."""
+    state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64)
+    vehicles = torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 flags TorchScript as deprecated
+        return torch.jit.trace(Observer(), (state, torch.tensor(0), vehicles), check_trace=False)
 
 
 # Relevant-vehicle groups per ego movement: 4 groups of 2 slots, each a set of

@@ -26,8 +26,8 @@ from twin.world import SumoWorld, WorldConfig
 
 from ..core import constraints, dynamics, geometry
 from ..core.action import SIM_ACTION_SCALING
-from ..core.observation import N_RELEVANT, OBS_DIM, build_observation, select_relevant, speed_error
-from ..core.paths import STRAIGHT_LENGTH, PathTracker, get_path, path_index, reference_paths
+from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
+from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
 
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
@@ -75,11 +75,11 @@ class _Assess(torch.nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        self.tracker = PathTracker(torch.float64)
+        self.observer = Observer()
 
     def forward(self, state, u, path, veh8, veh_all):
-        lat, head, prog = self.tracker.track(state[3], state[4], state[5], path)
-        obs = build_observation(state, torch.stack([lat, head, speed_error(state[0])]), veh8)
+        obs, tracking = self.observer(state, path, veh8)
+        lat, head, prog = tracking.unbind()
         r = tracking_reward(state[0], lat, head, state[2], u[0], u[1])
         dist = constraints.pair_distances(state, veh_all)
         h_road = constraints.road_constraints(state)

@@ -18,8 +18,8 @@ import torch
 from ..can.codec import CanCodec
 from ..can.parser import EgoState, EgoStateReader
 from ..core.geometry import APPROACHES, MOVEMENTS
-from ..core.observation import build_observation, select_relevant, speed_error
-from ..core.paths import PathTracker, get_path, path_index
+from ..core.observation import select_relevant, traced_observer
+from ..core.paths import get_path, path_index
 from ..core.predictor import route_descriptor
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
@@ -66,7 +66,8 @@ class Controller:
         self.route = (config.route.movement, config.route.exit_lane)
         self.path_index = path_index(*self.route)
         self.path_length = get_path(*self.route).length
-        self.tracker = PathTracker(torch.float64)
+        self.observer = traced_observer()
+        self._path_tensor = torch.tensor(self.path_index)
         self.traffic: Traffic | None = None
         self.traffic_rx_t = -math.inf
         self.tick_period = 1.0 / config.loop.command_rate_hz
@@ -146,11 +147,10 @@ class Controller:
 
     def observation(self, ego: EgoState) -> np.ndarray:
         state = torch.tensor(ego.state_vector(), dtype=torch.float64)
-        lat, head, s = self.tracker.track(state[3], state[4], state[5], self.path_index)
         veh8, _, _ = select_relevant(ego.x, ego.y, self.route[0], self.traffic.arrays)
-        tracking = torch.stack([lat, head, speed_error(state[0])])
-        obs = build_observation(state, tracking, torch.from_numpy(veh8))
-        self._progress = float(s)
+        with torch.inference_mode():
+            obs, tracking = self.observer(state, self._path_tensor, torch.from_numpy(veh8))
+        self._progress = float(tracking[2])
         return obs.numpy().astype(np.float32)
 
     def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:
@@ -182,7 +182,7 @@ class Controller:
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, self.model_step)
         self.planned = Command(limited.steer, limited.accel, True)
         return {
-            "state": self.sm.state.name, "ego": ego.state_vector(), "obs": [round(float(x), 6) for x in obs],
+            "state": self.sm.state.name, "ego": ego.state_vector(), "obs": np.round(obs.astype(np.float64), 6).tolist(),
             "policy_action": [a0, a1], "proposed": list(proposed), "monitor": vrec,
             "limiter": limited.acted, "command": [limited.steer, limited.accel], "progress": self._progress,
             "traffic_seq": self.traffic.seq, "ego_age_ms": (t - ego.stamp) * 1000.0, "traffic_age_ms": (t - self.traffic_rx_t) * 1000.0,
