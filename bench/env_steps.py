@@ -1,7 +1,8 @@
 """Environment steps per second, 1 and 2 worker processes (Gymnasium AsyncVectorEnv), random actions.
 
 Prints JSON: steps_per_s per worker count (median of runs with spread), and
-the vehicles SUMO simulates. Target: 2,000 steps/s with 2 workers.
+SUMO alone in one process (step + reading the vehicles, no env work): the
+ceiling of one worker. Target: 2,000 steps/s with 2 workers.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median_spread  # noqa: E402
 
-from vehicle_ctrl.learn.env import EnvConfig, make_vector_env  # noqa: E402
+from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv, make_vector_env  # noqa: E402
 
 
 def measure(workers: int, steps: int, runs: int, config: EnvConfig) -> dict:
@@ -34,6 +35,28 @@ def measure(workers: int, steps: int, runs: int, config: EnvConfig) -> dict:
     return median_spread(rates)
 
 
+def sumo_ceiling(steps: int, runs: int, config: EnvConfig) -> dict:
+    """Steps/s of SUMO alone in one process (step + reading every vehicle), the env's floor cost.
+
+    The same world as the env's (flow, warm-up, held light), with the ego
+    parked at its start: the rate no env worker can exceed, measured in the
+    same run as the env figures.
+    """
+    env = IntersectionEnv(config)
+    env.reset(seed=0)
+    rates = []
+    try:
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                env.world.step()
+                env.world.traffic_arrays()
+            rates.append(steps / (time.perf_counter() - t0))
+    finally:
+        env.close()
+    return median_spread(rates)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=4000)
@@ -47,6 +70,10 @@ def main() -> None:
         out["steps_per_s"][str(workers)] = r["median"]
         out[f"runs_{workers}"] = r
     out["speedup_2_vs_1"] = out["steps_per_s"]["2"] / out["steps_per_s"]["1"]
+    ceiling = sumo_ceiling(args.steps, args.runs, config)
+    out["sumo_alone_steps_per_s"] = ceiling["median"]
+    out["runs_sumo_alone"] = ceiling
+    out["env_1_worker_share_of_sumo_alone"] = out["steps_per_s"]["1"] / ceiling["median"]
     emit(out)
 
 
