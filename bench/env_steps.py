@@ -1,6 +1,9 @@
 """Environment steps per second, 1 and 2 worker processes (Gymnasium AsyncVectorEnv), random actions.
 
-Prints JSON: steps_per_s per worker count (median of runs with spread), and
+Prints JSON: steps_per_s per worker count (median of runs with spread) for
+Gymnasium's AsyncVectorEnv (one pipe round trip per step) and for the
+training sampler's rollout workers (policy in each worker, one message per
+segment; `rollout_steps_per_s`), and
 SUMO alone in one process (step + reading the vehicles, no env work): the
 ceiling of one worker. Target: 2,000 steps/s with 2 workers.
 """
@@ -17,6 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median_spread  # noqa: E402
 
 from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv, make_vector_env  # noqa: E402
+from vehicle_ctrl.learn.networks import GaussianPolicy  # noqa: E402
+from vehicle_ctrl.learn.rollout import RolloutWorkers  # noqa: E402
 
 
 def measure(workers: int, steps: int, runs: int, config: EnvConfig) -> dict:
@@ -32,6 +37,22 @@ def measure(workers: int, steps: int, runs: int, config: EnvConfig) -> dict:
             rates.append(steps / (time.perf_counter() - t0))
     finally:
         envs.close()
+    return median_spread(rates)
+
+
+def measure_rollout(workers: int, steps: int, runs: int, config: EnvConfig) -> dict:
+    """Steps/s of the training sampler: rollout workers sampling from an (untrained) policy in-process."""
+    pool = RolloutWorkers(workers, config, seed=0)
+    policy = GaussianPolicy()
+    rates = []
+    try:
+        pool.collect(policy, 50)  # warm-up
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            pool.collect(policy, steps // workers)
+            rates.append(steps / (time.perf_counter() - t0))
+    finally:
+        pool.close()
     return median_spread(rates)
 
 
@@ -70,6 +91,12 @@ def main() -> None:
         out["steps_per_s"][str(workers)] = r["median"]
         out[f"runs_{workers}"] = r
     out["speedup_2_vs_1"] = out["steps_per_s"]["2"] / out["steps_per_s"]["1"]
+    out["rollout_steps_per_s"] = {}
+    for workers in (1, 2):
+        r = measure_rollout(workers, args.steps, args.runs, config)
+        out["rollout_steps_per_s"][str(workers)] = r["median"]
+        out[f"runs_rollout_{workers}"] = r
+    out["rollout_vs_vector_2_workers"] = out["rollout_steps_per_s"]["2"] / out["steps_per_s"]["2"]
     ceiling = sumo_ceiling(args.steps, args.runs, config)
     out["sumo_alone_steps_per_s"] = ceiling["median"]
     out["runs_sumo_alone"] = ceiling

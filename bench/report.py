@@ -140,12 +140,20 @@ def twin_lockstep(d: dict) -> list[str]:
 
 
 def env_steps(d: dict) -> list[str]:
+    best = max(d["steps_per_s"]["2"], d["rollout_steps_per_s"]["2"])
     return ["## Training environment steps", "",
-            f"The Gymnasium environment on SUMO (libsumo) at {d['flow_vph']:g} veh/h per O-D pair, random actions, "
+            f"The Gymnasium environment on SUMO (libsumo) at {d['flow_vph']:g} veh/h per O-D pair, "
             "vectorised over worker processes. `.venv/bin/python bench/env_steps.py`", "",
-            f"- 1 worker: {_spread(d['runs_1'], '{:.0f}')} steps/s",
-            f"- 2 workers: {_spread(d['runs_2'], '{:.0f}')} steps/s (x{d['speedup_2_vs_1']:.2f}); "
-            f"target {d['target_2_workers']}: {_met(d['steps_per_s']['2'] >= d['target_2_workers'])}", "", _provenance(d)]
+            "| workers | Gymnasium AsyncVectorEnv, random actions | rollout workers (the training sampler), policy in each worker |",
+            "|---|---|---|",
+            f"| 1 | {_spread(d['runs_1'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_1'], '{:.0f}')} steps/s |",
+            f"| 2 | {_spread(d['runs_2'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_2'], '{:.0f}')} steps/s |", "",
+            f"2 vs 1 AsyncVectorEnv workers: x{d['speedup_2_vs_1']:.2f}; rollout workers vs AsyncVectorEnv with 2 workers: "
+            f"x{d['rollout_vs_vector_2_workers']:.2f}. Target {d['target_2_workers']} steps/s with 2 workers: "
+            f"{_met(best >= d['target_2_workers'])} ({best:.0f}).",
+            f"SUMO alone in one process (its step and reading every vehicle, no env work), the ceiling of one worker: "
+            f"{_spread(d['runs_sumo_alone'], '{:.0f}')} steps/s; one AsyncVectorEnv worker reaches "
+            f"{d['env_1_worker_share_of_sumo_alone']:.0%} of it.", "", _provenance(d)]
 
 
 def training(d: dict) -> list[str]:

@@ -139,6 +139,31 @@ def test_vector_env_in_processes():
         envs.close()
 
 
+def test_rollout_workers_return_consistent_reproducible_segments():
+    from vehicle_ctrl.learn.rollout import RolloutWorkers
+
+    policy = GaussianPolicy()
+    torch.manual_seed(0)
+    batches = []
+    for _ in range(2):  # the same seed twice: the same segments
+        workers = RolloutWorkers(2, dataclasses.replace(FAST, max_steps=40), seed=11)
+        try:
+            batches.append(workers.collect(policy, 90))
+        finally:
+            workers.close()
+    (buf, episodes), (again, _) = batches
+    assert buf["obs"].shape == (90, 2, 41) and buf["model_states"].shape == (90, 2, 55)
+    for k in buf:
+        np.testing.assert_array_equal(buf[k], again[k])
+    done = buf["dones"].astype(bool)
+    assert len(episodes) == int(done.sum()) >= 2  # episodes of at most 40 steps in 90
+    # Within an episode, the next observation is the following step's observation.
+    same = ~done[:-1]
+    np.testing.assert_array_equal(buf["next_obs"][:-1][same], buf["obs"][1:][same])
+    assert np.all(np.abs(buf["actions"]) < 10) and np.isfinite(buf["logp"]).all()
+    assert {e.outcome for e in episodes} <= {"collision", "left_road", "red_light", "reached", "time_limit"}
+
+
 def _model_states(env, n=6):
     env.reset(seed=5, options={"route": ("left", 0)})
     states = []

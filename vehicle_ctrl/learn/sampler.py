@@ -1,7 +1,7 @@
-"""Trajectory sampling from the vectorised environment with the Gaussian policy.
+"""Trajectory batches for the learners: (steps, envs) arrays from the rollout workers, and episode statistics.
 
-Fills preallocated (steps, envs) buffers (CleanRL style) and keeps episode
-statistics: return, cost (violating steps), violation distance, outcome.
+Statistics per ended episode: return, cost (violating steps), the paper's
+violation distance, outcome.
 """
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .env import MODEL_STATE_DIM
 from .networks import GaussianPolicy
+from .rollout import RolloutWorkers
 
 
 @dataclass
@@ -53,57 +53,21 @@ class EpisodeStats:
 
 
 class Sampler:
-    def __init__(self, envs, seed: int) -> None:
-        self.envs = envs
-        self.n = envs.num_envs
-        obs, info = envs.reset(seed=seed)
-        self.obs = obs
-        self.model_state = np.stack(info["model_state"]).astype(np.float32)
-        self.ep_ret = np.zeros(self.n)
-        self.ep_cost = np.zeros(self.n)
-        self.ep_viol = np.zeros(self.n)
-        self.ep_len = np.zeros(self.n, dtype=int)
+    """Segments from the rollout workers as one Batch, with the statistics of the episodes that ended in them."""
+
+    def __init__(self, workers: RolloutWorkers) -> None:
+        self.workers = workers
+        self.n = workers.num_envs
         self.total_steps = 0
 
-    @torch.no_grad()
     def collect(self, policy: GaussianPolicy, steps: int) -> tuple[Batch, EpisodeStats]:
-        T, N = steps, self.n
-        buf = {k: np.zeros((T, N) + shape, dtype=np.float32) for k, shape in
-               (("obs", (41,)), ("actions", (2,)), ("logp", ()), ("rewards", ()), ("costs", ()), ("dones", ()),
-                ("terminated", ()), ("model_states", (MODEL_STATE_DIM,)), ("next_obs", (41,)))}
+        buf, episodes = self.workers.collect(policy, steps)
         stats = EpisodeStats()
-        for t in range(T):
-            obs_t = torch.from_numpy(self.obs)
-            dist = policy.distribution(obs_t)
-            act = dist.sample()
-            buf["obs"][t], buf["actions"][t] = self.obs, act.numpy()
-            buf["logp"][t] = dist.log_prob(act).sum(-1).numpy()
-            buf["model_states"][t] = self.model_state
-            obs, reward, term, trunc, info = self.envs.step(act.clamp(-1, 1).numpy())
-            done = term | trunc
-            # Same-step autoreset: for finished envs, obs/info already belong to the next episode
-            # and the last step's observation and info are under final_obs / final_info.
-            final = info.get("final_info", {})
-            cost = np.where(done, final.get("cost", np.zeros(N)), info.get("cost", np.zeros(N))).astype(np.float64)
-            viol = np.where(done, final.get("violation", np.zeros(N)), info.get("violation", np.zeros(N))).astype(np.float64)
-            buf["rewards"][t], buf["costs"][t] = reward, cost
-            buf["dones"][t], buf["terminated"][t] = done, term
-            buf["next_obs"][t] = obs
-            for i in np.flatnonzero(done):
-                buf["next_obs"][t, i] = info["final_obs"][i]
-            self.ep_ret += reward
-            self.ep_cost += cost
-            self.ep_viol += viol
-            self.ep_len += 1
-            for i in np.flatnonzero(done):
-                stats.returns.append(float(self.ep_ret[i]))
-                stats.costs.append(float(self.ep_cost[i]))
-                stats.violations.append(float(self.ep_viol[i]))
-                stats.lengths.append(int(self.ep_len[i]))
-                stats.outcomes[final["outcome"][i]] += 1
-                self.ep_ret[i] = self.ep_cost[i] = self.ep_viol[i] = 0.0
-                self.ep_len[i] = 0
-            self.obs = obs
-            self.model_state = np.stack(info["model_state"]).astype(np.float32)
-        self.total_steps += T * N
+        for e in episodes:
+            stats.returns.append(e.ret)
+            stats.costs.append(e.cost)
+            stats.violations.append(e.violation)
+            stats.lengths.append(e.length)
+            stats.outcomes[e.outcome] += 1
+        self.total_steps += steps * self.n
         return Batch(**{k: torch.from_numpy(v) for k, v in buf.items()}), stats

@@ -21,8 +21,9 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from .cpo import CpoConfig, CpoLearner
-from .env import EnvConfig, make_vector_env
+from .env import EnvConfig
 from .gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
+from .rollout import RolloutWorkers
 from .sampler import Sampler
 from .update import TrustRegionConfig
 
@@ -75,13 +76,13 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
         iteration, steps_done, wall_before = state["iteration"], state["steps"], state.get("wall_s", 0.0)
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
-    envs = make_vector_env(cfg.envs, cfg.env)
+    workers = RolloutWorkers(cfg.envs, cfg.env, cfg.seed + iteration * 1000)
     writer = SummaryWriter(str(out / "tb"))
     metrics = open(out / "metrics.jsonl", "a" if resume else "w")
     start = time.perf_counter()
     last: dict = {}
     try:
-        sampler = Sampler(envs, cfg.seed + iteration * 1000)
+        sampler = Sampler(workers)
         per_env = cfg.steps_per_iter // cfg.envs
         bar = tqdm(total=cfg.steps, initial=steps_done, unit="step", desc=cfg.algo, disable=not progress)
         while steps_done < cfg.steps:
@@ -118,5 +119,5 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     finally:
         metrics.close()
         writer.close()
-        envs.close()
+        workers.close()
     return last
