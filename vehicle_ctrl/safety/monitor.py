@@ -197,14 +197,17 @@ class GcbfMonitor:
     def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
         """Worst margin per candidate [K] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
         c = self.config
-        h_now = self._constraints(ego, vehicles)  # [C]
         future_veh = predictor.predict(vehicles, routes, c.m, c.dt)  # [m, N, 4]
-        states, s = [], ego.expand(actions.shape[0], 6)
+        k = actions.shape[0]
+        states, s = [ego.expand(k, 6)], ego.expand(k, 6)
         for _ in range(c.m):
             s = dynamics.step(s, actions, self.params, c.dt)
             states.append(s)
-        traj = torch.stack(states, dim=1)  # [K, m, 6]
-        h_path = self._constraints(traj, future_veh)  # [K, m, C], broadcast over candidates
+        traj = torch.stack(states, dim=1)  # [K, 1 + m, 6]: now, then the m predicted steps
+        # Now and the path in one evaluation (the per-op cost dominates, not the size).
+        h_all = self._constraints(traj, torch.cat([vehicles.unsqueeze(0), future_veh]))  # [K, 1 + m, C]
+        h_now, h_path = h_all[:, 0], h_all[:, 1:]
+        traj = traj[:, 1:]
         gcbf = h_path[:, -1] - self.decay * h_now  # [K, C]
         worst = torch.maximum(gcbf, h_path.amax(dim=1))  # [K, C]
         if c.backup_horizon > 0:
