@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every benchmark, one after the other (never in parallel: they would measure each other),
 # each writing its JSON to docs/bench/, then docs/performance.md from them.
-#   bench/all.sh            # about 25 minutes, with the 10-minute soak
+#   bench/all.sh            # about 30 minutes, with the 10-minute soak and a 2-minute baseline soak
 #   SOAK_MINUTES=1 bench/all.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,4 +16,6 @@ run env_steps
 run case_runs
 run training --iters 4
 run soak --minutes "${SOAK_MINUTES:-10}"
+echo "bench: soak_send_at_once" >&2  # the baseline: frames sent as soon as each tick is computed
+"$PY" bench/soak.py --minutes 2 --send-offset 0 > "$OUT/soak_send_at_once.json.tmp" && mv "$OUT/soak_send_at_once.json.tmp" "$OUT/soak_send_at_once.json"
 "$PY" bench/report.py

@@ -102,32 +102,44 @@ def monitor(d: dict) -> list[str]:
 
 def soak(d: dict) -> list[str]:
     p, s = d["period_ms"], d["machine_sleep_10ms_latency_ms"]
-    return [f"## Soak: {d['minutes']:g} minutes, three processes on a real bus", "",
-            f"vehicle-twin (random traffic), ecu-sim and vehicle-ctrl as separate processes, {d['transport']}; "
-            f"the CONTROL_CMD stamps are taken by a `can.logger` process on the bus. `.venv/bin/python bench/soak.py --minutes {d['minutes']:g}`", "",
-            "| figure | value | target |", "|---|---|---|",
-            f"| CONTROL_CMD frames | {d['command_frames']} | |",
-            f"| period p50 / mean | {_ms(p['p50'])} / {_ms(p['mean'])} | 20 ms |",
-            f"| p99 \\|period - 20 ms\\| | {_ms(p['p99_abs_dev'])} | <= 1 ms: {_met(p['p99_abs_dev'] <= 1.0)} |",
-            f"| max period | {_ms(p['max'])} | |",
-            f"| gaps over 2 periods | {d['gaps_over_2_periods']} ({d['gap_share']:.2%}) | none: {_met(d['gaps_over_2_periods'] == 0)} |",
-            f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
-            f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
-            f"| decision compute p50 / p99 | {_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
-            f"| age of newest ego state at decision p50 / p99 | {_ms(d['ego_age_ms']['p50'])} / {_ms(d['ego_age_ms']['p99'])} | |",
-            f"| age of newest twin message at decision p50 / p99 | {_ms(d['traffic_age_ms']['p50'])} / {_ms(d['traffic_age_ms']['p99'])} | |",
-            f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / {d['controller_rss_kib']['end']} / "
-            f"{d['controller_rss_kib']['growth']} KiB | |",
-            f"| controller RSS growth over the second half | {d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
-            f"| baseline: plain 10 ms sleep, p50 / p99 / max wake-up | {_ms(s['p50'])} / {_ms(s['p99'])} / {_ms(s['max'])} | |",
-            "", "The frame schedule is absolute (no drift), so the mean period is 20 ms whatever the stalls. "
-            "The periods are stamped where the logger process receives the frames (python-can udp_multicast, a normal-priority "
-            "Python process sharing the 2 cores with SUMO and the ECU), so their spread includes the receiver's scheduling; the "
-            "sender's own punctuality is the tick lag (the SCHED_FIFO loop's lateness at each tick). The ego-state age counts "
-            "from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), so it "
-            "cannot see the up-to-one-tick wait in the socket; the twin-message age is measured from its receipt likewise. "
-            "The period targets are for the car PC (PREEMPT_RT, SocketCAN with kernel stamps), not for this VM.",
-            "", _provenance(d)]
+    slot = d.get("send_offset_s")
+    slot_text = f"{slot * 1000:g} ms" if slot is not None else "the default 10 ms"
+    lines = [f"## Soak: {d['minutes']:g} min, three processes on a real bus", "",
+             f"vehicle-twin (random traffic), ecu-sim and vehicle-ctrl as separate processes, {d['transport']}; "
+             f"the CONTROL_CMD periods come from a `can.logger` process on the bus. Frames leave at the send slot, "
+             f"{slot_text} after each tick. `.venv/bin/python bench/soak.py --minutes {d['minutes']:g}`", "",
+             "| figure | value | target |", "|---|---|---|",
+             f"| CONTROL_CMD frames | {d['command_frames']} | |",
+             f"| period p50 / mean | {_ms(p['p50'])} / {_ms(p['mean'])} | 20 ms |",
+             f"| p99 \\|period - 20 ms\\| | {_ms(p['p99_abs_dev'])} | <= 1 ms: {_met(p['p99_abs_dev'] <= 1.0)} |",
+             f"| max period | {_ms(p['max'])} | |",
+             f"| gaps over 2 periods | {d['gaps_over_2_periods']} ({d['gap_share']:.2%}) | none: {_met(d['gaps_over_2_periods'] == 0)} |",
+             f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
+             f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
+             f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
+             f"| decision compute p50 / p99 | {_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
+             f"| age of newest ego state at decision p50 / p99 | {_ms(d['ego_age_ms']['p50'])} / {_ms(d['ego_age_ms']['p99'])} | |",
+             f"| age of newest twin message at decision p50 / p99 | {_ms(d['traffic_age_ms']['p50'])} / {_ms(d['traffic_age_ms']['p99'])} | |",
+             f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / {d['controller_rss_kib']['end']} / "
+             f"{d['controller_rss_kib']['growth']} KiB | |",
+             f"| controller RSS growth over the second half | {d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
+             f"| baseline: plain 10 ms sleep, p50 / p99 / max wake-up | {_ms(s['p50'])} / {_ms(s['p99'])} / {_ms(s['max'])} | |"]
+    base = d.get("baseline")
+    if base:
+        bp = base["period_ms"]
+        lines += ["", f"Baseline in the same session, frames sent as soon as each tick is computed (`--send-offset 0`, "
+                      f"{base['minutes']:g} min): p99 |period - 20 ms| {_ms(bp['p99_abs_dev'])} (send slot: {_ms(p['p99_abs_dev'])}, "
+                      f"x{bp['p99_abs_dev'] / max(p['p99_abs_dev'], 1e-9):.1f}), max {_ms(bp['max'])}, "
+                      f"{base['gaps_over_2_periods']} gaps over 2 periods."]
+    lines += ["", "The frame schedule is absolute (no drift), so the mean period is 20 ms whatever the stalls. python-can's "
+                  "udp_multicast stamps each frame with the kernel's receive time (SO_TIMESTAMPNS), so the periods are the "
+                  "sender's, not the logger's scheduling. Without the send slot, every fifth tick (the one with the decision) "
+                  "left late by its compute time and the next one early; with it, what is left is the VM stalling the "
+                  "SCHED_FIFO loop (see the sleep baseline: this VM has no real-time kernel). The ego-state age counts "
+                  "from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), so it "
+                  "cannot see the up-to-one-tick wait in the socket; the twin-message age is measured from its receipt likewise.",
+              "", _provenance(d)]
+    return lines
 
 
 def twin_lockstep(d: dict) -> list[str]:
@@ -187,6 +199,8 @@ def main() -> None:
     lines = [INTRO]
     for name, render in SECTIONS:
         data = _load(Path(args.bench), name)
+        if name == "soak" and data:
+            data["baseline"] = _load(Path(args.bench), "soak_send_at_once")
         lines += render(data) if data else [f"## {name}", "", f"Not measured yet: run `bench/{name}.py` (see bench/all.sh).", ""]
     Path(args.out).write_text("\n".join(lines))
     print(f"wrote {args.out}")
