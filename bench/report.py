@@ -120,7 +120,9 @@ def soak(d: dict) -> list[str]:
              f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
              f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
              f"| decision compute p50 / p99 | {_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
-             f"| age of newest ego state at decision p50 / p99 | {_ms(d['ego_age_ms']['p50'])} / {_ms(d['ego_age_ms']['p99'])} | |",
+             f"| age of newest ego state at decision p50 / p99 (loop clock) | {_ms(d['ego_age_ms']['p50'])} / {_ms(d['ego_age_ms']['p99'])} | |",
+             (f"| age of newest ego frame at decision, from its kernel receive stamp, p50 / p99 | {_ms(d['ego_frame_age_ms']['p50'])} / "
+              f"{_ms(d['ego_frame_age_ms']['p99'])} | |" if d.get("ego_frame_age_ms") else "| age of newest ego frame from its receive stamp | not measured | |"),
              f"| age of newest twin message at decision p50 / p99 | {_ms(d['traffic_age_ms']['p50'])} / {_ms(d['traffic_age_ms']['p99'])} | |",
              f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / {d['controller_rss_kib']['end']} / "
              f"{d['controller_rss_kib']['growth']} KiB | |",
@@ -137,9 +139,10 @@ def soak(d: dict) -> list[str]:
                   "udp_multicast stamps each frame with the kernel's receive time (SO_TIMESTAMPNS), so the periods are the "
                   "sender's, not the logger's scheduling. Without the send slot, every fifth tick (the one with the decision) "
                   "left late by its compute time and the next one early; with it, what is left is the VM stalling the "
-                  "SCHED_FIFO loop (see the sleep baseline: this VM has no real-time kernel). The ego-state age counts "
-                  "from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), so it "
-                  "cannot see the up-to-one-tick wait in the socket; the twin-message age is measured from its receipt likewise.",
+                  "SCHED_FIFO loop (see the sleep baseline: this VM has no real-time kernel). The ego-state age on the loop clock "
+                  "counts from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), so it "
+                  "cannot see the wait in the socket; the ego frame's age from its kernel receive stamp (python-can's timestamp, "
+                  "wall clock) does. The twin-message age is measured from its receipt.",
               "", _provenance(d)]
     return lines
 

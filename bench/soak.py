@@ -3,7 +3,8 @@
 Measures on the bus (a logger process): the CONTROL_CMD period (p50, p99
 |period - 20 ms|, max, share of gaps over 2 periods); from the controller's
 recording: decision deadline misses, ticks, the age of the newest ego state
-and twin message at each decision; from /proc: the controller's RSS every
+and twin message at each decision (and the newest ego frame's age from its
+kernel receive stamp, which sees the wait in the socket); from /proc: the controller's RSS every
 5 s (growth overall and over the second half, after warm-up). Prints JSON.
 Needs vcan0, or root for the private network namespace (udp_multicast),
 like the HIL tests. The machine's own
@@ -101,6 +102,8 @@ def main() -> None:
             ticks = [e for e in events if e["k"] == "tick"]
             decisions = [e for e in events if e["k"] == "decision"]
             lags = np.array([e["lag"] for e in ticks])
+            decision_t = {d["t"] for d in decisions}
+            frame_age = [e["ego_frame_age_ms"] for e in ticks if e["t"] in decision_t and "ego_frame_age_ms" in e]
             stop = next((e for e in events if e["k"] == "stop"), {})
             base_a = np.array(base)
             emit({
@@ -112,6 +115,7 @@ def main() -> None:
                 "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"),
                 "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},
                 "decisions": len(decisions),
+                "ego_frame_age_ms": {"p50": float(np.median(frame_age)), "p99": float(np.percentile(frame_age, 99)), "n": len(frame_age)} if frame_age else None,
                 "ego_age_ms": {"p50": float(np.median([d["ego_age_ms"] for d in decisions])), "p99": float(np.percentile([d["ego_age_ms"] for d in decisions], 99))},
                 "traffic_age_ms": {"p50": float(np.median([d["traffic_age_ms"] for d in decisions])), "p99": float(np.percentile([d["traffic_age_ms"] for d in decisions], 99))},
                 "decision_compute_ms": {"p50": float(np.median([d["compute_ms"] for d in decisions])), "p99": float(np.percentile([d["compute_ms"] for d in decisions], 99))},

@@ -218,6 +218,34 @@ def test_frames_leave_at_their_send_slot_and_late_ticks_count():
         loop.close()
 
 
+def test_host_tracks_the_receive_stamp_of_the_newest_ego_frame():
+    import can
+
+    from vehicle_ctrl.can.tx import Packer
+    from vehicle_ctrl.runtime.host import ControllerHost
+
+    loop = run_until(make_loop(), 0.2)
+    rx = can.Bus(interface="virtual", channel="stamp-test")
+    tx = can.Bus(interface="virtual", channel="stamp-test")
+    try:
+        host = ControllerHost(loop.controller, rx, loop.sender, None, wall_clock=True)
+        packer = Packer(CanCodec())
+        before = time.time()
+        frame_id, data = packer.pack("EGO_MOTION", {"VX": 5.0})
+        tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        host.drain_can(loop.t)
+        assert host.newest_ego_stamp is not None and before <= host.newest_ego_stamp <= time.time()
+        stamp = host.newest_ego_stamp
+        frame_id, data = packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
+        tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))  # not an ego input
+        host.drain_can(loop.t)
+        assert host.newest_ego_stamp == stamp
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+        loop.close()
+
+
 def test_state_machine_table():
     sm = StateMachine()
     ok = dict(ego_valid=True, traffic_valid=True, traffic_stale=False, brake=False, steer_override=False)

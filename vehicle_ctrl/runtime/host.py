@@ -23,13 +23,19 @@ MAX_RX_PER_TICK = 500
 
 
 class ControllerHost:
-    def __init__(self, controller: Controller, bus: can.BusABC, sender: GuardedSender, recorder: Recorder | None) -> None:
+    def __init__(self, controller: Controller, bus: can.BusABC, sender: GuardedSender, recorder: Recorder | None,
+                 wall_clock: bool = False) -> None:
+        """`wall_clock`: the bus stamps frames on the wall clock (a real bus), so the age of the newest
+        ego frame (its receive stamp to the decision) can be measured and recorded with each tick."""
         self.controller = controller
         self.bus = bus
         self.sender = sender
         self.recorder = recorder
+        self.wall_clock = wall_clock
         self.error_since: dict[str, float | None] = {"rx": None, "tx": None}  # first of a run of bus errors
         self.slot_misses = 0  # ticks whose frames were ready only after their send slot
+        self.newest_ego_stamp: float | None = None  # the bus's receive stamp of the newest ego frame
+        self._ego_ids = set(controller.reader.parser.states)
 
     def drain_can(self, now: float) -> None:
         for _ in range(MAX_RX_PER_TICK):
@@ -42,6 +48,8 @@ class ControllerHost:
             if msg is None:
                 break
             data = bytes(msg.data)
+            if msg.arbitration_id in self._ego_ids and not msg.is_error_frame:
+                self.newest_ego_stamp = max(self.newest_ego_stamp or msg.timestamp, msg.timestamp)
             self.controller.on_can(now, msg.arbitration_id, data, msg.is_error_frame)
             if self.recorder:
                 self.recorder.frame(now, msg.arbitration_id, data, True, msg.is_error_frame)
@@ -63,6 +71,7 @@ class ControllerHost:
         computed past its slot sends at once and counts a slot miss. None:
         send at once (the lock-step case runner, whose clock is simulated).
         """
+        ego_age = time.time() - self.newest_ego_stamp if self.wall_clock and self.newest_ego_stamp is not None else None
         out = self.controller.tick(now, lag)
         if send_slot is not None:
             wait = send_slot - time.monotonic()
@@ -70,12 +79,12 @@ class ControllerHost:
                 time.sleep(wait)
             else:
                 self.slot_misses += 1
-        self.emit(now, lag, out)
+        self.emit(now, lag, out, ego_age)
         if any(since is not None and now - since > BUS_GONE_AFTER for since in self.error_since.values()):
             self.emit(now, lag, TickOutput(transition=self.controller.fault(now, Reason.BUS_GONE)))
         return out
 
-    def emit(self, now: float, lag: float, out: TickOutput) -> None:
+    def emit(self, now: float, lag: float, out: TickOutput, ego_age: float | None = None) -> None:
         errors_before = self.sender.stats["send_error"]
         for name, values in out.frames:
             msg = self.sender.send(name, values, now)
@@ -85,7 +94,8 @@ class ControllerHost:
         self.error_since["tx"] = (self.error_since["tx"] or now) if failed else None
         if self.recorder:
             if out.frames:
-                self.recorder.event("tick", now, lag=lag)
+                extra = {"ego_frame_age_ms": round(ego_age * 1000.0, 3)} if ego_age is not None else {}
+                self.recorder.event("tick", now, lag=lag, **extra)
             if out.decision is not None:
                 self.recorder.event("decision", now, **out.decision)
         if out.transition is not None:

@@ -74,7 +74,7 @@ class Service:
         now = time.monotonic()
         self.controller = Controller(cfg, policy, codec, now)
         self.recorder = Recorder(resolve(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
-        self.host = ControllerHost(self.controller, bus, self.sender, self.recorder)
+        self.host = ControllerHost(self.controller, bus, self.sender, self.recorder, wall_clock=True)
         self.notifier = Notifier()
         self.ready = False
         self.last_watchdog = 0.0
