@@ -163,7 +163,8 @@ class _Selection:
     pad_routes: np.ndarray  # [8, 2]
 
 
-ROUTE_TABLE = np.array([[route_descriptor(a, m) for m in MOVEMENTS] for a in APPROACHES])  # [approach, movement, 2]
+# Predictor route descriptors for every (approach, movement) code pair: [4, 3, 2].
+ROUTE_TABLE = np.array([[route_descriptor(a, m) for m in MOVEMENTS] for a in APPROACHES])
 
 
 @lru_cache(maxsize=None)

@@ -91,9 +91,9 @@ class _Assess(torch.nn.Module):
 def _traced_kernels():
     """`_advance` and `_Assess` traced once per process.
 
-    The env is dominated by per-op overhead on tiny tensors (about 150 ops a
-    step); the traced graphs run the same core functions about 5x faster
-    than eager mode (tests/test_learn.py checks they agree with it). The
+    The env is dominated by per-op overhead on tiny tensors (about 180 ops a
+    step); the traced graphs run the same core functions in less than half
+    of eager mode's time (tests/test_learn.py checks they agree with it). The
     number of vehicles varies per step: every op in the graph is shape-generic.
     """
     state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)

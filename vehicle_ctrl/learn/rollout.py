@@ -53,12 +53,11 @@ class _Segments:
         buf = {k: np.zeros((steps,) + shape, dtype=np.float32) for k, shape in FIELDS}
         episodes = []
         for t in range(steps):
-            mean = self.policy.mean(torch.from_numpy(self.obs)[None])[0]
-            std = self.policy.log_std.exp()
-            act = mean + std * torch.randn(mean.shape, generator=self.generator)
-            buf["obs"][t], buf["actions"][t], buf["model_states"][t] = self.obs, act.numpy(), self.model_state
-            buf["logp"][t] = float(torch.distributions.Normal(mean, std).log_prob(act).sum())
-            obs, reward, terminated, truncated, info = self.env.step(act.clamp(-1.0, 1.0).numpy())
+            dist = self.policy.distribution(torch.from_numpy(self.obs)[None])
+            act = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=self.generator)  # seeded per worker
+            buf["obs"][t], buf["actions"][t], buf["model_states"][t] = self.obs, act[0].numpy(), self.model_state
+            buf["logp"][t] = float(dist.log_prob(act).sum())
+            obs, reward, terminated, truncated, info = self.env.step(act[0].clamp(-1.0, 1.0).numpy())
             done = terminated or truncated
             buf["rewards"][t], buf["costs"][t], buf["dones"][t], buf["terminated"][t] = reward, info["cost"], done, terminated
             buf["next_obs"][t] = obs

@@ -57,8 +57,6 @@ class Sampler:
 
     def __init__(self, workers: RolloutWorkers) -> None:
         self.workers = workers
-        self.n = workers.num_envs
-        self.total_steps = 0
 
     def collect(self, policy: GaussianPolicy, steps: int) -> tuple[Batch, EpisodeStats]:
         buf, episodes = self.workers.collect(policy, steps)
@@ -69,5 +67,4 @@ class Sampler:
             stats.violations.append(e.violation)
             stats.lengths.append(e.length)
             stats.outcomes[e.outcome] += 1
-        self.total_steps += steps * self.n
         return Batch(**{k: torch.from_numpy(v) for k, v in buf.items()}), stats

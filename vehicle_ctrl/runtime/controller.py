@@ -17,10 +17,8 @@ import torch
 
 from ..can.codec import CanCodec
 from ..can.parser import EgoState, EgoStateReader
-from ..core.geometry import APPROACHES, MOVEMENTS
-from ..core.observation import select_relevant, traced_observer
+from ..core.observation import ROUTE_TABLE, select_relevant, traced_observer
 from ..core.paths import get_path, path_index
-from ..core.predictor import route_descriptor
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
 from ..twin_link.schema import EgoPose, Traffic
@@ -28,8 +26,6 @@ from .config import ControllerConfig
 from .policy import LoadedPolicy
 from .state_machine import Health, Reason, State, StateMachine, Transition
 
-# Predictor route descriptors for every (approach, movement) code pair: [4, 3, 2].
-ROUTE_TABLE = np.array([[route_descriptor(a, m) for m in MOVEMENTS] for a in APPROACHES])
 MONITOR_CODES = {PASSED: 0, "replaced": 1, FALLBACK: 2}
 
 
