@@ -1,7 +1,10 @@
-"""GCBF monitor decision time: pass case and replace case, traced (used) vs eager evaluation.
+"""GCBF monitor decision time: pass case and replace case, per backend.
 
-The pass case runs the single-action pass only; the replace case runs it
-and then the batched pass over all candidates.
+Every decision is one batched pass over the policy's action and the whole
+candidate grid; the cases differ in what the monitor then does with it.
+Backends: trace (the embedded default), eager (the same functions
+uninterpreted: the baseline), compile (AOTInductor, what the car config uses;
+--compile, builds its package on the first run, about a minute).
 
 Prints JSON with p50_ms / p99_ms per case; each figure is the median over
 `--runs` runs of `--n` decisions, with the spread across runs.
@@ -50,7 +53,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--compile", action="store_true", help="also measure backend='compile' (torch.compile; ~30 s to build)")
+    ap.add_argument("--compile", action="store_true", help="also measure backend='compile' (AOTInductor; about a minute to build once)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     traced = GcbfMonitor()
@@ -58,9 +61,12 @@ def main() -> None:
     variants = [("traced", traced), ("eager", eager)]
     out = {"benchmark": "monitor", "grid_candidates": int(traced.grid.shape[0]), "vehicles_checked": traced.config.n_vehicles}
     if args.compile:
-        t0 = time.perf_counter()
-        variants.append(("compile", GcbfMonitor(MonitorConfig(backend="compile"))))
-        out["compile_start_up_s"] = time.perf_counter() - t0
+        t0, built = time.perf_counter(), []
+        compiled = GcbfMonitor(MonitorConfig(backend="compile"), on_build=lambda: built.append(True))
+        out["compile_start_up_s"], out["compile_package_built"] = time.perf_counter() - t0, bool(built)
+        if compiled.backend != "compile":
+            sys.exit("backend 'compile' fell back to trace (see the warning above): nothing to measure")
+        variants.append(("compile", compiled))
     for case in ("pass", "replace"):
         for label, mon in variants:
             p50, p99, verdicts = [], [], set()

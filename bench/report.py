@@ -85,20 +85,22 @@ def decision(d: dict) -> list[str]:
 
 def monitor(d: dict) -> list[str]:
     out = ["## GCBF monitor alone", "",
-           f"The policy's action, then {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid candidates when it fails; "
-           f"{d['vehicles_checked']} nearest vehicles, m = 3, "
-           "backup-braking check on. The pass case runs only the single-action pass; the replace case runs it, then "
-           "the batched pass over every candidate. `.venv/bin/python bench/monitor.py --compile`", "",
+           f"The policy's action and {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid candidates in one batched pass; "
+           f"{d['vehicles_checked']} nearest vehicles, m = 3, backup-braking check on. Both cases run the same pass; "
+           "they differ in the verdict. `compile` is the AOTInductor package the car config uses, `trace` the embedded "
+           "default, `eager` the uninterpreted baseline. `.venv/bin/python bench/monitor.py --compile`", "",
            "| case | backend | p50 | p99 | p50 over runs | verdict |", "|---|---|---|---|---|---|"]
     for case in ("pass", "replace"):
-        for backend, key in (("trace (default)", case), ("eager", f"{case}_eager"), ("compile", f"{case}_compile")):
+        for backend, key in (("compile (car)", f"{case}_compile"), ("trace (default)", case), ("eager", f"{case}_eager")):
             if key in d:
                 v = d[key]
                 out.append(f"| {case} | {backend} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | {_spread(v['p50_runs'], '{:.3f}')} | {', '.join(v['verdict'])} |")
     ratios = [f"{k.replace('_', ' ')}: {v:.2f}" for k, v in d.items() if "speedup" in k]
     out += ["", "Speed-ups (p50 ratios, same run): " + "; ".join(ratios) + "."]
     if "compile_start_up_s" in d:
-        out.append(f"Compile backend start-up: {d['compile_start_up_s']:.1f} s with torch's compile cache warm (a cold first start takes 15-30 s here; TimeoutStartSec is 60 s).")
+        how = "building its package (the first start with this code and configuration)" if d.get("compile_package_built") else "loading its cached package"
+        out.append(f"Compile backend start-up: {d['compile_start_up_s']:.1f} s, {how}; a build takes about a minute here, "
+                   "and the service extends systemd's start timeout while it builds.")
     return out + ["", _provenance(d)]
 
 

@@ -292,6 +292,7 @@ def test_sd_notify_over_a_real_unix_datagram_socket(tmp_path):
         assert n.watchdog_interval == pytest.approx(1.0)
         assert n.ready("up") and server.recv(100) == b"READY=1\nSTATUS=up"
         assert n.watchdog() and server.recv(100) == b"WATCHDOG=1"
+        assert n.extend_timeout(300, "building") and server.recv(100) == b"EXTEND_TIMEOUT_USEC=300000000\nSTATUS=building"
         n.close()
     finally:
         server.close()

@@ -1,4 +1,5 @@
 """GCBF monitor and limiter chain, on scenarios built from the core model."""
+import dataclasses
 import math
 
 import numpy as np
@@ -8,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vehicle_ctrl.core import constraints, dynamics, predictor
+from vehicle_ctrl.safety import compiled as compiled_module
 from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
 from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, GcbfMonitor, MonitorConfig
 
@@ -64,22 +66,18 @@ def test_collision_course_is_caught_and_replacement_keeps_margin(monitor):
     speed=st.floats(0.0, 12.0), gap=st.floats(6.0, 60.0), lead_speed=st.floats(0.0, 12.0),
     steer=st.floats(-0.4, 0.4), accel=st.floats(-4.0, 2.0),
 )
-def test_single_action_pass_agrees_with_the_grid_pass(monitor, speed, gap, lead_speed, steer, accel):
-    # The cheap first pass decides "passed" alone: it must judge the policy's
-    # action exactly as the batched pass over all candidates does.
+def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, lead_speed, steer, accel):
+    # The policy's action rides in row 0 of the one batched pass with the grid:
+    # its verdict must be what the same functions say of it alone, in eager mode.
     ego = torch.tensor(_ego(speed), dtype=torch.float64)
     veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
     rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
-    action = torch.tensor([[steer, accel]], dtype=torch.float64)
-    batch = monitor.grid.clone()
-    batch[0] = action[0]  # the action in the batched pass's first row
     with torch.inference_mode():
-        one = monitor._evaluate_one(ego, action, veh, rts)
-        everything = monitor._evaluate_grid(ego, batch, veh, rts)
-    torch.testing.assert_close(one[0], everything[0])
+        alone = float(monitor.evaluate(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).max())
     verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
-    assert (verdict.verdict == PASSED) == bool(everything[0].max() <= 0.0)
-    assert (verdict.candidates_passing is None) == (verdict.verdict == PASSED)
+    assert verdict.proposed_margin == pytest.approx(alone, abs=1e-9)
+    assert (verdict.verdict == PASSED) == (alone <= 0.0)
+    assert 0 <= verdict.candidates_passing <= monitor.grid.shape[0]
 
 
 def test_fallback_brakes_when_nothing_passes(monitor):
@@ -145,16 +143,56 @@ def test_monitor_checks_vehicles_beyond_the_policy_eight(monitor):
 
 
 def test_compile_backend_falls_back_to_trace_when_it_cannot_compile(monkeypatch, tmp_path, caplog):
-    # A car PC without a working C++ compiler: a real compile attempt with a compiler that does not exist.
+    # A car PC without a working C++ compiler: a real build attempt with a compiler that does not exist.
     import torch._inductor.config as inductor
 
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))  # no kernels left from earlier compiles
-    monkeypatch.setattr(inductor, "fx_graph_cache", False)
-    monkeypatch.setattr(inductor.cpp, "cxx", (str(tmp_path / "no-such-c++"),))
-    mon = GcbfMonitor(MonitorConfig(backend="compile"))
+    monkeypatch.setenv("VEHICLE_CTRL_CACHE", str(tmp_path / "cache"))  # no package from earlier builds
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    builds = []
+    # inductor's own config patching: monkeypatch's undo deletes these config entries.
+    with inductor.patch({"fx_graph_cache": False, "cpp.cxx": (str(tmp_path / "no-such-c++"),)}):
+        mon = GcbfMonitor(MonitorConfig(backend="compile"), on_build=lambda: builds.append(1))
+    assert builds == [1]
     assert mon.backend == "trace"
     assert "backend 'compile' failed" in caplog.text
+    assert not list((tmp_path / "cache").rglob("*.pt2"))  # a failed build leaves nothing half-written
     assert mon.check(_ego(5.0), (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
+
+
+def test_compiled_monitor_agrees_with_eager_and_is_built_once(monkeypatch, tmp_path, caplog):
+    # A real AOTInductor build (about a minute on the 2-core VM), then a second start that loads it.
+    monkeypatch.setenv("VEHICLE_CTRL_CACHE", str(tmp_path))
+    config = MonitorConfig(n_vehicles=4, backend="compile")
+    builds = []
+    compiled = GcbfMonitor(config, on_build=lambda: builds.append(1))
+    assert compiled.backend == "compile" and builds == [1]
+    again = GcbfMonitor(config, on_build=lambda: builds.append(1))
+    assert again.backend == "compile" and builds == [1]
+    eager = GcbfMonitor(dataclasses.replace(config, backend="eager"))
+    rng = np.random.default_rng(3)
+    verdicts = set()
+    for _ in range(60):
+        ego = [rng.uniform(0, 12), 0.0, 0.0, rng.uniform(-10, 10), rng.uniform(-40, 10), rng.uniform(-math.pi, math.pi)]
+        k = int(rng.integers(0, 8))
+        veh = np.c_[rng.uniform(-40, 40, (k, 2)), rng.uniform(0, 12, k), rng.uniform(-math.pi, math.pi, k)]
+        rts = np.c_[rng.choice([0.0, 1 / 26.875, -1 / 15.625], k), rng.uniform(-math.pi, math.pi, k)]
+        action = (rng.uniform(-0.4, 0.4), rng.uniform(-4.0, 2.0))
+        a, b = compiled.check(ego, action, veh, rts), eager.check(ego, action, veh, rts)
+        assert (a.verdict, a.action, a.worst_constraint, a.candidates_passing) == (b.verdict, b.action, b.worst_constraint, b.candidates_passing)
+        assert a.margin == pytest.approx(b.margin, abs=1e-9)
+        verdicts.add(a.verdict)
+    assert verdicts == {PASSED, REPLACED, FALLBACK}
+    # A damaged package is never run: it is removed and rebuilt (here the rebuild fails: trace).
+    (package,) = tmp_path.rglob("*.pt2")
+    package.write_bytes(package.read_bytes()[:1000])
+
+    def no_build(*args):
+        raise compiled_module.CompiledMonitorError("no build in this test")
+
+    monkeypatch.setattr(compiled_module, "_build", no_build)
+    damaged = GcbfMonitor(config, on_build=lambda: builds.append(1))
+    assert damaged.backend == "trace" and builds == [1, 1]
+    assert "cannot load compiled monitor" in caplog.text and not package.exists()
 
 
 def test_bad_monitor_config_refused():

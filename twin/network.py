@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from vehicle_ctrl.cache import cache_dir
+
 NET_DIR = Path(__file__).resolve().parent / "net"
 SOURCES = ("intersection.nod.xml", "intersection.edg.xml", "intersection.con.xml", "intersection.tll.xml")
 NETCONVERT_OPTIONS = (
@@ -48,11 +50,6 @@ def sources_digest() -> str:
         h.update((NET_DIR / name).read_bytes())
     h.update(" ".join(NETCONVERT_OPTIONS).encode())
     return h.hexdigest()[:12]
-
-
-def cache_dir() -> Path:
-    base = os.environ.get("VEHICLE_CTRL_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME", str(Path.home() / ".cache")), "vehicle_ctrl")
-    return Path(base)
 
 
 def build_network(out: Path | None = None) -> Path:

@@ -3,8 +3,9 @@
 Every vehicle (the ego included) is covered by two circles whose centres sit
 +-(L - W)/2 = 1.4 m along its heading. Vehicle constraints: the 4
 centre-pair distances per surrounding vehicle must stay above d_safe (32 for
-8 vehicles). Road constraints: both ego centres keep `ROAD_MARGIN` from the
-road edges.
+8 vehicles, pair-major: every vehicle's first pair, then every vehicle's
+second pair, ...). Road constraints: both ego centres keep `ROAD_MARGIN`
+from the road edges.
 
 Distances used (centre to centre):
 - `D_SAFE_TRAIN` 3.5 m: the training and monitor constraint (the authors'
@@ -38,16 +39,31 @@ def circle_centres(x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor) -> torch
 
 
 def pair_distances(ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
-    """Centre-pair distances [..., N * 4] between the ego state [..., 6] and vehicles [..., N, 4].
+    """Centre-pair distances [..., 4 * N] between the ego state [..., 6] and vehicles [..., N, 4].
 
-    Pair order per vehicle: (ego front, veh front), (ego front, veh rear),
-    (ego rear, veh front), (ego rear, veh rear). Written with separate x/y
-    components: it runs in the monitor's hot path, where op count matters.
+    Pair-major order: index p * N + n is pair p of vehicle n, with pairs
+    (ego front, veh front), (ego front, veh rear), (ego rear, veh front),
+    (ego rear, veh rear).
     """
-    ego_c = circle_centres(ego[..., 3], ego[..., 4], ego[..., 5])  # [..., 2, 2]
-    veh_c = circle_centres(vehicles[..., 0], vehicles[..., 1], vehicles[..., 3])  # [..., N, 2, 2]
-    dx = ego_c[..., None, :, None, 0] - veh_c[..., None, :, 0]  # [..., N, 2 ego, 2 veh]
-    dy = ego_c[..., None, :, None, 1] - veh_c[..., None, :, 1]
+    return pair_distances_xy(ego[..., 3], ego[..., 4], ego[..., 5], vehicles)
+
+
+def pair_distances_xy(x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
+    """`pair_distances` for an ego given by its pose alone (the monitor's braking tail has no velocities).
+
+    The vehicle index is the innermost dimension: the broadcast over ego
+    circles then runs over contiguous rows of 2 * N, which is several times
+    faster on CPU than an innermost dimension of 2 (this runs in the
+    monitor's hot path, over every candidate and instant).
+    """
+    ox, oy = CIRCLE_OFFSET * torch.cos(phi), CIRCLE_OFFSET * torch.sin(phi)
+    ex = torch.stack([x + ox, x - ox], dim=-1)[..., :, None, None]  # [..., 2 ego, 1, 1]
+    ey = torch.stack([y + oy, y - oy], dim=-1)[..., :, None, None]
+    vx, vy, vphi = vehicles[..., 0], vehicles[..., 1], vehicles[..., 3]
+    wx, wy = CIRCLE_OFFSET * torch.cos(vphi), CIRCLE_OFFSET * torch.sin(vphi)
+    cx = torch.stack([vx + wx, vx - wx], dim=-2)[..., None, :, :]  # [..., 1, 2 veh, N]
+    cy = torch.stack([vy + wy, vy - wy], dim=-2)[..., None, :, :]
+    dx, dy = ex - cx, ey - cy  # [..., 2 ego, 2 veh, N]
     # A tiny floor keeps the gradient of the norm finite at coincident centres.
     return (dx * dx + dy * dy + 1e-9).sqrt().flatten(-3)
 

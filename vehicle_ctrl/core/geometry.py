@@ -88,17 +88,27 @@ def _road_edge_segments() -> torch.Tensor:
 ROAD_EDGE_SEGMENTS = _road_edge_segments()
 
 
+def _edge_terms(segments: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Per segment: start (x, y), direction (dx, dy) and 1 / |direction|^2."""
+    ax, ay = segments[:, 0], segments[:, 1]
+    dx, dy = segments[:, 2] - ax, segments[:, 3] - ay
+    return ax, ay, dx, dy, 1.0 / (dx * dx + dy * dy)
+
+
+# Precomputed per dtype: a traced graph then holds them as constants, not as ops.
+_EDGE_TERMS = {dtype: _edge_terms(ROAD_EDGE_SEGMENTS.to(dtype)) for dtype in (torch.float64, torch.float32)}
+
+
 def road_edge_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Signed distance to the nearest road edge: positive on the road, negative off it.
 
     All 12 edge segments in one batched pass (few torch ops: this runs in the
     monitor's hot path).
     """
-    seg = ROAD_EDGE_SEGMENTS.to(x.dtype)
-    ax, ay = seg[:, 0], seg[:, 1]
-    dx, dy = seg[:, 2] - ax, seg[:, 3] - ay
+    terms = _EDGE_TERMS.get(x.dtype) or _edge_terms(ROAD_EDGE_SEGMENTS.to(x.dtype))
+    ax, ay, dx, dy, inv_len2 = terms
     px, py = x.unsqueeze(-1) - ax, y.unsqueeze(-1) - ay
-    t = ((px * dx + py * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0)
+    t = ((px * dx + py * dy) * inv_len2).clamp(0.0, 1.0)
     d = torch.hypot(px - t * dx, py - t * dy).amin(dim=-1)
     return torch.where(inside_road(x, y), d, -d)
 

@@ -57,7 +57,7 @@ class MonitorSection:
     alpha: float = 0.0  # 0: take alpha from the policy metadata
     m: int = 0  # 0: take m from the policy metadata
     n_vehicles: int = 16
-    backend: str = "trace"  # trace | compile (torch.compile: faster checks, ~30 s start-up, needs a C++ compiler) | eager
+    backend: str = "trace"  # trace | compile (AOTInductor: about 4x faster checks, needs g++, builds once in about a minute) | eager
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,7 +46,8 @@ class TickOutput:
 
 
 class Controller:
-    def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, start: float) -> None:
+    def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, start: float,
+                 on_monitor_build: Callable[[], None] | None = None) -> None:
         self.config = config
         self.policy = policy
         meta = policy.metadata
@@ -53,7 +55,8 @@ class Controller:
         self.model_step = meta.model_step
         mcfg = config.monitor
         self.monitor = (
-            GcbfMonitor(MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles, backend=mcfg.backend), scaling=meta.scaling)
+            GcbfMonitor(MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles, backend=mcfg.backend),
+                        scaling=meta.scaling, on_build=on_monitor_build)
             if mcfg.enabled else None
         )
         self.limiter = LimiterChain(config.limits)

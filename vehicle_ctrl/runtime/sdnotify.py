@@ -1,4 +1,4 @@
-"""systemd notification (sd_notify(3)): READY, WATCHDOG, STATUS, STOPPING over the AF_UNIX datagram socket.
+"""systemd notification (sd_notify(3)): READY, WATCHDOG, STATUS, EXTEND_TIMEOUT_USEC, STOPPING over the AF_UNIX datagram socket.
 
 A dozen lines of socket code rather than a dependency: `sdnotify` (0.3.2,
 unmaintained since 2017) swallows every error, and systemd-python needs
@@ -41,6 +41,10 @@ class Notifier:
 
     def status(self, text: str) -> bool:
         return self.notify(f"STATUS={text}")
+
+    def extend_timeout(self, seconds: float, status: str) -> bool:
+        """Ask for more start-up time (EXTEND_TIMEOUT_USEC): for a one-time build the start timeout does not cover."""
+        return self.notify(f"EXTEND_TIMEOUT_USEC={int(seconds * 1e6)}\nSTATUS={status}")
 
     def stopping(self) -> bool:
         return self.notify("STOPPING=1")

@@ -54,6 +54,7 @@ def open_bus(cfg: ControllerConfig) -> can.BusABC:
 
 INACTIVE = ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
 FULL_GC_INTERVAL = 10.0  # s between full collections of what was made after start-up
+MONITOR_BUILD_TIMEOUT_S = 300.0  # start-up time asked of systemd while the compiled monitor builds (about a minute on 2 cores)
 
 
 def send_inactive(send, frame=lambda: INACTIVE, periods: int = 5, period: float = 0.02) -> None:
@@ -71,11 +72,13 @@ class Service:
         self.ctx = zmq.Context()
         self.sub = TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx)
         self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx)
+        self.notifier = Notifier()
+        build_status = "building the compiled GCBF monitor (once per code and configuration)"
+        self.controller = Controller(cfg, policy, codec, time.monotonic(),
+                                     on_monitor_build=lambda: self.notifier.extend_timeout(MONITOR_BUILD_TIMEOUT_S, build_status))
         now = time.monotonic()
-        self.controller = Controller(cfg, policy, codec, now)
         self.recorder = Recorder(resolve(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
         self.host = ControllerHost(self.controller, bus, self.sender, self.recorder, wall_clock=True)
-        self.notifier = Notifier()
         self.ready = False
         self.last_watchdog = 0.0
         if self.recorder:

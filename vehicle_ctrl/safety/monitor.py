@@ -13,12 +13,15 @@ inside the monitor (so the monitor stays independent of the thing it
 guards), and every candidate of the search means the same thing as the
 policy's action.
 
-The policy's action is checked first, alone (the common case, and the
-cheap one). If it passes it is kept; else a fixed grid of candidates is
-evaluated in one batched pass, the passing candidate closest to the
-policy's action (in normalised action units) replaces it, and if none
-passes, the braking candidate with the least violation is the fallback.
-Both passes run the same `evaluate`, traced for their two batch sizes.
+The policy's action and a fixed grid of candidates are evaluated together,
+in one batched pass of fixed shape: if the policy's action passes it is
+kept; else the passing candidate closest to it (in normalised action
+units) replaces it, and if none passes, the braking candidate with the
+least violation is the fallback. One pass makes every decision cost the
+same, so the worst case of the loop is its common case (a first pass over
+the policy's action alone was cheaper only when it passed; a replacement
+then cost both passes). The pass is traced, or compiled ahead of time
+(`backend = "compile"`, see `compiled.py`).
 
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
@@ -40,6 +43,7 @@ import logging
 import math
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +51,7 @@ import torch
 
 from ..core import constraints, dynamics, predictor
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
-from . import MONITOR_BACKENDS
+from . import MONITOR_BACKENDS, compiled
 
 PASSED, REPLACED, FALLBACK = "passed", "replaced", "fallback"
 log = logging.getLogger(__name__)
@@ -67,7 +71,7 @@ class MonitorConfig:
     backup_points: int = 6
     backup_decel: float = 4.0  # m/s^2
     backup_delay: float = 0.3  # s before the braking acts (actuator lag and transport delay of the car)
-    backend: str = "trace"  # trace | compile (torch.compile: ~4x faster, ~30 s first start, needs a C++ compiler) | eager
+    backend: str = "trace"  # trace | compile (AOTInductor package, see compiled.py: about 4x faster, needs g++) | eager
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -88,7 +92,7 @@ class Verdict:
     margin: float  # worst constraint value of the chosen action (<= 0: passes)
     proposed_margin: float  # the same for the policy's action (nan when not finite or out of range: not evaluated)
     worst_constraint: str  # e.g. "veh3/pair1", "road/front"
-    candidates_passing: int | None  # None: the policy's action passed, the grid was not searched
+    candidates_passing: int  # grid candidates that pass (the grid is evaluated with the policy's action, in one pass)
     elapsed_ms: float
 
     def to_record(self) -> dict:
@@ -100,31 +104,34 @@ class Verdict:
 
 
 def _constraint_names(n_vehicles: int, road: bool) -> list[str]:
-    names = [f"veh{v}/pair{p}" for v in range(n_vehicles) for p in range(4)]
+    names = [f"veh{v}/pair{p}" for p in range(4) for v in range(n_vehicles)]  # pair-major, as core.constraints
     return names + (["road/front", "road/rear"] if road else [])
 
 
 class GcbfMonitor:
     def __init__(self, config: MonitorConfig = MonitorConfig(), scaling: ActionScaling = SIM_ACTION_SCALING,
-                 params: dynamics.VehicleParams | None = None) -> None:
+                 params: dynamics.VehicleParams | None = None, on_build: Callable[[], None] | None = None) -> None:
+        """`on_build` is called before a compiled package is built (a minute): the service extends its start timeout."""
         self.config = config
         self.scaling = scaling
         self.params = params
+        self.on_build = on_build
         lo, hi = scaling.accel_range
         steer = torch.linspace(-scaling.steer_scale, scaling.steer_scale, config.steer_candidates, dtype=torch.float64)
         accel = torch.linspace(lo, hi, config.accel_candidates, dtype=torch.float64)
-        grid = torch.cartesian_prod(steer, accel)
-        self.grid = grid  # [G, 2]
-        self.brake_rows = torch.nonzero(grid[:, 1] == lo).squeeze(-1)
+        self.grid = torch.cartesian_prod(steer, accel)  # [G, 2]
+        self._candidates = torch.cat([torch.zeros(1, 2, dtype=torch.float64), self.grid])  # row 0: the policy's action
+        self._grid_np = self.grid.numpy()
+        self._brake_rows = np.flatnonzero(self._grid_np[:, 1] == lo)
+        self._norm = np.array([1.0 / scaling.steer_scale, 2.0 / (hi - lo)])
         self.decay = (1.0 - config.alpha) ** config.m
         self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
-        self._norm = torch.tensor([1.0 / scaling.steer_scale, 1.0 / (hi - lo) * 2.0], dtype=torch.float64)
         self.backend = config.backend
-        self._build()
         try:
+            self._build()
             self.warm_up()
-        except Exception as exc:  # torch.compile fails at its first call (no C++ compiler, unsupported platform)
+        except Exception as exc:  # no C++ compiler, an unsupported platform, a package that fails its check
             if self.backend != "compile":
                 raise
             first_line = (str(exc).strip().splitlines() or [""])[0]
@@ -134,32 +141,26 @@ class GcbfMonitor:
             self.warm_up()
 
     def _build(self) -> None:
-        self._evaluate_one = self._trace(1)
-        self._evaluate_grid = self._trace(self.grid.shape[0])
-
-    def _trace(self, candidates: int):
-        """The batched evaluation for `candidates` actions, traced (or compiled) once for its fixed shapes.
-
-        The monitor is dominated by per-op overhead on small tensors: the
-        traced graph runs the same core functions with less overhead than
-        eager mode; torch.compile fuses them (bench/monitor.py measures all three).
-        """
-        if self.backend == "eager":
-            return self.evaluate
-        if self.backend == "compile":
-            return torch.compile(self.evaluate, dynamic=False, fullgraph=True)
+        """The evaluation of the policy's action and the whole grid, one fixed-shape graph for the chosen backend."""
+        evaluation = _Evaluation(self)
         n = self.config.n_vehicles
         example = (
-            torch.tensor([5.0, 0.0, 0.0, 0.0, -40.0, math.pi / 2], dtype=torch.float64),
-            torch.zeros(candidates, 2, dtype=torch.float64),
-            torch.full((n, 4), 100.0, dtype=torch.float64),
+            torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
+            self._candidates,
+            torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64),
             torch.zeros(n, 2, dtype=torch.float64),
         )
-        with torch.inference_mode(), warnings.catch_warnings():
-            # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript
-            # too, and trace is still the fastest CPU path for this small graph.
-            warnings.simplefilter("ignore", DeprecationWarning)
-            return torch.jit.trace(self.evaluate, example, check_trace=False)
+        if self.backend == "eager":
+            self._evaluate = evaluation
+        elif self.backend == "compile":
+            numbers = {"config": repr(self.config), "scaling": repr(self.scaling), "params": repr(self.params)}
+            key = compiled.package_key(_EVALUATION_MODULES, numbers, example)
+            self._evaluate = compiled.load_or_build(evaluation, example, key, self.on_build)
+        else:
+            with torch.inference_mode(), warnings.catch_warnings():
+                # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript too.
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self._evaluate = torch.jit.trace(evaluation, example, check_trace=False)
 
     def warm_up(self) -> None:
         """Run `check` a few times on a typical scene through the same input path as the loop.
@@ -171,8 +172,8 @@ class GcbfMonitor:
         vehicles = np.array([[1.875, -20.0, 5.0, math.pi / 2], [-5.625, 30.0, 8.0, -math.pi / 2]])
         routes = np.array([[0.0, math.pi / 2], [0.0, -math.pi / 2]])
         for _ in range(4):
-            self.check(ego, (0.0, 0.0), vehicles, routes)  # passes: the single-action pass
-            self.check(ego, (0.3, 2.0), vehicles[:1], routes[:1])  # replaced: both passes
+            self.check(ego, (0.0, 0.0), vehicles, routes)  # passes
+            self.check(ego, (0.3, 2.0), vehicles[:1], routes[:1])  # replaced
 
     def _nearest(self, ego: torch.Tensor, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The n nearest vehicles, padded with far stationary ones to a fixed count."""
@@ -188,53 +189,58 @@ class GcbfMonitor:
             rts[: len(idx)] = routes[idx]
         return torch.from_numpy(veh), torch.from_numpy(rts)
 
-    def _constraints(self, ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
-        h = constraints.vehicle_constraints(ego, vehicles, self.config.d_safe)
-        if self.config.check_road:
-            h = torch.cat([h, constraints.road_constraints(ego)], dim=-1)
-        return h
-
     def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
-        """Worst margin per candidate [K] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
+        """Worst margin per constraint [K, 4 N (+ 2 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2].
+
+        Every instant the check looks at (now, the m predicted steps, the
+        braking tail) goes through one vehicle-constraint evaluation: the
+        per-op cost dominates on CPU, not the size.
+        """
         c = self.config
-        future_veh = predictor.predict(vehicles, routes, c.m, c.dt)  # [m, N, 4]
         k = actions.shape[0]
         states, s = [ego.expand(k, 6)], ego.expand(k, 6)
         for _ in range(c.m):
             s = dynamics.step(s, actions, self.params, c.dt)
             states.append(s)
         traj = torch.stack(states, dim=1)  # [K, 1 + m, 6]: now, then the m predicted steps
-        # Now and the path in one evaluation (the per-op cost dominates, not the size).
-        h_all = self._constraints(traj, torch.cat([vehicles.unsqueeze(0), future_veh]))  # [K, 1 + m, C]
-        h_now, h_path = h_all[:, 0], h_all[:, 1:]
-        traj = traj[:, 1:]
-        gcbf = h_path[:, -1] - self.decay * h_now  # [K, C]
-        worst = torch.maximum(gcbf, h_path.amax(dim=1))  # [K, C]
+        future_veh = predictor.predict(vehicles, routes, c.m, c.dt)  # [m, N, 4]
+        poses, veh = [traj[..., 3], traj[..., 4], traj[..., 5]], torch.cat([vehicles.unsqueeze(0), future_veh])
         if c.backup_horizon > 0:
-            tail = self._backup(ego, traj[:, -1], future_veh[-1], routes)  # [K, N * 4]
-            worst = torch.cat([torch.maximum(worst[:, : tail.shape[1]], tail), worst[:, tail.shape[1]:]], dim=-1)
+            tail = self._backup_poses(traj[:, -1])  # 3 x [K, T]
+            poses = [torch.cat([p, q], dim=1) for p, q in zip(poses, tail)]
+            veh = torch.cat([veh, predictor.predict_closed_form(future_veh[-1], routes, self.taus.to(veh.dtype))])
+        h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
+        worst = self._gcbf_worst(h_veh[:, : c.m + 1])
+        if c.backup_horizon > 0:
+            follower = self._followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
+            tail_h = torch.where(follower, torch.full_like(worst, -1e3), h_veh[:, c.m + 1:].amax(dim=1))
+            worst = torch.maximum(worst, tail_h)
+        if c.check_road:
+            worst = torch.cat([worst, self._gcbf_worst(constraints.road_constraints(traj))], dim=-1)
         return worst
 
-    def _backup(self, ego: torch.Tensor, s_m: torch.Tensor, veh_m: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
-        """Worst vehicle-constraint value while braking to a stop from s_{t+m}: [K, N * 4]."""
+    def _gcbf_worst(self, h: torch.Tensor) -> torch.Tensor:
+        """[K, 1 + m, C] (now, then the path) -> [K, C]: the GCBF value or the worst path value, whichever is larger."""
+        gcbf = h[:, -1] - self.decay * h[:, 0]
+        return torch.maximum(gcbf, h[:, 1:].amax(dim=1))
+
+    def _backup_poses(self, s_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Poses (x, y, phi) [K, T] while braking to a stop in a straight line from s_{t+m}."""
         c = self.config
         taus = self.taus.to(s_m.dtype)  # [T]
         v0 = s_m[:, 0:1].clamp(min=0.0)
         t_stop = v0 / c.backup_decel
         tt = torch.minimum((taus[None, :] - c.backup_delay).clamp(min=0.0), t_stop)  # [K, T] braking time
-        travel = v0 * torch.minimum(taus[None, :], torch.full_like(taus[None, :], c.backup_delay)) + v0 * tt - 0.5 * c.backup_decel * tt * tt
+        travel = v0 * taus.clamp(max=c.backup_delay)[None, :] + v0 * tt - 0.5 * c.backup_decel * tt * tt
         phi = s_m[:, 5:6]
-        x = s_m[:, 3:4] + torch.cos(phi) * travel
-        y = s_m[:, 4:5] + torch.sin(phi) * travel
-        ego_tail = torch.stack([torch.zeros_like(x), torch.zeros_like(x), torch.zeros_like(x), x, y, phi.expand_as(x)], dim=-1)
-        veh_tail = predictor.predict_closed_form(veh_m, routes, taus)  # [T, N, 4]
-        h = constraints.vehicle_constraints(ego_tail, veh_tail, c.d_safe).amax(dim=1)  # [K, N * 4]
-        # Followers: behind the ego and heading within 60 degrees of it.
+        return s_m[:, 3:4] + torch.cos(phi) * travel, s_m[:, 4:5] + torch.sin(phi) * travel, phi.expand_as(travel)
+
+    @staticmethod
+    def _followers(ego: torch.Tensor, veh_m: torch.Tensor) -> torch.Tensor:
+        """[N]: behind the ego and heading within 60 degrees of it (braking cannot be blamed for them)."""
         rel_x, rel_y = veh_m[:, 0] - ego[3], veh_m[:, 1] - ego[4]
         behind = rel_x * torch.cos(ego[5]) + rel_y * torch.sin(ego[5]) < 0
-        same_way = torch.cos(veh_m[:, 3] - ego[5]) > 0.5
-        follower = (behind & same_way).repeat_interleave(4)
-        return torch.where(follower, torch.full_like(h, -1e3), h)
+        return behind & (torch.cos(veh_m[:, 3] - ego[5]) > 0.5)
 
     def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
         """Decide on the policy's physical action (front wheel angle, accel) for the current state.
@@ -249,30 +255,31 @@ class GcbfMonitor:
     def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
         ego = torch.as_tensor(ego_state, dtype=torch.float64)
         veh, rts = self._nearest(ego, np.asarray(vehicles, dtype=np.float64).reshape(-1, 4), np.asarray(routes, dtype=np.float64).reshape(-1, 2))
-        finite = all(math.isfinite(v) for v in proposed)
-        p = torch.tensor(proposed if finite else (0.0, 0.0), dtype=torch.float64)
+        steer, accel = (float(v) for v in proposed)
         lo, hi = self.scaling.accel_range
-        in_range = abs(p[0]) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= p[1] <= hi + 1e-9
-        proposed_margin = math.nan
-        if finite and in_range:
-            margin, which = self._evaluate_one(ego, p.unsqueeze(0), veh, rts).max(dim=-1)
-            proposed_margin = float(margin[0])
-            if proposed_margin <= 0.0:
-                return self._verdict(PASSED, p, proposed, proposed_margin, proposed_margin, int(which[0]), None, t0)
-        margin, which = self._evaluate_grid(ego, self.grid, veh, rts).max(dim=-1)  # [G]
-        passing = margin <= 0.0
+        valid = math.isfinite(steer) and math.isfinite(accel) and abs(steer) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= accel <= hi + 1e-9
+        actions = self._candidates.clone()
+        if valid:
+            actions[0, 0], actions[0, 1] = steer, accel
+        margin_t, which_t = self._evaluate(ego, actions, veh, rts)  # [1 + G]: the policy's action, then the grid
+        margin, which = margin_t.numpy(), which_t.numpy()
+        grid_margin = margin[1:]
+        passing = grid_margin <= 0.0
         n_pass = int(passing.sum())
+        proposed_margin = float(margin[0]) if valid else math.nan
+        if valid and proposed_margin <= 0.0:
+            return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(which[0]), n_pass, t0)
         if n_pass:
-            dist = ((self.grid - p.clamp(torch.tensor([-self.scaling.steer_scale, lo]), torch.tensor([self.scaling.steer_scale, hi]))) * self._norm).pow(2).sum(-1)
-            dist = torch.where(passing, dist, torch.full_like(dist, math.inf))
+            target = np.clip([steer if math.isfinite(steer) else 0.0, accel if math.isfinite(accel) else 0.0],
+                             [-self.scaling.steer_scale, lo], [self.scaling.steer_scale, hi])
+            dist = np.where(passing, (((self._grid_np - target) * self._norm) ** 2).sum(-1), np.inf)
             k, verdict = int(dist.argmin()), REPLACED
         else:
-            k = int(self.brake_rows[margin[self.brake_rows].argmin()])
-            verdict = FALLBACK
-        return self._verdict(verdict, self.grid[k], proposed, float(margin[k]), proposed_margin, int(which[k]), n_pass, t0)
+            k, verdict = int(self._brake_rows[grid_margin[self._brake_rows].argmin()]), FALLBACK
+        return self._verdict(verdict, tuple(self._grid_np[k]), proposed, float(grid_margin[k]), proposed_margin, int(which[1 + k]), n_pass, t0)
 
-    def _verdict(self, verdict: str, chosen: torch.Tensor, proposed, margin: float, proposed_margin: float,
-                 worst: int, n_pass: int | None, t0: float) -> Verdict:
+    def _verdict(self, verdict: str, chosen, proposed, margin: float, proposed_margin: float,
+                 worst: int, n_pass: int, t0: float) -> Verdict:
         return Verdict(
             verdict=verdict,
             action=(float(chosen[0]), float(chosen[1])),
@@ -283,3 +290,19 @@ class GcbfMonitor:
             candidates_passing=n_pass,
             elapsed_ms=(time.perf_counter() - t0) * 1000.0,
         )
+
+
+class _Evaluation(torch.nn.Module):
+    """The monitor's `evaluate` reduced to (worst margin [K], index of the worst constraint [K]): the unit that is traced or compiled."""
+
+    def __init__(self, monitor: GcbfMonitor) -> None:
+        super().__init__()
+        self.monitor = monitor
+
+    def forward(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        worst, which = self.monitor.evaluate(ego, actions, vehicles, routes).max(dim=-1)
+        return worst, which
+
+
+# The modules whose code the compiled evaluation contains (the compiled package's cache key).
+_EVALUATION_MODULES = (__name__, constraints.__name__, dynamics.__name__, predictor.__name__, "vehicle_ctrl.core.geometry")

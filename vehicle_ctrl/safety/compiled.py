@@ -1,0 +1,107 @@
+"""The monitor's evaluation compiled ahead of time (AOTInductor), cached on disk per code and configuration.
+
+Why ahead of time: the evaluation is a few hundred tiny tensor ops. The
+traced graph pays the interpreter's per-op cost, and `torch.compile` pays
+Python guard and buffer-allocation overhead on every call (together more
+than the fused kernel itself). AOTInductor exports the graph once, compiles it to a
+shared library with a C++ wrapper, and calls it with no Python in between
+(bench/monitor.py measures all backends).
+
+A package is keyed by everything that changes the compiled code: the
+sources of the functions it contains, the monitor's numbers, the input
+shapes and the torch version. Building one takes about a minute on the
+2-core VM, once; the service tells systemd to wait for it (see
+`GcbfMonitor(on_build=...)`). Every loaded package is checked against the
+uncompiled function on a reference scene before it is used; a package
+that fails to load or to agree is rebuilt.
+"""
+from __future__ import annotations
+
+import hashlib
+import inspect
+import logging
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+
+from ..cache import cache_dir
+
+log = logging.getLogger(__name__)
+
+
+class CompiledMonitorError(RuntimeError):
+    """The package could not be built, loaded, or does not agree with the uncompiled evaluation."""
+
+
+def package_key(modules: Sequence[str], numbers: dict, example: Sequence[torch.Tensor]) -> str:
+    """Digest of what the compiled code depends on: source files, configuration, shapes, torch version."""
+    h = hashlib.sha256()
+    for name in modules:
+        h.update(inspect.getsource(sys.modules[name]).encode())
+    h.update(repr(sorted(numbers.items())).encode())
+    h.update(repr([(tuple(t.shape), str(t.dtype)) for t in example]).encode())
+    h.update(torch.__version__.encode())
+    return h.hexdigest()[:16]
+
+
+def load_or_build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], key: str,
+                  on_build: Callable[[], None] | None = None, folder: Path | None = None) -> Callable[..., list[torch.Tensor]]:
+    """The AOTInductor runner for `module` at the example's shapes, from the cache or freshly built.
+
+    The runner accepts only the example's shapes and dtypes: the monitor
+    always calls it with the same fixed-size batch.
+    """
+    folder = folder or cache_dir() / "monitor"
+    path = folder / f"monitor-{key}.pt2"
+    if path.exists():
+        try:
+            return _load_checked(module, example, path)
+        except CompiledMonitorError as exc:  # damaged or stale: rebuild it rather than run without it
+            log.warning("%s; rebuilding it", exc)
+            path.unlink(missing_ok=True)
+    if on_build is not None:
+        on_build()
+    log.info("building the compiled monitor %s (once per code and configuration)", path.name)
+    _build(module, example, path)
+    return _load_checked(module, example, path)
+
+
+def _load_checked(module: torch.nn.Module, example: tuple[torch.Tensor, ...], path: Path) -> Callable[..., list[torch.Tensor]]:
+    try:
+        loader = torch._inductor.aoti_load_package(str(path), run_single_threaded=True).loader
+    except Exception as exc:  # a truncated or foreign file: say which
+        raise CompiledMonitorError(f"cannot load compiled monitor {path}: {type(exc).__name__}: {exc}") from exc
+
+    def run(*inputs: torch.Tensor) -> list[torch.Tensor]:
+        # The loader's flat call: the package's own __call__ re-parses its
+        # input/output tree specs on every call (0.1 ms, a third of the run).
+        return loader.boxed_run(list(inputs))
+
+    _check_agrees(module, run, example, path)
+    return run
+
+
+def _build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}.pt2")
+    try:
+        exported = torch.export.export(module, example, strict=False)
+        torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp))
+        os.replace(tmp, path)  # atomic: a build killed half-way never leaves a package behind
+    except Exception as exc:
+        raise CompiledMonitorError(f"cannot build compiled monitor {path}: {type(exc).__name__}: {exc}") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _check_agrees(module: torch.nn.Module, runner, example: tuple[torch.Tensor, ...], path: Path) -> None:
+    with torch.inference_mode():
+        want = module(*example)
+        got = runner(*example)
+    for w, g in zip(want, got, strict=True):
+        same = torch.allclose(w, g, rtol=1e-9, atol=1e-9) if w.is_floating_point() else torch.equal(w, g)
+        if w.shape != g.shape or w.dtype != g.dtype or not same:
+            raise CompiledMonitorError(f"compiled monitor {path} disagrees with the uncompiled evaluation; delete it to rebuild")
