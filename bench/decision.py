@@ -91,7 +91,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--compile", action="store_true", help="also measure the monitor with backend='compile' (~30 s to build)")
+    ap.add_argument("--compile", action="store_true", help="also measure the monitor with backend='compile' (AOTInductor; builds its package once, 30-50 s)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)

@@ -56,8 +56,8 @@ def _provenance(d: dict) -> str:
 
 def decision(d: dict) -> list[str]:
     rows = [
-        ("shipped_monitor", "shipped policy + GCBF monitor (traced): the hot path as deployed"),
-        ("shipped_monitor_compile", "shipped policy + GCBF monitor, backend = \"compile\""),
+        ("shipped_monitor_compile", "shipped policy + GCBF monitor, backend = \"compile\": the hot path as the car config deploys it"),
+        ("shipped_monitor", "shipped policy + GCBF monitor, traced (the embedded default)"),
         ("shipped_no_monitor", "shipped policy, monitor off"),
         ("mlp_torchscript_no_monitor", "2x256 MLP as TorchScript, monitor off"),
         ("mlp_eager_no_monitor", "the same MLP in eager PyTorch, monitor off"),
@@ -72,10 +72,13 @@ def decision(d: dict) -> list[str]:
             v = d[key]
             out.append(f"| {label} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | {_ms(v['max_ms'])} | {_spread(v['p50_runs'], '{:.3f}')} | "
                        f"{', '.join(f'{k} {n}' for k, n in v.get('verdicts', {}).items())} |")
-    t, hot = d["target"], d["shipped_monitor"]
-    out += ["", f"Target p50 <= {t['p50_ms']} ms: {_met(hot['p50_ms'] <= t['p50_ms'])} ({_ms(hot['p50_ms'])}); "
+    t = d["target"]
+    hot_key = "shipped_monitor_compile" if "shipped_monitor_compile" in d else "shipped_monitor"
+    hot = d[hot_key]
+    out += ["", f"Target ({'compiled' if hot_key.endswith('compile') else 'traced'} monitor) p50 <= {t['p50_ms']} ms: "
+                f"{_met(hot['p50_ms'] <= t['p50_ms'])} ({_ms(hot['p50_ms'])}); "
                 f"p99 <= {t['p99_ms']} ms: {_met(hot['p99_ms'] <= t['p99_ms'])} ({_ms(hot['p99_ms'])}). "
-                f"The monitor is {d['monitor_share_of_p50']:.0%} of the deployed p50; TorchScript / eager p50 ratio for the "
+                f"The traced monitor is {d['monitor_share_of_p50']:.0%} of the traced path's p50; TorchScript / eager p50 ratio for the "
                 f"policy network: {d['torchscript_vs_eager_p50_ratio']:.2f}."]
     if "monitor_compile_vs_trace_p50_ratio" in d:
         out.append(f"The compiled monitor takes the hot path's p50 to {d['monitor_compile_vs_trace_p50_ratio']:.2f} of the traced one.")
@@ -99,7 +102,7 @@ def monitor(d: dict) -> list[str]:
     out += ["", "Speed-ups (p50 ratios, same run): " + "; ".join(ratios) + "."]
     if "compile_start_up_s" in d:
         how = "building its package (the first start with this code and configuration)" if d.get("compile_package_built") else "loading its cached package"
-        out.append(f"Compile backend start-up: {d['compile_start_up_s']:.1f} s, {how}; a build takes about a minute here, "
+        out.append(f"Compile backend start-up: {d['compile_start_up_s']:.1f} s, {how}; a build takes 30-50 s here, "
                    "and the service extends systemd's start timeout while it builds.")
     return out + ["", _provenance(d)]
 

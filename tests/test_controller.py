@@ -300,6 +300,18 @@ def test_sd_notify_over_a_real_unix_datagram_socket(tmp_path):
     assert Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "5", "WATCHDOG_PID": "1"}).watchdog_interval is None
 
 
+def test_prepare_builds_the_monitor_without_a_bus_and_refuses_bad_configs(tmp_path, capsys):
+    from vehicle_ctrl.runtime.service import prepare
+
+    good = tmp_path / "good.toml"
+    good.write_text('[monitor]\nbackend = "trace"\n[can]\ninterface = "socketcan"\nchannel = "no-such-can"\n')
+    assert prepare(str(good)) == 0  # the bus named there does not exist: prepare never opens it
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[monitor]\nbakend = "trace"\n')
+    assert prepare(str(bad)) == 2
+    assert "bad.toml.monitor.bakend: unknown key" in capsys.readouterr().out
+
+
 def test_config_errors_name_the_key(tmp_path):
     f = tmp_path / "c.toml"
     f.write_text('[monitor]\nenabld = true\n')

@@ -1,6 +1,10 @@
 """GCBF monitor and limiter chain, on scenarios built from the core model."""
 import dataclasses
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,10 +13,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vehicle_ctrl.core import constraints, dynamics, predictor
+from vehicle_ctrl.runtime.config import load_config
+from vehicle_ctrl.runtime.controller import build_monitor
+from vehicle_ctrl.runtime.policy import load_policy
 from vehicle_ctrl.safety import compiled as compiled_module
 from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
 from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, GcbfMonitor, MonitorConfig
 
+REPO = Path(__file__).resolve().parents[1]
 NORTH = math.pi / 2
 STRAIGHT_N = predictor.route_descriptor("south", "straight")
 
@@ -159,16 +167,21 @@ def test_compile_backend_falls_back_to_trace_when_it_cannot_compile(monkeypatch,
     assert mon.check(_ego(5.0), (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
 
 
-def test_compiled_monitor_agrees_with_eager_and_is_built_once(monkeypatch, tmp_path, caplog):
-    # A real AOTInductor build (about a minute on the 2-core VM), then a second start that loads it.
-    monkeypatch.setenv("VEHICLE_CTRL_CACHE", str(tmp_path))
-    config = MonitorConfig(n_vehicles=4, backend="compile")
-    builds = []
-    compiled = GcbfMonitor(config, on_build=lambda: builds.append(1))
-    assert compiled.backend == "compile" and builds == [1]
-    again = GcbfMonitor(config, on_build=lambda: builds.append(1))
-    assert again.backend == "compile" and builds == [1]
-    eager = GcbfMonitor(dataclasses.replace(config, backend="eager"))
+def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp_path, caplog):
+    # A real AOTInductor build (30-50 s on the 2-core VM) by `vehicle-ctrl run --prepare` in its own
+    # process, as at an install; the controller's monitor for the same config then loads it, unbuilt.
+    config_file = tmp_path / "ctrl.toml"
+    config_file.write_text('[monitor]\nn_vehicles = 4\nbackend = "compile"\n')
+    env = {**os.environ, "VEHICLE_CTRL_CACHE": str(tmp_path / "cache")}
+    done = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--prepare", "--config", str(config_file)],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert '"monitor_backend": "compile"' in done.stdout + done.stderr
+    monkeypatch.setenv("VEHICLE_CTRL_CACHE", str(tmp_path / "cache"))
+    cfg, builds = load_config(str(config_file)), []
+    compiled = build_monitor(cfg, load_policy(REPO / "models" / "gcbf_mbpo"), on_build=lambda: builds.append(1))
+    assert compiled.backend == "compile" and builds == []
+    eager = GcbfMonitor(dataclasses.replace(compiled.config, backend="eager"), scaling=compiled.scaling)
     rng = np.random.default_rng(3)
     verdicts = set()
     for _ in range(60):
@@ -183,15 +196,15 @@ def test_compiled_monitor_agrees_with_eager_and_is_built_once(monkeypatch, tmp_p
         verdicts.add(a.verdict)
     assert verdicts == {PASSED, REPLACED, FALLBACK}
     # A damaged package is never run: it is removed and rebuilt (here the rebuild fails: trace).
-    (package,) = tmp_path.rglob("*.pt2")
+    (package,) = (tmp_path / "cache").rglob("*.pt2")
     package.write_bytes(package.read_bytes()[:1000])
 
     def no_build(*args):
         raise compiled_module.CompiledMonitorError("no build in this test")
 
     monkeypatch.setattr(compiled_module, "_build", no_build)
-    damaged = GcbfMonitor(config, on_build=lambda: builds.append(1))
-    assert damaged.backend == "trace" and builds == [1, 1]
+    damaged = GcbfMonitor(compiled.config, scaling=compiled.scaling, on_build=lambda: builds.append(1))
+    assert damaged.backend == "trace" and builds == [1]
     assert "cannot load compiled monitor" in caplog.text and not package.exists()
 
 

@@ -49,11 +49,11 @@ def _cmd_can_check(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from . import logs
-    from .runtime.service import run
+    from .runtime.service import prepare, run
 
     listener = logs.setup()
     try:
-        return run(args.config)
+        return prepare(args.config) if args.prepare else run(args.config)
     finally:
         listener.stop()
 
@@ -187,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_can(sub)
     run = sub.add_parser("run", help="the real-time controller service (what runs on the car PC)")
     run.add_argument("--config", help="TOML config (see systemd/vehicle-ctrl.toml); embedded defaults without it")
+    run.add_argument("--prepare", action="store_true",
+                     help="build what this config caches (the compiled monitor) and exit, without the bus: run once after an install")
     run.set_defaults(func=_cmd_run)
     ecu = sub.add_parser("ecu-sim", help="simulated vehicle ECU on a CAN bus (HIL)")
     ecu.add_argument("--config", help="TOML config (see systemd/ecu-sim.toml)")

@@ -45,6 +45,15 @@ class TickOutput:
     transition: Transition | None = None
 
 
+def build_monitor(config: ControllerConfig, policy: LoadedPolicy, on_build: Callable[[], None] | None = None) -> GcbfMonitor | None:
+    """The GCBF monitor for this config and policy (alpha and m from the policy unless configured); None when disabled."""
+    mcfg, meta = config.monitor, policy.metadata
+    if not mcfg.enabled:
+        return None
+    monitor_config = MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles, backend=mcfg.backend)
+    return GcbfMonitor(monitor_config, scaling=meta.scaling, on_build=on_build)
+
+
 class Controller:
     def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, start: float,
                  on_monitor_build: Callable[[], None] | None = None) -> None:
@@ -53,12 +62,7 @@ class Controller:
         meta = policy.metadata
         self.scaling = meta.scaling
         self.model_step = meta.model_step
-        mcfg = config.monitor
-        self.monitor = (
-            GcbfMonitor(MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles, backend=mcfg.backend),
-                        scaling=meta.scaling, on_build=on_monitor_build)
-            if mcfg.enabled else None
-        )
+        self.monitor = build_monitor(config, policy, on_monitor_build)
         self.limiter = LimiterChain(config.limits)
         self.reader = EgoStateReader(codec, config.can.timeout_periods)
         self.sm = StateMachine()

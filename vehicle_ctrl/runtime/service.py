@@ -22,6 +22,7 @@ import msgpack
 import torch
 import zmq
 
+from ..cache import cache_dir
 from ..can.codec import DEFAULT_DBC, CanCodec, DbcError
 from ..can.tx import GuardedSender
 from ..logs import event
@@ -29,7 +30,7 @@ from ..signals import StopFlag
 from ..tomlconfig import ConfigError
 from ..twin_link.client import EgoPublisher, TrafficSubscriber
 from .config import ControllerConfig, load_config
-from .controller import Controller, TickOutput
+from .controller import Controller, TickOutput, build_monitor
 from .host import ControllerHost
 from .policy import LoadedPolicy, PolicyError, load_policy
 from .realtime import Ratekeeper, configure_process
@@ -134,6 +135,20 @@ class Service:
         self.sub.close()
         self.pub.close()
         self.ctx.term()
+
+
+def prepare(config_path: str | None) -> int:
+    """Build what a start of this config needs and can cache (the compiled monitor), without the bus: for installs."""
+    try:
+        cfg = load_config(config_path)
+        policy = load_policy(resolve(cfg.policy.path))
+    except (ConfigError, PolicyError) as exc:
+        print(f"vehicle-ctrl run --prepare: {exc}", flush=True)
+        return 2
+    monitor = build_monitor(cfg, policy)
+    backend = monitor.backend if monitor else "off"
+    event(log, "prepared", policy=str(policy.path), monitor_backend=backend, cache=str(cache_dir()))
+    return 0 if monitor is None or monitor.backend == cfg.monitor.backend else 1
 
 
 def run(config_path: str | None) -> int:

@@ -9,9 +9,9 @@ shared library with a C++ wrapper, and calls it with no Python in between
 
 A package is keyed by everything that changes the compiled code: the
 sources of the functions it contains, the monitor's numbers, the input
-shapes and the torch version. Building one takes about a minute on the
-2-core VM, once; the service tells systemd to wait for it (see
-`GcbfMonitor(on_build=...)`). Every loaded package is checked against the
+shapes and the torch version. Building one takes 30-50 s on the 2-core VM,
+once per update (`vehicle-ctrl run --prepare` at install time); a service
+start that must build tells systemd to wait for it (`GcbfMonitor(on_build=...)`). Every loaded package is checked against the
 uncompiled function on a reference scene before it is used; a package
 that fails to load or to agree is rebuilt.
 """

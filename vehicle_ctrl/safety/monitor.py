@@ -111,7 +111,7 @@ def _constraint_names(n_vehicles: int, road: bool) -> list[str]:
 class GcbfMonitor:
     def __init__(self, config: MonitorConfig = MonitorConfig(), scaling: ActionScaling = SIM_ACTION_SCALING,
                  params: dynamics.VehicleParams | None = None, on_build: Callable[[], None] | None = None) -> None:
-        """`on_build` is called before a compiled package is built (a minute): the service extends its start timeout."""
+        """`on_build` is called before a compiled package is built (30-50 s here): the service extends its start timeout."""
         self.config = config
         self.scaling = scaling
         self.params = params
