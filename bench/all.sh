@@ -9,13 +9,13 @@ PY=${PY:-.venv/bin/python}
 OUT=docs/bench
 mkdir -p "$OUT"
 run() { local name=$1; shift; echo "bench: $name" >&2; "$PY" "bench/$name.py" "$@" > "$OUT/$name.json.tmp" && mv "$OUT/$name.json.tmp" "$OUT/$name.json"; }
-run decision --compile
-run monitor --compile
+run decision
+run monitor
 run twin_lockstep --flow 220
 run env_steps
 run case_runs
 run training --iters 4
-run soak --minutes "${SOAK_MINUTES:-10}"
+run soak --minutes "${SOAK_MINUTES:-10}" --monitor-backend compile  # the car config's monitor
 echo "bench: soak_send_at_once" >&2  # the baseline: frames sent as soon as each tick is computed
-"$PY" bench/soak.py --minutes 2 --send-offset 0 > "$OUT/soak_send_at_once.json.tmp" && mv "$OUT/soak_send_at_once.json.tmp" "$OUT/soak_send_at_once.json"
+"$PY" bench/soak.py --minutes 2 --send-offset 0 --monitor-backend compile > "$OUT/soak_send_at_once.json.tmp" && mv "$OUT/soak_send_at_once.json.tmp" "$OUT/soak_send_at_once.json"
 "$PY" bench/report.py

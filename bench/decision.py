@@ -2,7 +2,7 @@
 
 Variants measured side by side in one process: the shipped policy
 (models/gcbf_mbpo, TorchScript, what the runtime loads) with and without
-the GCBF monitor, and with the monitor compiled (--compile); an untrained
+the GCBF monitor, and with the monitor compiled (the car config's; --no-compile skips it); an untrained
 MLP of the same shape as TorchScript and eager (the TorchScript ratio); the
 rule-based baseline. Each variant reports the monitor verdicts it got.
 Each figure: median over --runs runs of --n decisions (p50 / p99 / max per
@@ -91,7 +91,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--compile", action="store_true", help="also measure the monitor with backend='compile' (AOTInductor; builds its package once, 30-50 s)")
+    ap.add_argument("--no-compile", action="store_true", help="skip the monitor with backend='compile' (the car config's; its first run builds the package, 30-50 s)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -110,7 +110,7 @@ def main() -> None:
             "mlp_eager_no_monitor": (eager, False, "trace"),
             "baseline_monitor": (baseline, True, "trace"),
         }
-        if args.compile:
+        if not args.no_compile:
             variants["shipped_monitor_compile"] = (shipped, True, "compile")
         out: dict = {"benchmark": "decision", "vehicles_in_traffic": 20, "target": {"p50_ms": 0.3, "p99_ms": 1.0}}
         for name, (pol, mon, backend) in variants.items():
@@ -123,7 +123,7 @@ def main() -> None:
             out[name]["verdicts"] = dict(verdicts)
         out["monitor_share_of_p50"] = 1 - out["shipped_no_monitor"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
         out["torchscript_vs_eager_p50_ratio"] = out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_eager_no_monitor"]["p50_ms"]
-        if args.compile:
+        if not args.no_compile:
             out["monitor_compile_vs_trace_p50_ratio"] = out["shipped_monitor_compile"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
     emit(out)
 

@@ -4,7 +4,7 @@ Every decision is one batched pass over the policy's action and the whole
 candidate grid; the cases differ in what the monitor then does with it.
 Backends: trace (the embedded default), eager (the same functions
 uninterpreted: the baseline), compile (AOTInductor, what the car config uses;
---compile, builds its package on the first run, about a minute).
+its first run builds the package, 30-50 s; --no-compile skips it).
 
 Prints JSON with p50_ms / p99_ms per case; each figure is the median over
 `--runs` runs of `--n` decisions, with the spread across runs.
@@ -53,14 +53,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--compile", action="store_true", help="also measure backend='compile' (AOTInductor; about a minute to build once)")
+    ap.add_argument("--no-compile", action="store_true", help="skip backend='compile' (the car config's AOTInductor package; its first run builds it, 30-50 s)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     traced = GcbfMonitor()
     eager = GcbfMonitor(MonitorConfig(backend="eager"))  # the baseline: the same functions without the trace
     variants = [("traced", traced), ("eager", eager)]
     out = {"benchmark": "monitor", "grid_candidates": int(traced.grid.shape[0]), "vehicles_checked": traced.config.n_vehicles}
-    if args.compile:
+    if not args.no_compile:
         t0, built = time.perf_counter(), []
         compiled = GcbfMonitor(MonitorConfig(backend="compile"), on_build=lambda: built.append(True))
         out["compile_start_up_s"], out["compile_package_built"] = time.perf_counter() - t0, bool(built)
@@ -79,7 +79,7 @@ def main() -> None:
             key = case if label == "traced" else f"{case}_{label}"
             out[key] = {"p50_ms": median_spread(p50)["median"], "p99_ms": median_spread(p99)["median"], "p50_runs": median_spread(p50), "verdict": sorted(verdicts)}
         out[f"{case}_speedup_traced_vs_eager"] = out[f"{case}_eager"]["p50_ms"] / out[case]["p50_ms"]
-        if args.compile:
+        if not args.no_compile:
             out[f"{case}_speedup_compile_vs_traced"] = out[case]["p50_ms"] / out[f"{case}_compile"]["p50_ms"]
     emit(out)
 

@@ -65,7 +65,7 @@ def decision(d: dict) -> list[str]:
     ]
     out = ["## Decision compute on the hot path", "",
            "Validated CAN inputs -> observation -> policy -> monitor -> limiter chain -> packed CONTROL_CMD frame, "
-           f"with {d['vehicles_in_traffic']} vehicles in the twin message. `.venv/bin/python bench/decision.py --compile`", "",
+           f"with {d['vehicles_in_traffic']} vehicles in the twin message. `.venv/bin/python bench/decision.py`", "",
            "| variant | p50 | p99 | max | p50 over runs | monitor verdicts |", "|---|---|---|---|---|---|"]
     for key, label in rows:
         if key in d:
@@ -91,7 +91,7 @@ def monitor(d: dict) -> list[str]:
            f"The policy's action and {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid candidates in one batched pass; "
            f"{d['vehicles_checked']} nearest vehicles, m = 3, backup-braking check on. Both cases run the same pass; "
            "they differ in the verdict. `compile` is the AOTInductor package the car config uses, `trace` the embedded "
-           "default, `eager` the uninterpreted baseline. `.venv/bin/python bench/monitor.py --compile`", "",
+           "default, `eager` the uninterpreted baseline. `.venv/bin/python bench/monitor.py`", "",
            "| case | backend | p50 | p99 | p50 over runs | verdict |", "|---|---|---|---|---|---|"]
     for case in ("pass", "replace"):
         for backend, key in (("compile (car)", f"{case}_compile"), ("trace (default)", case), ("eager", f"{case}_eager")):
@@ -107,6 +107,10 @@ def monitor(d: dict) -> list[str]:
     return out + ["", _provenance(d)]
 
 
+def _backend_text(backend: str) -> str:
+    return "compiled (`backend = \"compile\"`, as in the car config)" if backend == "compile" else "traced (the embedded default)"
+
+
 def soak(d: dict) -> list[str]:
     p, s = d["period_ms"], d["machine_sleep_10ms_latency_ms"]
     slot = d.get("send_offset_s")
@@ -114,7 +118,9 @@ def soak(d: dict) -> list[str]:
     lines = [f"## Soak: {d['minutes']:g} min, three processes on a real bus", "",
              f"vehicle-twin (random traffic), ecu-sim and vehicle-ctrl as separate processes, {d['transport']}; "
              f"the CONTROL_CMD periods come from a `can.logger` process on the bus. Frames leave at the send slot, "
-             f"{slot_text} after each tick. `.venv/bin/python bench/soak.py --minutes {d['minutes']:g}`", "",
+             f"{slot_text} after each tick; the monitor runs {_backend_text(d.get('monitor_backend', 'trace'))}. "
+             f"`.venv/bin/python bench/soak.py --minutes {d['minutes']:g}"
+             f"{' --monitor-backend compile' if d.get('monitor_backend') == 'compile' else ''}`", "",
              "| figure | value | target |", "|---|---|---|",
              f"| CONTROL_CMD frames | {d['command_frames']} | |",
              f"| period p50 / mean | {_ms(p['p50'])} / {_ms(p['mean'])} | 20 ms |",
@@ -124,7 +130,7 @@ def soak(d: dict) -> list[str]:
              f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
              f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
              f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
-             f"| decision compute p50 / p99 | {_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
+             f"| decision compute p50 / p99 (in the loop, beside the twin and the ECU on 2 cores) | {_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
              f"| age of newest ego state at decision p50 / p99 (loop clock) | {_ms(d['ego_age_ms']['p50'])} / {_ms(d['ego_age_ms']['p99'])} | |",
              (f"| age of newest ego frame at decision, from its kernel receive stamp, p50 / p99 | {_ms(d['ego_frame_age_ms']['p50'])} / "
               f"{_ms(d['ego_frame_age_ms']['p99'])} | |" if d.get("ego_frame_age_ms") else "| age of newest ego frame from its receive stamp | not measured | |"),

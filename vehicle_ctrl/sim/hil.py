@@ -97,10 +97,11 @@ class Hil:
                                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
 
     def write_configs(self, case_file: Path | None, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = (),
-                      send_offset: float | None = None) -> None:
+                      send_offset: float | None = None, monitor_backend: str | None = None) -> None:
         """Configs for the three processes; without a case file the twin runs random traffic.
 
-        `send_offset`: the controller's `[loop] send_offset` (None: its default).
+        `send_offset`: the controller's `[loop] send_offset`; `monitor_backend`:
+        its `[monitor] backend` (None: their defaults).
         """
         f = self.folder
         can_section = f'[can]\ninterface = "{self.t.interface}"\nchannel = "{self.t.channel}"\n'
@@ -116,6 +117,7 @@ class Hil:
             ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
             f'[policy]\npath = "{REPO / HIL_POLICY}"\n[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n'
             + (f"send_offset = {send_offset}\n" if send_offset is not None else "")
+            + (f'[monitor]\nbackend = "{monitor_backend}"\n' if monitor_backend is not None else "")
             + f'[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n')
         ecu = can_section + f'[vehicle]\nroute = "{route}"\nexit_lane = {lane}\nstart_s = 10.0\nstart_v = 0.0\ncommand_timeout = {COMMAND_TIMEOUT}\n'
         for t, action in driver:
