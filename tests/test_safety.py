@@ -4,6 +4,7 @@ import math
 import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -172,11 +173,16 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
     # process, as at an install; the controller's monitor for the same config then loads it, unbuilt.
     config_file = tmp_path / "ctrl.toml"
     config_file.write_text('[monitor]\nn_vehicles = 4\nbackend = "compile"\n')
-    env = {**os.environ, "VEHICLE_CTRL_CACHE": str(tmp_path / "cache")}
+    # Two OpenMP threads in the building process: the package must still be single-threaded (checked below).
+    env = {**os.environ, "VEHICLE_CTRL_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "2"}
     done = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--prepare", "--config", str(config_file)],
                           env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout + done.stderr
     assert '"monitor_backend": "compile"' in done.stdout + done.stderr
+    (package,) = (tmp_path / "cache").rglob("*.pt2")
+    with zipfile.ZipFile(package) as archive:
+        kernels = [archive.read(n).decode() for n in archive.namelist() if n.endswith(".kernel.cpp")]
+    assert kernels and not any("#pragma omp parallel" in k for k in kernels)  # no thread pool woken in the control loop
     monkeypatch.setenv("VEHICLE_CTRL_CACHE", str(tmp_path / "cache"))
     cfg, builds = load_config(str(config_file)), []
     compiled = build_monitor(cfg, load_policy(REPO / "models" / "gcbf_mbpo"), on_build=lambda: builds.append(1))
@@ -196,7 +202,6 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
         verdicts.add(a.verdict)
     assert verdicts == {PASSED, REPLACED, FALLBACK}
     # A damaged package is never run: it is removed and rebuilt (here the rebuild fails: trace).
-    (package,) = (tmp_path / "cache").rglob("*.pt2")
     package.write_bytes(package.read_bytes()[:1000])
 
     def no_build(*args):

@@ -21,6 +21,7 @@ import hashlib
 import inspect
 import logging
 import os
+import platform
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -32,19 +33,36 @@ from ..cache import cache_dir
 log = logging.getLogger(__name__)
 
 
+# A single-threaded kernel whatever the builder's thread count: inductor otherwise emits an
+# OpenMP parallel region sized by the building process (an install shell has all cores), and
+# the control loop would wake a non-real-time thread pool on every decision for a tiny graph.
+BUILD_OPTIONS = {"cpp.threads": 1}
+
+
 class CompiledMonitorError(RuntimeError):
     """The package could not be built, loaded, or does not agree with the uncompiled evaluation."""
 
 
 def package_key(modules: Sequence[str], numbers: dict, example: Sequence[torch.Tensor]) -> str:
-    """Digest of what the compiled code depends on: source files, configuration, shapes, torch version."""
+    """Digest of what the compiled code depends on: source files, configuration, shapes, torch version, CPU."""
     h = hashlib.sha256()
     for name in modules:
         h.update(inspect.getsource(sys.modules[name]).encode())
     h.update(repr(sorted(numbers.items())).encode())
     h.update(repr([(tuple(t.shape), str(t.dtype)) for t in example]).encode())
-    h.update(torch.__version__.encode())
+    # The package is machine code for the building CPU (-march=native): a cache copied to
+    # another machine must not match.
+    h.update(repr((torch.__version__, _cpu_signature(), BUILD_OPTIONS)).encode())
     return h.hexdigest()[:16]
+
+
+def _cpu_signature() -> str:
+    """The CPU's architecture and instruction-set flags (what -march=native compiles for)."""
+    try:
+        flags = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")), "")
+    except OSError:
+        flags = ""
+    return f"{platform.machine()} {torch.backends.cpu.get_cpu_capability()} {flags}"
 
 
 def load_or_build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], key: str,
@@ -89,7 +107,7 @@ def _build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], path: Pat
     tmp = path.with_suffix(f".tmp{os.getpid()}.pt2")
     try:
         exported = torch.export.export(module, example, strict=False)
-        torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp))
+        torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp), inductor_configs=BUILD_OPTIONS)
         os.replace(tmp, path)  # atomic: a build killed half-way never leaves a package behind
     except Exception as exc:
         raise CompiledMonitorError(f"cannot build compiled monitor {path}: {type(exc).__name__}: {exc}") from exc
