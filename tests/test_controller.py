@@ -1,7 +1,5 @@
 """The controller on a python-can virtual bus with an injected clock, against the simulated ECU and the real twin."""
-import dataclasses
 import json
-import math
 import os
 import signal
 import socket
@@ -11,7 +9,6 @@ import time
 from pathlib import Path
 
 import msgpack
-import numpy as np
 import pytest
 import torch
 
@@ -20,7 +17,6 @@ from twin.session import TwinSession
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.core.paths import PathTracker, path_index
 from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, RouteSection, load_config
-from vehicle_ctrl.runtime.controller import Controller
 from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
 from vehicle_ctrl.runtime.sdnotify import Notifier

@@ -83,7 +83,7 @@ def test_start_speed_range_configurable_and_checked(env):
 
 def test_constructed_collision_costs_and_ends_the_episode(env):
     env.reset(seed=2, options={"route": ("straight", 1)})
-    x, y = float(env.state[3]), float(env.state[4])
+    y = float(env.state[4])
     # A stopped vehicle 15 m ahead in the ego's lane (s metres before the stop line).
     env.world.add_scripted(CaseVehicle("blocker", "south", "straight", s=abs(y + 15.0) - 25.0, v=0.0))
     seen = []

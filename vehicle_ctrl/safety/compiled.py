@@ -9,9 +9,10 @@ shared library with a C++ wrapper, and calls it with no Python in between
 
 A package is keyed by everything that changes the compiled code: the
 sources of the functions it contains, the monitor's numbers, the input
-shapes and the torch version. Building one takes 30-50 s on the 2-core VM,
-once per update (`vehicle-ctrl run --prepare` at install time); a service
-start that must build tells systemd to wait for it (`GcbfMonitor(on_build=...)`). Every loaded package is checked against the
+shapes, the torch version and the CPU. Building one takes 30-50 s on the
+2-core VM, once per update (`vehicle-ctrl run --prepare` at install time);
+a service start that must build tells systemd to wait for it
+(`GcbfMonitor(on_build=...)`). Every loaded package is checked against the
 uncompiled function on a reference scene before it is used; a package
 that fails to load or to agree is rebuilt.
 """
@@ -66,14 +67,13 @@ def _cpu_signature() -> str:
 
 
 def load_or_build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], key: str,
-                  on_build: Callable[[], None] | None = None, folder: Path | None = None) -> Callable[..., list[torch.Tensor]]:
+                  on_build: Callable[[], None] | None = None) -> Callable[..., list[torch.Tensor]]:
     """The AOTInductor runner for `module` at the example's shapes, from the cache or freshly built.
 
     The runner accepts only the example's shapes and dtypes: the monitor
     always calls it with the same fixed-size batch.
     """
-    folder = folder or cache_dir() / "monitor"
-    path = folder / f"monitor-{key}.pt2"
+    path = cache_dir() / "monitor" / f"monitor-{key}.pt2"
     if path.exists():
         try:
             return _load_checked(module, example, path)
@@ -119,7 +119,9 @@ def _check_agrees(module: torch.nn.Module, runner, example: tuple[torch.Tensor, 
     with torch.inference_mode():
         want = module(*example)
         got = runner(*example)
-    for w, g in zip(want, got, strict=True):
-        same = torch.allclose(w, g, rtol=1e-9, atol=1e-9) if w.is_floating_point() else torch.equal(w, g)
-        if w.shape != g.shape or w.dtype != g.dtype or not same:
-            raise CompiledMonitorError(f"compiled monitor {path} disagrees with the uncompiled evaluation; delete it to rebuild")
+    agree = len(want) == len(got) and all(
+        w.shape == g.shape and w.dtype == g.dtype
+        and (torch.allclose(w, g, rtol=1e-9, atol=1e-9) if w.is_floating_point() else torch.equal(w, g))
+        for w, g in zip(want, got))
+    if not agree:
+        raise CompiledMonitorError(f"compiled monitor {path} disagrees with the uncompiled evaluation")
