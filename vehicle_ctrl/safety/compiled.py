@@ -26,6 +26,7 @@ import platform
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from types import MappingProxyType
 
 import torch
 
@@ -37,7 +38,7 @@ log = logging.getLogger(__name__)
 # A single-threaded kernel whatever the builder's thread count: inductor otherwise emits an
 # OpenMP parallel region sized by the building process (an install shell has all cores), and
 # the control loop would wake a non-real-time thread pool on every decision for a tiny graph.
-BUILD_OPTIONS = {"cpp.threads": 1}
+BUILD_OPTIONS = MappingProxyType({"cpp.threads": 1})
 
 
 class CompiledMonitorError(RuntimeError):
@@ -53,7 +54,7 @@ def package_key(modules: Sequence[str], numbers: dict, example: Sequence[torch.T
     h.update(repr([(tuple(t.shape), str(t.dtype)) for t in example]).encode())
     # The package is machine code for the building CPU (-march=native): a cache copied to
     # another machine must not match.
-    h.update(repr((torch.__version__, _cpu_signature(), BUILD_OPTIONS)).encode())
+    h.update(repr((torch.__version__, _cpu_signature(), dict(BUILD_OPTIONS))).encode())
     return h.hexdigest()[:16]
 
 
@@ -107,7 +108,8 @@ def _build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], path: Pat
     tmp = path.with_suffix(f".tmp{os.getpid()}.pt2")
     try:
         exported = torch.export.export(module, example, strict=False)
-        torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp), inductor_configs=BUILD_OPTIONS)
+        # A copy: aoti_compile_and_package adds its own entries to the dict it is given.
+        torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp), inductor_configs=dict(BUILD_OPTIONS))
         os.replace(tmp, path)  # atomic: a build killed half-way never leaves a package behind
     except Exception as exc:
         raise CompiledMonitorError(f"cannot build compiled monitor {path}: {type(exc).__name__}: {exc}") from exc
