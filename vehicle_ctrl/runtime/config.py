@@ -57,7 +57,7 @@ class MonitorSection:
     alpha: float = 0.0  # 0: take alpha from the policy metadata
     m: int = 0  # 0: take m from the policy metadata
     n_vehicles: int = 16
-    backend: str = "trace"  # trace | compile (AOTInductor: about 4x faster checks, needs g++, builds once in about a minute) | eager
+    backend: str = "trace"  # trace | compile (AOTInductor: about 5x faster checks, needs g++, builds once in 30-50 s) | eager
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64):

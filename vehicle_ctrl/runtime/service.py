@@ -55,7 +55,7 @@ def open_bus(cfg: ControllerConfig) -> can.BusABC:
 
 INACTIVE = ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
 FULL_GC_INTERVAL = 10.0  # s between full collections of what was made after start-up
-MONITOR_BUILD_TIMEOUT_S = 300.0  # start-up time asked of systemd while the compiled monitor builds (about a minute on 2 cores)
+MONITOR_BUILD_TIMEOUT_S = 300.0  # start-up time asked of systemd while the compiled monitor builds (30-50 s on 2 cores)
 
 
 def send_inactive(send, frame=lambda: INACTIVE, periods: int = 5, period: float = 0.02) -> None:

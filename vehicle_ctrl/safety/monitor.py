@@ -71,7 +71,7 @@ class MonitorConfig:
     backup_points: int = 6
     backup_decel: float = 4.0  # m/s^2
     backup_delay: float = 0.3  # s before the braking acts (actuator lag and transport delay of the car)
-    backend: str = "trace"  # trace | compile (AOTInductor package, see compiled.py: about 4x faster, needs g++) | eager
+    backend: str = "trace"  # trace | compile (AOTInductor package, see compiled.py: about 5x faster, needs g++) | eager
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
