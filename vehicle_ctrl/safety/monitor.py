@@ -126,6 +126,9 @@ class GcbfMonitor:
         self._norm = np.array([1.0 / scaling.steer_scale, 2.0 / (hi - lo)])
         self.decay = (1.0 - config.alpha) ** config.m
         self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
+        # The braking tail's time split, fixed per monitor: before the brakes act, and braking [1, T].
+        self._delay_time = self.taus.clamp(max=config.backup_delay)[None, :]
+        self._braking_time = (self.taus - config.backup_delay).clamp(min=0.0)[None, :]
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self.backend = config.backend
         try:
@@ -208,7 +211,7 @@ class GcbfMonitor:
         if c.backup_horizon > 0:
             tail = self._backup_poses(traj[:, -1])  # 3 x [K, T]
             poses = [torch.cat([p, q], dim=1) for p, q in zip(poses, tail)]
-            veh = torch.cat([veh, predictor.predict_closed_form(future_veh[-1], routes, self.taus.to(veh.dtype))])
+            veh = torch.cat([veh, predictor.predict_closed_form(future_veh[-1], routes, self.taus)])
         h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
         worst = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
@@ -227,11 +230,9 @@ class GcbfMonitor:
     def _backup_poses(self, s_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Poses (x, y, phi) [K, T] while braking to a stop in a straight line from s_{t+m}."""
         c = self.config
-        taus = self.taus.to(s_m.dtype)  # [T]
         v0 = s_m[:, 0:1].clamp(min=0.0)
-        t_stop = v0 / c.backup_decel
-        tt = torch.minimum((taus[None, :] - c.backup_delay).clamp(min=0.0), t_stop)  # [K, T] braking time
-        travel = v0 * taus.clamp(max=c.backup_delay)[None, :] + v0 * tt - 0.5 * c.backup_decel * tt * tt
+        tt = torch.minimum(self._braking_time, v0 / c.backup_decel)  # [K, T] braking time, up to the stop
+        travel = v0 * self._delay_time + v0 * tt - 0.5 * c.backup_decel * tt * tt
         phi = s_m[:, 5:6]
         return s_m[:, 3:4] + torch.cos(phi) * travel, s_m[:, 4:5] + torch.sin(phi) * travel, phi.expand_as(travel)
 
