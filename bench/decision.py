@@ -61,7 +61,7 @@ def traffic(n: int = 20) -> schema.Traffic:
 def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace") -> tuple[Controller, float]:
     codec = CanCodec()
     cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor, backend=backend))
-    c = Controller(cfg, policy, codec, 0.0)
+    c = Controller(cfg, policy, codec)
     packer = Packer(codec)
     for k in range(5):
         t = k * 0.01

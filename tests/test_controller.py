@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 import torch
 
@@ -17,8 +18,10 @@ from twin.session import TwinSession
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.core.paths import PathTracker, path_index
 from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, RouteSection, load_config
+from vehicle_ctrl.runtime.controller import Controller
 from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
+from vehicle_ctrl.runtime.replay import format_report, replay
 from vehicle_ctrl.runtime.sdnotify import Notifier
 from vehicle_ctrl.runtime.state_machine import Health, Reason, State, StateMachine
 from vehicle_ctrl.sim.closed_loop import ClosedLoop
@@ -33,12 +36,13 @@ def empty_case(route="straight", lane=1):
     return parse_case({"name": "empty", "route": route, "exit_lane": lane, "duration": 20.0, "ego": {"s": 10.0, "v": 6.0}}, "test")
 
 
-def make_loop(driver=(("mode_on", 0.3),), faults=(), route="straight", lane=1, traffic_filter=None, policy=BASELINE, monitor=True, recorder=None):
+def make_loop(driver=(("mode_on", 0.3),), faults=(), route="straight", lane=1, traffic_filter=None, policy=BASELINE, monitor=True, recorder=None,
+              loop_class=ClosedLoop):
     case = empty_case(route, lane)
     cfg = ControllerConfig(route=RouteSection(route, lane), monitor=MonitorSection(enabled=monitor))
     ecu = EcuConfig(route=route, exit_lane=lane, start_s=10.0, start_v=6.0,
                     driver=tuple(DriverAction(t, a) for a, t in driver), faults=tuple(faults))
-    return ClosedLoop(cfg, load_policy(policy), ecu, TwinSession(case=case), recorder=recorder, traffic_filter=traffic_filter)
+    return loop_class(cfg, load_policy(policy), ecu, TwinSession(case=case), recorder=recorder, traffic_filter=traffic_filter)
 
 
 def run_until(loop, t_end):
@@ -192,7 +196,8 @@ def test_missed_deadline_leads_to_fallback():
     try:
         c = loop.controller
         t = loop.t
-        while t + 1e-9 < c.next_decision:
+        while c.ticks % c.decision_every:  # up to the next deciding tick
+            c.tick(t)
             t += 0.02
         out = c.tick(t, lag=0.2)
         assert out.transition and out.transition.new == State.FALLBACK and out.transition.reason == Reason.DEADLINE_MISSED
@@ -240,6 +245,44 @@ def test_host_tracks_the_receive_stamp_of_the_newest_ego_frame():
         rx.shutdown()
         tx.shutdown()
         loop.close()
+
+
+class LateWakingLoop(ClosedLoop):
+    """The closed loop with every 10 ms step woken 0-8 ms late (seeded), as a real-time loop wakes."""
+
+    lags = np.random.default_rng(0).uniform(0.0, 0.008, 2000)
+
+    @property
+    def t(self) -> float:
+        return super().t + float(self.lags[self.k])
+
+
+def test_decisions_land_on_every_fifth_tick_whatever_the_tick_times_and_replay(tmp_path):
+    rec = Recorder(tmp_path / "rec", flush_interval=0.05, new_drive_folder=False)
+    loop = run_until(make_loop(recorder=rec, loop_class=LateWakingLoop), 6.0)
+    loop.close()
+    rec.close()
+    events = list(read_events(tmp_path / "rec"))
+    ticks = [e["t"] for e in events if e["k"] == "tick"]
+    decided = [ticks.index(e["t"]) for e in events if e["k"] == "decision"]
+    assert len(decided) > 40 and set(np.diff(decided)) == {5}  # every fifth tick, however late each one woke
+    assert np.ptp(np.diff(ticks)) > 0.01  # the tick times did jitter
+    report = replay(tmp_path / "rec")
+    assert report.match and report.decisions == len(decided), format_report(report)
+
+
+def test_a_policy_step_that_is_no_whole_number_of_command_periods_is_refused(tmp_path, capsys):
+    from vehicle_ctrl.runtime.service import prepare
+
+    meta = json.loads(BASELINE.with_suffix(".json").read_text()) | {"model_step": 0.05}  # 2.5 periods at 50 Hz
+    (tmp_path / "odd.json").write_text(json.dumps(meta))
+    (tmp_path / "odd.pt").write_bytes(BASELINE.with_suffix(".pt").read_bytes())
+    with pytest.raises(ConfigError, match="model step of 0.05 s is not a whole number of command periods"):
+        Controller(ControllerConfig(), load_policy(tmp_path / "odd"), CanCodec())
+    config = tmp_path / "odd.toml"
+    config.write_text(f'[policy]\npath = "{tmp_path / "odd"}"\n')
+    assert prepare(str(config)) == 2
+    assert "command_rate_hz = 50: the policy's model step of 0.05 s" in capsys.readouterr().out
 
 
 def test_state_machine_table():

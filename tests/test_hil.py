@@ -16,7 +16,7 @@ from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
 from vehicle_ctrl.core import constraints
 from vehicle_ctrl.runtime.recorder import read_can, read_events
-from vehicle_ctrl.runtime.replay import replay
+from vehicle_ctrl.runtime.replay import format_report, replay
 
 from vehicle_ctrl.sim.hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
 
@@ -131,7 +131,7 @@ def test_typical_case_end_to_end_then_controller_killed(transport, tmp_path):
     assert abs(len(tx) - len(ticks)) <= 2
     # The real-time drive replays to a match in lock-step.
     report = replay(rec)
-    assert report.match and report.decisions > 100, report.to_dict()
+    assert report.match and report.decisions > 100, format_report(report)
 
 
 def read_can_log(path):
@@ -174,3 +174,8 @@ def test_injected_faults_fall_back_in_time_and_override_disengages(transport, tm
     after = [codec.unpack(0x200, bytes(m.data))[1]["ENABLE"] for m in read_can(drive.recording())
              if not m.is_rx and m.arbitration_id == 0x200 and m.timestamp - start > 15.5 + 0.02 + slack]
     assert after and set(after) == {0}
+    # The drive, faults and re-engagements included, replays to a match in lock-step; the
+    # close-out frames after SIGTERM are not ticks of the controller.
+    assert [e["k"] for e in read_events(drive.recording())].count("close") == 5
+    report = replay(drive.recording())
+    assert report.match and report.decisions > 50, format_report(report)

@@ -5,6 +5,9 @@ with explicit timestamps, so a recorded drive replays to the same decisions.
 One `tick(t)` per command period (20 ms): validate inputs, decide every
 model step (policy -> GCBF monitor -> limiter chain), step the state
 machine, and emit the CONTROL_CMD frame (and CONTROLLER_STATUS at 10 Hz).
+Decisions are counted in ticks, not in clock time, so the jitter of the
+ticks' wake-up times never moves them and a replay of the recorded ticks
+decides on the same ones.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ from ..core.observation import ROUTE_TABLE, select_relevant, traced_observer
 from ..core.paths import get_path, path_index
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
+from ..tomlconfig import ConfigError
 from ..twin_link.schema import EgoPose, Traffic
 from .config import ControllerConfig
 from .policy import LoadedPolicy
@@ -45,6 +49,15 @@ class TickOutput:
     transition: Transition | None = None
 
 
+def ticks_per_decision(model_step: float, command_rate_hz: float) -> int:
+    """Command periods per model step; the policy's step must be a whole number of them."""
+    n = round(model_step * command_rate_hz)
+    if n < 1 or abs(n - model_step * command_rate_hz) > 1e-6:
+        raise ConfigError(f"[loop] command_rate_hz = {command_rate_hz:g}: the policy's model step of {model_step:g} s "
+                          "is not a whole number of command periods")
+    return n
+
+
 def build_monitor(config: ControllerConfig, policy: LoadedPolicy, on_build: Callable[[], None] | None = None) -> GcbfMonitor | None:
     """The GCBF monitor for this config and policy (alpha and m from the policy unless configured); None when disabled."""
     mcfg, meta = config.monitor, policy.metadata
@@ -55,13 +68,14 @@ def build_monitor(config: ControllerConfig, policy: LoadedPolicy, on_build: Call
 
 
 class Controller:
-    def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, start: float,
+    def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec,
                  on_monitor_build: Callable[[], None] | None = None) -> None:
         self.config = config
         self.policy = policy
         meta = policy.metadata
         self.scaling = meta.scaling
         self.model_step = meta.model_step
+        self.decision_every = ticks_per_decision(meta.model_step, config.loop.command_rate_hz)
         self.monitor = build_monitor(config, policy, on_monitor_build)
         self.limiter = LimiterChain(config.limits)
         self.reader = EgoStateReader(codec, config.can.timeout_periods)
@@ -75,7 +89,6 @@ class Controller:
         self.traffic_rx_t = -math.inf
         self.tick_period = 1.0 / config.loop.command_rate_hz
         self.status_every = int(round(config.loop.command_rate_hz / config.loop.status_rate_hz))
-        self.next_decision = start
         self.ticks = 0
         self.pose_seq = 0
         self.sent = Command()  # the last command put in a frame
@@ -103,7 +116,7 @@ class Controller:
         out = TickOutput()
         ego = self.reader.ego_state(t)
         traffic_ok, traffic_stale = self.traffic_state(t)
-        if t + 1e-9 >= self.next_decision:
+        if self.ticks % self.decision_every == 0:
             late = lag > self.config.loop.deadline_tolerance
             self._flags["deadline_missed"] = late
             self.counts["deadline_misses"] += int(late)
@@ -112,9 +125,6 @@ class Controller:
             if ego.valid:
                 self.pose_seq += 1
                 out.ego_pose = EgoPose(self.pose_seq, t, ego.x, ego.y, ego.phi, max(ego.v_x, 0.0), *self.route)
-            self.next_decision += self.model_step
-            if self.next_decision < t:  # far behind (suspended?): restart the schedule
-                self.next_decision = t + self.model_step
         health = Health(
             ego_valid=ego.valid, traffic_valid=traffic_ok, traffic_stale=traffic_stale, auto_mode=ego.auto_mode,
             brake=ego.brake_pressed, steer_override=ego.steer_override, **self._flags,

@@ -84,7 +84,9 @@ class ControllerHost:
             self.emit(now, lag, TickOutput(transition=self.controller.fault(now, Reason.BUS_GONE)))
         return out
 
-    def emit(self, now: float, lag: float, out: TickOutput, ego_age: float | None = None) -> None:
+    def emit(self, now: float, lag: float, out: TickOutput, ego_age: float | None = None, kind: str = "tick") -> None:
+        """Send and record one tick's output. `kind`: the event that records the frames; "tick" only
+        for `Controller.tick` outputs (a replay ticks a fresh controller on exactly those)."""
         errors_before = self.sender.stats["send_error"]
         for name, values in out.frames:
             msg = self.sender.send(name, values, now)
@@ -95,7 +97,7 @@ class ControllerHost:
         if self.recorder:
             if out.frames:
                 extra = {"ego_frame_age_ms": round(ego_age * 1000.0, 3)} if ego_age is not None else {}
-                self.recorder.event("tick", now, lag=lag, **extra)
+                self.recorder.event(kind, now, lag=lag, **extra)
             if out.decision is not None:
                 self.recorder.event("decision", now, **out.decision)
         if out.transition is not None:

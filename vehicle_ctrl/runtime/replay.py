@@ -97,7 +97,7 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
     except (KeyError, ValueError) as exc:
         raise RecordingError(f"{path}: meta record has no usable config: {exc}") from None
     policy: LoadedPolicy = load_policy(policy_path or meta["policy"])
-    controller = Controller(config, policy, CanCodec(), meta["t"])
+    controller = Controller(config, policy, CanCodec())
     report = ReplayReport(policy=policy.metadata.name, recorded_policy=meta.get("policy_metadata", {}).get("name", "?"))
     # Inputs before ticks at equal times, in recorded order otherwise. The CAN log keeps
     # microseconds (rounded), the events full precision: a frame is put 2 us early so it

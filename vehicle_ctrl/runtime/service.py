@@ -30,7 +30,7 @@ from ..signals import StopFlag
 from ..tomlconfig import ConfigError
 from ..twin_link.client import EgoPublisher, TrafficSubscriber
 from .config import ControllerConfig, load_config
-from .controller import Controller, TickOutput, build_monitor
+from .controller import Controller, TickOutput, build_monitor, ticks_per_decision
 from .host import ControllerHost
 from .policy import LoadedPolicy, PolicyError, load_policy
 from .realtime import Ratekeeper, configure_process
@@ -69,14 +69,13 @@ class Service:
     def __init__(self, cfg: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, bus: can.BusABC) -> None:
         self.cfg = cfg
         self.bus = bus
+        self.notifier = Notifier()
+        build_status = "building the compiled GCBF monitor (once per code and configuration)"
+        self.controller = Controller(cfg, policy, codec, on_monitor_build=lambda: self.notifier.extend_timeout(MONITOR_BUILD_TIMEOUT_S, build_status))
         self.sender = GuardedSender(bus, codec)
         self.ctx = zmq.Context()
         self.sub = TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx)
         self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx)
-        self.notifier = Notifier()
-        build_status = "building the compiled GCBF monitor (once per code and configuration)"
-        self.controller = Controller(cfg, policy, codec, time.monotonic(),
-                                     on_monitor_build=lambda: self.notifier.extend_timeout(MONITOR_BUILD_TIMEOUT_S, build_status))
         now = time.monotonic()
         self.recorder = Recorder(resolve(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
         self.host = ControllerHost(self.controller, bus, self.sender, self.recorder, wall_clock=True)
@@ -128,7 +127,7 @@ class Service:
 
     def close(self) -> None:
         self.notifier.stopping()
-        send_inactive(lambda f, now: self.host.emit(now, 0.0, TickOutput(frames=[f])), self.controller.inactive_frame)
+        send_inactive(lambda f, now: self.host.emit(now, 0.0, TickOutput(frames=[f]), kind="close"), self.controller.inactive_frame)
         self.host.stop_record(time.monotonic(), twin=dict(self.sub.counts))
         if self.recorder:
             self.recorder.close()
@@ -142,6 +141,7 @@ def prepare(config_path: str | None) -> int:
     try:
         cfg = load_config(config_path)
         policy = load_policy(resolve(cfg.policy.path))
+        ticks_per_decision(policy.metadata.model_step, cfg.loop.command_rate_hz)
     except (ConfigError, PolicyError) as exc:
         print(f"vehicle-ctrl run --prepare: {exc}", flush=True)
         return 2
@@ -173,7 +173,14 @@ def run(config_path: str | None) -> int:
             sender = GuardedSender(bus, codec)
             send_inactive(lambda f, now: sender.send(*f, now))
             return 1
-        service = Service(cfg, policy, codec, bus)
+        try:
+            service = Service(cfg, policy, codec, bus)
+        except ConfigError as exc:  # the config does not fit this policy
+            event(log, f"configuration error: {exc}", logging.ERROR)
+            print(f"vehicle-ctrl run: {exc}", flush=True)
+            sender = GuardedSender(bus, codec)
+            send_inactive(lambda f, now: sender.send(*f, now))
+            return 2
         problems = configure_process(cfg.loop.sched_fifo_priority, cfg.loop.cpu_affinity, cfg.loop.gc_freeze)
         for p in problems:
             event(log, f"real-time set-up not applied: {p}", logging.WARNING)

@@ -64,7 +64,7 @@ class ClosedLoop:
         channel = f"closed_loop_{next(_channels)}"
         self.ctrl_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self.ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        self.controller = Controller(ctrl_config, policy, self.codec, T0)
+        self.controller = Controller(ctrl_config, policy, self.codec)
         self.sender = GuardedSender(self.ctrl_bus, self.codec)
         self.host = ControllerHost(self.controller, self.ctrl_bus, self.sender, recorder)
         self.ecu = SimulatedVehicle(ecu_config, self.codec, T0)
