@@ -2,7 +2,8 @@
 
 Variants measured side by side in one process: the shipped policy
 (models/gcbf_mbpo, TorchScript, what the runtime loads) with and without
-the GCBF monitor, and with the monitor compiled (the car config's; --no-compile skips it); an untrained
+the GCBF monitor; with the monitor compiled, and with the monitor and the
+policy step both compiled (the car config's; --no-compile skips both); an untrained
 MLP of the same shape as TorchScript and eager (the TorchScript ratio); the
 rule-based baseline. Each variant reports the monitor verdicts it got.
 Each figure: median over --runs runs of --n decisions (p50 / p99 / max per
@@ -30,7 +31,7 @@ from vehicle_ctrl.can.codec import CanCodec  # noqa: E402
 from vehicle_ctrl.can.tx import Packer  # noqa: E402
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING  # noqa: E402
 from vehicle_ctrl.learn.networks import DeployedPolicy, GaussianPolicy  # noqa: E402
-from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, RouteSection  # noqa: E402
+from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, PolicySection, RouteSection  # noqa: E402
 from vehicle_ctrl.runtime.controller import Controller  # noqa: E402
 from vehicle_ctrl.runtime.policy import LoadedPolicy, load_policy, save_policy  # noqa: E402
 from vehicle_ctrl.twin_link import schema  # noqa: E402
@@ -58,9 +59,10 @@ def traffic(n: int = 20) -> schema.Traffic:
     return schema.decode_traffic(schema.encode_traffic(1, 0.0, 0.0, True, "", {"south": "green"}, vehicles))
 
 
-def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace") -> tuple[Controller, float]:
+def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace", policy_backend: str = "torchscript") -> tuple[Controller, float]:
     codec = CanCodec()
-    cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor, backend=backend))
+    cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor, backend=backend),
+                           policy=PolicySection(backend=policy_backend))
     c = Controller(cfg, policy, codec)
     packer = Packer(codec)
     for k in range(5):
@@ -91,7 +93,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--no-compile", action="store_true", help="skip the monitor with backend='compile' (the car config's; its first run builds the package, 30-50 s)")
+    ap.add_argument("--no-compile", action="store_true", help="skip the compiled variants (the car config's; a first run builds their packages, about 1 min)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -103,18 +105,19 @@ def main() -> None:
         eager.module = DeployedPolicy(GaussianPolicy()).eval()
         shipped = load_policy(REPO / "models" / "gcbf_mbpo")
         baseline = load_policy(REPO / "models" / "tracker_baseline")
-        variants = {
-            "shipped_monitor": (shipped, True, "trace"),
-            "shipped_no_monitor": (shipped, False, "trace"),
-            "mlp_torchscript_no_monitor": (scripted, False, "trace"),
-            "mlp_eager_no_monitor": (eager, False, "trace"),
-            "baseline_monitor": (baseline, True, "trace"),
+        variants = {  # policy, monitor on, monitor backend, policy backend
+            "shipped_monitor": (shipped, True, "trace", "torchscript"),
+            "shipped_no_monitor": (shipped, False, "trace", "torchscript"),
+            "mlp_torchscript_no_monitor": (scripted, False, "trace", "torchscript"),
+            "mlp_eager_no_monitor": (eager, False, "trace", "torchscript"),
+            "baseline_monitor": (baseline, True, "trace", "torchscript"),
         }
         if not args.no_compile:
-            variants["shipped_monitor_compile"] = (shipped, True, "compile")
+            variants["shipped_monitor_compile"] = (shipped, True, "compile", "torchscript")
+            variants["shipped_compiled"] = (shipped, True, "compile", "compile")
         out: dict = {"benchmark": "decision", "vehicles_in_traffic": 20, "target": {"p50_ms": 0.3, "p99_ms": 1.0}}
-        for name, (pol, mon, backend) in variants.items():
-            c, t = make_controller(pol, mon, backend)
+        for name, (pol, mon, backend, policy_backend) in variants.items():
+            c, t = make_controller(pol, mon, backend, policy_backend)
             run(c, t, 100)  # warm-up
             verdicts: Counter = Counter()
             res = [run(c, t, args.n, verdicts) for _ in range(args.runs)]
@@ -125,6 +128,7 @@ def main() -> None:
         out["torchscript_vs_eager_p50_ratio"] = out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_eager_no_monitor"]["p50_ms"]
         if not args.no_compile:
             out["monitor_compile_vs_trace_p50_ratio"] = out["shipped_monitor_compile"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
+            out["policy_step_compile_vs_torchscript_p50_ratio"] = out["shipped_compiled"]["p50_ms"] / out["shipped_monitor_compile"]["p50_ms"]
     emit(out)
 
 

@@ -56,7 +56,8 @@ def _provenance(d: dict) -> str:
 
 def decision(d: dict) -> list[str]:
     rows = [
-        ("shipped_monitor_compile", "shipped policy + GCBF monitor, backend = \"compile\": the hot path as the car config deploys it"),
+        ("shipped_compiled", "shipped policy + GCBF monitor, both compiled (`[policy]` and `[monitor] backend = \"compile\"`): the hot path as the car config deploys it"),
+        ("shipped_monitor_compile", "shipped policy (TorchScript) + GCBF monitor compiled"),
         ("shipped_monitor", "shipped policy + GCBF monitor, traced (the embedded default)"),
         ("shipped_no_monitor", "shipped policy, monitor off"),
         ("mlp_torchscript_no_monitor", "2x256 MLP as TorchScript, monitor off"),
@@ -73,15 +74,20 @@ def decision(d: dict) -> list[str]:
             out.append(f"| {label} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | {_ms(v['max_ms'])} | {_spread(v['p50_runs'], '{:.3f}')} | "
                        f"{', '.join(f'{k} {n}' for k, n in v.get('verdicts', {}).items())} |")
     t = d["target"]
-    hot_key = "shipped_monitor_compile" if "shipped_monitor_compile" in d else "shipped_monitor"
+    hot_key = next(k for k in ("shipped_compiled", "shipped_monitor_compile", "shipped_monitor") if k in d)
     hot = d[hot_key]
-    out += ["", f"Target ({'compiled' if hot_key.endswith('compile') else 'traced'} monitor) p50 <= {t['p50_ms']} ms: "
+    hot_label = {"shipped_compiled": "the car config's hot path", "shipped_monitor_compile": "compiled monitor",
+                 "shipped_monitor": "traced monitor"}[hot_key]
+    out += ["", f"Target ({hot_label}) p50 <= {t['p50_ms']} ms: "
                 f"{_met(hot['p50_ms'] <= t['p50_ms'])} ({_ms(hot['p50_ms'])}); "
                 f"p99 <= {t['p99_ms']} ms: {_met(hot['p99_ms'] <= t['p99_ms'])} ({_ms(hot['p99_ms'])}). "
                 f"The traced monitor is {d['monitor_share_of_p50']:.0%} of the traced path's p50; TorchScript / eager p50 ratio for the "
                 f"policy network: {d['torchscript_vs_eager_p50_ratio']:.2f}."]
     if "monitor_compile_vs_trace_p50_ratio" in d:
         out.append(f"The compiled monitor takes the hot path's p50 to {d['monitor_compile_vs_trace_p50_ratio']:.2f} of the traced one.")
+    if "policy_step_compile_vs_torchscript_p50_ratio" in d:
+        out.append(f"Compiling the policy step too (observation and network in one graph) takes it to a further "
+                   f"{d['policy_step_compile_vs_torchscript_p50_ratio']:.2f}.")
     out += ["", "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).", "", _provenance(d)]
     return out
 
@@ -118,9 +124,11 @@ def soak(d: dict) -> list[str]:
     lines = [f"## Soak: {d['minutes']:g} min, three processes on a real bus", "",
              f"vehicle-twin (random traffic), ecu-sim and vehicle-ctrl as separate processes, {d['transport']}; "
              f"the CONTROL_CMD periods come from a `can.logger` process on the bus. Frames leave at the send slot, "
-             f"{slot_text} after each tick; the monitor runs {_backend_text(d.get('monitor_backend', 'trace'))}. "
+             f"{slot_text} after each tick; the monitor runs {_backend_text(d.get('monitor_backend', 'trace'))}, "
+             f"the policy step {'compiled' if d.get('policy_backend') == 'compile' else 'as TorchScript'}. "
              f"`.venv/bin/python bench/soak.py --minutes {d['minutes']:g}"
-             f"{' --monitor-backend compile' if d.get('monitor_backend') == 'compile' else ''}`", "",
+             f"{' --monitor-backend compile' if d.get('monitor_backend') == 'compile' else ''}"
+             f"{' --policy-backend compile' if d.get('policy_backend') == 'compile' else ''}`", "",
              "| figure | value | target |", "|---|---|---|",
              f"| CONTROL_CMD frames | {d['command_frames']} | |",
              f"| period p50 / mean | {_ms(p['p50'])} / {_ms(p['mean'])} | 20 ms |",

@@ -68,6 +68,8 @@ def main() -> None:
                     help="the controller's [loop] send_offset in s (default: its own; 0 sends each tick as soon as it is computed)")
     ap.add_argument("--monitor-backend", choices=("trace", "compile"), default=None,
                     help="the controller's [monitor] backend (default: the HIL config's, trace; the car config uses compile)")
+    ap.add_argument("--policy-backend", choices=("torchscript", "compile"), default=None,
+                    help="the controller's [policy] backend (default: the HIL config's, torchscript; the car config uses compile)")
     args = ap.parse_args()
     transport = open_transport()
     if transport is None:
@@ -79,9 +81,10 @@ def main() -> None:
             folder.mkdir(parents=True, exist_ok=True)
             hil = Hil(transport, folder, 45000 + os.getpid() % 10000)
             # Random traffic; the ego drives the straight route, then stands still once the route is complete.
-            hil.write_configs(None, "straight", 1, [(1.0, "mode_on")], send_offset=args.send_offset, monitor_backend=args.monitor_backend)
-            if args.monitor_backend == "compile" and prepare(str(folder / "ctrl.toml")) != 0:
-                sys.exit("soak: the compiled monitor could not be built (see the warning above)")
+            hil.write_configs(None, "straight", 1, [(1.0, "mode_on")], send_offset=args.send_offset,
+                              monitor_backend=args.monitor_backend, policy_backend=args.policy_backend)
+            if "compile" in (args.monitor_backend, args.policy_backend) and prepare(str(folder / "ctrl.toml")) != 0:
+                sys.exit("soak: a compiled graph could not be built (see the warning above)")
             try:
                 hil.start()
                 pid = hil.procs["ctrl"].pid
@@ -118,6 +121,7 @@ def main() -> None:
                               "p99_abs_dev": float(np.percentile(np.abs(periods - 0.02), 99) * 1e3), "max": float(periods.max() * 1e3)},
                 "gaps_over_2_periods": int((periods > 0.04).sum()), "gap_share": float((periods > 0.04).mean()),
                 "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"), "monitor_backend": args.monitor_backend or "trace",
+                "policy_backend": args.policy_backend or "torchscript",
                 "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},
                 "decisions": len(decisions),
                 "ego_frame_age_ms": {"p50": float(np.median(frame_age)), "p99": float(np.percentile(frame_age, 99)), "n": len(frame_age)} if frame_age else None,

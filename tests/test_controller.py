@@ -365,13 +365,17 @@ def test_config_errors_name_the_key(tmp_path):
     f.write_text('[monitor]\nbackend = "jit"\n')
     with pytest.raises(ConfigError, match="backend must be trace, compile or eager"):
         load_config(str(f))
+    f.write_text('[policy]\nbackend = "aot"\n')
+    with pytest.raises(ConfigError, match="policy: backend must be torchscript or compile"):
+        load_config(str(f))
     f.write_text('[loop]\nsend_offset = 0.02\n')
     with pytest.raises(ConfigError, match="send_offset must be in"):
         load_config(str(f))
     f.write_text('[loop]\ncommand_rate_hz = "fast"\n')
     with pytest.raises(ConfigError, match="loop.command_rate_hz: must be a number"):
         load_config(str(f))
-    assert load_config(str(REPO / "systemd" / "vehicle-ctrl.toml")).can.channel == "can0"
+    car = load_config(str(REPO / "systemd" / "vehicle-ctrl.toml"))
+    assert car.can.channel == "can0" and car.policy.backend == car.monitor.backend == "compile"
     res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(f)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "command_rate_hz" in res.stdout
 

@@ -17,7 +17,7 @@ from vehicle_ctrl.core import constraints, dynamics, predictor
 from vehicle_ctrl.runtime.config import load_config
 from vehicle_ctrl.runtime.controller import build_monitor
 from vehicle_ctrl.runtime.policy import load_policy
-from vehicle_ctrl.safety import compiled as compiled_module
+from vehicle_ctrl import compiled as compiled_module
 from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
 from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, GcbfMonitor, MonitorConfig
 
@@ -205,12 +205,12 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
     package.write_bytes(package.read_bytes()[:1000])
 
     def no_build(*args):
-        raise compiled_module.CompiledMonitorError("no build in this test")
+        raise compiled_module.CompiledGraphError("no build in this test")
 
     monkeypatch.setattr(compiled_module, "_build", no_build)
     damaged = GcbfMonitor(compiled.config, scaling=compiled.scaling, on_build=lambda: builds.append(1))
     assert damaged.backend == "trace" and builds == [1]
-    assert "cannot load compiled monitor" in caplog.text and not package.exists()
+    assert "cannot load compiled package" in caplog.text and not package.exists()
 
 
 def test_bad_monitor_config_refused():

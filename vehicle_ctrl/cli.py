@@ -188,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="the real-time controller service (what runs on the car PC)")
     run.add_argument("--config", help="TOML config (see systemd/vehicle-ctrl.toml); embedded defaults without it")
     run.add_argument("--prepare", action="store_true",
-                     help="build what this config caches (the compiled monitor) and exit, without the bus: run once after an install")
+                     help="build what this config caches (the compiled monitor and policy step) and exit, without the bus: run once after an install")
     run.set_defaults(func=_cmd_run)
     ecu = sub.add_parser("ecu-sim", help="simulated vehicle ECU on a CAN bus (HIL)")
     ecu.add_argument("--config", help="TOML config (see systemd/ecu-sim.toml)")

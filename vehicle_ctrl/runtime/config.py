@@ -9,6 +9,7 @@ from ..safety.limiter import LimiterConfig
 from ..tomlconfig import load
 
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
+POLICY_BACKENDS = ("torchscript", "compile")
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,11 @@ class TwinSection:
 @dataclass(frozen=True)
 class PolicySection:
     path: str = "models/gcbf_mbpo"  # NAME or NAME.pt, with NAME.json beside it (the shipped GCBF-MBPO policy)
+    backend: str = "torchscript"  # torchscript | compile (observation and network in one AOTInductor graph, needs g++)
+
+    def __post_init__(self) -> None:
+        if self.backend not in POLICY_BACKENDS:
+            raise ValueError(f"backend must be {' or '.join(POLICY_BACKENDS)}, got {self.backend!r}")
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ import torch
 
 from ..can.codec import CanCodec
 from ..can.parser import EgoState, EgoStateReader
-from ..core.observation import ROUTE_TABLE, select_relevant, traced_observer
+from ..core.observation import ROUTE_TABLE, select_relevant
 from ..core.paths import get_path, path_index
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
@@ -29,6 +29,7 @@ from ..tomlconfig import ConfigError
 from ..twin_link.schema import EgoPose, Traffic
 from .config import ControllerConfig
 from .policy import LoadedPolicy
+from .policy_step import build_policy_step
 from .state_machine import Health, Reason, State, StateMachine, Transition
 
 MONITOR_CODES = {PASSED: 0, "replaced": 1, FALLBACK: 2}
@@ -69,21 +70,22 @@ def build_monitor(config: ControllerConfig, policy: LoadedPolicy, on_build: Call
 
 class Controller:
     def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec,
-                 on_monitor_build: Callable[[], None] | None = None) -> None:
+                 on_build: Callable[[], None] | None = None) -> None:
+        """`on_build` is called before a compiled graph (monitor, policy step) must be built, not loaded."""
         self.config = config
         self.policy = policy
         meta = policy.metadata
         self.scaling = meta.scaling
         self.model_step = meta.model_step
         self.decision_every = ticks_per_decision(meta.model_step, config.loop.command_rate_hz)
-        self.monitor = build_monitor(config, policy, on_monitor_build)
+        self.monitor = build_monitor(config, policy, on_build)
+        self.policy_step, self.policy_backend = build_policy_step(policy, config.policy.backend, on_build)
         self.limiter = LimiterChain(config.limits)
         self.reader = EgoStateReader(codec, config.can.timeout_periods)
         self.sm = StateMachine()
         self.route = (config.route.movement, config.route.exit_lane)
         self.path_index = path_index(*self.route)
         self.path_length = get_path(*self.route).length
-        self.observer = traced_observer()
         self._path_tensor = torch.tensor(self.path_index)
         self.traffic: Traffic | None = None
         self.traffic_rx_t = -math.inf
@@ -158,21 +160,14 @@ class Controller:
         routes = ROUTE_TABLE[tr.approach, tr.movement] if len(tr) else np.zeros((0, 2))
         return vehicles, routes
 
-    def observation(self, ego: EgoState) -> np.ndarray:
-        state = torch.tensor(ego.state_vector(), dtype=torch.float64)
-        veh8, _, _ = select_relevant(ego.x, ego.y, self.route[0], self.traffic.arrays)
-        with torch.inference_mode():
-            obs, tracking = self.observer(state, self._path_tensor, torch.from_numpy(veh8))
-        self._progress = float(tracking[2])
-        return obs.numpy().astype(np.float32)
-
     def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:
         self._flags["policy_nan"] = self._flags["monitor_fallback"] = False
         if not (ego.valid and traffic_ok):
             return None
         t0 = time.perf_counter()
-        obs = self.observation(ego)
-        a0, a1 = self.policy.act(obs)
+        state = torch.tensor(ego.state_vector(), dtype=torch.float64)
+        veh8, _, _ = select_relevant(ego.x, ego.y, self.route[0], self.traffic.arrays)
+        obs, self._progress, a0, a1 = self.policy_step(state, self._path_tensor, torch.from_numpy(veh8))
         proposed = (self.scaling.steer_scale * a0, self.scaling.accel_scale * a1 + self.scaling.accel_offset)
         nan = not (math.isfinite(a0) and math.isfinite(a1))
         self._flags["policy_nan"] = nan

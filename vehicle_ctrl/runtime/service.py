@@ -33,6 +33,7 @@ from .config import ControllerConfig, load_config
 from .controller import Controller, TickOutput, build_monitor, ticks_per_decision
 from .host import ControllerHost
 from .policy import LoadedPolicy, PolicyError, load_policy
+from .policy_step import build_policy_step
 from .realtime import Ratekeeper, configure_process
 from .recorder import Recorder
 from .sdnotify import Notifier
@@ -55,7 +56,7 @@ def open_bus(cfg: ControllerConfig) -> can.BusABC:
 
 INACTIVE = ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
 FULL_GC_INTERVAL = 10.0  # s between full collections of what was made after start-up
-MONITOR_BUILD_TIMEOUT_S = 300.0  # start-up time asked of systemd while the compiled monitor builds (30-50 s on 2 cores)
+BUILD_TIMEOUT_S = 300.0  # start-up time asked of systemd per compiled graph built (monitor 30-50 s, policy step 15 s on 2 cores)
 
 
 def send_inactive(send, frame=lambda: INACTIVE, periods: int = 5, period: float = 0.02) -> None:
@@ -70,8 +71,8 @@ class Service:
         self.cfg = cfg
         self.bus = bus
         self.notifier = Notifier()
-        build_status = "building the compiled GCBF monitor (once per code and configuration)"
-        self.controller = Controller(cfg, policy, codec, on_monitor_build=lambda: self.notifier.extend_timeout(MONITOR_BUILD_TIMEOUT_S, build_status))
+        build_status = "building a compiled graph: GCBF monitor or policy step (once per code and configuration)"
+        self.controller = Controller(cfg, policy, codec, on_build=lambda: self.notifier.extend_timeout(BUILD_TIMEOUT_S, build_status))
         self.sender = GuardedSender(bus, codec)
         self.ctx = zmq.Context()
         self.sub = TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx)
@@ -137,7 +138,9 @@ class Service:
 
 
 def prepare(config_path: str | None) -> int:
-    """Build what a start of this config needs and can cache (the compiled monitor), without the bus: for installs."""
+    """Build what a start of this config needs and can cache (the compiled graphs), without the bus: for installs.
+
+    Returns 0 when every configured backend is in use, 1 when a compiled one fell back, 2 on a bad config."""
     try:
         cfg = load_config(config_path)
         policy = load_policy(resolve(cfg.policy.path))
@@ -146,9 +149,11 @@ def prepare(config_path: str | None) -> int:
         print(f"vehicle-ctrl run --prepare: {exc}", flush=True)
         return 2
     monitor = build_monitor(cfg, policy)
-    backend = monitor.backend if monitor else "off"
-    event(log, "prepared", policy=str(policy.path), monitor_backend=backend, cache=str(cache_dir()))
-    return 0 if monitor is None or monitor.backend == cfg.monitor.backend else 1
+    _, policy_backend = build_policy_step(policy, cfg.policy.backend)
+    monitor_backend = monitor.backend if monitor else "off"
+    event(log, "prepared", policy=str(policy.path), policy_backend=policy_backend, monitor_backend=monitor_backend, cache=str(cache_dir()))
+    fell_back = (monitor is not None and monitor_backend != cfg.monitor.backend) or policy_backend != cfg.policy.backend
+    return 1 if fell_back else 0
 
 
 def run(config_path: str | None) -> int:

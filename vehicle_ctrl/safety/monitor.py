@@ -21,7 +21,7 @@ least violation is the fallback. One pass makes every decision cost the
 same, so the worst case of the loop is its common case (a first pass over
 the policy's action alone was cheaper only when it passed; a replacement
 then cost both passes). The pass is traced, or compiled ahead of time
-(`backend = "compile"`, see `compiled.py`).
+(`backend = "compile"`, see `vehicle_ctrl/compiled.py`).
 
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
@@ -50,8 +50,9 @@ import numpy as np
 import torch
 
 from ..core import constraints, dynamics, predictor
+from .. import compiled
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
-from . import MONITOR_BACKENDS, compiled
+from . import MONITOR_BACKENDS
 
 PASSED, REPLACED, FALLBACK = "passed", "replaced", "fallback"
 log = logging.getLogger(__name__)
@@ -71,7 +72,7 @@ class MonitorConfig:
     backup_points: int = 6
     backup_decel: float = 4.0  # m/s^2
     backup_delay: float = 0.3  # s before the braking acts (actuator lag and transport delay of the car)
-    backend: str = "trace"  # trace | compile (AOTInductor package, see compiled.py: about 5x faster, needs g++) | eager
+    backend: str = "trace"  # trace | compile (AOTInductor package, see vehicle_ctrl/compiled.py: about 5x faster, needs g++) | eager
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -158,7 +159,7 @@ class GcbfMonitor:
         elif self.backend == "compile":
             numbers = {"config": repr(self.config), "scaling": repr(self.scaling), "params": repr(self.params)}
             key = compiled.package_key(_EVALUATION_MODULES, numbers, example)
-            self._evaluate = compiled.load_or_build(evaluation, example, key, self.on_build)
+            self._evaluate = compiled.load_or_build("monitor", evaluation, example, key, self.on_build)
         else:
             with torch.inference_mode(), warnings.catch_warnings():
                 # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript too.

@@ -97,11 +97,12 @@ class Hil:
                                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
 
     def write_configs(self, case_file: Path | None, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = (),
-                      send_offset: float | None = None, monitor_backend: str | None = None) -> None:
+                      send_offset: float | None = None, monitor_backend: str | None = None,
+                      policy_backend: str | None = None) -> None:
         """Configs for the three processes; without a case file the twin runs random traffic.
 
-        `send_offset`: the controller's `[loop] send_offset`; `monitor_backend`:
-        its `[monitor] backend` (None: their defaults).
+        `send_offset`: the controller's `[loop] send_offset`; `monitor_backend`,
+        `policy_backend`: its `[monitor]` and `[policy] backend` (None: their defaults).
         """
         f = self.folder
         can_section = f'[can]\ninterface = "{self.t.interface}"\nchannel = "{self.t.channel}"\n'
@@ -115,7 +116,8 @@ class Hil:
             + (f'case = "{case_file}"\n' if case_file else "flow_vph = 200.0\nwarmup_s = 30.0\n"))
         (f / "ctrl.toml").write_text(
             ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
-            f'[policy]\npath = "{REPO / HIL_POLICY}"\n[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n'
+            f'[policy]\npath = "{REPO / HIL_POLICY}"\n' + (f'backend = "{policy_backend}"\n' if policy_backend is not None else "")
+            + f'[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n'
             + (f"send_offset = {send_offset}\n" if send_offset is not None else "")
             + (f'[monitor]\nbackend = "{monitor_backend}"\n' if monitor_backend is not None else "")
             + f'[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n')

@@ -1,20 +1,24 @@
-"""The monitor's evaluation compiled ahead of time (AOTInductor), cached on disk per code and configuration.
+"""Fixed-shape graphs compiled ahead of time (AOTInductor), cached on disk per code and configuration.
 
-Why ahead of time: the evaluation is a few hundred tiny tensor ops. The
-traced graph pays the interpreter's per-op cost, and `torch.compile` pays
-Python guard and buffer-allocation overhead on every call (together more
-than the fused kernel itself). AOTInductor exports the graph once, compiles it to a
+Used for the two graphs on the controller's hot path: the GCBF monitor's
+evaluation and the policy step (observation and policy network).
+
+Why ahead of time: each is a few hundred tiny tensor ops. A traced graph
+pays the interpreter's per-op cost, and `torch.compile` pays Python guard
+and buffer-allocation overhead on every call (together more than the fused
+kernel itself). AOTInductor exports the graph once, compiles it to a
 shared library with a C++ wrapper, and calls it with no Python in between
-(bench/monitor.py measures all backends).
+(bench/monitor.py and bench/decision.py measure the backends).
 
 A package is keyed by everything that changes the compiled code: the
-sources of the functions it contains, the monitor's numbers, the input
-shapes, the torch version and the CPU. Building one takes 30-50 s on the
-2-core VM, once per update (`vehicle-ctrl run --prepare` at install time);
-a service start that must build tells systemd to wait for it
-(`GcbfMonitor(on_build=...)`). Every loaded package is checked against the
-uncompiled function on a reference scene before it is used; a package
-that fails to load or to agree is rebuilt.
+sources of the functions it contains, its numbers (configuration, or a
+policy file's digest), the input shapes, the torch version and the CPU.
+Building the monitor takes 30-50 s on the 2-core VM, the policy step about
+15 s, once per update (`vehicle-ctrl run --prepare` at install time); a
+service start that must build tells systemd to wait for it (`on_build`).
+Every loaded package is checked against the uncompiled module on a
+reference input before it is used; a package that fails to load or to
+agree is rebuilt.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ from types import MappingProxyType
 
 import torch
 
-from ..cache import cache_dir
+from .cache import cache_dir
 
 log = logging.getLogger(__name__)
 
@@ -39,10 +43,13 @@ log = logging.getLogger(__name__)
 # OpenMP parallel region sized by the building process (an install shell has all cores), and
 # the control loop would wake a non-real-time thread pool on every decision for a tiny graph.
 BUILD_OPTIONS = MappingProxyType({"cpp.threads": 1})
+# Agreement with the uncompiled module per dtype: float64 to rounding (the monitor), float32
+# to a few units of its last place (a network's matrix products may sum in another order).
+_TOLERANCE = {torch.float64: 1e-9, torch.float32: 1e-5}
 
 
-class CompiledMonitorError(RuntimeError):
-    """The package could not be built, loaded, or does not agree with the uncompiled evaluation."""
+class CompiledGraphError(RuntimeError):
+    """The package could not be built, loaded, or does not agree with the uncompiled module."""
 
 
 def package_key(modules: Sequence[str], numbers: dict, example: Sequence[torch.Tensor]) -> str:
@@ -67,23 +74,24 @@ def _cpu_signature() -> str:
     return f"{platform.machine()} {torch.backends.cpu.get_cpu_capability()} {flags}"
 
 
-def load_or_build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], key: str,
+def load_or_build(name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...], key: str,
                   on_build: Callable[[], None] | None = None) -> Callable[..., list[torch.Tensor]]:
     """The AOTInductor runner for `module` at the example's shapes, from the cache or freshly built.
 
-    The runner accepts only the example's shapes and dtypes: the monitor
-    always calls it with the same fixed-size batch.
+    `name` ("monitor", "policy_step") names the package and its cache folder.
+    The runner accepts only the example's shapes and dtypes: its callers
+    always pass the same fixed-size inputs.
     """
-    path = cache_dir() / "monitor" / f"monitor-{key}.pt2"
+    path = cache_dir() / name / f"{name}-{key}.pt2"
     if path.exists():
         try:
             return _load_checked(module, example, path)
-        except CompiledMonitorError as exc:  # damaged or stale: rebuild it rather than run without it
+        except CompiledGraphError as exc:  # damaged or stale: rebuild it rather than run without it
             log.warning("%s; rebuilding it", exc)
             path.unlink(missing_ok=True)
     if on_build is not None:
         on_build()
-    log.info("building the compiled monitor %s (once per code and configuration)", path.name)
+    log.info("building the compiled graph %s (once per code and configuration)", path.name)
     _build(module, example, path)
     return _load_checked(module, example, path)
 
@@ -92,7 +100,7 @@ def _load_checked(module: torch.nn.Module, example: tuple[torch.Tensor, ...], pa
     try:
         loader = torch._inductor.aoti_load_package(str(path), run_single_threaded=True).loader
     except Exception as exc:  # a truncated or foreign file: say which
-        raise CompiledMonitorError(f"cannot load compiled monitor {path}: {type(exc).__name__}: {exc}") from exc
+        raise CompiledGraphError(f"cannot load compiled package {path}: {type(exc).__name__}: {exc}") from exc
 
     def run(*inputs: torch.Tensor) -> list[torch.Tensor]:
         # The loader's flat call: the package's own __call__ re-parses its
@@ -112,7 +120,7 @@ def _build(module: torch.nn.Module, example: tuple[torch.Tensor, ...], path: Pat
         torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp), inductor_configs=dict(BUILD_OPTIONS))
         os.replace(tmp, path)  # atomic: a build killed half-way never leaves a package behind
     except Exception as exc:
-        raise CompiledMonitorError(f"cannot build compiled monitor {path}: {type(exc).__name__}: {exc}") from exc
+        raise CompiledGraphError(f"cannot build compiled package {path}: {type(exc).__name__}: {exc}") from exc
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -123,7 +131,7 @@ def _check_agrees(module: torch.nn.Module, runner, example: tuple[torch.Tensor, 
         got = runner(*example)
     agree = len(want) == len(got) and all(
         w.shape == g.shape and w.dtype == g.dtype
-        and (torch.allclose(w, g, rtol=1e-9, atol=1e-9) if w.is_floating_point() else torch.equal(w, g))
+        and (torch.allclose(w, g, rtol=_TOLERANCE[w.dtype], atol=_TOLERANCE[w.dtype]) if w.is_floating_point() else torch.equal(w, g))
         for w, g in zip(want, got))
     if not agree:
-        raise CompiledMonitorError(f"compiled monitor {path} disagrees with the uncompiled evaluation")
+        raise CompiledGraphError(f"compiled package {path} disagrees with the uncompiled module")
