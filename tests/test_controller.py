@@ -37,12 +37,13 @@ def empty_case(route="straight", lane=1):
 
 
 def make_loop(driver=(("mode_on", 0.3),), faults=(), route="straight", lane=1, traffic_filter=None, policy=BASELINE, monitor=True, recorder=None,
-              loop_class=ClosedLoop):
+              loop_class=ClosedLoop, twin_phase=0):
     case = empty_case(route, lane)
     cfg = ControllerConfig(route=RouteSection(route, lane), monitor=MonitorSection(enabled=monitor))
     ecu = EcuConfig(route=route, exit_lane=lane, start_s=10.0, start_v=6.0,
                     driver=tuple(DriverAction(t, a) for a, t in driver), faults=tuple(faults))
-    return loop_class(cfg, load_policy(policy), ecu, TwinSession(case=case), recorder=recorder, traffic_filter=traffic_filter)
+    return loop_class(cfg, load_policy(policy), ecu, TwinSession(case=case), recorder=recorder, traffic_filter=traffic_filter,
+                      twin_phase=twin_phase)
 
 
 def run_until(loop, t_end):
@@ -196,7 +197,7 @@ def test_missed_deadline_leads_to_fallback():
     try:
         c = loop.controller
         t = loop.t
-        while c.ticks % c.decision_every:  # up to the next deciding tick
+        while c.ticks < c.next_decision_tick:  # up to the next deciding tick
             c.tick(t)
             t += 0.02
         out = c.tick(t, lag=0.2)
@@ -269,6 +270,26 @@ def test_decisions_land_on_every_fifth_tick_whatever_the_tick_times_and_replay(t
     assert np.ptp(np.diff(ticks)) > 0.01  # the tick times did jitter
     report = replay(tmp_path / "rec")
     assert report.match and report.decisions == len(decided), format_report(report)
+
+
+def test_decisions_lock_onto_the_phase_of_the_twin_messages(tmp_path):
+    # The twin publishes 40 ms after the controller's deciding ticks, so without the lock every
+    # decision would see a 60 ms old world. A tick sooner per decision, then in phase for good.
+    rec = Recorder(tmp_path / "rec", flush_interval=0.05, new_drive_folder=False)
+    loop = run_until(make_loop(recorder=rec, twin_phase=4), 6.0)
+    loop.close()
+    rec.close()
+    events = list(read_events(tmp_path / "rec"))
+    ticks = [e["t"] for e in events if e["k"] == "tick"]
+    decisions = [e for e in events if e["k"] == "decision"]
+    ages = [d["traffic_age_ms"] for d in decisions]
+    assert ages[0] == pytest.approx(60.0) and ages[1] == pytest.approx(40.0) and ages[2] == pytest.approx(20.0)
+    assert max(ages[2:]) < 20.0 + 1e-6 and len(ages) > 40
+    decided = [ticks.index(d["t"]) for d in decisions]
+    assert list(np.diff(decided[:3])) == [4, 4] and set(np.diff(decided[2:])) == {5}
+    assert loop.controller.sm.state == State.ENGAGED
+    report = replay(tmp_path / "rec")
+    assert report.match and report.decisions == len(decisions), format_report(report)
 
 
 def test_a_policy_step_that_is_no_whole_number_of_command_periods_is_refused(tmp_path, capsys):

@@ -7,7 +7,8 @@ model step (policy -> GCBF monitor -> limiter chain), step the state
 machine, and emit the CONTROL_CMD frame (and CONTROLLER_STATUS at 10 Hz).
 Decisions are counted in ticks, not in clock time, so the jitter of the
 ticks' wake-up times never moves them and a replay of the recorded ticks
-decides on the same ones.
+decides on the same ones. They are phase-locked to the twin's messages
+(see `_ticks_to_next_decision`).
 """
 from __future__ import annotations
 
@@ -92,6 +93,8 @@ class Controller:
         self.tick_period = 1.0 / config.loop.command_rate_hz
         self.status_every = int(round(config.loop.command_rate_hz / config.loop.status_rate_hz))
         self.ticks = 0
+        self.next_decision_tick = 0
+        self.last_decision_tick: int | None = None
         self.pose_seq = 0
         self.sent = Command()  # the last command put in a frame
         self.planned = Command()  # the engaged command from the last decision
@@ -118,12 +121,14 @@ class Controller:
         out = TickOutput()
         ego = self.reader.ego_state(t)
         traffic_ok, traffic_stale = self.traffic_state(t)
-        if self.ticks % self.decision_every == 0:
+        if self.ticks >= self.next_decision_tick:
             late = lag > self.config.loop.deadline_tolerance
             self._flags["deadline_missed"] = late
             self.counts["deadline_misses"] += int(late)
             self.last_lag = lag
             out.decision = self._decide(t, ego, traffic_ok)
+            self.last_decision_tick = self.ticks
+            self.next_decision_tick = self.ticks + self._ticks_to_next_decision(t)
             if ego.valid:
                 self.pose_seq += 1
                 out.ego_pose = EgoPose(self.pose_seq, t, ego.x, ego.y, ego.phi, max(ego.v_x, 0.0), *self.route)
@@ -145,6 +150,19 @@ class Controller:
         self.ticks += 1
         self.sent = cmd
         return out
+
+    def _ticks_to_next_decision(self, t: float) -> int:
+        """One model step of ticks, or one tick fewer while the twin's messages arrive out of phase.
+
+        The twin publishes once per model step on its own schedule. A decision
+        that sees a message 60-80 ms old decides on an old world; one that
+        comes a tick sooner each time until the newest message is at most one
+        tick old stays in phase after that (2-4 decisions). Only a live stream
+        counts: an older message is an outage, which the traffic timeout handles.
+        """
+        age = t - self.traffic_rx_t
+        out_of_phase = self.traffic is not None and 1.5 * self.tick_period < age < 1.5 * self.model_step
+        return self.decision_every - 1 if out_of_phase else self.decision_every
 
     def fault(self, t: float, reason: Reason) -> Transition | None:
         return self.sm.fault(t, reason)
@@ -187,7 +205,9 @@ class Controller:
         self.counts["interventions"] += int(self.last_verdict not in (PASSED, "none"))
         self.counts["monitor_fallbacks"] += int(self.last_verdict == FALLBACK)
         prev = self._previous_for_limiter(ego)
-        limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, self.model_step)
+        # The rate limits act over the time since the last decision (a tick less while locking the phase).
+        since = (self.ticks - self.last_decision_tick) * self.tick_period if self.last_decision_tick is not None else self.model_step
+        limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
         self.planned = Command(limited.steer, limited.accel, True)
         return {
             "state": self.sm.state.name, "ego": ego.state_vector(), "obs": np.round(obs.astype(np.float64), 6).tolist(),

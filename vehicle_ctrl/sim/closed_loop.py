@@ -59,7 +59,9 @@ TrafficFilter = Callable[[float, bytes], "bytes | None"]
 
 class ClosedLoop:
     def __init__(self, ctrl_config: ControllerConfig, policy: LoadedPolicy, ecu_config: EcuConfig, session,
-                 recorder: Recorder | None = None, traffic_filter: TrafficFilter | None = None) -> None:
+                 recorder: Recorder | None = None, traffic_filter: TrafficFilter | None = None, twin_phase: int = 0) -> None:
+        """`twin_phase`: the 10 ms step (0-9) within each 0.1 s at which the twin steps and publishes;
+        on the car the twin's phase against the controller's ticks is arbitrary."""
         self.codec = CanCodec()
         channel = f"closed_loop_{next(_channels)}"
         self.ctrl_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -71,6 +73,7 @@ class ClosedLoop:
         self.session = session
         self.recorder = recorder
         self.traffic_filter = traffic_filter
+        self.twin_phase = twin_phase
         self.pose = None
         self.k = 0
         self.result = LoopResult()
@@ -120,7 +123,7 @@ class ClosedLoop:
     def step(self) -> None:
         t = self.t
         self._ecu_io(t)
-        if self.k % 10 == 0:
+        if self.k % 10 == self.twin_phase:
             self._twin_step(t)
         if self.k % 2 == 0:
             self.host.drain_can(t)
