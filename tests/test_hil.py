@@ -154,6 +154,8 @@ def test_injected_faults_fall_back_in_time_and_override_disengages(transport, tm
     finally:
         hil.kill_all()
     assert drive.ctrl_returncode == 0, drive.ctrl_stderr[-3000:]
+    # The start-up log says which backends run (the HIL configs keep the embedded defaults).
+    assert '"policy_backend": "torchscript", "monitor_backend": "trace"' in drive.ctrl_stderr
     start = drive.ecu_summary["start_monotonic"]
     trs = [(t["t"] - start, t["to"], t["reason"]) for t in _transitions(drive.recording())]
     print("transitions:", [(round(t, 2), to, why) for t, to, why in trs])

@@ -189,8 +189,10 @@ def run(config_path: str | None) -> int:
         problems = configure_process(cfg.loop.sched_fifo_priority, cfg.loop.cpu_affinity, cfg.loop.gc_freeze)
         for p in problems:
             event(log, f"real-time set-up not applied: {p}", logging.WARNING)
+        monitor = service.controller.monitor
         event(log, "started", policy=str(policy.path), interface=cfg.can.interface, channel=cfg.can.channel,
-              recording=str(service.recorder.path) if service.recorder else None)
+              recording=str(service.recorder.path) if service.recorder else None,
+              policy_backend=service.controller.policy_backend, monitor_backend=monitor.backend if monitor else "off")
         stop = StopFlag()
         code = 1
         try:
