@@ -5,11 +5,14 @@ Gymnasium's AsyncVectorEnv (one pipe round trip per step) and for the
 training sampler's rollout workers (policy in each worker, one message per
 segment; `rollout_steps_per_s`), and
 SUMO alone in one process (step + reading the vehicles, no env work): the
-ceiling of one worker. Target: 2,000 steps/s with 2 workers.
+ceiling of one worker. The env's per-step graphs run compiled (the default);
+the rollout workers are measured again with them traced, side by side.
+Target: 2,000 steps/s with 2 workers.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -97,6 +100,9 @@ def main() -> None:
         out["rollout_steps_per_s"][str(workers)] = r["median"]
         out[f"runs_rollout_{workers}"] = r
     out["rollout_vs_vector_2_workers"] = out["rollout_steps_per_s"]["2"] / out["steps_per_s"]["2"]
+    traced = measure_rollout(2, args.steps, args.runs, dataclasses.replace(config, kernels="trace"))
+    out["rollout_traced_kernels_2"] = traced
+    out["rollout_compiled_vs_traced_kernels_2_workers"] = out["rollout_steps_per_s"]["2"] / traced["median"]
     ceiling = sumo_ceiling(args.steps, args.runs, config)
     out["sumo_alone_steps_per_s"] = ceiling["median"]
     out["runs_sumo_alone"] = ceiling

@@ -177,7 +177,7 @@ def twin_lockstep(d: dict) -> list[str]:
 
 def env_steps(d: dict) -> list[str]:
     best = max(d["steps_per_s"]["2"], d["rollout_steps_per_s"]["2"])
-    return ["## Training environment steps", "",
+    lines = ["## Training environment steps", "",
             f"The Gymnasium environment on SUMO (libsumo) at {d['flow_vph']:g} veh/h per O-D pair, "
             "vectorised over worker processes. `.venv/bin/python bench/env_steps.py`", "",
             "| workers | Gymnasium AsyncVectorEnv, random actions | rollout workers (the training sampler), policy in each worker |",
@@ -189,7 +189,12 @@ def env_steps(d: dict) -> list[str]:
             f"{_met(best >= d['target_2_workers'])} ({best:.0f}).",
             f"SUMO alone in one process (its step and reading every vehicle, no env work), the ceiling of one worker: "
             f"{_spread(d['runs_sumo_alone'], '{:.0f}')} steps/s; one AsyncVectorEnv worker reaches "
-            f"{d['env_1_worker_share_of_sumo_alone']:.0%} of it.", "", _provenance(d)]
+            f"{d['env_1_worker_share_of_sumo_alone']:.0%} of it."]
+    if "rollout_traced_kernels_2" in d:
+        lines.append(f"The env's per-step graphs compiled (AOTInductor, the default) against traced, rollout workers, 2 workers, "
+                     f"same run: {d['rollout_steps_per_s']['2']:.0f} vs {_spread(d['rollout_traced_kernels_2'], '{:.0f}')} steps/s, "
+                     f"x{d['rollout_compiled_vs_traced_kernels_2_workers']:.2f}.")
+    return lines + ["", _provenance(d)]
 
 
 def training(d: dict) -> list[str]:

@@ -22,7 +22,9 @@ from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.runtime.policy import load_policy
 
-FAST = EnvConfig(flow_vph=200.0, warmup_s=20.0)
+# Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
+# ones (the default) are checked against eager mode and, in rollout workers, against the traced ones below.
+FAST = EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace")
 
 
 @pytest.fixture(scope="module")
@@ -107,25 +109,28 @@ def test_leaving_the_road_ends_the_episode(env):
     assert info["outcome"] == "left_road" and info["cost"] == 1.0
 
 
-def test_traced_step_kernels_agree_with_the_eager_core_functions():
-    """The env's traced graphs must compute what the core functions compute, for any route and vehicle count."""
-    from vehicle_ctrl.learn.env import _Assess, _advance, _traced_kernels
+@pytest.mark.parametrize("backend", ["trace", "compile"])
+def test_step_kernels_agree_with_the_eager_core_functions(backend):
+    """The env's graphs must compute what the core functions compute, for any route and vehicle count
+    (compiled: up to VEHICLES_COMPILED padded, more through the traced graph)."""
+    from vehicle_ctrl.learn.env import VEHICLES_COMPILED, _Assess, _advance, step_kernels
 
-    advance, assess = _traced_kernels()
+    kernels = step_kernels(backend)
+    assert kernels.backend == backend  # this machine has a compiler: no silent fallback
     eager = _Assess()
     rng = np.random.default_rng(3)
     with torch.inference_mode():
         for path in (0, 4, 8):
-            for n in (1, 7, 60):
+            for n in (1, 7, 60, VEHICLES_COMPILED, VEHICLES_COMPILED + 5):
                 state = torch.tensor([rng.uniform(0, 10), 0.3, 0.1, rng.uniform(-5, 5), rng.uniform(-45, 10), 1.4], dtype=torch.float64)
                 action = torch.from_numpy(rng.uniform(-1, 1, 2))
-                assert torch.allclose(advance(state, action), _advance(state, action))
+                assert torch.allclose(kernels.advance(state, action), _advance(state, action), rtol=1e-9, atol=1e-9)
                 veh8 = torch.from_numpy(rng.uniform(-40, 40, (8, 4)))
                 veh_all = torch.from_numpy(rng.uniform(-40, 40, (n, 4)))
                 u = action * 0.5
-                for traced, reference in zip(assess(state, u, torch.tensor(path), veh8, veh_all),
-                                             eager(state, u, torch.tensor(path), veh8, veh_all)):
-                    assert torch.allclose(traced, reference)
+                for got, reference in zip(kernels.assess(state, u, torch.tensor(path), veh8, veh_all),
+                                          eager(state, u, torch.tensor(path), veh8, veh_all)):
+                    assert got.shape == reference.shape and torch.allclose(got, reference, rtol=1e-9, atol=1e-9)
 
 
 def test_vector_env_in_processes():
@@ -145,16 +150,18 @@ def test_rollout_workers_return_consistent_reproducible_segments():
     policy = GaussianPolicy()
     torch.manual_seed(0)
     batches = []
-    for _ in range(2):  # the same seed twice: the same segments
-        workers = RolloutWorkers(2, dataclasses.replace(FAST, max_steps=40), seed=11)
+    for kernels in ("compile", "compile", "trace"):  # the same seed twice: the same segments; then traced
+        workers = RolloutWorkers(2, dataclasses.replace(FAST, max_steps=40, kernels=kernels), seed=11)
         try:
             batches.append(workers.collect(policy, 90))
         finally:
             workers.close()
-    (buf, episodes), (again, _) = batches
+    (buf, episodes), (again, _), (traced, traced_episodes) = batches
     assert buf["obs"].shape == (90, 2, 41) and buf["model_states"].shape == (90, 2, 55)
     for k in buf:
         np.testing.assert_array_equal(buf[k], again[k])
+        np.testing.assert_allclose(buf[k], traced[k], rtol=1e-5, atol=1e-5)  # compiled or traced: the same episodes
+    assert [e.outcome for e in episodes] == [e.outcome for e in traced_episodes]
     done = buf["dones"].astype(bool)
     assert len(episodes) == int(done.sum()) >= 2  # episodes of at most 40 steps in 90
     # Within an episode, the next observation is the following step's observation.

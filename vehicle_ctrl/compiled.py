@@ -129,6 +129,7 @@ def _check_agrees(module: torch.nn.Module, runner, example: tuple[torch.Tensor, 
     with torch.inference_mode():
         want = module(*example)
         got = runner(*example)
+    want = (want,) if isinstance(want, torch.Tensor) else tuple(want)  # the runner always returns a list
     agree = len(want) == len(got) and all(
         w.shape == g.shape and w.dtype == g.dtype
         and (torch.allclose(w, g, rtol=_TOLERANCE[w.dtype], atol=_TOLERANCE[w.dtype]) if w.is_floating_point() else torch.equal(w, g))

@@ -15,7 +15,10 @@ the exit (25 m past the junction), or after `max_steps` (200) steps.
 """
 from __future__ import annotations
 
+import logging
+import sys
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -24,6 +27,7 @@ import torch
 
 from twin.world import SumoWorld, WorldConfig
 
+from .. import compiled
 from ..core import constraints, dynamics, geometry
 from ..core.action import SIM_ACTION_SCALING
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
@@ -33,6 +37,10 @@ from ..core.reward import reward as tracking_reward
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
 OUTCOMES = ("running", "collision", "left_road", "red_light", "reached", "time_limit")
+KERNEL_BACKENDS = ("trace", "compile")
+VEHICLES_COMPILED = 192  # vehicle rows of the compiled assessment (padded); a step with more runs the traced one
+NOBODY = (1e3, 1e3, 0.0, 0.0)  # the padding vehicle: far away, still
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -43,11 +51,14 @@ class EnvConfig:
     max_steps: int = 200
     start_s: tuple[float, float] = (0.0, 15.0)  # m along the path, drawn uniformly
     start_v: tuple[float, float] = (2.0, 8.0)  # m/s
+    kernels: str = "compile"  # the per-step graphs: compile (AOTInductor, see step_kernels) | trace
 
     def __post_init__(self) -> None:
         lo, hi = self.start_v
         if not 0.0 <= lo <= hi <= 12.0:
             raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
+        if self.kernels not in KERNEL_BACKENDS:
+            raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
 
 
 def split_model_state(ms: torch.Tensor):
@@ -88,13 +99,76 @@ class _Assess(torch.nn.Module):
         return obs, h, scalars
 
 
-def _traced_kernels():
-    """`_advance` and `_Assess` traced once per process.
+class _Advance(torch.nn.Module):
+    """`_advance` as a module, for export."""
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return _advance(state, action)
+
+
+@dataclass(frozen=True)
+class StepKernels:
+    """The env's two graphs per step: `advance(state, action)` and `assess(state, u, path, veh8, veh_all)`."""
+
+    advance: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    assess: Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+    backend: str
+
+
+def step_kernels(backend: str = "compile", on_build: Callable[[], None] | None = None) -> StepKernels:
+    """The per-step graphs, compiled ahead of time or traced.
 
     The env is dominated by per-op overhead on tiny tensors (about 180 ops a
-    step); the traced graphs run the same core functions in less than half
-    of eager mode's time (tests/test_learn.py checks they agree with it). The
-    number of vehicles varies per step: every op in the graph is shape-generic.
+    step). Traced graphs run the same core functions in less than half of
+    eager mode's time; compiled ones (`vehicle_ctrl/compiled.py`, cached like
+    the controller's) in about a tenth of the traced time (bench/env_steps.py).
+    Compiled graphs have fixed shapes, so the vehicles are padded to
+    `VEHICLES_COMPILED` far-away ones. Without a compiler: traced, with a warning.
+    `on_build` is called before a package is built rather than loaded.
+    """
+    traced = _traced_kernels()
+    if backend == "compile":
+        try:
+            return _compiled_kernels(traced, on_build)
+        except Exception as exc:  # no C++ compiler, a package that does not agree
+            first_line = (str(exc).strip().splitlines() or [""])[0]
+            log.warning("env kernels 'compile' failed (%s: %s); using 'trace'", type(exc).__name__, first_line)
+    return traced
+
+
+# The modules whose code the compiled kernels contain (their packages' cache key).
+_KERNEL_MODULES = (__name__, "vehicle_ctrl.core.action", "vehicle_ctrl.core.constraints", "vehicle_ctrl.core.dynamics",
+                   "vehicle_ctrl.core.geometry", "vehicle_ctrl.core.observation", "vehicle_ctrl.core.paths", "vehicle_ctrl.core.reward")
+
+
+def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) -> StepKernels:
+    state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
+    veh8 = torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+    u = torch.zeros(2, dtype=torch.float64)
+    advance_example = (state, u)
+    assess_example = (state, u, torch.tensor(0), veh8, torch.cat([veh8, torch.tensor([NOBODY] * (VEHICLES_COMPILED - N_RELEVANT), dtype=torch.float64)]))
+    advance = compiled.load_or_build("env_advance", _Advance(), advance_example,
+                                     compiled.package_key(_KERNEL_MODULES, {"graph": "advance"}, advance_example), on_build)
+    assess = compiled.load_or_build("env_assess", _Assess(), assess_example,
+                                    compiled.package_key(_KERNEL_MODULES, {"graph": "assess"}, assess_example), on_build)
+    padded = torch.tensor([NOBODY] * VEHICLES_COMPILED, dtype=torch.float64)
+
+    def run_assess(state, u, path, veh8, veh_all):
+        n = len(veh_all)
+        if n > VEHICLES_COMPILED:
+            return traced.assess(state, u, path, veh8, veh_all)
+        veh = padded.clone()
+        veh[:n] = veh_all
+        obs, h, scalars = assess(state, u, path, veh8, veh)
+        return obs, h, scalars
+
+    return StepKernels(lambda state, action: advance(state, action)[0], run_assess, "compile")
+
+
+def _traced_kernels() -> StepKernels:
+    """`_advance` and `_Assess` traced (tests/test_learn.py checks they agree with eager mode).
+
+    The number of vehicles varies per step: every op in the graph is shape-generic.
     """
     state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
     veh = torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64)
@@ -103,7 +177,7 @@ def _traced_kernels():
         advance = torch.jit.trace(_advance, (state, torch.zeros(2, dtype=torch.float64)), check_trace=False)
         assess = torch.jit.trace(_Assess(), (state, torch.zeros(2, dtype=torch.float64), torch.tensor(0), veh, veh[:3]),
                                  check_trace=False)
-    return advance, assess
+    return StepKernels(advance, assess, "trace")
 
 
 class IntersectionEnv(gym.Env):
@@ -115,7 +189,8 @@ class IntersectionEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-1e4, 1e4, (OBS_DIM,), np.float32)  # scaled: O(1) in practice
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.world = SumoWorld(WorldConfig(flow_vph=config.flow_vph, warmup_s=config.warmup_s, light=config.light))
-        self._advance, self._assess = _traced_kernels()
+        kernels = step_kernels(config.kernels)
+        self._advance, self._assess, self.kernels = kernels.advance, kernels.assess, kernels.backend
         self._seeded_world = False
         self.route = ROUTES[0]
         self.state = torch.zeros(6, dtype=torch.float64)
@@ -133,7 +208,7 @@ class IntersectionEnv(gym.Env):
         if len(traffic):
             veh_all = torch.from_numpy(np.stack([traffic.x, traffic.y, traffic.v, traffic.phi], axis=-1))
         else:
-            veh_all = torch.tensor([[1e3, 1e3, 0.0, 0.0]], dtype=torch.float64)  # nobody: far away
+            veh_all = torch.tensor([NOBODY], dtype=torch.float64)
         with torch.inference_mode():
             obs, h, scalars = self._assess(s, u, self._path_tensor, veh8, veh_all)
         model_state = np.concatenate([s.numpy(), [self.path_idx], veh.ravel(), routes.ravel()]).astype(np.float32)
@@ -200,7 +275,15 @@ def make_env(config: EnvConfig = EnvConfig(), route: tuple[str, int] | None = No
     return IntersectionEnv(config, route)
 
 
+def prepare_kernels(config: EnvConfig) -> None:
+    """Build the compiled kernels once here, before worker processes start and would each build them."""
+    if config.kernels == "compile":
+        step_kernels("compile", on_build=lambda: print("env: building a compiled step kernel (once per code version, "
+                                                       "10-30 s)", file=sys.stderr, flush=True))
+
+
 def make_vector_env(n: int, config: EnvConfig = EnvConfig()) -> gym.vector.VectorEnv:
     """n environments in n processes (each libsumo instance needs its own process)."""
+    prepare_kernels(config)
     return gym.vector.AsyncVectorEnv([lambda: IntersectionEnv(config) for _ in range(n)], context="spawn",
                                      autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .env import MODEL_STATE_DIM, EnvConfig, IntersectionEnv
+from .env import MODEL_STATE_DIM, EnvConfig, IntersectionEnv, prepare_kernels
 from .networks import GaussianPolicy
 
 FIELDS = (("obs", (41,)), ("actions", (2,)), ("logp", ()), ("rewards", ()), ("costs", ()), ("dones", ()),
@@ -91,6 +91,7 @@ class RolloutWorkers:
     """n worker processes; `collect(policy, steps)` returns every worker's segment as [steps, n, ...] arrays."""
 
     def __init__(self, n: int, config: EnvConfig, seed: int) -> None:
+        prepare_kernels(config)
         ctx = mp.get_context("spawn")  # each libsumo instance needs its own process
         self.conns, self.procs = [], []
         for i in range(n):
