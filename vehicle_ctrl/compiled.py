@@ -52,6 +52,12 @@ class CompiledGraphError(RuntimeError):
     """The package could not be built, loaded, or does not agree with the uncompiled module."""
 
 
+def warn_fallback(logger: logging.Logger, what: str, fallback: str, exc: Exception) -> None:
+    """One warning line for a compiled graph that could not be used (a compiler's error runs to pages)."""
+    first_line = (str(exc).strip().splitlines() or [""])[0]
+    logger.warning("%s 'compile' failed (%s: %s); using '%s'", what, type(exc).__name__, first_line, fallback)
+
+
 def package_key(modules: Sequence[str], numbers: dict, example: Sequence[torch.Tensor]) -> str:
     """Digest of what the compiled code depends on: source files, configuration, shapes, torch version, CPU."""
     h = hashlib.sha256()

@@ -131,8 +131,7 @@ def step_kernels(backend: str = "compile", on_build: Callable[[], None] | None =
         try:
             return _compiled_kernels(traced, on_build)
         except Exception as exc:  # no C++ compiler, a package that does not agree
-            first_line = (str(exc).strip().splitlines() or [""])[0]
-            log.warning("env kernels 'compile' failed (%s: %s); using 'trace'", type(exc).__name__, first_line)
+            compiled.warn_fallback(log, "env kernels", "trace", exc)
     return traced
 
 
@@ -141,17 +140,21 @@ _KERNEL_MODULES = (__name__, "vehicle_ctrl.core.action", "vehicle_ctrl.core.cons
                    "vehicle_ctrl.core.geometry", "vehicle_ctrl.core.observation", "vehicle_ctrl.core.paths", "vehicle_ctrl.core.reward")
 
 
-def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) -> StepKernels:
+def _example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A typical (state, action, relevant vehicles) to trace or export the kernels with."""
     state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
-    veh8 = torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64)
-    u = torch.zeros(2, dtype=torch.float64)
+    return state, torch.zeros(2, dtype=torch.float64), torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+
+
+def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) -> StepKernels:
+    state, u, veh8 = _example()
+    padded = torch.tensor([NOBODY] * VEHICLES_COMPILED, dtype=torch.float64)
     advance_example = (state, u)
-    assess_example = (state, u, torch.tensor(0), veh8, torch.cat([veh8, torch.tensor([NOBODY] * (VEHICLES_COMPILED - N_RELEVANT), dtype=torch.float64)]))
+    assess_example = (state, u, torch.tensor(0), veh8, torch.cat([veh8, padded[N_RELEVANT:]]))
     advance = compiled.load_or_build("env_advance", _Advance(), advance_example,
                                      compiled.package_key(_KERNEL_MODULES, {"graph": "advance"}, advance_example), on_build)
     assess = compiled.load_or_build("env_assess", _Assess(), assess_example,
                                     compiled.package_key(_KERNEL_MODULES, {"graph": "assess"}, assess_example), on_build)
-    padded = torch.tensor([NOBODY] * VEHICLES_COMPILED, dtype=torch.float64)
 
     def run_assess(state, u, path, veh8, veh_all):
         n = len(veh_all)
@@ -159,8 +162,7 @@ def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) 
             return traced.assess(state, u, path, veh8, veh_all)
         veh = padded.clone()
         veh[:n] = veh_all
-        obs, h, scalars = assess(state, u, path, veh8, veh)
-        return obs, h, scalars
+        return tuple(assess(state, u, path, veh8, veh))
 
     return StepKernels(lambda state, action: advance(state, action)[0], run_assess, "compile")
 
@@ -170,13 +172,11 @@ def _traced_kernels() -> StepKernels:
 
     The number of vehicles varies per step: every op in the graph is shape-generic.
     """
-    state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
-    veh = torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+    state, u, veh = _example()
     with torch.inference_mode(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 flags TorchScript as deprecated
-        advance = torch.jit.trace(_advance, (state, torch.zeros(2, dtype=torch.float64)), check_trace=False)
-        assess = torch.jit.trace(_Assess(), (state, torch.zeros(2, dtype=torch.float64), torch.tensor(0), veh, veh[:3]),
-                                 check_trace=False)
+        advance = torch.jit.trace(_advance, (state, u), check_trace=False)
+        assess = torch.jit.trace(_Assess(), (state, u, torch.tensor(0), veh, veh[:3]), check_trace=False)
     return StepKernels(advance, assess, "trace")
 
 

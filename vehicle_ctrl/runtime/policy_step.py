@@ -50,8 +50,7 @@ def build_policy_step(policy: LoadedPolicy, backend: str, on_build: Callable[[],
         try:
             return _compiled_step(policy, on_build), "compile"
         except Exception as exc:  # no C++ compiler, a module the converter does not take, a package that disagrees
-            first_line = (str(exc).strip().splitlines() or [""])[0]
-            log.warning("policy backend 'compile' failed (%s: %s); using 'torchscript'", type(exc).__name__, first_line)
+            compiled.warn_fallback(log, "policy backend", "torchscript", exc)
     return _torchscript_step(policy), "torchscript"
 
 

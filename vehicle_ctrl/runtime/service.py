@@ -30,10 +30,9 @@ from ..signals import StopFlag
 from ..tomlconfig import ConfigError
 from ..twin_link.client import EgoPublisher, TrafficSubscriber
 from .config import ControllerConfig, load_config
-from .controller import Controller, TickOutput, build_monitor, ticks_per_decision
+from .controller import Controller, TickOutput
 from .host import ControllerHost
 from .policy import LoadedPolicy, PolicyError, load_policy
-from .policy_step import build_policy_step
 from .realtime import Ratekeeper, configure_process
 from .recorder import Recorder
 from .sdnotify import Notifier
@@ -143,16 +142,17 @@ def prepare(config_path: str | None) -> int:
     Returns 0 when every configured backend is in use, 1 when a compiled one fell back, 2 on a bad config."""
     try:
         cfg = load_config(config_path)
+        codec = CanCodec(resolve(cfg.can.dbc) if cfg.can.dbc else DEFAULT_DBC)
         policy = load_policy(resolve(cfg.policy.path))
-        ticks_per_decision(policy.metadata.model_step, cfg.loop.command_rate_hz)
-    except (ConfigError, PolicyError) as exc:
+        controller = Controller(cfg, policy, codec)  # what a start builds, without the bus
+    except (ConfigError, DbcError, PolicyError) as exc:
         print(f"vehicle-ctrl run --prepare: {exc}", flush=True)
         return 2
-    monitor = build_monitor(cfg, policy)
-    _, policy_backend = build_policy_step(policy, cfg.policy.backend)
+    monitor = controller.monitor
     monitor_backend = monitor.backend if monitor else "off"
-    event(log, "prepared", policy=str(policy.path), policy_backend=policy_backend, monitor_backend=monitor_backend, cache=str(cache_dir()))
-    fell_back = (monitor is not None and monitor_backend != cfg.monitor.backend) or policy_backend != cfg.policy.backend
+    event(log, "prepared", policy=str(policy.path), policy_backend=controller.policy_backend, monitor_backend=monitor_backend,
+          cache=str(cache_dir()))
+    fell_back = (monitor is not None and monitor_backend != cfg.monitor.backend) or controller.policy_backend != cfg.policy.backend
     return 1 if fell_back else 0
 
 

@@ -138,8 +138,7 @@ class GcbfMonitor:
         except Exception as exc:  # no C++ compiler, an unsupported platform, a package that fails its check
             if self.backend != "compile":
                 raise
-            first_line = (str(exc).strip().splitlines() or [""])[0]
-            log.warning("monitor backend 'compile' failed (%s: %s); using 'trace'", type(exc).__name__, first_line)
+            compiled.warn_fallback(log, "monitor backend", "trace", exc)
             self.backend = "trace"
             self._build()
             self.warm_up()
