@@ -49,15 +49,17 @@ class _Segments:
 
     @torch.no_grad()
     def collect(self, state_dict: dict, steps: int) -> tuple[dict[str, np.ndarray], list[Episode]]:
+        """One segment. Per step only the mean is evaluated; the log-probabilities come in one batch at the end
+        (a Normal distribution object per step cost about a tenth of an env step)."""
         self.policy.load_state_dict(state_dict)
+        std = self.policy.log_std.exp()
         buf = {k: np.zeros((steps,) + shape, dtype=np.float32) for k, shape in FIELDS}
         episodes = []
         for t in range(steps):
-            dist = self.policy.distribution(torch.from_numpy(self.obs)[None])
-            act = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=self.generator)  # seeded per worker
-            buf["obs"][t], buf["actions"][t], buf["model_states"][t] = self.obs, act[0].numpy(), self.model_state
-            buf["logp"][t] = float(dist.log_prob(act).sum())
-            obs, reward, terminated, truncated, info = self.env.step(act[0].clamp(-1.0, 1.0).numpy())
+            mean = self.policy.mean(torch.from_numpy(self.obs))
+            act = mean + std * torch.randn(mean.shape, generator=self.generator)  # seeded per worker
+            buf["obs"][t], buf["actions"][t], buf["model_states"][t] = self.obs, act.numpy(), self.model_state
+            obs, reward, terminated, truncated, info = self.env.step(act.clamp(-1.0, 1.0).numpy())
             done = terminated or truncated
             buf["rewards"][t], buf["costs"][t], buf["dones"][t], buf["terminated"][t] = reward, info["cost"], done, terminated
             buf["next_obs"][t] = obs
@@ -69,6 +71,7 @@ class _Segments:
                 self.length = 0
                 obs, info = self.env.reset()
             self.obs, self.model_state = obs, info["model_state"]
+        buf["logp"][:] = self.policy.log_prob(torch.from_numpy(buf["obs"]), torch.from_numpy(buf["actions"])).numpy()
         return buf, episodes
 
 
