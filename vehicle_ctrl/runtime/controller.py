@@ -89,6 +89,7 @@ class Controller:
         self.path_length = get_path(*self.route).length
         self._path_tensor = torch.tensor(self.path_index)
         self.traffic: Traffic | None = None
+        self._monitor_vehicles = (np.zeros((0, 4)), np.zeros((0, 2)))  # of the newest traffic message
         self.traffic_rx_t = -math.inf
         self.tick_period = 1.0 / config.loop.command_rate_hz
         self.status_every = int(round(config.loop.command_rate_hz / config.loop.status_rate_hz))
@@ -109,6 +110,8 @@ class Controller:
 
     def on_traffic(self, traffic: Traffic, t: float) -> None:
         self.traffic, self.traffic_rx_t = traffic, t
+        if self.monitor is not None:
+            self._monitor_vehicles = self._vehicles()  # once per message, not on the decision's path
 
     def traffic_state(self, t: float) -> tuple[bool, bool]:
         """(valid, stale) of the newest traffic message at time t."""
@@ -173,6 +176,7 @@ class Controller:
 
     # -- decision -------------------------------------------------------------
     def _vehicles(self) -> tuple[np.ndarray, np.ndarray]:
+        """The newest message's vehicles [N, 4] and predictor route descriptors [N, 2], the monitor's input."""
         tr = self.traffic.arrays
         vehicles = np.stack([tr.x, tr.y, tr.v, tr.phi], axis=-1) if len(tr) else np.zeros((0, 4))
         routes = ROUTE_TABLE[tr.approach, tr.movement] if len(tr) else np.zeros((0, 2))
@@ -192,8 +196,7 @@ class Controller:
         self.counts["policy_nan"] += int(nan)
         self._flags["route_complete"] = self._progress >= self.path_length - self.config.loop.route_complete_margin
         if self.monitor is not None:
-            vehicles, routes = self._vehicles()
-            verdict = self.monitor.check(ego.state_vector(), proposed, vehicles, routes)
+            verdict = self.monitor.check(ego.state_vector(), proposed, *self._monitor_vehicles)
             action, vrec = verdict.action, verdict.to_record()
             self.last_verdict = verdict.verdict
         else:

@@ -121,10 +121,9 @@ class GcbfMonitor:
         steer = torch.linspace(-scaling.steer_scale, scaling.steer_scale, config.steer_candidates, dtype=torch.float64)
         accel = torch.linspace(lo, hi, config.accel_candidates, dtype=torch.float64)
         self.grid = torch.cartesian_prod(steer, accel)  # [G, 2]
-        self._candidates = torch.cat([torch.zeros(1, 2, dtype=torch.float64), self.grid])  # row 0: the policy's action
-        self._grid_np = self.grid.numpy()
-        self._brake_rows = np.flatnonzero(self._grid_np[:, 1] == lo)
-        self._norm = np.array([1.0 / scaling.steer_scale, 2.0 / (hi - lo)])
+        self._grid_list = self.grid.tolist()
+        self.brake_rows = torch.nonzero(self.grid[:, 1] == lo).flatten()
+        self.norm = torch.tensor([1.0 / scaling.steer_scale, 2.0 / (hi - lo)], dtype=torch.float64)
         self.decay = (1.0 - config.alpha) ** config.m
         self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
         # The braking tail's time split, fixed per monitor: before the brakes act, and braking [1, T].
@@ -144,12 +143,12 @@ class GcbfMonitor:
             self.warm_up()
 
     def _build(self) -> None:
-        """The evaluation of the policy's action and the whole grid, one fixed-shape graph for the chosen backend."""
+        """The evaluation of the policy's action and the whole grid, and the choice, one fixed-shape graph for the chosen backend."""
         evaluation = _Evaluation(self)
         n = self.config.n_vehicles
         example = (
             torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
-            self._candidates,
+            torch.tensor([[0.1, 1.0], [0.1, 1.0]], dtype=torch.float64),
             torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64),
             torch.zeros(n, 2, dtype=torch.float64),
         )
@@ -158,7 +157,8 @@ class GcbfMonitor:
         elif self.backend == "compile":
             numbers = {"config": repr(self.config), "scaling": repr(self.scaling), "params": repr(self.params)}
             key = compiled.package_key(_EVALUATION_MODULES, numbers, example)
-            self._evaluate = compiled.load_or_build("monitor", evaluation, example, key, self.on_build)
+            runner = compiled.load_or_build("monitor", evaluation, example, key, self.on_build)
+            self._evaluate = lambda *inputs: runner(*inputs)[0]  # the runner returns its outputs as a list
         else:
             with torch.inference_mode(), warnings.catch_warnings():
                 # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript too.
@@ -178,16 +178,15 @@ class GcbfMonitor:
             self.check(ego, (0.0, 0.0), vehicles, routes)  # passes
             self.check(ego, (0.3, 2.0), vehicles[:1], routes[:1])  # replaced
 
-    def _nearest(self, ego: torch.Tensor, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """The n nearest vehicles, padded with far stationary ones to a fixed count."""
+    def _nearest(self, ego_x: float, ego_y: float, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The n nearest vehicles, nearest first, padded with far stationary ones to a fixed count."""
         n = self.config.n_vehicles
-        veh = np.zeros((n, 4))
-        veh[:, 0] = float(ego[3]) + 1e4  # far away, stationary
-        veh[:, 1] = float(ego[4]) + 1e4
+        veh = np.empty((n, 4))
+        veh[:, :2] = ego_x + 1e4, ego_y + 1e4  # far away, stationary
+        veh[:, 2:] = 0.0
         rts = np.zeros((n, 2))
         if len(vehicles):
-            d = np.hypot(vehicles[:, 0] - float(ego[3]), vehicles[:, 1] - float(ego[4]))
-            idx = np.argsort(d, kind="stable")[:n]
+            idx = np.argsort(np.hypot(vehicles[:, 0] - ego_x, vehicles[:, 1] - ego_y), kind="stable")[:n]
             veh[: len(idx)] = vehicles[idx]
             rts[: len(idx)] = routes[idx]
         return torch.from_numpy(veh), torch.from_numpy(rts)
@@ -255,29 +254,22 @@ class GcbfMonitor:
 
     def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
         ego = torch.as_tensor(ego_state, dtype=torch.float64)
-        veh, rts = self._nearest(ego, np.asarray(vehicles, dtype=np.float64).reshape(-1, 4), np.asarray(routes, dtype=np.float64).reshape(-1, 2))
+        veh, rts = self._nearest(float(ego_state[3]), float(ego_state[4]), np.asarray(vehicles, dtype=np.float64).reshape(-1, 4),
+                                 np.asarray(routes, dtype=np.float64).reshape(-1, 2))
         steer, accel = (float(v) for v in proposed)
         lo, hi = self.scaling.accel_range
         valid = math.isfinite(steer) and math.isfinite(accel) and abs(steer) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= accel <= hi + 1e-9
-        actions = self._candidates.clone()
-        if valid:
-            actions[0, 0], actions[0, 1] = steer, accel
-        margin_t, which_t = self._evaluate(ego, actions, veh, rts)  # [1 + G]: the policy's action, then the grid
-        margin, which = margin_t.numpy(), which_t.numpy()
-        grid_margin = margin[1:]
-        passing = grid_margin <= 0.0
-        n_pass = int(passing.sum())
-        proposed_margin = float(margin[0]) if valid else math.nan
+        scale = self.scaling.steer_scale
+        target = (min(max(steer, -scale), scale) if math.isfinite(steer) else 0.0, min(max(accel, lo), hi) if math.isfinite(accel) else 0.0)
+        # Row 0: the action checked with the grid (the policy's, or zero when it is not valid); row 1: the replacement's target.
+        inputs = torch.tensor([(steer, accel) if valid else (0.0, 0.0), target], dtype=torch.float64)
+        m0, w0, n_pass, *replaced, fb_k, fb_m, fb_w = self._evaluate(ego, inputs, veh, rts).tolist()
+        n_pass = int(n_pass)
+        proposed_margin = m0 if valid else math.nan
         if valid and proposed_margin <= 0.0:
-            return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(which[0]), n_pass, t0)
-        if n_pass:
-            target = np.clip([steer if math.isfinite(steer) else 0.0, accel if math.isfinite(accel) else 0.0],
-                             [-self.scaling.steer_scale, lo], [self.scaling.steer_scale, hi])
-            dist = np.where(passing, (((self._grid_np - target) * self._norm) ** 2).sum(-1), np.inf)
-            k, verdict = int(dist.argmin()), REPLACED
-        else:
-            k, verdict = int(self._brake_rows[grid_margin[self._brake_rows].argmin()]), FALLBACK
-        return self._verdict(verdict, tuple(self._grid_np[k]), proposed, float(grid_margin[k]), proposed_margin, int(which[1 + k]), n_pass, t0)
+            return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), n_pass, t0)
+        verdict, (k, margin, worst) = (REPLACED, replaced) if n_pass else (FALLBACK, (fb_k, fb_m, fb_w))
+        return self._verdict(verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), n_pass, t0)
 
     def _verdict(self, verdict: str, chosen, proposed, margin: float, proposed_margin: float,
                  worst: int, n_pass: int, t0: float) -> Verdict:
@@ -294,15 +286,31 @@ class GcbfMonitor:
 
 
 class _Evaluation(torch.nn.Module):
-    """The monitor's `evaluate` reduced to (worst margin [K], index of the worst constraint [K]): the unit that is traced or compiled."""
+    """The monitor's `evaluate` and its choice in one unit, traced or compiled: the loop reads nine numbers back.
+
+    Input `inputs` [2, 2]: the action checked with the grid, and the target a
+    replacement should be closest to (in normalised action units). Output
+    [9]: worst margin and worst constraint index of the checked action;
+    grid candidates passing; the replacement (grid index, margin, worst
+    constraint): the passing candidate closest to the target; the fallback
+    (the same three): the braking candidate with the least violation. Ties
+    go to the lowest grid index.
+    """
 
     def __init__(self, monitor: GcbfMonitor) -> None:
         super().__init__()
         self.monitor = monitor
 
-    def forward(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        worst, which = self.monitor.evaluate(ego, actions, vehicles, routes).max(dim=-1)
-        return worst, which
+    def forward(self, ego: torch.Tensor, inputs: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+        m = self.monitor
+        worst, which = m.evaluate(ego, torch.cat([inputs[:1], m.grid]), vehicles, routes).max(dim=-1)
+        grid_margin, grid_which = worst[1:], which[1:].to(worst.dtype)
+        passing = grid_margin <= 0.0
+        dist = torch.where(passing, (((m.grid - inputs[1]) * m.norm) ** 2).sum(-1), torch.full_like(grid_margin, math.inf))
+        k = dist.argmin()
+        fb = m.brake_rows[grid_margin[m.brake_rows].argmin()]
+        return torch.stack([worst[0], which[0].to(worst.dtype), passing.sum().to(worst.dtype),
+                            k.to(worst.dtype), grid_margin[k], grid_which[k], fb.to(worst.dtype), grid_margin[fb], grid_which[fb]])
 
 
 # The modules whose code the compiled evaluation contains (the compiled package's cache key).
