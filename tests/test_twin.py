@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 import torch
 import zmq
@@ -80,6 +81,31 @@ def test_ego_placement_round_trips_and_vehicles_react(world):
         assert world.ego_sumo_pose() == pytest.approx((x, y, h), abs=0.02)
     assert "ego" not in {v.id for v in world.vehicles()}
     assert world.ego_travelled == pytest.approx(24.0, abs=0.1)
+
+
+def _close_pairs_in_junction(share: float, steps: int = 1500) -> int:
+    """Step-pairs of SUMO vehicles closer than 3 m inside the junction (vehicles that yield never get there)."""
+    w = SumoWorld(WorldConfig(flow_vph=400.0, warmup_s=0.0, non_yielding=share))
+    try:
+        w.reset(seed=1)
+        close = 0
+        for _ in range(steps):
+            w.step()
+            tr = w.traffic_arrays()
+            inside = (np.abs(tr.x) < 25.0) & (np.abs(tr.y) < 25.0)
+            x, y = tr.x[inside], tr.y[inside]
+            d = np.hypot(x[:, None] - x[None], y[:, None] - y[None]) + np.eye(len(x)) * 1e9
+            close += int((d < 3.0).sum()) // 2
+        return close
+    finally:
+        w.close()
+
+
+def test_non_yielding_traffic_ignores_right_of_way():
+    yielding, non_yielding = _close_pairs_in_junction(0.0), _close_pairs_in_junction(1.0)
+    assert non_yielding > 10 and yielding * 5 < non_yielding, (yielding, non_yielding)
+    with pytest.raises(ValueError, match="non_yielding"):
+        WorldConfig(non_yielding=1.5)
 
 
 def test_light_cycles_in_cycle_mode():

@@ -71,12 +71,20 @@ class WorldConfig:
     warmup_s: float = 100.0  # random traffic runs this long before the ego enters
     light: str = "green"  # "green": held green for the ego's (south) approach; "cycle": the 4-phase program
     max_speed: float = 8.0  # random traffic's vType maxSpeed (the authors' value)
+    non_yielding: float = 0.0  # share of random traffic that ignores right of way at the junction (like the cases' aggressive vehicles)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.non_yielding <= 1.0:
+            raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
 
 
-def _routes_xml(flow_vph: float, max_speed: float) -> str:
+def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) -> str:
+    car = f'length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" minGap="2.5" maxSpeed="{max_speed}" carFollowModel="Krauss"'
     lines = [
         "<routes>",
-        f'  <vType id="car" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" minGap="2.5" maxSpeed="{max_speed}" carFollowModel="Krauss"/>',
+        f'  <vType id="car" {car}/>',
+        # SUMO's junction model: ignore every foe (approaching or already on the junction) at any speed.
+        f'  <vType id="non_yielding" {car} jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="1"/>',
         f'  <vType id="scripted" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0" tau="1" minGap="2.5" maxSpeed="20"/>',
         f'  <vType id="ego" length="{EGO_LENGTH}" width="{EGO_WIDTH}" maxSpeed="35" color="1,0,0"/>',
     ]
@@ -85,12 +93,15 @@ def _routes_xml(flow_vph: float, max_speed: float) -> str:
             lines.append(f'  <route id="{a}_{m}" edges="{a}_in {exit_arm(a, m)}_out"/>')
     if flow_vph > 0:
         p = min(flow_vph / 3600.0, 1.0)
+        shares = (("f", "car", 1.0 - non_yielding), ("n", "non_yielding", non_yielding))
         for a in APPROACHES:
             for m in MOVEMENTS:
-                lines.append(
-                    f'  <flow id="f_{a}_{m}" type="car" route="{a}_{m}" begin="0" end="1e7" probability="{p:.6f}" '
-                    f'departLane="{SUMO_LANE[m]}" departPos="base" departSpeed="random"/>'
-                )
+                for prefix, vtype, share in shares:
+                    if share > 0:
+                        lines.append(
+                            f'  <flow id="{prefix}_{a}_{m}" type="{vtype}" route="{a}_{m}" begin="0" end="1e7" probability="{p * share:.6f}" '
+                            f'departLane="{SUMO_LANE[m]}" departPos="base" departSpeed="random"/>'
+                        )
     lines.append("</routes>")
     return "\n".join(lines)
 
@@ -115,7 +126,7 @@ class SumoWorld:
     # -- life cycle -------------------------------------------------------
     def _args(self, seed: int, flow_vph: float) -> list[str]:
         routes = Path(self._tmp.name) / f"routes_{flow_vph:g}.rou.xml"
-        routes.write_text(_routes_xml(flow_vph, self.config.max_speed))
+        routes.write_text(_routes_xml(flow_vph, self.config.max_speed, self.config.non_yielding))
         return [
             "sumo", "-n", str(network_file()), "-r", str(routes),
             "--step-length", str(STEP_LENGTH), "--seed", str(seed),

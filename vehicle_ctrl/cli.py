@@ -6,6 +6,7 @@ can ...` starts fast on a test bench.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -72,7 +73,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.train import TrainConfig, train
 
     try:
-        env = EnvConfig() if args.start_v is None else EnvConfig(start_v=tuple(args.start_v))
+        env = EnvConfig(non_yielding=args.non_yielding)
+        env = env if args.start_v is None else dataclasses.replace(env, start_v=tuple(args.start_v))
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env)
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
@@ -224,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--steps-per-iter", type=int, default=1000)
     tr.add_argument("--start-v", type=float, nargs=2, metavar=("LO", "HI"),
                     help="ego start speed range m/s (default 2 8; 0 8 teaches starting from standstill)")
+    tr.add_argument("--non-yielding", type=float, default=0.0, metavar="SHARE",
+                    help="share of random traffic that ignores right of way at the junction (default 0; the typical cases have such vehicles)")
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)

@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class EnvConfig:
     flow_vph: float = 300.0  # random traffic per O-D pair (the authors use 800; lower keeps SUMO fast)
+    non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
     max_steps: int = 200
@@ -57,6 +58,8 @@ class EnvConfig:
         lo, hi = self.start_v
         if not 0.0 <= lo <= hi <= 12.0:
             raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
+        if not 0.0 <= self.non_yielding <= 1.0:
+            raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
 
@@ -188,7 +191,8 @@ class IntersectionEnv(gym.Env):
         self.fixed_route = route
         self.observation_space = gym.spaces.Box(-1e4, 1e4, (OBS_DIM,), np.float32)  # scaled: O(1) in practice
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.world = SumoWorld(WorldConfig(flow_vph=config.flow_vph, warmup_s=config.warmup_s, light=config.light))
+        self.world = SumoWorld(WorldConfig(flow_vph=config.flow_vph, warmup_s=config.warmup_s, light=config.light,
+                                           non_yielding=config.non_yielding))
         kernels = step_kernels(config.kernels)
         self._advance, self._assess, self.kernels = kernels.advance, kernels.assess, kernels.backend
         self._seeded_world = False
