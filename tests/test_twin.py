@@ -256,6 +256,9 @@ def test_service_bad_config_and_case_exit_with_message(tmp_path):
     bad.write_text('[twin]\nmode = "fast"\n')
     res = subprocess.run([sys.executable, "-m", "twin.service", "--config", str(bad)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "mode must be" in res.stderr and "bad.toml" in res.stderr
+    bad.write_text('[twin]\nnon_yielding = 2.0\n')
+    res = subprocess.run([sys.executable, "-m", "twin.service", "--config", str(bad)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "non_yielding must be a share" in res.stderr and "bad.toml" in res.stderr
     res = subprocess.run([sys.executable, "-m", "twin.service", "--case", "nope_9"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "no case file" in res.stderr
 

@@ -39,6 +39,7 @@ class TwinSection:
     case: str = ""  # a shipped case name or a case file; empty: random traffic
     seed: int = 0
     flow_vph: float = 800.0
+    non_yielding: float = 0.0  # share of random traffic that ignores right of way
     warmup_s: float = 100.0
     light: str = "green"
     max_steps: int = 0  # 0: run until stopped
@@ -48,6 +49,8 @@ class TwinSection:
             raise ValueError(f"mode must be 'realtime' or 'lockstep', got {self.mode!r}")
         if abs(self.step - 0.1) > 1e-9:
             raise ValueError("step must be 0.1 s (the SUMO step the networks and policies use)")
+        if not 0.0 <= self.non_yielding <= 1.0:
+            raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
         if self.light not in ("green", "cycle"):
             raise ValueError(f"light must be 'green' or 'cycle', got {self.light!r}")
 
@@ -59,7 +62,7 @@ class TwinConfig:
 
 def make_session(cfg: TwinSection) -> TwinSession:
     case = load_case(cfg.case) if cfg.case else None
-    world = WorldConfig(flow_vph=cfg.flow_vph, warmup_s=cfg.warmup_s, light=cfg.light)
+    world = WorldConfig(flow_vph=cfg.flow_vph, warmup_s=cfg.warmup_s, light=cfg.light, non_yielding=cfg.non_yielding)
     return TwinSession(SessionConfig(ego_timeout=cfg.ego_timeout, seed=cfg.seed, world=world), case)
 
 
