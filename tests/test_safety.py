@@ -89,6 +89,39 @@ def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, 
     assert 0 <= verdict.candidates_passing <= monitor.grid.shape[0]
 
 
+def test_choice_made_in_the_graph_is_the_closest_passing_or_the_least_violating_brake(monitor):
+    # The traced graph also chooses; recompute the choice from the eager margins in numpy,
+    # on seeded scenes (a lead vehicle at various gaps) that give all three verdicts.
+    rng = np.random.default_rng(5)
+    grid = monitor.grid.numpy()
+    lo, hi = monitor.scaling.accel_range
+    brake = np.flatnonzero(grid[:, 1] == lo)
+    seen = {PASSED: 0, REPLACED: 0, FALLBACK: 0}
+    for _ in range(80):
+        speed, gap, lead_speed = rng.uniform(4.0, 12.0), rng.uniform(6.0, 30.0), rng.uniform(0.0, 6.0)
+        steer, accel = rng.uniform(-0.4, 0.4), rng.uniform(0.5, 2.0)
+        ego = torch.tensor(_ego(speed), dtype=torch.float64)
+        veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
+        rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
+        with torch.inference_mode():
+            margins = monitor.evaluate(ego, monitor.grid, veh, rts).amax(dim=-1).numpy()
+        verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
+        seen[verdict.verdict] += 1
+        passing = margins <= 0.0
+        assert verdict.candidates_passing == int(passing.sum())
+        if verdict.verdict == PASSED:
+            continue
+        if passing.any():
+            cost = np.where(passing, ((grid[:, 0] - steer) / 0.4) ** 2 + ((grid[:, 1] - accel) * 2.0 / (hi - lo)) ** 2, np.inf)
+            want, verdict_want = int(cost.argmin()), REPLACED
+        else:
+            want, verdict_want = int(brake[margins[brake].argmin()]), FALLBACK
+        assert verdict.verdict == verdict_want
+        assert verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
+        assert verdict.margin == pytest.approx(float(margins[want]), abs=1e-9)
+    assert min(seen.values()) >= 5, seen
+
+
 def test_fallback_brakes_when_nothing_passes(monitor):
     # Already inside the safe distance: no candidate can satisfy h <= 0 on the way.
     too_close = np.array([[5.625, -35.0, 0.0, NORTH]])
