@@ -81,6 +81,8 @@ def test_start_speed_range_configurable_and_checked(env):
     assert 2.0 <= info["model_state"][0] <= 8.0
     with pytest.raises(ValueError, match="start_v"):
         EnvConfig(start_v=(5.0, 1.0))
+    with pytest.raises(ValueError, match="non_yielding"):
+        EnvConfig(non_yielding=-0.1)
 
 
 def test_constructed_collision_costs_and_ends_the_episode(env):
