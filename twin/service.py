@@ -23,7 +23,7 @@ from vehicle_ctrl.twin_link import schema
 
 from .cases import CaseError, load_case
 from .session import SessionConfig, TwinSession
-from .world import SumoError, WorldConfig
+from .world import SumoError, WorldConfig, check_non_yielding
 
 log = logging.getLogger("vehicle_twin")
 
@@ -49,8 +49,7 @@ class TwinSection:
             raise ValueError(f"mode must be 'realtime' or 'lockstep', got {self.mode!r}")
         if abs(self.step - 0.1) > 1e-9:
             raise ValueError("step must be 0.1 s (the SUMO step the networks and policies use)")
-        if not 0.0 <= self.non_yielding <= 1.0:
-            raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
+        check_non_yielding(self.non_yielding)
         if self.light not in ("green", "cycle"):
             raise ValueError(f"light must be 'green' or 'cycle', got {self.light!r}")
 

@@ -74,8 +74,13 @@ class WorldConfig:
     non_yielding: float = 0.0  # share of random traffic that ignores right of way at the junction (like the cases' aggressive vehicles)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.non_yielding <= 1.0:
-            raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
+        check_non_yielding(self.non_yielding)
+
+
+def check_non_yielding(share: float) -> None:
+    """The non-yielding share, checked where it is configured (training config, twin.toml) as well."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"non_yielding must be a share in [0, 1], got {share}")
 
 
 def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) -> str:

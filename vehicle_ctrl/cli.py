@@ -6,7 +6,6 @@ can ...` starts fast on a test bench.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -73,8 +72,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.train import TrainConfig, train
 
     try:
-        env = EnvConfig(non_yielding=args.non_yielding)
-        env = env if args.start_v is None else dataclasses.replace(env, start_v=tuple(args.start_v))
+        env = EnvConfig(non_yielding=args.non_yielding, start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env)
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)

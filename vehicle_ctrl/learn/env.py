@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from twin.world import SumoWorld, WorldConfig
+from twin.world import SumoWorld, WorldConfig, check_non_yielding
 
 from .. import compiled
 from ..core import constraints, dynamics, geometry
@@ -58,8 +58,7 @@ class EnvConfig:
         lo, hi = self.start_v
         if not 0.0 <= lo <= hi <= 12.0:
             raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
-        if not 0.0 <= self.non_yielding <= 1.0:
-            raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
+        check_non_yielding(self.non_yielding)
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
 

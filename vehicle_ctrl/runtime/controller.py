@@ -187,7 +187,8 @@ class Controller:
         if not (ego.valid and traffic_ok):
             return None
         t0 = time.perf_counter()
-        state = torch.tensor(ego.state_vector(), dtype=torch.float64)
+        ego_vector = ego.state_vector()
+        state = torch.tensor(ego_vector, dtype=torch.float64)
         veh8, _, _ = select_relevant(ego.x, ego.y, self.route[0], self.traffic.arrays)
         obs, self._progress, a0, a1 = self.policy_step(state, self._path_tensor, torch.from_numpy(veh8))
         proposed = (self.scaling.steer_scale * a0, self.scaling.accel_scale * a1 + self.scaling.accel_offset)
@@ -196,7 +197,7 @@ class Controller:
         self.counts["policy_nan"] += int(nan)
         self._flags["route_complete"] = self._progress >= self.path_length - self.config.loop.route_complete_margin
         if self.monitor is not None:
-            verdict = self.monitor.check(ego.state_vector(), proposed, *self._monitor_vehicles)
+            verdict = self.monitor.check(ego_vector, proposed, *self._monitor_vehicles)
             action, vrec = verdict.action, verdict.to_record()
             self.last_verdict = verdict.verdict
         else:
@@ -213,7 +214,7 @@ class Controller:
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
         self.planned = Command(limited.steer, limited.accel, True)
         return {
-            "state": self.sm.state.name, "ego": ego.state_vector(), "obs": np.round(obs.astype(np.float64), 6).tolist(),
+            "state": self.sm.state.name, "ego": ego_vector, "obs": np.round(obs.astype(np.float64), 6).tolist(),
             "policy_action": [a0, a1], "proposed": list(proposed), "monitor": vrec,
             "limiter": limited.acted, "command": [limited.steer, limited.accel], "progress": self._progress,
             "traffic_seq": self.traffic.seq, "ego_age_ms": (t - ego.stamp) * 1000.0, "traffic_age_ms": (t - self.traffic_rx_t) * 1000.0,
