@@ -6,7 +6,9 @@ training sampler's rollout workers (policy in each worker, one message per
 segment; `rollout_steps_per_s`), and
 SUMO alone in one process (step + reading the vehicles, no env work): the
 ceiling of one worker. The env's per-step graphs run compiled (the default);
-the rollout workers are measured again with them traced, side by side.
+the rollout workers are measured again with them traced, side by side, and
+SUMO alone and the 2 rollout workers again with the held-red queues kept
+whole (`queue_keep_m = 0`).
 Target: 2,000 steps/s with 2 workers.
 """
 from __future__ import annotations
@@ -106,6 +108,14 @@ def main() -> None:
     ceiling = sumo_ceiling(args.steps, args.runs, config)
     out["sumo_alone_steps_per_s"] = ceiling["median"]
     out["runs_sumo_alone"] = ceiling
+    # The held-red queues kept whole (queue_keep_m = 0, as before they were cut behind their heads), side by side.
+    whole = sumo_ceiling(args.steps, args.runs, dataclasses.replace(config, queue_keep_m=0.0))
+    out["sumo_alone_queues_whole_steps_per_s"] = whole["median"]
+    out["runs_sumo_alone_queues_whole"] = whole
+    out["sumo_alone_trimmed_vs_whole_queues"] = ceiling["median"] / whole["median"]
+    whole_rollout = measure_rollout(2, args.steps, args.runs, dataclasses.replace(config, queue_keep_m=0.0))
+    out["rollout_queues_whole_2"] = whole_rollout
+    out["rollout_trimmed_vs_whole_queues_2_workers"] = out["rollout_steps_per_s"]["2"] / whole_rollout["median"]
     out["env_1_worker_share_of_sumo_alone"] = out["steps_per_s"]["1"] / ceiling["median"]
     emit(out)
 

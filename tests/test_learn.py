@@ -88,18 +88,43 @@ def test_start_speed_range_configurable_and_checked(env):
 def test_constructed_collision_costs_and_ends_the_episode(env):
     env.reset(seed=2, options={"route": ("straight", 1)})
     y = float(env.state[4])
-    # A stopped vehicle 15 m ahead in the ego's lane (s metres before the stop line).
-    env.world.add_scripted(CaseVehicle("blocker", "south", "straight", s=abs(y + 15.0) - 25.0, v=0.0))
-    seen = []
+    # A stopped vehicle 25 m ahead in the ego's lane (s metres before the stop line; SUMO refuses it closer).
+    env.world.add_scripted(CaseVehicle("blocker", "south", "straight", s=abs(y + 25.0) - 25.0, v=0.0))
+    seen, blocker_y = [], []
     for _ in range(80):
         _, _, term, trunc, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
         seen.append((info["min_distance"], info["cost"], info["violation"], info["outcome"]))
+        blocker_y += [v.y for v in env.world.vehicles() if v.id == "blocker"]
         if term or trunc:
             break
-    assert seen[-1][3] == "collision"
+    assert seen[-1][3] == "collision" and float(env.state[4]) == pytest.approx(blocker_y[-1] - 4.8, abs=2.5)  # into the blocker
     close = [s for s in seen if s[0] < 2.5]
     assert close and all(s[1] == 1.0 and s[2] > 0.0 for s in close)
     assert all(s[1] == 0.0 for s in seen if s[0] > 3.0 and max(info["h"][-2:]) <= 0)
+
+
+def test_no_episode_starts_on_top_of_a_vehicle():
+    """The ego is dropped into queues and passing traffic; braking from the first step must always be enough.
+
+    Without clearing the start (`SumoWorld.clear_start`) 14 of 36 braking
+    episodes collided at their first step, whatever the action (default flows;
+    a braking ego leaves a queue behind it for the next episode to start in).
+    """
+    from vehicle_ctrl.learn.env import ROUTES
+
+    e = IntersectionEnv(dataclasses.replace(EnvConfig(), kernels="trace"))
+    try:
+        outcomes = []
+        for ep in range(18):
+            e.reset(seed=1000 if ep == 0 else None, options={"route": ROUTES[ep % len(ROUTES)]})
+            for _ in range(60):
+                _, _, term, _, info = e.step(np.array([0.0, -1.0], dtype=np.float32))
+                if term:
+                    break
+            outcomes.append(info["outcome"])
+        assert "collision" not in outcomes, outcomes
+    finally:
+        e.close()
 
 
 def test_leaving_the_road_ends_the_episode(env):

@@ -83,6 +83,57 @@ def test_ego_placement_round_trips_and_vehicles_react(world):
     assert world.ego_travelled == pytest.approx(24.0, abs=0.1)
 
 
+def test_clear_start_removes_only_the_vehicles_in_the_egos_way():
+    w = SumoWorld(WorldConfig(flow_vph=0.0, warmup_s=0.0))
+    try:
+        w.reset(seed=1)
+        x, y, h = get_path("straight", 1).point_at(10.0)
+        stop_line = lambda ahead: abs(y + ahead) - 25.0  # noqa: E731  (case s: metres before the stop line)
+        for vid, movement, ahead in (("in_lane", "straight", 12.0), ("next_lane", "left", 12.0), ("far", "straight", 30.0),
+                                     ("behind", "straight", -3.0)):
+            w.add_scripted(case_mod.CaseVehicle(vid, "south", movement, s=stop_line(ahead), v=0.0))
+        w.step()
+        assert w.clear_start(x, y, h, 6.0) == 2  # about 10 m ahead at 6 m/s (19 m needed) and 5 m behind
+        w.step()
+        assert {v.id for v in w.vehicles()} == {"next_lane", "far"}
+    finally:
+        w.close()
+
+
+def _queues_after(keep_m: float, steps: int = 1500) -> tuple[int, dict[tuple[int, int], list[float]], float]:
+    """(vehicles, the two queue-head distances from the centre per red (approach, movement), farthest stopped red one)."""
+    w = SumoWorld(WorldConfig(flow_vph=400.0, warmup_s=0.0, queue_keep_m=keep_m))
+    try:
+        w.reset(seed=3)
+        for _ in range(steps):
+            w.step()
+        tr = w.traffic_arrays()
+        red = [k for k, a in enumerate(("south", "east", "north", "west")) if w.light()[a] == "red"]
+        stopped = np.isin(tr.approach, red) & (tr.v < 0.1)
+        dist = np.maximum(np.abs(tr.x), np.abs(tr.y))
+        heads = {}
+        for a, m in {(int(a), int(m)) for a, m in zip(tr.approach[stopped], tr.movement[stopped])}:
+            d = np.sort(dist[stopped & (tr.approach == a) & (tr.movement == m)])
+            if len(d) >= 2:
+                heads[(a, m)] = d[:2].tolist()
+        return len(tr), heads, float(dist[stopped].max())
+    finally:
+        w.close()
+
+
+def test_held_red_queues_are_trimmed_behind_their_heads():
+    n_full, heads_full, far_full = _queues_after(0.0)
+    n_trim, heads_trim, far_trim = _queues_after(50.0)
+    assert far_full > 80.0 and far_trim < 50.0 + 8.0 * 1.0 + 2.4  # at most 1 s of arrivals past the limit
+    assert n_trim < 0.7 * n_full, (n_trim, n_full)
+    # What the ego can meet or observe (the two nearest per lane group) is the same queue head.
+    assert heads_full and set(heads_full) == set(heads_trim)
+    for lane, d in heads_full.items():
+        assert heads_trim[lane] == pytest.approx(d, abs=1.0), lane
+    with pytest.raises(ValueError, match="queue_keep_m"):
+        WorldConfig(queue_keep_m=30.0)
+
+
 def _close_pairs_in_junction(share: float, steps: int = 1500) -> int:
     """Step-pairs of SUMO vehicles closer than 3 m inside the junction (vehicles that yield never get there)."""
     w = SumoWorld(WorldConfig(flow_vph=400.0, warmup_s=0.0, non_yielding=share))

@@ -23,7 +23,7 @@ from vehicle_ctrl.twin_link import schema
 
 from .cases import CaseError, load_case
 from .session import SessionConfig, TwinSession
-from .world import SumoError, WorldConfig, check_non_yielding
+from .world import SumoError, WorldConfig
 
 log = logging.getLogger("vehicle_twin")
 
@@ -42,6 +42,7 @@ class TwinSection:
     non_yielding: float = 0.0  # share of random traffic that ignores right of way
     warmup_s: float = 100.0
     light: str = "green"
+    queue_keep_m: float = 50.0  # held green: stopped vehicles on the red approaches beyond this are removed (0: never)
     max_steps: int = 0  # 0: run until stopped
 
     def __post_init__(self) -> None:
@@ -49,9 +50,13 @@ class TwinSection:
             raise ValueError(f"mode must be 'realtime' or 'lockstep', got {self.mode!r}")
         if abs(self.step - 0.1) > 1e-9:
             raise ValueError("step must be 0.1 s (the SUMO step the networks and policies use)")
-        check_non_yielding(self.non_yielding)
         if self.light not in ("green", "cycle"):
             raise ValueError(f"light must be 'green' or 'cycle', got {self.light!r}")
+        self.world_config()  # the world's own checks (queue_keep_m) at load time, with the file named
+
+    def world_config(self) -> WorldConfig:
+        return WorldConfig(flow_vph=self.flow_vph, warmup_s=self.warmup_s, light=self.light, non_yielding=self.non_yielding,
+                           queue_keep_m=self.queue_keep_m)
 
 
 @dataclass(frozen=True)
@@ -61,8 +66,7 @@ class TwinConfig:
 
 def make_session(cfg: TwinSection) -> TwinSession:
     case = load_case(cfg.case) if cfg.case else None
-    world = WorldConfig(flow_vph=cfg.flow_vph, warmup_s=cfg.warmup_s, light=cfg.light, non_yielding=cfg.non_yielding)
-    return TwinSession(SessionConfig(ego_timeout=cfg.ego_timeout, seed=cfg.seed, world=world), case)
+    return TwinSession(SessionConfig(ego_timeout=cfg.ego_timeout, seed=cfg.seed, world=cfg.world_config()), case)
 
 
 def run_realtime(cfg: TwinSection, session: TwinSession, stop: StopFlag) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 import libsumo as traci
 import numpy as np
 
-from vehicle_ctrl.core.geometry import APPROACHES, MOVEMENTS
+from vehicle_ctrl.core.geometry import APPROACHES, JUNCTION_HALF, MOVEMENTS
 from vehicle_ctrl.core.observation import TrafficArrays
 
 from .cases import Case
@@ -72,15 +72,14 @@ class WorldConfig:
     light: str = "green"  # "green": held green for the ego's (south) approach; "cycle": the 4-phase program
     max_speed: float = 8.0  # random traffic's vType maxSpeed (the authors' value)
     non_yielding: float = 0.0  # share of random traffic that ignores right of way at the junction (like the cases' aggressive vehicles)
+    queue_keep_m: float = 50.0  # held green: stopped vehicles on the held-red approaches beyond this distance from the centre are removed (0: never)
 
     def __post_init__(self) -> None:
-        check_non_yielding(self.non_yielding)
-
-
-def check_non_yielding(share: float) -> None:
-    """The non-yielding share, checked where it is configured (training config, twin.toml) as well."""
-    if not 0.0 <= share <= 1.0:
-        raise ValueError(f"non_yielding must be a share in [0, 1], got {share}")
+        if not 0.0 <= self.non_yielding <= 1.0:
+            raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
+        if self.queue_keep_m != 0.0 and self.queue_keep_m <= JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:
+            raise ValueError(f"queue_keep_m must be 0 (off) or keep at least two vehicles behind the stop line (> {JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:g} m), "
+                             f"got {self.queue_keep_m}")
 
 
 def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) -> str:
@@ -124,6 +123,8 @@ class SumoWorld:
         self._routes: dict[str, tuple[str, str]] = {}
         self._codes: dict[str, tuple[int, int]] = {}  # the same routes as APPROACHES / MOVEMENTS indices
         self._light_index: dict[str, int] = {}
+        self._held_red: frozenset[int] = frozenset()  # approach codes whose queues can never move (held green only)
+        self._steps = 0
         self.ego_travelled = 0.0
         self._last_ego: tuple[float, float] | None = None
         self.time = 0.0
@@ -173,6 +174,8 @@ class SumoWorld:
         flow = case.background_flow if case else self.config.flow_vph
         self._load(seed if case is None else case.seed, flow)
         self._apply_light(case.light if case else self.config.light)
+        held = case is None and self.config.light == "green" and self.config.queue_keep_m > 0.0
+        self._held_red = frozenset(APPROACHES.index(a) for a, state in self.light().items() if state == "red") if held else frozenset()
         if case:
             for v in case.vehicles:
                 self.add_scripted(v)
@@ -193,6 +196,38 @@ class SumoWorld:
         self.ego_travelled = 0.0
         self._last_ego = None
 
+    def clear_start(self, x: float, y: float, phi: float, v: float, decel: float = 4.0) -> int:
+        """Remove the random vehicles that would make the ego's start a collision or an unavoidable one.
+
+        The training env drops the ego at a random point of its lane in warmed-up
+        traffic; without this, about a third of the episodes started on top of
+        a queued or passing vehicle (collision at the first step, whatever the
+        action). Cleared: a vehicle in the ego's lane (centre within 2 m of its
+        line) ahead closer than a stop from v at `decel` plus two safety
+        gaps, or behind closer than 8 m plus 1.5 s of its closing speed.
+        Returns the number removed.
+        """
+        c, s = math.cos(phi), math.sin(phi)
+        ahead = 2.0 * (VEHICLE_LENGTH + 2.5) + v * v / (2.0 * decel)
+        removed = 0
+        for vid, res in traci.vehicle.getAllSubscriptionResults().items():
+            if vid == EGO_ID or not res:
+                continue
+            vx, vy, _ = sumo_to_frame(*res[_VAR_POS], res[_VAR_ANGLE], VEHICLE_LENGTH)
+            fwd, left = c * (vx - x) + s * (vy - y), -s * (vx - x) + c * (vy - y)
+            behind = 8.0 + 1.5 * max(res[_VAR_SPEED] - v, 0.0)
+            if abs(left) < 2.0 and -behind < fwd < ahead:
+                traci.vehicle.unsubscribe(vid)  # libsumo fails the next step on a subscription of a removed vehicle
+                traci.vehicle.remove(vid)
+                self._forget(vid)
+                removed += 1
+        return removed
+
+    def _forget(self, vid: str) -> None:
+        self._routes.pop(vid, None)
+        self._codes.pop(vid, None)
+        self._known.discard(vid)
+
     def remove_ego(self) -> None:
         if EGO_ID in traci.vehicle.getIDList() or EGO_ID in traci.simulation.getPendingVehicles():
             traci.vehicle.remove(EGO_ID)
@@ -211,16 +246,40 @@ class SumoWorld:
         self._last_ego = (x, y)
 
     # -- stepping and reading ----------------------------------------------
+    def _trim_held_queues(self) -> None:
+        """Remove the stopped vehicles far back in the queues of the approaches a held green keeps red.
+
+        Those queues never move again while the light holds, and at the
+        default flows they grow to half the vehicles in SUMO and most of its
+        step time. Only the queue heads can meet the ego or fill an
+        observation slot (two per lane group, nearest first), so removing the
+        rest (beyond `queue_keep_m` from the centre, checked once a simulated
+        second) changes nothing the ego sees and makes the step about 1.5x
+        faster (bench/env_steps.py). Called before a step, so that step's
+        subscription results no longer hold them.
+        """
+        keep = self.config.queue_keep_m
+        for vid, res in traci.vehicle.getAllSubscriptionResults().items():
+            code = self._codes.get(vid)
+            if code is None or code[0] not in self._held_red or not res or res[_VAR_SPEED] > 0.1:
+                continue
+            x, y = res[_VAR_POS]
+            if max(abs(x), abs(y)) > keep:
+                traci.vehicle.unsubscribe(vid)
+                traci.vehicle.remove(vid)
+                self._forget(vid)
+
     def _simulation_step(self) -> None:
+        if self._held_red and self._steps % 10 == 0:
+            self._trim_held_queues()
+        self._steps += 1
         try:
             traci.simulationStep()
         except traci.TraCIException as exc:
             raise SumoError(f"SUMO step failed at t={self.time:.1f}s: {exc}") from exc
         self.time += STEP_LENGTH
         for vid in traci.simulation.getArrivedIDList():
-            self._routes.pop(vid, None)
-            self._codes.pop(vid, None)
-            self._known.discard(vid)
+            self._forget(vid)
         for vid in traci.simulation.getDepartedIDList():
             if vid != EGO_ID:
                 traci.vehicle.subscribe(vid, (_VAR_POS, _VAR_ANGLE, _VAR_SPEED))

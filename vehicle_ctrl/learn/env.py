@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from twin.world import SumoWorld, WorldConfig, check_non_yielding
+from twin.world import SumoWorld, WorldConfig
 
 from .. import compiled
 from ..core import constraints, dynamics, geometry
@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 class EnvConfig:
     flow_vph: float = 300.0  # random traffic per O-D pair (the authors use 800; lower keeps SUMO fast)
     non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
+    queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
     max_steps: int = 200
@@ -58,9 +59,13 @@ class EnvConfig:
         lo, hi = self.start_v
         if not 0.0 <= lo <= hi <= 12.0:
             raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
-        check_non_yielding(self.non_yielding)
+        self.world_config()  # the world's own checks (non_yielding, queue_keep_m)
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
+
+    def world_config(self) -> WorldConfig:
+        return WorldConfig(flow_vph=self.flow_vph, warmup_s=self.warmup_s, light=self.light, non_yielding=self.non_yielding,
+                           queue_keep_m=self.queue_keep_m)
 
 
 def split_model_state(ms: torch.Tensor):
@@ -190,8 +195,7 @@ class IntersectionEnv(gym.Env):
         self.fixed_route = route
         self.observation_space = gym.spaces.Box(-1e4, 1e4, (OBS_DIM,), np.float32)  # scaled: O(1) in practice
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.world = SumoWorld(WorldConfig(flow_vph=config.flow_vph, warmup_s=config.warmup_s, light=config.light,
-                                           non_yielding=config.non_yielding))
+        self.world = SumoWorld(config.world_config())
         kernels = step_kernels(config.kernels)
         self._advance, self._assess, self.kernels = kernels.advance, kernels.assess, kernels.backend
         self._seeded_world = False
@@ -235,6 +239,7 @@ class IntersectionEnv(gym.Env):
         self.reached_s = path.length - STRAIGHT_LENGTH + 25.0
         self.steps = 0
         self.world.add_ego(*self.route)
+        self.world.clear_start(x, y, phi, float(self.state[0]))
         self.world.place_ego(x, y, phi, float(self.state[0]))
         self.world.step()
         obs, _, _, model_state = self._observe(torch.zeros(2, dtype=torch.float64))
