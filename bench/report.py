@@ -194,6 +194,12 @@ def env_steps(d: dict) -> list[str]:
         lines.append(f"The env's per-step graphs compiled (AOTInductor, the default) against traced, rollout workers, 2 workers, "
                      f"same run: {d['rollout_steps_per_s']['2']:.0f} vs {_spread(d['rollout_traced_kernels_2'], '{:.0f}')} steps/s, "
                      f"x{d['rollout_compiled_vs_traced_kernels_2_workers']:.2f}.")
+    if "rollout_queues_whole_2" in d:
+        lines.append(f"The held-red queues cut behind their heads (`queue_keep_m` 50 m, the default) against kept whole "
+                     f"(`queue_keep_m = 0`), same run: SUMO alone {d['sumo_alone_steps_per_s']:.0f} vs "
+                     f"{_spread(d['runs_sumo_alone_queues_whole'], '{:.0f}')} steps/s, x{d['sumo_alone_trimmed_vs_whole_queues']:.2f}; "
+                     f"rollout workers, 2 workers, {d['rollout_steps_per_s']['2']:.0f} vs "
+                     f"{_spread(d['rollout_queues_whole_2'], '{:.0f}')} steps/s, x{d['rollout_trimmed_vs_whole_queues_2_workers']:.2f}.")
     return lines + ["", _provenance(d)]
 
 
