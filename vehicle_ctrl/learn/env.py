@@ -11,7 +11,9 @@ differentiable model out from this state (ego, route, relevant vehicles
 and their predictor routes).
 
 Episodes end on collision, leaving the road, running a red light, reaching
-the exit (25 m past the junction), or after `max_steps` (200) steps.
+the exit (25 m past the junction), or after `max_steps` (200) steps. Each
+starts with the ego's lane cleared around its start point
+(`SumoWorld.clear_start`): no episode begins in a collision it cannot avoid.
 """
 from __future__ import annotations
 
