@@ -217,11 +217,14 @@ class SumoWorld:
             fwd, left = c * (vx - x) + s * (vy - y), -s * (vx - x) + c * (vy - y)
             behind = 8.0 + 1.5 * max(res[_VAR_SPEED] - v, 0.0)
             if abs(left) < 2.0 and -behind < fwd < ahead:
-                traci.vehicle.unsubscribe(vid)  # libsumo fails the next step on a subscription of a removed vehicle
-                traci.vehicle.remove(vid)
-                self._forget(vid)
+                self._remove(vid)
                 removed += 1
         return removed
+
+    def _remove(self, vid: str) -> None:
+        traci.vehicle.unsubscribe(vid)  # libsumo fails the next step on a subscription of a removed vehicle
+        traci.vehicle.remove(vid)
+        self._forget(vid)
 
     def _forget(self, vid: str) -> None:
         self._routes.pop(vid, None)
@@ -254,7 +257,7 @@ class SumoWorld:
         step time. Only the queue heads can meet the ego or fill an
         observation slot (two per lane group, nearest first), so removing the
         rest (beyond `queue_keep_m` from the centre, checked once a simulated
-        second) changes nothing the ego sees and makes the step about 1.5x
+        second) changes nothing the ego sees and makes SUMO's step 1.3-1.6x
         faster (bench/env_steps.py). Called before a step, so that step's
         subscription results no longer hold them.
         """
@@ -265,9 +268,7 @@ class SumoWorld:
                 continue
             x, y = res[_VAR_POS]
             if max(abs(x), abs(y)) > keep:
-                traci.vehicle.unsubscribe(vid)
-                traci.vehicle.remove(vid)
-                self._forget(vid)
+                self._remove(vid)
 
     def _simulation_step(self) -> None:
         if self._held_red and self._steps % 10 == 0:
