@@ -166,6 +166,36 @@ def test_predictor_straight_and_turning():
     assert float(long[-1, 1, 3]) == pytest.approx(math.pi)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_predictor_closed_form_straight_arc_and_exit(dtype):
+    """The monitor's long-horizon form: straight motion exact in either dtype, the arc on its circle, then straight on.
+
+    Before it moved straight-going vehicles with a 1e-9 curvature arc, which cancels
+    to no motion at all in float32.
+    """
+    veh = torch.tensor([[5.625, -60.0, 10.0, math.pi / 2],   # straight route
+                        [1.875, -60.0, 8.0, math.pi / 2],    # left-turn route, still outside the junction
+                        [1.875, -25.0, 8.0, math.pi / 2]],   # left-turn route, on the junction border
+                       dtype=dtype)
+    route = torch.tensor([predictor.route_descriptor("south", m) for m in ("straight", "left", "left")], dtype=dtype)
+    taus = torch.tensor([0.5, 1.0, 2.0, 8.0], dtype=dtype)
+    out = predictor.predict_closed_form(veh, route, taus).double()
+    for i in (0, 1):  # straight on at constant speed
+        assert out[:, i, 1].tolist() == pytest.approx((-60.0 + veh[i, 2].item() * taus.double()).tolist(), abs=1e-4)
+        assert out[:, i, 0].tolist() == pytest.approx([veh[i, 0].item()] * 4, abs=1e-4)
+    # The turner: on its circle (centre R_LEFT to its left) while turning, at the exit heading after a quarter turn.
+    centre = (1.875 - predictor.R_LEFT, -25.0)
+    quarter = (math.pi / 2) * predictor.R_LEFT / 8.0  # s to turn 90 degrees
+    for t, (x, y, _, h) in zip(taus.tolist(), out[:, 2].tolist()):
+        if t <= quarter:
+            assert math.hypot(x - centre[0], y - centre[1]) == pytest.approx(predictor.R_LEFT, abs=1e-3)
+            assert h == pytest.approx(math.pi / 2 + 8.0 * t / predictor.R_LEFT, abs=1e-5)
+        else:
+            assert h == pytest.approx(math.pi, abs=1e-5)
+            assert y == pytest.approx(centre[1] + predictor.R_LEFT, abs=1e-3)
+            assert x == pytest.approx(centre[0] - 8.0 * (t - quarter), abs=1e-3)
+
+
 def test_observation_layout_and_padding():
     assert observation.OBS_DIM == 41
     traffic = observation.TrafficArrays(

@@ -63,14 +63,16 @@ def predict_closed_form(vehicles: torch.Tensor, route: torch.Tensor, taus: torch
     x, y, v, phi = vehicles.unbind(-1)
     kappa, phi_exit = route.unbind(-1)
     inside = (x.abs() <= JUNCTION_HALF) & (y.abs() <= JUNCTION_HALF) & (kappa != 0)
-    k = torch.where(inside, kappa, torch.full_like(kappa, 1e-9))
+    k = torch.where(inside, kappa, torch.ones_like(kappa))  # the arc's curvature; 1 where there is no arc (masked)
     remaining = wrap_angle(phi_exit - phi).abs()
     rate = (v * k).abs().clamp(min=1e-9)
     tau = taus[:, None]
-    t_arc = torch.minimum(tau, torch.where(inside, remaining / rate, tau))
+    # Time on the arc, then straight on: no arc at all outside the junction or on a straight route.
+    # (Not a near-zero curvature: (sin(phi + theta) - sin(phi)) / k cancels to nothing in float32.)
+    t_arc = torch.where(inside, torch.minimum(tau, remaining / rate), torch.zeros_like(tau))
     theta = v * k * t_arc
     heading = phi + theta
-    ax = x + (torch.sin(heading) - torch.sin(phi)) / k
-    ay = y - (torch.cos(heading) - torch.cos(phi)) / k
+    ax = torch.where(inside, x + (torch.sin(heading) - torch.sin(phi)) / k, x)
+    ay = torch.where(inside, y - (torch.cos(heading) - torch.cos(phi)) / k, y)
     rest = v * (tau - t_arc)
     return torch.stack([ax + rest * torch.cos(heading), ay + rest * torch.sin(heading), v.expand_as(ax), heading], dim=-1)
