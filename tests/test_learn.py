@@ -13,7 +13,7 @@ import vehicle_ctrl.learn  # noqa: F401  (registers the environment)
 from twin.cases import CaseVehicle
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
-from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv, make_vector_env
+from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
 from vehicle_ctrl.learn.export import export
 from vehicle_ctrl.learn.gcbf_mbpo import adapt_alpha
 from vehicle_ctrl.learn.networks import GaussianPolicy
@@ -110,8 +110,6 @@ def test_no_episode_starts_on_top_of_a_vehicle():
     episodes collided at their first step, whatever the action (default flows;
     a braking ego leaves a queue behind it for the next episode to start in).
     """
-    from vehicle_ctrl.learn.env import ROUTES
-
     e = IntersectionEnv(dataclasses.replace(EnvConfig(), kernels="trace"))
     try:
         outcomes = []

@@ -17,6 +17,7 @@ from twin import cases as case_mod
 from twin.network import build_network
 from twin.world import SumoWorld, WorldConfig, frame_to_sumo, sumo_to_frame
 from vehicle_ctrl.core import constraints
+from vehicle_ctrl.core.geometry import APPROACHES
 from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.twin_link import schema
 from vehicle_ctrl.twin_link.client import TrafficSubscriber
@@ -108,7 +109,7 @@ def _queues_after(keep_m: float, steps: int = 1500) -> tuple[int, dict[tuple[int
         for _ in range(steps):
             w.step()
         tr = w.traffic_arrays()
-        red = [k for k, a in enumerate(("south", "east", "north", "west")) if w.light()[a] == "red"]
+        red = [k for k, a in enumerate(APPROACHES) if w.light()[a] == "red"]
         stopped = np.isin(tr.approach, red) & (tr.v < 0.1)
         dist = np.maximum(np.abs(tr.x), np.abs(tr.y))
         heads = {}

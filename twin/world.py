@@ -26,6 +26,7 @@ STEP_LENGTH = 0.1
 EGO_ID = "ego"
 EGO_LENGTH, EGO_WIDTH = 4.8, 2.0
 VEHICLE_LENGTH, VEHICLE_WIDTH = 4.8, 2.0
+MIN_GAP = 2.5  # m, SUMO's standstill gap of the random and scripted traffic
 LEFT_OF = {"south": "west", "west": "north", "north": "east", "east": "south"}
 RIGHT_OF = {v: k for k, v in LEFT_OF.items()}
 OPPOSITE = {"south": "north", "north": "south", "east": "west", "west": "east"}
@@ -83,13 +84,13 @@ class WorldConfig:
 
 
 def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) -> str:
-    car = f'length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" minGap="2.5" maxSpeed="{max_speed}" carFollowModel="Krauss"'
+    car = f'length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" minGap="{MIN_GAP}" maxSpeed="{max_speed}" carFollowModel="Krauss"'
     lines = [
         "<routes>",
         f'  <vType id="car" {car}/>',
         # SUMO's junction model: ignore every foe (approaching or already on the junction) at any speed.
         f'  <vType id="non_yielding" {car} jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="1"/>',
-        f'  <vType id="scripted" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0" tau="1" minGap="2.5" maxSpeed="20"/>',
+        f'  <vType id="scripted" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0" tau="1" minGap="{MIN_GAP}" maxSpeed="20"/>',
         f'  <vType id="ego" length="{EGO_LENGTH}" width="{EGO_WIDTH}" maxSpeed="35" color="1,0,0"/>',
     ]
     for a in APPROACHES:
@@ -208,7 +209,7 @@ class SumoWorld:
         Returns the number removed.
         """
         c, s = math.cos(phi), math.sin(phi)
-        ahead = 2.0 * (VEHICLE_LENGTH + 2.5) + v * v / (2.0 * decel)
+        ahead = 2.0 * (VEHICLE_LENGTH + MIN_GAP) + v * v / (2.0 * decel)
         removed = 0
         for vid, res in traci.vehicle.getAllSubscriptionResults().items():
             if vid == EGO_ID or not res:
