@@ -16,7 +16,7 @@ from pathlib import Path
 import libsumo as traci
 import numpy as np
 
-from vehicle_ctrl.core.geometry import APPROACHES, JUNCTION_HALF, MOVEMENTS
+from vehicle_ctrl.core.geometry import APPROACH_HEADING, APPROACHES, JUNCTION_HALF, MOVEMENTS, ROAD_HALF_WIDTH, rotate_xy
 from vehicle_ctrl.core.observation import TrafficArrays
 
 from .cases import Case
@@ -368,6 +368,30 @@ class SumoWorld:
         traci.vehicle.setSpeed(v.id, 0.0 if held else v.v)
         if not held:
             self._release(v)
+
+    def add_conflicting(self, v) -> int:
+        """Insert an aggressive vehicle into random traffic with its approach cleared ahead of it (the training env's conflicts).
+
+        The cases' aggressive vehicles come on empty approaches. In random
+        traffic a held-red queue would stand in its way, and its heads would
+        fill the observation's slots of that approach, nearer to the ego than
+        the vehicle itself; so the vehicles between it and the stop line
+        (every lane of its approach, up to 5 m past the line) are removed
+        first. Returns the number removed.
+        """
+        code = APPROACHES.index(v.approach)
+        to_south = APPROACH_HEADING["south"] - APPROACH_HEADING[v.approach]  # turns its arm onto the south arm
+        removed = 0
+        for vid, res in traci.vehicle.getAllSubscriptionResults().items():
+            if not res or self._codes.get(vid, (None,))[0] != code:
+                continue
+            x, y = rotate_xy(*res[_VAR_POS], to_south)
+            before_line = -y  # on the south arm, incoming traffic drives north at y = -distance
+            if abs(x) < ROAD_HALF_WIDTH and JUNCTION_HALF - 5.0 < before_line < JUNCTION_HALF + v.s + VEHICLE_LENGTH + MIN_GAP:
+                self._remove(vid)
+                removed += 1
+        self.add_scripted(v)
+        return removed
 
     def _release(self, v) -> None:
         self._released.add(v.id)

@@ -72,7 +72,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.train import TrainConfig, train
 
     try:
-        env = EnvConfig(non_yielding=args.non_yielding, start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
+        env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts,
+                        start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env)
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
@@ -85,7 +86,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .learn.evaluate import evaluate
 
-    print(json.dumps(evaluate(args.policy, args.episodes, args.seed), indent=2))
+    from .learn.env import EnvConfig
+
+    try:
+        config = EnvConfig(conflicts=args.conflicts)
+    except ValueError as exc:
+        print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(evaluate(args.policy, args.episodes, args.seed, config), indent=2))
     return 0
 
 
@@ -226,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="ego start speed range m/s (default 2 8; 0 8 teaches starting from standstill)")
     tr.add_argument("--non-yielding", type=float, default=0.0, metavar="SHARE",
                     help="share of random traffic that ignores right of way at the junction (default 0; the typical cases have such vehicles)")
+    tr.add_argument("--conflicts", type=float, default=0.0, metavar="SHARE",
+                    help="share of episodes with one vehicle timed to cut across the ego's path without yielding, "
+                         "as in the typical cases (default 0)")
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)
@@ -233,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("policy", metavar="POLICY_OR_CHECKPOINT")
     ev.add_argument("--episodes", type=int, default=18)
     ev.add_argument("--seed", type=int, default=1000)
+    ev.add_argument("--conflicts", type=float, default=0.0, metavar="SHARE",
+                    help="evaluate with that share of episodes holding a vehicle that cuts across (see train --conflicts)")
     ev.set_defaults(func=_cmd_evaluate)
     ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
     ex.add_argument("checkpoint")

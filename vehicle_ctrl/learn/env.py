@@ -14,6 +14,9 @@ Episodes end on collision, leaving the road, running a red light, reaching
 the exit (25 m past the junction), or after `max_steps` (200) steps. Each
 starts with the ego's lane cleared around its start point
 (`SumoWorld.clear_start`): no episode begins in a collision it cannot avoid.
+With `conflicts` > 0, that share of the episodes also gets one vehicle that
+cuts across the ego's path without yielding, as in the typical cases
+(`conflicts.py`); `info["conflict"]` at reset names its stream.
 """
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ from ..core.action import SIM_ACTION_SCALING
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
+from .conflicts import draw_conflict
 
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
@@ -49,6 +53,7 @@ log = logging.getLogger(__name__)
 class EnvConfig:
     flow_vph: float = 300.0  # random traffic per O-D pair (the authors use 800; lower keeps SUMO fast)
     non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
+    conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
     queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
@@ -61,6 +66,8 @@ class EnvConfig:
         lo, hi = self.start_v
         if not 0.0 <= lo <= hi <= 12.0:
             raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
+        if not 0.0 <= self.conflicts <= 1.0:
+            raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
         self.world_config()  # the world's own checks (non_yielding, queue_keep_m)
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
@@ -201,6 +208,8 @@ class IntersectionEnv(gym.Env):
         kernels = step_kernels(config.kernels)
         self._advance, self._assess, self.kernels = kernels.advance, kernels.assess, kernels.backend
         self._seeded_world = False
+        self._conflicts_added = 0
+        self.conflict: str | None = None
         self.route = ROUTES[0]
         self.state = torch.zeros(6, dtype=torch.float64)
 
@@ -236,16 +245,29 @@ class IntersectionEnv(gym.Env):
         self.path_idx = path_index(*self.route)
         self._path_tensor = torch.tensor(self.path_idx)
         path = get_path(*self.route)
-        x, y, phi = path.point_at(float(self.np_random.uniform(*self.config.start_s)))
+        start_s = float(self.np_random.uniform(*self.config.start_s))
+        x, y, phi = path.point_at(start_s)
         self.state = torch.tensor([self.np_random.uniform(*self.config.start_v), 0.0, 0.0, x, y, phi], dtype=torch.float64)
         self.reached_s = path.length - STRAIGHT_LENGTH + 25.0
         self.steps = 0
         self.world.add_ego(*self.route)
         self.world.clear_start(x, y, phi, float(self.state[0]))
+        self.conflict = self._add_conflict(start_s, float(self.state[0]))
         self.world.place_ego(x, y, phi, float(self.state[0]))
         self.world.step()
         obs, _, _, model_state = self._observe(torch.zeros(2, dtype=torch.float64))
-        return obs, {"route": self.route, "model_state": model_state}
+        return obs, {"route": self.route, "model_state": model_state, "conflict": self.conflict}
+
+    def _add_conflict(self, start_s: float, start_v: float) -> str | None:
+        """With probability `config.conflicts`, one aggressive vehicle on a stream that meets the ego's path; the stream it comes on."""
+        if self.config.conflicts <= 0.0 or self.np_random.uniform() >= self.config.conflicts:
+            return None
+        self._conflicts_added += 1
+        vehicle = draw_conflict(self.np_random, self.route, start_s, start_v, f"conflict.{self._conflicts_added}")
+        if vehicle is None:
+            return None
+        self.world.add_conflicting(vehicle)
+        return f"{vehicle.approach}_{vehicle.movement}"
 
     def step(self, action):
         a = torch.from_numpy(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))

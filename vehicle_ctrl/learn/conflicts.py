@@ -1,0 +1,109 @@
+"""Conflicting vehicles for training: randomised versions of the typical cases' aggressive vehicles.
+
+In the held-green random traffic every vehicle keeps the rules, so a policy
+trained there never meets what each typical case is built around: a vehicle
+that crosses or merges into the ego's path and does not yield (a red-light
+runner from the side, an oncoming turner). With `EnvConfig.conflicts` = p, a
+share p of the episodes gets one such vehicle at reset, on one of the
+streams that cross or merge into the ego's route (the observation's groups,
+the ego's own lane excepted), timed to reach the first point where the two
+paths meet at about the time the ego would, give or take `ARRIVAL_SPREAD_S`.
+Where the paths meet is found once per pair of routes, from the ego's
+reference path and the predictor's path of the other vehicle.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from twin.cases import CaseVehicle
+
+from ..core.geometry import APPROACH_HEADING, JUNCTION_HALF, MOVEMENT_LANE, lane_point
+from ..core.observation import RELEVANT_GROUPS
+from ..core.paths import TARGET_SPEED, get_path
+from ..core.predictor import predict_closed_form, route_descriptor
+
+MEET_DISTANCE = 3.0  # m between path points: the paths cross or merge there (a car is 2 m wide)
+SPEED_RANGE = (6.0, 11.0)  # m/s of the conflicting vehicle (the cases use 8 and 10)
+ARRIVAL_SPREAD_S = 1.5  # its arrival at the meeting point, uniform within this of the ego's
+START_RANGE = (3.0, 95.0)  # m before its stop line where it may start (the approach lanes are 100 m)
+
+
+@dataclass(frozen=True)
+class Meeting:
+    """Where the ego's path first meets another stream: arc length on each, from the ego's path start / the other's stop line."""
+
+    ego_s: float
+    other_s: float
+
+
+def conflicting_streams(ego_movement: str) -> tuple[tuple[str, str], ...]:
+    """(approach, movement) of the streams that cross or merge into the ego's route: the observation's groups but its own lane."""
+    return tuple(stream for group in RELEVANT_GROUPS[ego_movement] for stream in group if stream[0] != "south")
+
+
+def _other_path(approach: str, movement: str, step: float = 0.25, length: float = 80.0) -> np.ndarray:
+    """Points every `step` m along the predictor's path of a vehicle from its stop line."""
+    x, y = lane_point(approach, MOVEMENT_LANE[movement], JUNCTION_HALF)
+    start = torch.tensor([[x, y, 1.0, APPROACH_HEADING[approach]]], dtype=torch.float64)
+    route = torch.tensor([route_descriptor(approach, movement)], dtype=torch.float64)
+    taus = torch.arange(0.0, length, step, dtype=torch.float64)
+    return predict_closed_form(start, route, taus)[:, 0, :2].numpy()
+
+
+@lru_cache(maxsize=None)
+def meeting(ego_movement: str, exit_lane: int, approach: str, movement: str, step: float = 0.25) -> Meeting | None:
+    """The first point of the ego's path within `MEET_DISTANCE` of the other stream's path, or None."""
+    ego = get_path(ego_movement, exit_lane)
+    other = _other_path(approach, movement, step)
+    d = np.hypot(ego.points[:, None, 0] - other[None, :, 0], ego.points[:, None, 1] - other[None, :, 1])
+    close = np.argwhere(d < MEET_DISTANCE)
+    if not len(close):
+        return None
+    i = close[:, 0].min()
+    j = close[close[:, 0] == i, 1][np.argmin(d[i, close[close[:, 0] == i, 1]])]
+    return Meeting(float(ego.s[i]), float(j * step))
+
+
+def draw_conflict(rng: np.random.Generator, route: tuple[str, int], ego_s: float, ego_v: float, vid: str) -> CaseVehicle | None:
+    """A conflicting vehicle for an episode starting at `ego_s` m along the ego's path at `ego_v` m/s, or None.
+
+    The ego is assumed to drive on at the mean of its start speed and the
+    target speed; the other vehicle keeps its speed and ignores every rule.
+    """
+    streams = [s for s in conflicting_streams(route[0]) if meeting(*route, *s) is not None]
+    if not streams:
+        return None  # right turn into the outer lane: no stream crosses it
+    approach, movement = streams[int(rng.integers(len(streams)))]
+    meet = meeting(*route, approach, movement)
+    v = float(rng.uniform(*SPEED_RANGE))
+    ego_time = max(meet.ego_s - ego_s, 0.0) / max(0.5 * (ego_v + TARGET_SPEED), 2.0)
+    arrival = ego_time + float(rng.uniform(-ARRIVAL_SPREAD_S, ARRIVAL_SPREAD_S))
+    start = v * arrival - meet.other_s
+    if not START_RANGE[0] <= start <= START_RANGE[1]:
+        return None  # it would have to start inside the junction or beyond its approach: no conflict this episode
+    return CaseVehicle(id=vid, approach=approach, movement=movement, s=round(start, 2), v=round(v, 2), aggressive=True)
+
+
+def streams_table() -> dict[str, list[dict]]:
+    """Every (ego route, stream) meeting, for the docs and tests."""
+    from ..core.paths import reference_paths
+
+    out: dict[str, list[dict]] = {}
+    for p in reference_paths():
+        rows = []
+        for approach, movement in conflicting_streams(p.movement):
+            m = meeting(p.movement, p.exit_lane, approach, movement)
+            rows.append({"stream": f"{approach}_{movement}", "ego_s": None if m is None else round(m.ego_s, 1),
+                         "other_s": None if m is None else round(m.other_s, 1)})
+        out[f"{p.movement}_{p.exit_lane}"] = rows
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover - a look at the table
+    import json
+
+    print(json.dumps(streams_table(), indent=1))
