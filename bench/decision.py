@@ -5,7 +5,10 @@ Variants measured side by side in one process: the shipped policy
 the GCBF monitor; with the monitor compiled, and with the monitor and the
 policy step both compiled (the car config's; --no-compile skips both); an untrained
 MLP of the same shape as TorchScript and eager (the TorchScript ratio); the
-rule-based baseline. Each variant reports the monitor verdicts it got.
+rule-based baseline. In that scene the policy's action passes the monitor
+(the common case: one small graph); `shipped_compiled_replacing` puts a
+vehicle standing 15 m ahead, so that every decision is replaced (the grid
+graph too). Each variant reports the monitor verdicts it got.
 Each figure: median over --runs runs of --n decisions (p50 / p99 / max per
 run), with the spread across runs.
 Targets (issue): p50 <= 0.3 ms, p99 <= 1 ms.
@@ -52,14 +55,18 @@ class _V:
     movement: str = "straight"
 
 
-def traffic(n: int = 20) -> schema.Traffic:
+def traffic(n: int = 20, blocker: bool = False) -> schema.Traffic:
+    """n seeded vehicles around the junction; `blocker`: one of them stands 15 m ahead of the ego (every decision is replaced)."""
     rng = np.random.default_rng(0)
     vehicles = [_V(f"v{i}", float(rng.uniform(-40, 40)), float(rng.uniform(-40, 40)), float(rng.uniform(0, 10)), float(rng.uniform(-3, 3)),
                    approach=("south", "east", "north", "west")[i % 4], movement=("left", "straight", "right")[i % 3]) for i in range(n)]
+    if blocker:
+        vehicles[0] = _V("blocker", 1.875, -30.0, 0.0, math.pi / 2, approach="south", movement="left")
     return schema.decode_traffic(schema.encode_traffic(1, 0.0, 0.0, True, "", {"south": "green"}, vehicles))
 
 
-def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace", policy_backend: str = "torchscript") -> tuple[Controller, float]:
+def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace", policy_backend: str = "torchscript",
+                    blocker: bool = False) -> tuple[Controller, float]:
     codec = CanCodec()
     cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor, backend=backend),
                            policy=PolicySection(backend=policy_backend))
@@ -70,7 +77,7 @@ def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace",
         for name, values in (("EGO_MOTION", {"VX": 7.0}), ("EGO_POSE", {"POS_X": 1.875, "POS_Y": -45.0, "HEADING": math.pi / 2}),
                              ("VEHICLE_STATUS", {"AUTO_MODE": 1, "GEAR": 3})):
             c.on_can(t, *packer.pack(name, values))
-    c.on_traffic(traffic(), 0.04)
+    c.on_traffic(traffic(blocker=blocker), 0.04)
     return c, 0.045
 
 
@@ -105,19 +112,20 @@ def main() -> None:
         eager.module = DeployedPolicy(GaussianPolicy()).eval()
         shipped = load_policy(REPO / "models" / "gcbf_mbpo")
         baseline = load_policy(REPO / "models" / "tracker_baseline")
-        variants = {  # policy, monitor on, monitor backend, policy backend
-            "shipped_monitor": (shipped, True, "trace", "torchscript"),
-            "shipped_no_monitor": (shipped, False, "trace", "torchscript"),
-            "mlp_torchscript_no_monitor": (scripted, False, "trace", "torchscript"),
-            "mlp_eager_no_monitor": (eager, False, "trace", "torchscript"),
-            "baseline_monitor": (baseline, True, "trace", "torchscript"),
+        variants = {  # policy, monitor on, monitor backend, policy backend, a vehicle standing ahead
+            "shipped_monitor": (shipped, True, "trace", "torchscript", False),
+            "shipped_no_monitor": (shipped, False, "trace", "torchscript", False),
+            "mlp_torchscript_no_monitor": (scripted, False, "trace", "torchscript", False),
+            "mlp_eager_no_monitor": (eager, False, "trace", "torchscript", False),
+            "baseline_monitor": (baseline, True, "trace", "torchscript", False),
         }
         if not args.no_compile:
-            variants["shipped_monitor_compile"] = (shipped, True, "compile", "torchscript")
-            variants["shipped_compiled"] = (shipped, True, "compile", "compile")
+            variants["shipped_monitor_compile"] = (shipped, True, "compile", "torchscript", False)
+            variants["shipped_compiled"] = (shipped, True, "compile", "compile", False)
+            variants["shipped_compiled_replacing"] = (shipped, True, "compile", "compile", True)
         out: dict = {"benchmark": "decision", "vehicles_in_traffic": 20, "target": {"p50_ms": 0.3, "p99_ms": 1.0}}
-        for name, (pol, mon, backend, policy_backend) in variants.items():
-            c, t = make_controller(pol, mon, backend, policy_backend)
+        for name, (pol, mon, backend, policy_backend, blocker) in variants.items():
+            c, t = make_controller(pol, mon, backend, policy_backend, blocker)
             run(c, t, 100)  # warm-up
             verdicts: Counter = Counter()
             res = [run(c, t, args.n, verdicts) for _ in range(args.runs)]
@@ -129,6 +137,7 @@ def main() -> None:
         if not args.no_compile:
             out["monitor_compile_vs_trace_p50_ratio"] = out["shipped_monitor_compile"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
             out["policy_step_compile_vs_torchscript_p50_ratio"] = out["shipped_compiled"]["p50_ms"] / out["shipped_monitor_compile"]["p50_ms"]
+            out["replacing_vs_passing_p50_ratio"] = out["shipped_compiled_replacing"]["p50_ms"] / out["shipped_compiled"]["p50_ms"]
     emit(out)
 
 

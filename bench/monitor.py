@@ -1,7 +1,8 @@
 """GCBF monitor decision time: pass case and replace case, per backend.
 
-Every decision is one batched pass over the policy's action and the whole
-candidate grid; the cases differ in what the monitor then does with it.
+The policy's action is checked alone first (pass case: that graph only);
+when it fails, the whole candidate grid in one batched pass (replace case:
+both graphs).
 Backends: trace (the embedded default), eager (the same functions
 uninterpreted: the baseline), compile (AOTInductor, what the car config uses;
 its first run builds the package, 30-50 s; --no-compile skips it).

@@ -57,6 +57,7 @@ def _provenance(d: dict) -> str:
 def decision(d: dict) -> list[str]:
     rows = [
         ("shipped_compiled", "shipped policy + GCBF monitor, both compiled (`[policy]` and `[monitor] backend = \"compile\"`): the hot path as the car config deploys it"),
+        ("shipped_compiled_replacing", "the same, every decision replaced (a vehicle standing 15 m ahead: the grid pass too)"),
         ("shipped_monitor_compile", "shipped policy (TorchScript) + GCBF monitor compiled"),
         ("shipped_monitor", "shipped policy + GCBF monitor, traced (the embedded default)"),
         ("shipped_no_monitor", "shipped policy, monitor off"),
@@ -88,15 +89,20 @@ def decision(d: dict) -> list[str]:
     if "policy_step_compile_vs_torchscript_p50_ratio" in d:
         out.append(f"Compiling the policy step too (observation and network in one graph) takes it to a further "
                    f"{d['policy_step_compile_vs_torchscript_p50_ratio']:.2f}.")
+    if "shipped_compiled_replacing" in d:
+        rep = d["shipped_compiled_replacing"]
+        out.append(f"A replaced decision (the policy's action fails, the grid is evaluated) takes "
+                   f"{d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {_ms(rep['p50_ms'])}, p99 {_ms(rep['p99_ms'])} "
+                   f"(p99 <= {t['p99_ms']} ms: {_met(rep['p99_ms'] <= t['p99_ms'])}).")
     out += ["", "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).", "", _provenance(d)]
     return out
 
 
 def monitor(d: dict) -> list[str]:
     out = ["## GCBF monitor alone", "",
-           f"The policy's action and {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid candidates in one batched pass; "
-           f"{d['vehicles_checked']} nearest vehicles, m = 3, backup-braking check on. Both cases run the same pass; "
-           "they differ in the verdict. `compile` is the AOTInductor package the car config uses, `trace` the embedded "
+           f"The policy's action alone; when it fails, {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid candidates in one batched pass; "
+           f"{d['vehicles_checked']} nearest vehicles, m = 3, backup-braking check on. The pass case runs the first graph only, "
+           "the replace case both. `compile` is the AOTInductor package the car config uses, `trace` the embedded "
            "default, `eager` the uninterpreted baseline. `.venv/bin/python bench/monitor.py`", "",
            "| case | backend | p50 | p99 | p50 over runs | verdict |", "|---|---|---|---|---|---|"]
     for case in ("pass", "replace"):

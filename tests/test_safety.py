@@ -76,7 +76,7 @@ def test_collision_course_is_caught_and_replacement_keeps_margin(monitor):
     steer=st.floats(-0.4, 0.4), accel=st.floats(-4.0, 2.0),
 )
 def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, lead_speed, steer, accel):
-    # The policy's action rides in row 0 of the one batched pass with the grid:
+    # The policy's action is checked alone (its own graph) before any grid:
     # its verdict must be what the same functions say of it alone, in eager mode.
     ego = torch.tensor(_ego(speed), dtype=torch.float64)
     veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
@@ -86,7 +86,10 @@ def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, 
     verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
     assert verdict.proposed_margin == pytest.approx(alone, abs=1e-9)
     assert (verdict.verdict == PASSED) == (alone <= 0.0)
-    assert 0 <= verdict.candidates_passing <= monitor.grid.shape[0]
+    if verdict.verdict == PASSED:
+        assert verdict.candidates_passing is None  # the grid was not needed
+    else:
+        assert 0 <= verdict.candidates_passing <= monitor.grid.shape[0]
 
 
 def test_choice_made_in_the_graph_is_the_closest_passing_or_the_least_violating_brake(monitor):
@@ -108,9 +111,9 @@ def test_choice_made_in_the_graph_is_the_closest_passing_or_the_least_violating_
         verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
         seen[verdict.verdict] += 1
         passing = margins <= 0.0
-        assert verdict.candidates_passing == int(passing.sum())
         if verdict.verdict == PASSED:
             continue
+        assert verdict.candidates_passing == int(passing.sum())
         if passing.any():
             cost = np.where(passing, ((grid[:, 0] - steer) / 0.4) ** 2 + ((grid[:, 1] - accel) * 2.0 / (hi - lo)) ** 2, np.inf)
             want, verdict_want = int(cost.argmin()), REPLACED
@@ -212,10 +215,14 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
                           env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout + done.stderr
     assert '"monitor_backend": "compile"' in done.stdout + done.stderr
-    (package,) = (tmp_path / "cache").rglob("*.pt2")
-    with zipfile.ZipFile(package) as archive:
-        kernels = [archive.read(n).decode() for n in archive.namelist() if n.endswith(".kernel.cpp")]
+    packages = {p.parent.name: p for p in (tmp_path / "cache").rglob("*.pt2")}
+    assert set(packages) == {"monitor_one", "monitor"}  # the policy's action alone; the grid and the choice
+    kernels = []
+    for path in packages.values():
+        with zipfile.ZipFile(path) as archive:
+            kernels += [archive.read(n).decode() for n in archive.namelist() if n.endswith(".kernel.cpp")]
     assert kernels and not any("#pragma omp parallel" in k for k in kernels)  # no thread pool woken in the control loop
+    package = packages["monitor"]
     monkeypatch.setenv("VEHICLE_CTRL_CACHE", str(tmp_path / "cache"))
     cfg, builds = load_config(str(config_file)), []
     compiled = build_monitor(cfg, load_policy(REPO / "models" / "gcbf_mbpo"), on_build=lambda: builds.append(1))

@@ -13,15 +13,17 @@ inside the monitor (so the monitor stays independent of the thing it
 guards), and every candidate of the search means the same thing as the
 policy's action.
 
-The policy's action and a fixed grid of candidates are evaluated together,
-in one batched pass of fixed shape: if the policy's action passes it is
-kept; else the passing candidate closest to it (in normalised action
-units) replaces it, and if none passes, the braking candidate with the
-least violation is the fallback. One pass makes every decision cost the
-same, so the worst case of the loop is its common case (a first pass over
-the policy's action alone was cheaper only when it passed; a replacement
-then cost both passes). The pass is traced, or compiled ahead of time
-(`backend = "compile"`, see `vehicle_ctrl/compiled.py`).
+The policy's action is checked first, alone: if it passes it is kept, and
+that is all most decisions need. Else a fixed grid of candidates is
+evaluated in one batched pass: the passing candidate closest to the
+policy's action (in normalised action units) replaces it, and if none
+passes, the braking candidate with the least violation is the fallback.
+Both are fixed-shape graphs, traced or compiled ahead of time
+(`backend = "compile"`, see `vehicle_ctrl/compiled.py`). Compiled, the
+single check costs about a third of the grid pass, so a passing decision
+is that much cheaper and a replaced one costs both (bench/monitor.py; the
+traced graphs once made the opposite choice, when per-op overhead made
+every pass cost about the same whatever its size).
 
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
@@ -93,7 +95,7 @@ class Verdict:
     margin: float  # worst constraint value of the chosen action (<= 0: passes)
     proposed_margin: float  # the same for the policy's action (nan when not finite or out of range: not evaluated)
     worst_constraint: str  # e.g. "veh3/pair1", "road/front"
-    candidates_passing: int  # grid candidates that pass (the grid is evaluated with the policy's action, in one pass)
+    candidates_passing: int | None  # grid candidates that pass; None when the policy's action passed (the grid is not evaluated then)
     elapsed_ms: float
 
     def to_record(self) -> dict:
@@ -143,27 +145,25 @@ class GcbfMonitor:
             self.warm_up()
 
     def _build(self) -> None:
-        """The evaluation of the policy's action and the whole grid, and the choice, one fixed-shape graph for the chosen backend."""
-        evaluation = _Evaluation(self)
+        """Two fixed-shape graphs for the chosen backend: the policy's action alone, and it with the whole grid and the choice."""
         n = self.config.n_vehicles
-        example = (
-            torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
-            torch.tensor([[0.1, 1.0], [0.1, 1.0]], dtype=torch.float64),
-            torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64),
-            torch.zeros(n, 2, dtype=torch.float64),
-        )
+        ego, veh, rts = (torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
+                         torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64), torch.zeros(n, 2, dtype=torch.float64))
+        self._evaluate_one = self._graph("monitor_one", _ActionCheck(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts))
+        self._evaluate = self._graph("monitor", _Evaluation(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts))
+
+    def _graph(self, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]) -> Callable[..., torch.Tensor]:
         if self.backend == "eager":
-            self._evaluate = evaluation
-        elif self.backend == "compile":
-            numbers = {"config": repr(self.config), "scaling": repr(self.scaling), "params": repr(self.params)}
+            return module
+        if self.backend == "compile":
+            numbers = {"config": repr(self.config), "scaling": repr(self.scaling), "params": repr(self.params), "graph": name}
             key = compiled.package_key(_EVALUATION_MODULES, numbers, example)
-            runner = compiled.load_or_build("monitor", evaluation, example, key, self.on_build)
-            self._evaluate = lambda *inputs: runner(*inputs)[0]  # the runner returns its outputs as a list
-        else:
-            with torch.inference_mode(), warnings.catch_warnings():
-                # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript too.
-                warnings.simplefilter("ignore", DeprecationWarning)
-                self._evaluate = torch.jit.trace(evaluation, example, check_trace=False)
+            runner = compiled.load_or_build(name, module, example, key, self.on_build)
+            return lambda *inputs: runner(*inputs)[0]  # the runner returns its outputs as a list
+        with torch.inference_mode(), warnings.catch_warnings():
+            # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript too.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return torch.jit.trace(module, example, check_trace=False)
 
     def warm_up(self) -> None:
         """Run `check` a few times on a typical scene through the same input path as the loop.
@@ -261,18 +261,18 @@ class GcbfMonitor:
         valid = math.isfinite(steer) and math.isfinite(accel) and abs(steer) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= accel <= hi + 1e-9
         scale = self.scaling.steer_scale
         target = (min(max(steer, -scale), scale) if math.isfinite(steer) else 0.0, min(max(accel, lo), hi) if math.isfinite(accel) else 0.0)
-        # Row 0: the action checked with the grid (the policy's, or zero when it is not valid); row 1: the replacement's target.
-        inputs = torch.tensor([(steer, accel) if valid else (0.0, 0.0), target], dtype=torch.float64)
-        m0, w0, n_pass, *replaced, fb_k, fb_m, fb_w = self._evaluate(ego, inputs, veh, rts).tolist()
+        proposed_margin = math.nan
+        if valid:  # the policy's action alone first: most decisions pass and need no grid
+            proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).tolist()
+            if proposed_margin <= 0.0:
+                return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), None, t0)
+        n_pass, *replaced, fb_k, fb_m, fb_w = self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
         n_pass = int(n_pass)
-        proposed_margin = m0 if valid else math.nan
-        if valid and proposed_margin <= 0.0:
-            return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), n_pass, t0)
         verdict, (k, margin, worst) = (REPLACED, replaced) if n_pass else (FALLBACK, (fb_k, fb_m, fb_w))
         return self._verdict(verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), n_pass, t0)
 
     def _verdict(self, verdict: str, chosen, proposed, margin: float, proposed_margin: float,
-                 worst: int, n_pass: int, t0: float) -> Verdict:
+                 worst: int, n_pass: int | None, t0: float) -> Verdict:
         return Verdict(
             verdict=verdict,
             action=(float(chosen[0]), float(chosen[1])),
@@ -285,32 +285,46 @@ class GcbfMonitor:
         )
 
 
-class _Evaluation(torch.nn.Module):
-    """The monitor's `evaluate` and its choice in one unit, traced or compiled: the loop reads nine numbers back.
+class _ActionCheck(torch.nn.Module):
+    """The monitor's `evaluate` of one action [1, 2]: its worst margin and worst constraint index [2].
 
-    Input `inputs` [2, 2]: the action checked with the grid, and the target a
-    replacement should be closest to (in normalised action units). Output
-    [9]: worst margin and worst constraint index of the checked action;
-    grid candidates passing; the replacement (grid index, margin, worst
-    constraint): the passing candidate closest to the target; the fallback
-    (the same three): the braking candidate with the least violation. Ties
-    go to the lowest grid index.
+    The pass most decisions take; only when it fails is the grid evaluated
+    (`_Evaluation`), so a replaced decision costs both (bench/decision.py).
     """
 
     def __init__(self, monitor: GcbfMonitor) -> None:
         super().__init__()
         self.monitor = monitor
 
-    def forward(self, ego: torch.Tensor, inputs: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+    def forward(self, ego: torch.Tensor, action: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+        worst, which = self.monitor.evaluate(ego, action, vehicles, routes)[0].max(dim=-1)
+        return torch.stack([worst, which.to(worst.dtype)])
+
+
+class _Evaluation(torch.nn.Module):
+    """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads seven numbers back.
+
+    Input `target` [1, 2]: the action a replacement should be closest to (in
+    normalised action units). Output [7]: grid candidates passing; the
+    replacement (grid index, margin, worst constraint): the passing candidate
+    closest to the target; the fallback (the same three): the braking
+    candidate with the least violation. Ties go to the lowest grid index.
+    """
+
+    def __init__(self, monitor: GcbfMonitor) -> None:
+        super().__init__()
+        self.monitor = monitor
+
+    def forward(self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
         m = self.monitor
-        worst, which = m.evaluate(ego, torch.cat([inputs[:1], m.grid]), vehicles, routes).max(dim=-1)
-        grid_margin, grid_which = worst[1:], which[1:].to(worst.dtype)
+        grid_margin, which = m.evaluate(ego, m.grid, vehicles, routes).max(dim=-1)
+        grid_which = which.to(grid_margin.dtype)
         passing = grid_margin <= 0.0
-        dist = torch.where(passing, (((m.grid - inputs[1]) * m.norm) ** 2).sum(-1), torch.full_like(grid_margin, math.inf))
+        dist = torch.where(passing, (((m.grid - target[0]) * m.norm) ** 2).sum(-1), torch.full_like(grid_margin, math.inf))
         k = dist.argmin()
         fb = m.brake_rows[grid_margin[m.brake_rows].argmin()]
-        return torch.stack([worst[0], which[0].to(worst.dtype), passing.sum().to(worst.dtype),
-                            k.to(worst.dtype), grid_margin[k], grid_which[k], fb.to(worst.dtype), grid_margin[fb], grid_which[fb]])
+        return torch.stack([passing.sum().to(grid_margin.dtype), k.to(grid_margin.dtype), grid_margin[k], grid_which[k],
+                            fb.to(grid_margin.dtype), grid_margin[fb], grid_which[fb]])
 
 
 # The modules whose code the compiled evaluation contains (the compiled package's cache key).
