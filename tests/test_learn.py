@@ -196,6 +196,25 @@ def test_rollout_workers_return_consistent_reproducible_segments():
     assert {e.outcome for e in episodes} <= {"collision", "left_road", "red_light", "reached", "time_limit"}
 
 
+def test_numpy_mean_is_the_policy_mean():
+    from vehicle_ctrl.learn.networks import NumpyMean
+
+    torch.manual_seed(3)
+    policy = GaussianPolicy()
+    with torch.no_grad():
+        for p in policy.net.parameters():
+            p.mul_(3.0)  # drive the ELUs and the tanh into both of their regimes
+    obs = np.random.default_rng(0).normal(0.0, 2.0, (64, 41)).astype(np.float32)
+    with torch.no_grad():
+        want = policy.mean(torch.from_numpy(obs)).numpy()
+    got = np.stack([NumpyMean(policy)(o) for o in obs])
+    assert got.dtype == np.float32 and np.abs(want).max() > 0.9 and np.abs(want).min() < 0.5
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    with pytest.raises(TypeError, match="layout"):
+        policy.net[1] = torch.nn.Tanh()
+        NumpyMean(policy)
+
+
 def _model_states(env, n=6):
     env.reset(seed=5, options={"route": ("left", 0)})
     states = []

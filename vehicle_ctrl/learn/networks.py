@@ -1,6 +1,7 @@
 """Policy and critics: the paper's MLP (2 x 256, ELU hidden, tanh output for the policy mean)."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -52,3 +53,28 @@ class DeployedPolicy(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs))
+
+
+class NumpyMean:
+    """The policy mean for one observation in numpy, for the rollout workers' per-step loop.
+
+    At batch size 1 torch's per-call overhead is most of the network's cost,
+    and more so between SUMO steps, which evict its caches: in the worker's
+    loop the torch mean took 120 us a step, this one 40 us, 7 % of a whole
+    env step (bench/env_steps.py). The same weights in float32;
+    tests/test_learn.py checks it against `GaussianPolicy.mean`.
+    """
+
+    def __init__(self, policy: GaussianPolicy) -> None:
+        layers = list(policy.net)
+        if not (all(isinstance(m, nn.Linear) for m in layers[::2]) and all(isinstance(m, nn.ELU) for m in layers[1::2])):
+            raise TypeError("NumpyMean expects the mlp() layout: Linear, ELU, ..., Linear")
+        self.layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in layers[::2]]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = obs
+        for i, (w, b) in enumerate(self.layers):
+            x = x @ w + b
+            if i < len(self.layers) - 1:
+                x = np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0)))  # ELU(alpha = 1)
+        return np.tanh(x)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from .env import MODEL_STATE_DIM, EnvConfig, IntersectionEnv, prepare_kernels
-from .networks import GaussianPolicy
+from .networks import GaussianPolicy, NumpyMean
 
 FIELDS = (("obs", (41,)), ("actions", (2,)), ("logp", ()), ("rewards", ()), ("costs", ()), ("dones", ()),
           ("terminated", ()), ("model_states", (MODEL_STATE_DIM,)), ("next_obs", (41,)))
@@ -49,17 +49,18 @@ class _Segments:
 
     @torch.no_grad()
     def collect(self, state_dict: dict, steps: int) -> tuple[dict[str, np.ndarray], list[Episode]]:
-        """One segment. Per step only the mean is evaluated; the log-probabilities come in one batch at the end
-        (a Normal distribution object per step cost about a tenth of an env step)."""
+        """One segment. Per step only the mean is evaluated (in numpy, `NumpyMean`), the noise is drawn for the
+        whole segment at once, and the log-probabilities come in one batch at the end (a Normal distribution
+        object per step cost about a tenth of an env step)."""
         self.policy.load_state_dict(state_dict)
-        std = self.policy.log_std.exp()
+        mean = NumpyMean(self.policy)
+        noise = (self.policy.log_std.exp() * torch.randn((steps, 2), generator=self.generator)).numpy()  # seeded per worker
         buf = {k: np.zeros((steps,) + shape, dtype=np.float32) for k, shape in FIELDS}
         episodes = []
         for t in range(steps):
-            mean = self.policy.mean(torch.from_numpy(self.obs))
-            act = mean + std * torch.randn(mean.shape, generator=self.generator)  # seeded per worker
-            buf["obs"][t], buf["actions"][t], buf["model_states"][t] = self.obs, act.numpy(), self.model_state
-            obs, reward, terminated, truncated, info = self.env.step(act.clamp(-1.0, 1.0).numpy())
+            act = mean(self.obs) + noise[t]
+            buf["obs"][t], buf["actions"][t], buf["model_states"][t] = self.obs, act, self.model_state
+            obs, reward, terminated, truncated, info = self.env.step(np.clip(act, -1.0, 1.0))
             done = terminated or truncated
             buf["rewards"][t], buf["costs"][t], buf["dones"][t], buf["terminated"][t] = reward, info["cost"], done, terminated
             buf["next_obs"][t] = obs
