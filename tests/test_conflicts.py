@@ -86,3 +86,25 @@ def test_conflicts_hit_a_car_that_drives_on_and_never_a_braking_one():
     assert "collision" not in braking, braking
     with pytest.raises(ValueError, match="conflicts"):
         dataclasses.replace(EnvConfig(), conflicts=1.5)
+
+
+def test_failure_penalty_lands_on_the_failing_step_only():
+    e = IntersectionEnv(EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace", conflicts=1.0, start_v=(6.0, 8.0),
+                                  failure_penalty=5.0), route=("straight", 1))
+    try:
+        for ep in range(6):
+            e.reset(seed=50 + ep)
+            rewards = []
+            for _ in range(200):
+                _, r, term, trunc, info = e.step(np.array([0.0, 1.0 / 3.0], dtype=np.float32))
+                rewards.append(r)
+                if term or trunc:
+                    break
+            if info["outcome"] == "collision":
+                break
+        assert info["outcome"] == "collision"
+        assert rewards[-1] < -5.0 and max(abs(r) for r in rewards[:-1]) < 1.0
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="failure_penalty"):
+        EnvConfig(failure_penalty=-1.0)

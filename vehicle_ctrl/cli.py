@@ -72,7 +72,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.train import TrainConfig, train
 
     try:
-        env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts,
+        env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, failure_penalty=args.failure_penalty,
                         start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env)
     except ValueError as exc:
@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--conflicts", type=float, default=0.0, metavar="SHARE",
                     help="share of episodes with one vehicle timed to cut across the ego's path without yielding, "
                          "as in the typical cases (default 0)")
+    tr.add_argument("--failure-penalty", type=float, default=0.0, metavar="P",
+                    help="subtract P from the reward of a step that ends in a collision, off the road or at a red light "
+                         "(default 0, the paper's reward: every step costs, so an early end, a crash too, costs less)")
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)

@@ -14,6 +14,9 @@ Episodes end on collision, leaving the road, running a red light, reaching
 the exit (25 m past the junction), or after `max_steps` (200) steps. Each
 starts with the ego's lane cleared around its start point
 (`SumoWorld.clear_start`): no episode begins in a collision it cannot avoid.
+The reward is negative at every step, so an episode that ends early, in
+a collision too, loses less of it than one that drives on:
+`failure_penalty` (ours, 0 as in the paper) takes that incentive away.
 With `conflicts` > 0, that share of the episodes also gets one vehicle that
 cuts across the ego's path without yielding, as in the typical cases
 (`conflicts.py`); `info["conflict"]` at reset names its stream.
@@ -43,6 +46,7 @@ from .conflicts import draw_conflict
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
 OUTCOMES = ("running", "collision", "left_road", "red_light", "reached", "time_limit")
+FAILURES = ("collision", "left_road", "red_light")
 KERNEL_BACKENDS = ("trace", "compile")
 VEHICLES_COMPILED = 192  # vehicle rows of the compiled assessment (padded); a step with more runs the traced one
 NOBODY = (1e3, 1e3, 0.0, 0.0)  # the padding vehicle: far away, still
@@ -54,6 +58,7 @@ class EnvConfig:
     flow_vph: float = 300.0  # random traffic per O-D pair (the authors use 800; lower keeps SUMO fast)
     non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
+    failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a collision, off the road or at a red light (ours; the paper: 0)
     queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
@@ -66,6 +71,8 @@ class EnvConfig:
         lo, hi = self.start_v
         if not 0.0 <= lo <= hi <= 12.0:
             raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
+        if not 0.0 <= self.failure_penalty <= 100.0:
+            raise ValueError(f"failure_penalty must be in [0, 100], got {self.failure_penalty}")
         if not 0.0 <= self.conflicts <= 1.0:
             raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
         self.world_config()  # the world's own checks (non_yielding, queue_keep_m)
@@ -291,6 +298,8 @@ class IntersectionEnv(gym.Env):
         elif prog >= self.reached_s:
             outcome = "reached"
         terminated = outcome != "running"
+        if outcome in FAILURES:
+            r -= self.config.failure_penalty
         truncated = not terminated and self.steps >= self.config.max_steps
         if truncated:
             outcome = "time_limit"
