@@ -141,6 +141,8 @@ def soak(d: dict) -> list[str]:
              f"| p99 \\|period - 20 ms\\| | {_ms(p['p99_abs_dev'])} | <= 1 ms: {_met(p['p99_abs_dev'] <= 1.0)} |",
              f"| max period | {_ms(p['max'])} | |",
              f"| gaps over 2 periods | {d['gaps_over_2_periods']} ({d['gap_share']:.2%}) | none: {_met(d['gaps_over_2_periods'] == 0)} |",
+             *([f"| of which while the machine stalled (the real-time probe, too, slept over 20 ms) | {d['gaps_during_machine_stalls']} | |"]
+               if "gaps_during_machine_stalls" in d else []),
              f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
              f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
              f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
@@ -152,7 +154,9 @@ def soak(d: dict) -> list[str]:
              f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / {d['controller_rss_kib']['end']} / "
              f"{d['controller_rss_kib']['growth']} KiB | |",
              f"| controller RSS growth over the second half | {d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
-             f"| baseline: plain 10 ms sleep, p50 / p99 / max wake-up | {_ms(s['p50'])} / {_ms(s['p99'])} / {_ms(s['max'])} | |"]
+             f"| baseline: 10 ms sleep ({s.get('priority', 'normal priority, first minute')}), p50 / p99 / max wake-up"
+             f"{', sleeps over 20 ms' if 'stalls_over_20ms' in s else ''} | {_ms(s['p50'])} / {_ms(s['p99'])} / {_ms(s['max'])}"
+             f"{' / ' + str(s['stalls_over_20ms']) if 'stalls_over_20ms' in s else ''} | |"]
     base = d.get("baseline")
     if base:
         bp = base["period_ms"]

@@ -8,8 +8,11 @@ kernel receive stamp, which sees the wait in the socket); from /proc: the contro
 5 s (growth overall and over the second half, after warm-up). Prints JSON.
 Needs vcan0, or root for the private network namespace (udp_multicast),
 like the HIL tests. The machine's own
-wake-up latency (a plain 10 ms sleep loop) is measured in the same run as
-the baseline the bus figures should be read against.
+wake-up latency (a 10 ms sleep loop at a real-time priority above the
+controller's, for the whole run) is measured in the same run as the
+baseline the bus figures should be read against; each bus gap is checked
+against it (`gaps_during_machine_stalls`: gaps while the probe, too, was
+not run for over 20 ms).
 
     .venv/bin/python bench/soak.py --minutes 1
 """
@@ -50,14 +53,36 @@ def rss_summary(rss: list[tuple[float, int]]) -> dict:
             "growth_second_half": second[-1] - second[0], "samples": len(rss)}
 
 
-def sleep_latency(seconds: float, out: list) -> None:
-    t = time.monotonic()
+PROBE_PRIORITY = 60  # above the controller's SCHED_FIFO 50: the probe waits for nothing on this machine but the kernel and the VM
+STALL_S = 0.02  # a 10 ms sleep that took over 20 ms: the machine did not run a real-time thread for 10 ms or more
+
+
+def sleep_latency(seconds: float, out: list[tuple[float, float]]) -> None:
+    """(wall-clock start, duration) of 10 ms sleeps for `seconds`, at real-time priority where permitted.
+
+    At SCHED_FIFO above the controller's, no process of this machine can
+    delay the probe; a long sleep is then the kernel or the hypervisor not
+    running it, and a bus gap at the same time is the machine's, not the loop's.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PROBE_PRIORITY))  # this thread only
+    except (PermissionError, OSError):
+        pass
+    t, wall = time.monotonic(), time.time()
     end = t + seconds
     while t < end:
         time.sleep(0.01)
         n = time.monotonic()
-        out.append(n - t)
-        t = n
+        out.append((wall, n - t))
+        t, wall = n, time.time()
+
+
+def gaps_in_stalls(stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: float = 0.04) -> tuple[int, int]:
+    """(bus gaps over `gap_s`, those that overlap a probe sleep longer than STALL_S): the machine's share of the gaps."""
+    stalls = [(w, w + d) for w, d in probe if d > STALL_S]
+    gaps = [(a, b) for a, b in zip(stamps[:-1], stamps[1:]) if b - a > gap_s]
+    explained = sum(any(lo < b and hi > a for lo, hi in stalls) for a, b in gaps)
+    return len(gaps), explained
 
 
 def main() -> None:
@@ -89,8 +114,8 @@ def main() -> None:
                 hil.start()
                 pid = hil.procs["ctrl"].pid
                 time.sleep(5.0)  # past start-up and engagement
-                base: list[float] = []
-                probe = threading.Thread(target=sleep_latency, args=(min(60.0, seconds), base), daemon=True)
+                base: list[tuple[float, float]] = []
+                probe = threading.Thread(target=sleep_latency, args=(seconds, base), daemon=True)
                 probe.start()
                 rss = []  # (s since start, KiB), every 5 s: warm-up growth and a later slope tell apart
                 t_start = time.monotonic()
@@ -113,13 +138,15 @@ def main() -> None:
             decision_t = {d["t"] for d in decisions}
             frame_age = [e["ego_frame_age_ms"] for e in ticks if e["t"] in decision_t and "ego_frame_age_ms" in e]
             stop = next((e for e in events if e["k"] == "stop"), {})
-            base_a = np.array(base)
+            base_a = np.array([d for _, d in base])
+            n_gaps, in_stalls = gaps_in_stalls(stamps, base)
             emit({
                 "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
                 "command_frames": len(frames),
                 "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
                               "p99_abs_dev": float(np.percentile(np.abs(periods - 0.02), 99) * 1e3), "max": float(periods.max() * 1e3)},
-                "gaps_over_2_periods": int((periods > 0.04).sum()), "gap_share": float((periods > 0.04).mean()),
+                "gaps_over_2_periods": n_gaps, "gap_share": float((periods > 0.04).mean()),
+                "gaps_during_machine_stalls": in_stalls,
                 "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"), "monitor_backend": args.monitor_backend or "trace",
                 "policy_backend": args.policy_backend or "torchscript",
                 "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},
@@ -129,7 +156,9 @@ def main() -> None:
                 "traffic_age_ms": {"p50": float(np.median([d["traffic_age_ms"] for d in decisions])), "p99": float(np.percentile([d["traffic_age_ms"] for d in decisions], 99))},
                 "decision_compute_ms": {"p50": float(np.median([d["compute_ms"] for d in decisions])), "p99": float(np.percentile([d["compute_ms"] for d in decisions], 99))},
                 "controller_rss_kib": rss_summary(rss),
-                "machine_sleep_10ms_latency_ms": {"p50": float(np.median(base_a) * 1e3), "p99": float(np.percentile(base_a, 99) * 1e3), "max": float(base_a.max() * 1e3)},
+                "machine_sleep_10ms_latency_ms": {"p50": float(np.median(base_a) * 1e3), "p99": float(np.percentile(base_a, 99) * 1e3),
+                                                  "max": float(base_a.max() * 1e3), "stalls_over_20ms": int((base_a > STALL_S).sum()),
+                                                  "priority": f"SCHED_FIFO {PROBE_PRIORITY}" if os.geteuid() == 0 else "normal"},
                 "ecu": drive.ecu_summary.get("ecu", {}),
             })
     finally:
