@@ -20,10 +20,11 @@ policy's action (in normalised action units) replaces it, and if none
 passes, the braking candidate with the least violation is the fallback.
 Both are fixed-shape graphs, traced or compiled ahead of time
 (`backend = "compile"`, see `vehicle_ctrl/compiled.py`). Compiled, the
-single check costs about a third of the grid pass, so a passing decision
-is that much cheaper and a replaced one costs both (bench/monitor.py; the
-traced graphs once made the opposite choice, when per-op overhead made
-every pass cost about the same whatever its size).
+single check costs about a quarter of the grid pass (0.06 against 0.20
+ms), so a passing decision is that much cheaper and a replaced one costs
+both (bench/monitor.py; the traced graphs once made the opposite choice,
+when per-op overhead made every pass cost about the same whatever its
+size).
 
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
