@@ -143,6 +143,8 @@ def soak(d: dict) -> list[str]:
              f"| gaps over 2 periods | {d['gaps_over_2_periods']} ({d['gap_share']:.2%}) | none: {_met(d['gaps_over_2_periods'] == 0)} |",
              *([f"| of which while the machine stalled (the real-time probe, too, slept over 20 ms) | {d['gaps_during_machine_stalls']} | |"]
                if "gaps_during_machine_stalls" in d else []),
+             *([f"| of which while or within 100 ms after the machine stalled | {d['gaps_during_or_just_after_machine_stalls']} | |"]
+               if "gaps_during_or_just_after_machine_stalls" in d else []),
              f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
              f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
              f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",

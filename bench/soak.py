@@ -12,7 +12,10 @@ wake-up latency (a 10 ms sleep loop at a real-time priority above the
 controller's, for the whole run) is measured in the same run as the
 baseline the bus figures should be read against; each bus gap is checked
 against it (`gaps_during_machine_stalls`: gaps while the probe, too, was
-not run for over 20 ms).
+not run for over 20 ms; `gaps_during_or_just_after_machine_stalls` also
+counts the gaps that begin within 100 ms after such a stall, while the
+loop catches up on what queued during it). With --keep, the probe's
+sleeps are saved as probe.csv beside the bus log and the recording.
 
     .venv/bin/python bench/soak.py --minutes 1
 """
@@ -77,9 +80,13 @@ def sleep_latency(seconds: float, out: list[tuple[float, float]]) -> None:
         t, wall = n, time.time()
 
 
-def gaps_in_stalls(stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: float = 0.04) -> tuple[int, int]:
-    """(bus gaps over `gap_s`, those that overlap a probe sleep longer than STALL_S): the machine's share of the gaps."""
-    stalls = [(w, w + d) for w, d in probe if d > STALL_S]
+AFTERMATH_S = 0.1  # after a stall the loop first drains the frames and messages that queued up during it
+
+
+def gaps_in_stalls(stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: float = 0.04,
+                   aftermath_s: float = 0.0) -> tuple[int, int]:
+    """(bus gaps over `gap_s`, those that overlap a probe sleep longer than STALL_S, or follow one within `aftermath_s`)."""
+    stalls = [(w, w + d + aftermath_s) for w, d in probe if d > STALL_S]
     gaps = [(a, b) for a, b in zip(stamps[:-1], stamps[1:]) if b - a > gap_s]
     explained = sum(any(lo < b and hi > a for lo, hi in stalls) for a, b in gaps)
     return len(gaps), explained
@@ -88,7 +95,7 @@ def gaps_in_stalls(stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=1.0)
-    ap.add_argument("--keep", help="keep the run folder here (logs, recording) instead of a temporary one")
+    ap.add_argument("--keep", help="keep the run folder here (logs, recording, the probe's sleeps as probe.csv) instead of a temporary one")
     ap.add_argument("--send-offset", type=float, default=None,
                     help="the controller's [loop] send_offset in s (default: its own; 0 sends each tick as soon as it is computed)")
     ap.add_argument("--monitor-backend", choices=("trace", "compile"), default=None,
@@ -140,13 +147,16 @@ def main() -> None:
             stop = next((e for e in events if e["k"] == "stop"), {})
             base_a = np.array([d for _, d in base])
             n_gaps, in_stalls = gaps_in_stalls(stamps, base)
+            after_stalls = gaps_in_stalls(stamps, base, aftermath_s=AFTERMATH_S)[1]
+            if args.keep:  # for lining each gap up with the probe and the controller's tick records
+                np.savetxt(folder / "probe.csv", np.array(base), delimiter=",", header="wall_s,sleep_s", fmt="%.6f")
             emit({
                 "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
                 "command_frames": len(frames),
                 "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
                               "p99_abs_dev": float(np.percentile(np.abs(periods - 0.02), 99) * 1e3), "max": float(periods.max() * 1e3)},
                 "gaps_over_2_periods": n_gaps, "gap_share": float((periods > 0.04).mean()),
-                "gaps_during_machine_stalls": in_stalls,
+                "gaps_during_machine_stalls": in_stalls, "gaps_during_or_just_after_machine_stalls": after_stalls,
                 "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"), "monitor_backend": args.monitor_backend or "trace",
                 "policy_backend": args.policy_backend or "torchscript",
                 "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},

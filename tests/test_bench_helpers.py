@@ -28,3 +28,6 @@ def test_gaps_are_attributed_to_the_probe_stalls_they_overlap():
     assert soak.gaps_in_stalls(stamps, probe) == (2, 1)
     probe[199] = (1.99, 0.015)  # a 15 ms sleep is no stall: the first gap is then the loop's own
     assert soak.gaps_in_stalls(stamps, probe) == (2, 0)
+    probe[190] = (1.90, 0.05)  # a stall that ended at 1.95 s, 30 ms before the first gap began
+    assert soak.gaps_in_stalls(stamps, probe) == (2, 0)
+    assert soak.gaps_in_stalls(stamps, probe, aftermath_s=soak.AFTERMATH_S) == (2, 1)
