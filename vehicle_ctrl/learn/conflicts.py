@@ -23,7 +23,7 @@ from twin.cases import CaseVehicle
 
 from ..core.geometry import APPROACH_HEADING, JUNCTION_HALF, MOVEMENT_LANE, lane_point
 from ..core.observation import RELEVANT_GROUPS
-from ..core.paths import TARGET_SPEED, get_path
+from ..core.paths import TARGET_SPEED, get_path, reference_paths
 from ..core.predictor import predict_closed_form, route_descriptor
 
 MEET_DISTANCE = 3.0  # m between path points: the paths cross or merge there (a car is 2 m wide)
@@ -63,9 +63,8 @@ def meeting(ego_movement: str, exit_lane: int, approach: str, movement: str, ste
     close = np.argwhere(d < MEET_DISTANCE)
     if not len(close):
         return None
-    i = close[:, 0].min()
-    j = close[close[:, 0] == i, 1][np.argmin(d[i, close[close[:, 0] == i, 1]])]
-    return Meeting(float(ego.s[i]), float(j * step))
+    i = close[:, 0].min()  # the first ego path point near the other path; there, the nearest of its points
+    return Meeting(float(ego.s[i]), float(np.argmin(d[i]) * step))
 
 
 def draw_conflict(rng: np.random.Generator, route: tuple[str, int], ego_s: float, ego_v: float, vid: str) -> CaseVehicle | None:
@@ -90,8 +89,6 @@ def draw_conflict(rng: np.random.Generator, route: tuple[str, int], ego_s: float
 
 def streams_table() -> dict[str, list[dict]]:
     """Every (ego route, stream) meeting, for the docs and tests."""
-    from ..core.paths import reference_paths
-
     out: dict[str, list[dict]] = {}
     for p in reference_paths():
         rows = []

@@ -146,7 +146,7 @@ class GcbfMonitor:
             self.warm_up()
 
     def _build(self) -> None:
-        """Two fixed-shape graphs for the chosen backend: the policy's action alone, and it with the whole grid and the choice."""
+        """Two fixed-shape graphs for the chosen backend: the policy's action alone; the whole grid and the choice."""
         n = self.config.n_vehicles
         ego, veh, rts = (torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
                          torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64), torch.zeros(n, 2, dtype=torch.float64))
