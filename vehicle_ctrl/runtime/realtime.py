@@ -38,17 +38,21 @@ class Ratekeeper:
 def configure_process(priority: int, cpus: tuple[int, ...], freeze_gc: bool) -> list[str]:
     """SCHED_FIFO, CPU affinity and a frozen GC where permitted; returns what could not be applied."""
     problems = []
+    # Every thread of the process, not only the calling one (Linux applies both calls per
+    # thread, and the recorder, logging and ZeroMQ threads already run): under the GIL a
+    # real-time loop waits for whichever thread holds it, and a normal-priority recorder or
+    # logging thread preempted while holding the GIL, or one left running on another CPU,
+    # stalls the loop for tens of milliseconds (measured in the HIL tests: 100-180 ms
+    # decisions with only the main thread FIFO).
+    threads = sorted(int(t) for t in os.listdir("/proc/self/task"))
     if cpus:
         try:
-            os.sched_setaffinity(0, set(cpus))
+            for tid in threads:
+                os.sched_setaffinity(tid, set(cpus))
         except OSError as exc:
             problems.append(f"cpu_affinity {cpus}: {exc.strerror}")
     if priority:
-        # Every thread of the process, not only the loop's: under the GIL a real-time loop
-        # waits for whichever thread holds it, and a normal-priority recorder or logging
-        # thread preempted while holding the GIL stalls the loop for tens of milliseconds
-        # (measured in the HIL tests: 100-180 ms decisions with only the main thread FIFO).
-        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+        for tid in threads:
             try:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
             except OSError as exc:  # EPERM without CAP_SYS_NICE / LimitRTPRIO

@@ -85,14 +85,20 @@ class Drive:
 class Hil:
     """Starts and stops the processes of one drive."""
 
-    def __init__(self, transport: Transport, folder: Path, port_base: int) -> None:
+    def __init__(self, transport: Transport, folder: Path, port_base: int, loop_cpus: tuple[int, ...] = ()) -> None:
+        """`loop_cpus`: the controller's `[loop] cpu_affinity`; the other processes then run on the
+        remaining CPUs, as on a car PC with an isolated core for the loop (none: all share all)."""
         self.t = transport
         self.folder = folder
         self.ports = (port_base, port_base + 1)
         self.procs: dict[str, subprocess.Popen] = {}
+        self.loop_cpus = tuple(loop_cpus)
+        self.helper_cpus = set(os.sched_getaffinity(0)) - set(loop_cpus) if loop_cpus else set()
 
     def _spawn(self, name: str, cmd: list[str]) -> None:
         log = open(self.folder / f"{name}.stderr", "w")
+        if self.helper_cpus and name != "ctrl":  # the controller pins itself from its config
+            cmd = ["taskset", "-c", ",".join(map(str, sorted(self.helper_cpus))), *cmd]
         self.procs[name] = subprocess.Popen(self.t.wrap(cmd), cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True,
                                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
 
@@ -118,6 +124,7 @@ class Hil:
             ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
             f'[policy]\npath = "{REPO / HIL_POLICY}"\n' + (f'backend = "{policy_backend}"\n' if policy_backend is not None else "")
             + f'[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n'
+            + (f"cpu_affinity = {list(self.loop_cpus)}\n" if self.loop_cpus else "")
             + (f"send_offset = {send_offset}\n" if send_offset is not None else "")
             + (f'[monitor]\nbackend = "{monitor_backend}"\n' if monitor_backend is not None else "")
             + f'[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n')
