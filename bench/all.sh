@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every benchmark, one after the other (never in parallel: they would measure each other),
 # each writing its JSON to docs/bench/, then docs/performance.md from them.
-#   bench/all.sh            # about 30 minutes, with the 10-minute soak and a 2-minute baseline soak
+#   bench/all.sh            # about 40 minutes, with the 10-minute soak, a 2-minute baseline soak and a 10-minute pinned one
 #   SOAK_MINUTES=1 bench/all.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,4 +18,6 @@ run training --iters 4
 run soak --minutes "${SOAK_MINUTES:-10}" --monitor-backend compile --policy-backend compile  # the car config's backends
 echo "bench: soak_send_at_once" >&2  # the baseline: frames sent as soon as each tick is computed
 "$PY" bench/soak.py --minutes 2 --send-offset 0 --monitor-backend compile --policy-backend compile > "$OUT/soak_send_at_once.json.tmp" && mv "$OUT/soak_send_at_once.json.tmp" "$OUT/soak_send_at_once.json"
+echo "bench: soak_pinned" >&2  # where the gaps come from: the loop and the probe on one CPU, the rest on the other
+"$PY" bench/soak.py --minutes "${SOAK_MINUTES:-10}" --loop-cpu 1 --monitor-backend compile --policy-backend compile > "$OUT/soak_pinned.json.tmp" && mv "$OUT/soak_pinned.json.tmp" "$OUT/soak_pinned.json"
 "$PY" bench/report.py

@@ -60,13 +60,17 @@ PROBE_PRIORITY = 60  # above the controller's SCHED_FIFO 50: the probe waits for
 STALL_S = 0.02  # a 10 ms sleep that took over 20 ms: the machine did not run a real-time thread for 10 ms or more
 
 
-def sleep_latency(seconds: float, out: list[tuple[float, float]]) -> None:
+def sleep_latency(seconds: float, out: list[tuple[float, float]], cpu: int | None = None) -> None:
     """(wall-clock start, duration) of 10 ms sleeps for `seconds`, at real-time priority where permitted.
 
     At SCHED_FIFO above the controller's, no process of this machine can
     delay the probe; a long sleep is then the kernel or the hypervisor not
     running it, and a bus gap at the same time is the machine's, not the loop's.
+    On `cpu` (this thread only), the one the loop is pinned to, it sees that
+    CPU's stalls and no other's.
     """
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})  # 0: the calling thread
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PROBE_PRIORITY))  # this thread only
     except (PermissionError, OSError):
@@ -100,6 +104,9 @@ def main() -> None:
                     help="the controller's [loop] send_offset in s (default: its own; 0 sends each tick as soon as it is computed)")
     ap.add_argument("--monitor-backend", choices=("trace", "compile"), default=None,
                     help="the controller's [monitor] backend (default: the HIL config's, trace; the car config uses compile)")
+    ap.add_argument("--loop-cpu", type=int, default=None,
+                    help="pin the controller ([loop] cpu_affinity) and the probe to this CPU, the other processes to the rest "
+                         "(default: no pinning), so that the probe sees the stalls of the loop's CPU")
     ap.add_argument("--policy-backend", choices=("torchscript", "compile"), default=None,
                     help="the controller's [policy] backend (default: the HIL config's, torchscript; the car config uses compile)")
     args = ap.parse_args()
@@ -111,7 +118,8 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(args.keep or tmp)
             folder.mkdir(parents=True, exist_ok=True)
-            hil = Hil(transport, folder, 45000 + os.getpid() % 10000)
+            loop_cpus = (args.loop_cpu,) if args.loop_cpu is not None else ()
+            hil = Hil(transport, folder, 45000 + os.getpid() % 10000, loop_cpus=loop_cpus)
             # Random traffic; the ego drives the straight route, then stands still once the route is complete.
             hil.write_configs(None, "straight", 1, [(1.0, "mode_on")], send_offset=args.send_offset,
                               monitor_backend=args.monitor_backend, policy_backend=args.policy_backend)
@@ -122,7 +130,7 @@ def main() -> None:
                 pid = hil.procs["ctrl"].pid
                 time.sleep(5.0)  # past start-up and engagement
                 base: list[tuple[float, float]] = []
-                probe = threading.Thread(target=sleep_latency, args=(seconds, base), daemon=True)
+                probe = threading.Thread(target=sleep_latency, args=(seconds, base, args.loop_cpu), daemon=True)
                 probe.start()
                 rss = []  # (s since start, KiB), every 5 s: warm-up growth and a later slope tell apart
                 t_start = time.monotonic()
@@ -157,7 +165,7 @@ def main() -> None:
                               "p99_abs_dev": float(np.percentile(np.abs(periods - 0.02), 99) * 1e3), "max": float(periods.max() * 1e3)},
                 "gaps_over_2_periods": n_gaps, "gap_share": float((periods > 0.04).mean()),
                 "gaps_during_machine_stalls": in_stalls, "gaps_during_or_just_after_machine_stalls": after_stalls,
-                "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"), "monitor_backend": args.monitor_backend or "trace",
+                "loop_cpu": args.loop_cpu, "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"), "monitor_backend": args.monitor_backend or "trace",
                 "policy_backend": args.policy_backend or "torchscript",
                 "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},
                 "decisions": len(decisions),
