@@ -19,7 +19,7 @@ from vehicle_ctrl.runtime.controller import build_monitor
 from vehicle_ctrl.runtime.policy import load_policy
 from vehicle_ctrl import compiled as compiled_module
 from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
-from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, GcbfMonitor, MonitorConfig
+from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 
 REPO = Path(__file__).resolve().parents[1]
 NORTH = math.pi / 2
@@ -92,22 +92,28 @@ def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, 
         assert 0 <= verdict.candidates_passing <= monitor.grid.shape[0]
 
 
-def test_choice_made_in_the_graph_is_the_closest_passing_or_the_least_violating_brake(monitor):
+def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_least_violating_brake(monitor):
     # The traced graph also chooses; recompute the choice from the eager margins in numpy,
-    # on seeded scenes (a lead vehicle at various gaps) that give all three verdicts.
+    # on seeded scenes (a lead vehicle at various gaps) that give all four verdicts.
     rng = np.random.default_rng(5)
     grid = monitor.grid.numpy()
     lo, hi = monitor.scaling.accel_range
     brake = np.flatnonzero(grid[:, 1] == lo)
-    seen = {PASSED: 0, REPLACED: 0, FALLBACK: 0}
-    for _ in range(80):
-        speed, gap, lead_speed = rng.uniform(4.0, 12.0), rng.uniform(6.0, 30.0), rng.uniform(0.0, 6.0)
+    seen = {PASSED: 0, REPLACED: 0, YIELDED: 0, FALLBACK: 0}
+    west = predictor.route_descriptor("west", "straight")
+    for i in range(100):
         steer, accel = rng.uniform(-0.4, 0.4), rng.uniform(0.5, 2.0)
+        if i % 2:  # a lead vehicle in the ego's lane
+            speed, gap, lead_speed = rng.uniform(4.0, 12.0), rng.uniform(6.0, 30.0), rng.uniform(0.0, 6.0)
+            other, route = [5.625, -40.0 + gap, lead_speed, NORTH], STRAIGHT_N
+        else:  # a slow ego, a vehicle crossing a few metres ahead
+            speed, other, route = rng.uniform(0.0, 1.0), [rng.uniform(-2.0, 1.5), rng.uniform(-35.5, -34.0), rng.uniform(6.0, 12.0), 0.0], west
         ego = torch.tensor(_ego(speed), dtype=torch.float64)
-        veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
-        rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
+        veh = torch.tensor([other] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
+        rts = torch.tensor([route] + [[0.0, 0.0]] * 15, dtype=torch.float64)
         with torch.inference_mode():
-            margins = monitor.evaluate(ego, monitor.grid, veh, rts).amax(dim=-1).numpy()
+            full, clear = monitor.margins(ego, monitor.grid, veh, rts)
+        margins, clear = full.amax(dim=-1).numpy(), clear.amax(dim=-1).numpy()
         verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
         seen[verdict.verdict] += 1
         passing = margins <= 0.0
@@ -117,12 +123,32 @@ def test_choice_made_in_the_graph_is_the_closest_passing_or_the_least_violating_
         if passing.any():
             cost = np.where(passing, ((grid[:, 0] - steer) / 0.4) ** 2 + ((grid[:, 1] - accel) * 2.0 / (hi - lo)) ** 2, np.inf)
             want, verdict_want = int(cost.argmin()), REPLACED
+        elif (clear[brake] <= 0.0).any():  # no candidate meets the GCBF condition, but braking stays clear
+            want, verdict_want = int(brake[np.where(clear[brake] <= 0.0, np.abs(grid[brake, 0] - steer), np.inf).argmin()]), YIELDED
         else:
             want, verdict_want = int(brake[margins[brake].argmin()]), FALLBACK
         assert verdict.verdict == verdict_want
         assert verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
-        assert verdict.margin == pytest.approx(float(margins[want]), abs=1e-9)
-    assert min(seen.values()) >= 5, seen
+        assert verdict.margin == pytest.approx(float((clear if verdict_want == YIELDED else margins)[want]), abs=1e-9)
+    assert min(seen.values()) >= 3, seen
+
+
+def test_yields_without_latching_when_only_the_other_vehicle_closes_the_gap(monitor):
+    # The ego stands at the stop line; a vehicle crosses 5 m ahead at 8-12 m/s. The distance
+    # shrinks faster than the GCBF condition allows whatever the ego does, so no candidate
+    # passes; yet standing still keeps it clear. The monitor brakes (a yield) instead of the
+    # latched fallback, and the vehicle goes by with the ego clear of it.
+    route = np.array([predictor.route_descriptor("west", "straight")])
+    for speed in (8.0, 10.0, 12.0):
+        crossing = [0.0, -35.0, speed, 0.0]
+        verdict = monitor.check(_ego(0.0), (0.0, 1.0), np.array([crossing]), route)
+        assert verdict.verdict == YIELDED and verdict.candidates_passing == 0
+        assert verdict.action == (0.0, monitor.scaling.accel_range[0]) and verdict.margin <= 0.0
+        ego, veh = torch.tensor(_ego(0.0), dtype=torch.float64), torch.tensor([crossing], dtype=torch.float64)
+        for _ in range(20):  # 2 s of braking at standstill while the vehicle crosses
+            ego = dynamics.step(ego, torch.tensor(verdict.action, dtype=torch.float64))
+            veh = predictor.predict_step(veh, torch.tensor(route, dtype=torch.float64))
+            assert float(constraints.pair_distances(ego, veh).min()) > constraints.D_SAFE_TRAIN
 
 
 def test_fallback_brakes_when_nothing_passes(monitor):
@@ -147,7 +173,7 @@ def test_road_constraint_replaces_steering_off_the_road(monitor):
     # At the right road edge lane, steering hard right heads off the road.
     ego = [8.0, 0.0, -0.6, 9.4, -60.0, NORTH - 0.3]
     verdict = monitor.check(ego, (-0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
-    assert verdict.verdict in (REPLACED, FALLBACK)
+    assert verdict.verdict in (REPLACED, YIELDED, FALLBACK)
     assert verdict.worst_constraint.startswith("road") or verdict.verdict == REPLACED
     assert verdict.action[0] > -0.4
 
@@ -240,7 +266,7 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
         assert (a.verdict, a.action, a.worst_constraint, a.candidates_passing) == (b.verdict, b.action, b.worst_constraint, b.candidates_passing)
         assert a.margin == pytest.approx(b.margin, abs=1e-9)
         verdicts.add(a.verdict)
-    assert verdicts == {PASSED, REPLACED, FALLBACK}
+    assert verdicts == {PASSED, REPLACED, YIELDED, FALLBACK}
     # A damaged package is never run: it is removed and rebuilt (here the rebuild fails: trace).
     package.write_bytes(package.read_bytes()[:1000])
 

@@ -25,7 +25,7 @@ from ..can.parser import EgoState, EgoStateReader
 from ..core.observation import ROUTE_TABLE, select_relevant
 from ..core.paths import get_path, path_index
 from ..safety.limiter import LimiterChain
-from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
+from ..safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 from ..tomlconfig import ConfigError
 from ..twin_link.schema import EgoPose, Traffic
 from .config import ControllerConfig
@@ -33,7 +33,7 @@ from .policy import LoadedPolicy
 from .policy_step import build_policy_step
 from .state_machine import Health, Reason, State, StateMachine, Transition
 
-MONITOR_CODES = {PASSED: 0, "replaced": 1, FALLBACK: 2}
+MONITOR_CODES = {PASSED: 0, REPLACED: 1, YIELDED: 1, FALLBACK: 2}  # a yield replaces the action too (the DBC's 2-bit field)
 
 
 @dataclass

@@ -16,8 +16,20 @@ policy's action.
 The policy's action is checked first, alone: if it passes it is kept, and
 that is all most decisions need. Else a fixed grid of candidates is
 evaluated in one batched pass: the passing candidate closest to the
-policy's action (in normalised action units) replaces it, and if none
-passes, the braking candidate with the least violation is the fallback.
+policy's action (in normalised action units) replaces it. If none passes
+but a braking candidate stays clear (h <= 0 on the m steps and the braking
+tail, the GCBF rate term left out), the monitor yields: it brakes, steering
+as close to the policy as it can, without the latched fallback. Only if no
+braking candidate stays clear is the one with the least violation the
+fallback.
+
+Why the yield: a pair constraint's GCBF condition asks the distance to
+shrink no faster than (1 - alpha)^m of its margin, but another vehicle
+closes it too. A car crossing 5 m ahead of the ego at a stop line breaks
+the condition for every candidate, although standing still keeps the ego
+clear. Latching the fallback there ends the drive for a vehicle that was
+never a danger; braking and checking again 0.1 s later lets the policy go
+on once it has passed.
 Both are fixed-shape graphs, traced or compiled ahead of time
 (`backend = "compile"`, see `vehicle_ctrl/compiled.py`). Compiled, the
 single check costs about a quarter of the grid pass (0.06 against 0.20
@@ -57,7 +69,7 @@ from .. import compiled
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
 from . import MONITOR_BACKENDS
 
-PASSED, REPLACED, FALLBACK = "passed", "replaced", "fallback"
+PASSED, REPLACED, YIELDED, FALLBACK = "passed", "replaced", "yielded", "fallback"
 log = logging.getLogger(__name__)
 
 
@@ -193,7 +205,17 @@ class GcbfMonitor:
         return torch.from_numpy(veh), torch.from_numpy(rts)
 
     def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
-        """Worst margin per constraint [K, 4 N (+ 2 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2].
+        """Worst margin per constraint [K, 4 N (+ 2 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
+        return self.margins(ego, actions, vehicles, routes)[0]
+
+    def margins(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor,
+                routes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 2 road)].
+
+        The full check is the GCBF condition, h <= 0 on the m steps and the
+        braking tail; the clearance drops the GCBF rate term (h <= 0 on the
+        m steps and the tail only): whether the car stays clear, not whether
+        the distance shrinks slowly enough.
 
         Every instant the check looks at (now, the m predicted steps, the
         braking tail) goes through one vehicle-constraint evaluation: the
@@ -213,14 +235,15 @@ class GcbfMonitor:
             poses = [torch.cat([p, q], dim=1) for p, q in zip(poses, tail)]
             veh = torch.cat([veh, predictor.predict_closed_form(future_veh[-1], routes, self.taus)])
         h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
-        worst = self._gcbf_worst(h_veh[:, : c.m + 1])
+        worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1]), h_veh[:, 1 : c.m + 1].amax(dim=1)
         if c.backup_horizon > 0:
             follower = self._followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
             tail_h = torch.where(follower, torch.full_like(worst, -1e3), h_veh[:, c.m + 1:].amax(dim=1))
-            worst = torch.maximum(worst, tail_h)
+            worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
-            worst = torch.cat([worst, self._gcbf_worst(constraints.road_constraints(traj))], dim=-1)
-        return worst
+            road = constraints.road_constraints(traj)
+            worst, clear = torch.cat([worst, self._gcbf_worst(road)], dim=-1), torch.cat([clear, road[:, 1:].amax(dim=1)], dim=-1)
+        return worst, clear
 
     def _gcbf_worst(self, h: torch.Tensor) -> torch.Tensor:
         """[K, 1 + m, C] (now, then the path) -> [K, C]: the GCBF value or the worst path value, whichever is larger."""
@@ -267,9 +290,14 @@ class GcbfMonitor:
             proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).tolist()
             if proposed_margin <= 0.0:
                 return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), None, t0)
-        n_pass, *replaced, fb_k, fb_m, fb_w = self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
+        n_pass, *replaced, fb_k, fb_m, fb_w, y_k, y_m, y_w = self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
         n_pass = int(n_pass)
-        verdict, (k, margin, worst) = (REPLACED, replaced) if n_pass else (FALLBACK, (fb_k, fb_m, fb_w))
+        if n_pass:
+            verdict, (k, margin, worst) = REPLACED, replaced
+        elif y_m <= 0.0:
+            verdict, (k, margin, worst) = YIELDED, (y_k, y_m, y_w)
+        else:
+            verdict, (k, margin, worst) = FALLBACK, (fb_k, fb_m, fb_w)
         return self._verdict(verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), n_pass, t0)
 
     def _verdict(self, verdict: str, chosen, proposed, margin: float, proposed_margin: float,
@@ -306,10 +334,12 @@ class _Evaluation(torch.nn.Module):
     """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads seven numbers back.
 
     Input `target` [1, 2]: the action a replacement should be closest to (in
-    normalised action units). Output [7]: grid candidates passing; the
+    normalised action units). Output [10]: grid candidates passing; the
     replacement (grid index, margin, worst constraint): the passing candidate
     closest to the target; the fallback (the same three): the braking
-    candidate with the least violation. Ties go to the lowest grid index.
+    candidate with the least violation; the yield (the same three, with the
+    clearance margin): the braking candidate that stays clearest. Ties go to
+    the lowest grid index.
     """
 
     def __init__(self, monitor: GcbfMonitor) -> None:
@@ -318,14 +348,19 @@ class _Evaluation(torch.nn.Module):
 
     def forward(self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
         m = self.monitor
-        grid_margin, which = m.evaluate(ego, m.grid, vehicles, routes).max(dim=-1)
+        full, clear = m.margins(ego, m.grid, vehicles, routes)
+        grid_margin, which = full.max(dim=-1)
         grid_which = which.to(grid_margin.dtype)
+        clear_margin, clear_which = clear[m.brake_rows].max(dim=-1)
+        steer_gap = (m.grid[m.brake_rows, 0] - target[0, 0]).abs()
+        y = torch.where(clear_margin <= 0.0, steer_gap, torch.full_like(steer_gap, math.inf)).argmin()
         passing = grid_margin <= 0.0
         dist = torch.where(passing, (((m.grid - target[0]) * m.norm) ** 2).sum(-1), torch.full_like(grid_margin, math.inf))
         k = dist.argmin()
         fb = m.brake_rows[grid_margin[m.brake_rows].argmin()]
         return torch.stack([passing.sum().to(grid_margin.dtype), k.to(grid_margin.dtype), grid_margin[k], grid_which[k],
-                            fb.to(grid_margin.dtype), grid_margin[fb], grid_which[fb]])
+                            fb.to(grid_margin.dtype), grid_margin[fb], grid_which[fb],
+                            m.brake_rows[y].to(grid_margin.dtype), clear_margin[y], clear_which[y].to(grid_margin.dtype)])
 
 
 # The modules whose code the compiled evaluation contains (the compiled package's cache key).
