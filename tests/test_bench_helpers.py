@@ -1,9 +1,14 @@
-"""The soak's attribution of bus gaps to machine stalls (bench/soak.py), on constructed stamps."""
+"""The soak's helpers (bench/soak.py): gaps attributed to machine stalls on constructed stamps; the pinned set-up."""
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+
+from vehicle_ctrl.runtime.config import load_config
+from vehicle_ctrl.sim.hil import Hil, Transport
 
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 
@@ -31,3 +36,17 @@ def test_gaps_are_attributed_to_the_probe_stalls_they_overlap():
     probe[190] = (1.90, 0.05)  # a stall that ended at 1.95 s, 30 ms before the first gap began
     assert soak.gaps_in_stalls(stamps, probe) == (2, 0)
     assert soak.gaps_in_stalls(stamps, probe, aftermath_s=soak.AFTERMATH_S) == (2, 1)
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to split the loop from the rest")
+def test_pinned_hil_gives_the_loop_its_cpu_and_the_other_processes_the_rest(tmp_path):
+    # `soak.py --loop-cpu N`: the controller pins itself from its config, every other
+    # process starts on the remaining CPUs (a real child process reports its own mask).
+    cpus = sorted(os.sched_getaffinity(0))
+    loop = cpus[-1]
+    hil = Hil(Transport("in-process", "virtual", "soak-test"), tmp_path, 45000, loop_cpus=(loop,))
+    hil.write_configs(None, "straight", 1, [(1.0, "mode_on")])
+    assert load_config(str(tmp_path / "ctrl.toml")).loop.cpu_affinity == (loop,)
+    hil._spawn("twin", [sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"])
+    out, _ = hil.procs["twin"].communicate(timeout=30)
+    assert out.strip() == str([c for c in cpus if c != loop])
