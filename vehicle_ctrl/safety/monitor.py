@@ -102,10 +102,10 @@ class MonitorConfig:
 class Verdict:
     """What the monitor decided and why."""
 
-    verdict: str  # passed | replaced | fallback
+    verdict: str  # passed | replaced | yielded | fallback
     action: tuple[float, float]  # (front wheel angle rad, accel m/s^2) to use
     proposed: tuple[float, float]
-    margin: float  # worst constraint value of the chosen action (<= 0: passes)
+    margin: float  # worst constraint value of the chosen action (<= 0: passes; for a yield, its clearance alone)
     proposed_margin: float  # the same for the policy's action (nan when not finite or out of range: not evaluated)
     worst_constraint: str  # e.g. "veh3/pair1", "road/front"
     candidates_passing: int | None  # grid candidates that pass; None when the policy's action passed (the grid is not evaluated then)
