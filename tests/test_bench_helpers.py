@@ -1,7 +1,11 @@
-"""The soak's helpers (bench/soak.py): gaps attributed to machine stalls on constructed stamps; the pinned set-up."""
+"""The HIL harness and the soak's helpers (bench/soak.py): gaps attributed to machine stalls on
+constructed stamps; the pinned set-up; the drive timed from the ECU's clock."""
 import importlib.util
+import json
 import os
+import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -50,3 +54,30 @@ def test_pinned_hil_gives_the_loop_its_cpu_and_the_other_processes_the_rest(tmp_
     hil._spawn("twin", [sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"])
     out, _ = hil.procs["twin"].communicate(timeout=30)
     assert out.strip() == str([c for c in cpus if c != loop])
+
+
+def test_hil_times_the_drive_from_the_ecu_clock_the_ecu_process_reports(tmp_path):
+    # Driver actions and faults are timed from the ECU's clock; the harness waits for the
+    # ECU's own "started" line, so a slow start-up does not cut the end of a drive short.
+    hil = Hil(Transport("in-process", "virtual", "ecu-clock-test"), tmp_path, 45100)
+    hil.write_configs(None, "straight", 1, [(1.0, "mode_on")])
+    spawned = time.monotonic()
+    hil._spawn("ecu", [sys.executable, "-m", "vehicle_ctrl.cli", "ecu-sim", "--config", str(tmp_path / "ecu.toml")])
+    try:
+        hil.ecu_start = hil._wait_for_ecu_clock(deadline=time.monotonic() + 60)
+        assert hil.ecu_start > spawned  # the clock starts after the process is up, not at spawn
+        hil.sleep_until(0.3)
+        assert time.monotonic() >= hil.ecu_start + 0.3
+        hil.procs["ecu"].send_signal(signal.SIGTERM)
+        out, _ = hil.procs["ecu"].communicate(timeout=30)
+    finally:
+        hil.kill_all()
+    assert json.loads(out.strip().splitlines()[-1])["start_monotonic"] == hil.ecu_start
+
+
+def test_hil_says_why_when_the_ecu_exits_before_its_clock_starts(tmp_path):
+    hil = Hil(Transport("in-process", "virtual", "ecu-clock-test"), tmp_path, 45100)
+    (tmp_path / "ecu.toml").write_text("[vehicle]\nroute = 3\n")  # a bad config: the ECU exits with 2
+    hil._spawn("ecu", [sys.executable, "-m", "vehicle_ctrl.cli", "ecu-sim", "--config", str(tmp_path / "ecu.toml")])
+    with pytest.raises(RuntimeError, match="ecu exited early.*route"):
+        hil._wait_for_ecu_clock(deadline=time.monotonic() + 60)

@@ -93,7 +93,7 @@ def test_typical_case_end_to_end_then_controller_killed(transport, tmp_path):
     hil = _hil(transport, tmp_path, HIL_CASE, "left", 0, [(1.0, "mode_on")])
     try:
         hil.start()
-        time.sleep(16.0)
+        hil.sleep_until(16.0)
         kill_time = time.monotonic()
         drive = hil.stop(kill_controller=True, after_kill=COMMAND_TIMEOUT + 0.5)
     finally:
@@ -149,7 +149,7 @@ def test_injected_faults_fall_back_in_time_and_override_disengages(transport, tm
     hil = _hil(transport, tmp_path, EMPTY_CASE, "straight", 1, driver, faults, port=3)
     try:
         hil.start()
-        time.sleep(19.5)  # the ECU clock starts 1-2 s after start() returns (process start-up)
+        hil.sleep_until(18.0)  # 2.5 s past the brake press, on the ECU's clock (start-up takes seconds under load)
         drive = hil.stop()
     finally:
         hil.kill_all()

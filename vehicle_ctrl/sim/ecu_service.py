@@ -3,7 +3,8 @@
 Runs SimulatedVehicle on a 100 Hz absolute schedule against any python-can
 bus. On SIGTERM (or after --duration) it prints a JSON summary (frames
 received, invalid command frames by kind, gateway timeouts, driver actions,
-final state) to stdout and exits 0.
+final state) to stdout and exits 0. When its clock starts (the zero of the
+driver actions' and faults' times) it says so on stderr.
 """
 from __future__ import annotations
 
@@ -46,6 +47,8 @@ def run(config_path: str | None, faults: list[str], duration: float) -> int:
         return 1
     start = time.monotonic()
     ecu = SimulatedVehicle(vehicle_cfg, codec, start)
+    # Driver actions and faults are timed from here; a test harness waits for this line.
+    print(json.dumps({"event": "started", "start_monotonic": start}), file=sys.stderr, flush=True)
     rk = Ratekeeper(1.0 / ecu.PHYSICS_DT)
     try:
         while not stop.requested and (duration <= 0 or time.monotonic() - start < duration):

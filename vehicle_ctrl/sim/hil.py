@@ -92,6 +92,7 @@ class Hil:
         self.folder = folder
         self.ports = (port_base, port_base + 1)
         self.procs: dict[str, subprocess.Popen] = {}
+        self.ecu_start: float | None = None
         self.loop_cpus = tuple(loop_cpus)
         self.helper_cpus = set(os.sched_getaffinity(0)) - set(loop_cpus) if loop_cpus else set()
 
@@ -151,6 +152,27 @@ class Hil:
         # The simulated car is real-time too (a car's ECU does not get preempted by a test runner).
         rt = ["chrt", "-f", "40"] if os.geteuid() == 0 and shutil.which("chrt") else []
         self._spawn("ecu", [*rt, py, "-m", "vehicle_ctrl.cli", "ecu-sim", "--config", str(self.folder / "ecu.toml")])
+        self.ecu_start = self._wait_for_ecu_clock(deadline=time.monotonic() + 60)
+
+    def _wait_for_ecu_clock(self, deadline: float) -> float:
+        """The monotonic time at which the ECU's clock (driver actions, faults) started.
+
+        Process start-up takes seconds on a loaded machine, so the drive's schedule is
+        timed from the ECU's own word, not from when it was spawned.
+        """
+        log = self.folder / "ecu.stderr"
+        while time.monotonic() < deadline:
+            for line in log.read_text().splitlines():
+                if line.startswith("{") and (msg := json.loads(line)).get("event") == "started":
+                    return float(msg["start_monotonic"])
+            if self.procs["ecu"].poll() is not None:
+                raise RuntimeError(f"ecu exited early: {log.read_text()[-2000:]}")
+            time.sleep(0.05)
+        raise RuntimeError(f"the ECU did not start its clock within 60 s: {log.read_text()[-2000:]}")
+
+    def sleep_until(self, ecu_time: float) -> None:
+        """Sleep until the ECU's clock reads `ecu_time` seconds (the times of the driver actions and faults)."""
+        time.sleep(max(0.0, self.ecu_start + ecu_time - time.monotonic()))
 
     def stop(self, kill_controller: bool = False, after_kill: float = 0.5) -> Drive:
         drive = Drive(self.folder, bus_log=self.folder / "bus.log")
