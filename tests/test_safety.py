@@ -130,7 +130,7 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
         assert verdict.verdict == verdict_want
         assert verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
         assert verdict.margin == pytest.approx(float((clear if verdict_want == YIELDED else margins)[want]), abs=1e-9)
-    assert min(seen.values()) >= 3, seen
+    assert min(seen.values()) >= 5, seen
 
 
 def test_yields_without_latching_when_only_the_other_vehicle_closes_the_gap(monitor):

@@ -23,6 +23,14 @@ as close to the policy as it can, without the latched fallback. Only if no
 braking candidate stays clear is the one with the least violation the
 fallback.
 
+The single check and the grid pass are fixed-shape graphs, traced or compiled ahead of time
+(`backend = "compile"`, see `vehicle_ctrl/compiled.py`). Compiled, the
+single check costs about a quarter of the grid pass (0.06 against 0.20
+ms), so a passing decision is that much cheaper and a replaced one costs
+both (bench/monitor.py; the traced graphs once made the opposite choice,
+when per-op overhead made every pass cost about the same whatever its
+size).
+
 Why the yield: a pair constraint's GCBF condition asks the distance to
 shrink no faster than (1 - alpha)^m of its margin, but another vehicle
 closes it too. A car crossing 5 m ahead of the ego at a stop line breaks
@@ -30,13 +38,6 @@ the condition for every candidate, although standing still keeps the ego
 clear. Latching the fallback there ends the drive for a vehicle that was
 never a danger; braking and checking again 0.1 s later lets the policy go
 on once it has passed.
-Both are fixed-shape graphs, traced or compiled ahead of time
-(`backend = "compile"`, see `vehicle_ctrl/compiled.py`). Compiled, the
-single check costs about a quarter of the grid pass (0.06 against 0.20
-ms), so a passing decision is that much cheaper and a replaced one costs
-both (bench/monitor.py; the traced graphs once made the opposite choice,
-when per-op overhead made every pass cost about the same whatever its
-size).
 
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
@@ -235,20 +236,21 @@ class GcbfMonitor:
             poses = [torch.cat([p, q], dim=1) for p, q in zip(poses, tail)]
             veh = torch.cat([veh, predictor.predict_closed_form(future_veh[-1], routes, self.taus)])
         h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
-        worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1]), h_veh[:, 1 : c.m + 1].amax(dim=1)
+        worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
             follower = self._followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
             tail_h = torch.where(follower, torch.full_like(worst, -1e3), h_veh[:, c.m + 1:].amax(dim=1))
             worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
-            road = constraints.road_constraints(traj)
-            worst, clear = torch.cat([worst, self._gcbf_worst(road)], dim=-1), torch.cat([clear, road[:, 1:].amax(dim=1)], dim=-1)
+            road_worst, road_clear = self._gcbf_worst(constraints.road_constraints(traj))
+            worst, clear = torch.cat([worst, road_worst], dim=-1), torch.cat([clear, road_clear], dim=-1)
         return worst, clear
 
-    def _gcbf_worst(self, h: torch.Tensor) -> torch.Tensor:
-        """[K, 1 + m, C] (now, then the path) -> [K, C]: the GCBF value or the worst path value, whichever is larger."""
-        gcbf = h[:, -1] - self.decay * h[:, 0]
-        return torch.maximum(gcbf, h[:, 1:].amax(dim=1))
+    def _gcbf_worst(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[K, 1 + m, C] (now, then the path) -> ([K, C] the GCBF value or the worst path value, whichever
+        is larger; [K, C] the worst path value alone)."""
+        path = h[:, 1:].amax(dim=1)
+        return torch.maximum(h[:, -1] - self.decay * h[:, 0], path), path
 
     def _backup_poses(self, s_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Poses (x, y, phi) [K, T] while braking to a stop in a straight line from s_{t+m}."""
@@ -331,15 +333,16 @@ class _ActionCheck(torch.nn.Module):
 
 
 class _Evaluation(torch.nn.Module):
-    """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads seven numbers back.
+    """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads ten numbers back.
 
     Input `target` [1, 2]: the action a replacement should be closest to (in
     normalised action units). Output [10]: grid candidates passing; the
     replacement (grid index, margin, worst constraint): the passing candidate
     closest to the target; the fallback (the same three): the braking
     candidate with the least violation; the yield (the same three, with the
-    clearance margin): the braking candidate that stays clearest. Ties go to
-    the lowest grid index.
+    clearance margin): of the braking candidates that stay clear, the one
+    steering closest to the target (its margin > 0 when none stays clear).
+    Ties go to the lowest grid index.
     """
 
     def __init__(self, monitor: GcbfMonitor) -> None:
