@@ -11,6 +11,8 @@ from gymnasium.utils.env_checker import check_env
 
 import vehicle_ctrl.learn  # noqa: F401  (registers the environment)
 from twin.cases import CaseVehicle
+from vehicle_ctrl.core import dynamics
+from vehicle_ctrl.core.action import STEER_ENVELOPE
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
 from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
@@ -222,6 +224,27 @@ def _model_states(env, n=6):
         _, _, term, trunc, info = env.step(np.array([0.0, 0.6], dtype=np.float32))
         states.append(info["model_state"])
     return torch.tensor(np.stack(states), dtype=torch.float64)
+
+
+def test_env_and_model_steer_within_the_cars_envelope(env):
+    # At 9 m/s full steering (0.4 rad) would mean 12 m/s^2 lateral; the car's limiter gives
+    # about 0.107 rad, and the env and the model rollout give the policy what the car gives.
+    from vehicle_ctrl.learn.env import _advance
+
+    state = torch.tensor([9.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64)
+    limit = float(STEER_ENVELOPE.limit(state[0]))
+    assert limit == pytest.approx(math.atan(3.0 * 2.91 / 81.0))
+    nxt = _advance(state, torch.tensor([1.0, 0.5], dtype=torch.float64))
+    assert float(nxt[6]) == pytest.approx(limit) and float(nxt[7]) == pytest.approx(0.5)
+    assert torch.allclose(nxt[:6], dynamics.step(state, torch.tensor([limit, 0.5], dtype=torch.float64)))
+    ms = _model_states(env, n=2)
+    ms[:, 0] = torch.tensor([9.0, 2.0])  # one fast, one slow enough for full steering
+    full_left = lambda obs: torch.stack([torch.ones(len(obs), dtype=obs.dtype), torch.zeros(len(obs), dtype=obs.dtype)], -1)
+    r = model.rollout(full_left, ms, 1)
+    ego = ms[:, :6]
+    want = dynamics.step(ego, torch.stack([STEER_ENVELOPE.limit(ego[:, 0]), torch.full((2,), -1.0, dtype=ego.dtype)], -1))
+    assert torch.allclose(r.egos[:, 1], want)
+    assert float(STEER_ENVELOPE.limit(ego[1, 0])) == pytest.approx(0.4)
 
 
 def test_model_rollout_gradient_matches_finite_differences(env):

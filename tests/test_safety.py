@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vehicle_ctrl.core import constraints, dynamics, predictor
+from vehicle_ctrl.core.action import STEER_ENVELOPE
 from vehicle_ctrl.runtime.config import load_config
 from vehicle_ctrl.runtime.controller import build_monitor
 from vehicle_ctrl.runtime.policy import load_policy
@@ -305,6 +306,17 @@ def test_limits_hold_for_any_input(steer, accel, prev_steer, prev_accel, speed, 
     if not out.acted["lateral_accel"] and abs(prev_steer) <= float(np.interp(speed, c.speed_points, c.max_steer)):
         assert abs(out.steer - prev_steer) <= float(np.interp(speed, c.speed_points, c.max_steer_rate)) * dt + 1e-12
     assert list(out.acted) == list(LIMITER_ORDER)
+
+
+@settings(max_examples=300, deadline=None)
+@given(steer=st.floats(-0.4, 0.4), speed=st.floats(0, 30))
+def test_training_steer_envelope_is_what_the_limiter_chain_lets_through(steer, speed):
+    # The policy is trained inside the envelope the car's limiter chain applies (angle by
+    # speed, lateral acceleration); held steering (no rate limit acting) passes the chain as the envelope says.
+    envelope = float(STEER_ENVELOPE.apply(torch.tensor([steer, 0.0], dtype=torch.float64), torch.tensor(speed, dtype=torch.float64))[0])
+    out = LimiterChain().apply(steer, 0.0, envelope, 0.0, speed, 0.1)
+    assert out.steer == pytest.approx(envelope, abs=1e-12)
+    assert abs(envelope) <= abs(steer) + 1e-15
 
 
 def test_each_limiter_reports_when_it_acts_in_order():

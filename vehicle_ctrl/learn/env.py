@@ -37,7 +37,7 @@ from twin.world import SumoWorld, WorldConfig
 
 from .. import compiled
 from ..core import constraints, dynamics, geometry
-from ..core.action import SIM_ACTION_SCALING
+from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
@@ -94,8 +94,8 @@ def split_model_state(ms: torch.Tensor):
 
 
 def _advance(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """The ego's next state under a normalised action; the physical action rides along as [6:8]."""
-    u = SIM_ACTION_SCALING.to_physical(action)
+    """The ego's next state under a normalised action, steering within the car's envelope; the physical action rides along as [6:8]."""
+    u = STEER_ENVELOPE.apply(SIM_ACTION_SCALING.to_physical(action), state[0])
     return torch.cat([dynamics.step(state, u), u])
 
 

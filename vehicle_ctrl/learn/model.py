@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from ..core import constraints, dynamics, predictor
-from ..core.action import SIM_ACTION_SCALING
+from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from ..core.observation import build_observation, speed_error
 from ..core.paths import PathTracker
 from ..core.reward import reward
@@ -52,7 +52,7 @@ def rollout(policy_mean, model_states: torch.Tensor, horizon: int) -> Rollout:
     egos, vehs, rewards = [ego], [veh], []
     for _ in range(horizon):
         obs, lat, head = _observe(ego, path, veh)
-        u = SIM_ACTION_SCALING.to_physical(policy_mean(obs))
+        u = STEER_ENVELOPE.apply(SIM_ACTION_SCALING.to_physical(policy_mean(obs)), ego[:, 0])
         rewards.append(reward(ego[:, 0], lat, head, ego[:, 2], u[:, 0], u[:, 1]))
         ego = dynamics.step(ego, u)
         veh = predictor.predict_step(veh, routes)

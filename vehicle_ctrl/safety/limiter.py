@@ -18,20 +18,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.action import STEER_ENVELOPE
+
 LIMITER_ORDER = ("steer_angle", "steer_rate", "accel_range", "jerk", "lateral_accel")
 
 
 @dataclass(frozen=True)
 class LimiterConfig:
-    speed_points: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0)  # m/s
-    max_steer: tuple[float, ...] = (0.4, 0.4, 0.3, 0.15)  # rad, front wheel
+    # The steering-angle and lateral-acceleration defaults are the envelope the policy is trained in.
+    speed_points: tuple[float, ...] = STEER_ENVELOPE.speed_points  # m/s
+    max_steer: tuple[float, ...] = STEER_ENVELOPE.max_steer  # rad, front wheel
     max_steer_rate: tuple[float, ...] = (0.6, 0.5, 0.35, 0.2)  # rad/s
     accel_min: float = -4.0  # m/s^2
     accel_max: float = 2.0
     max_jerk_up: float = 5.0  # m/s^3
     max_jerk_down: float = 20.0  # m/s^3, braking may build up fast
-    max_lat_accel: tuple[float, ...] = (3.0, 3.0, 3.0, 2.5)  # m/s^2 (ISO 11270 about 3)
-    wheelbase: float = 2.91  # m, the simulation parameter set (a + b)
+    max_lat_accel: tuple[float, ...] = STEER_ENVELOPE.max_lat_accel  # m/s^2 (ISO 11270 about 3)
+    wheelbase: float = STEER_ENVELOPE.wheelbase  # m, the simulation parameter set (a + b)
 
     def __post_init__(self) -> None:
         n = len(self.speed_points)
