@@ -1,7 +1,9 @@
 """Gymnasium environment of the paper's intersection task on the twin's SUMO world (in-process libsumo).
 
 Observation: the core's 41-number layout. Action: [-1, 1]^2, scaled as the
-paper (0.4 rad steering, 3 a - 1 m/s^2). The ego is integrated with the
+paper (0.4 rad steering, 3 a - 1 m/s^2), the steering then clamped to the
+car's envelope at the current speed (`core.action.SteerEnvelope`, the limiter
+chain's angle and lateral-acceleration limits). The ego is integrated with the
 core bicycle model (simulation parameters) and placed in SUMO every step, so
 the random traffic reacts to it. Reward: -0.01 x the paper's tracking cost.
 `info` carries the safety-gymnasium `cost` (1 on a step with any violation),
