@@ -64,7 +64,7 @@ def test_hil_times_the_drive_from_the_ecu_clock_the_ecu_process_reports(tmp_path
     spawned = time.monotonic()
     hil._spawn("ecu", [sys.executable, "-m", "vehicle_ctrl.cli", "ecu-sim", "--config", str(tmp_path / "ecu.toml")])
     try:
-        hil.ecu_start = hil._wait_for_ecu_clock(deadline=time.monotonic() + 60)
+        hil.ecu_start = hil._wait_for_ecu_clock()
         assert hil.ecu_start > spawned  # the clock starts after the process is up, not at spawn
         hil.sleep_until(0.3)
         assert time.monotonic() >= hil.ecu_start + 0.3
@@ -80,4 +80,4 @@ def test_hil_says_why_when_the_ecu_exits_before_its_clock_starts(tmp_path):
     (tmp_path / "ecu.toml").write_text("[vehicle]\nroute = 3\n")  # a bad config: the ECU exits with 2
     hil._spawn("ecu", [sys.executable, "-m", "vehicle_ctrl.cli", "ecu-sim", "--config", str(tmp_path / "ecu.toml")])
     with pytest.raises(RuntimeError, match="ecu exited early.*route"):
-        hil._wait_for_ecu_clock(deadline=time.monotonic() + 60)
+        hil._wait_for_ecu_clock()

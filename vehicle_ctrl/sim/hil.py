@@ -152,23 +152,24 @@ class Hil:
         # The simulated car is real-time too (a car's ECU does not get preempted by a test runner).
         rt = ["chrt", "-f", "40"] if os.geteuid() == 0 and shutil.which("chrt") else []
         self._spawn("ecu", [*rt, py, "-m", "vehicle_ctrl.cli", "ecu-sim", "--config", str(self.folder / "ecu.toml")])
-        self.ecu_start = self._wait_for_ecu_clock(deadline=time.monotonic() + 60)
+        self.ecu_start = self._wait_for_ecu_clock()
 
-    def _wait_for_ecu_clock(self, deadline: float) -> float:
+    def _wait_for_ecu_clock(self, timeout: float = 60.0) -> float:
         """The monotonic time at which the ECU's clock (driver actions, faults) started.
 
         Process start-up takes seconds on a loaded machine, so the drive's schedule is
         timed from the ECU's own word, not from when it was spawned.
         """
         log = self.folder / "ecu.stderr"
+        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            for line in log.read_text().splitlines():
+            for line in log.read_text().split("\n")[:-1]:  # complete lines only: the ECU may be mid-write
                 if line.startswith("{") and (msg := json.loads(line)).get("event") == "started":
                     return float(msg["start_monotonic"])
             if self.procs["ecu"].poll() is not None:
                 raise RuntimeError(f"ecu exited early: {log.read_text()[-2000:]}")
             time.sleep(0.05)
-        raise RuntimeError(f"the ECU did not start its clock within 60 s: {log.read_text()[-2000:]}")
+        raise RuntimeError(f"the ECU did not start its clock within {timeout:.0f} s: {log.read_text()[-2000:]}")
 
     def sleep_until(self, ecu_time: float) -> None:
         """Sleep until the ECU's clock reads `ecu_time` seconds (the times of the driver actions and faults)."""
