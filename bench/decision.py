@@ -8,7 +8,11 @@ MLP of the same shape as TorchScript and eager (the TorchScript ratio); the
 rule-based baseline. In that scene the policy's action passes the monitor
 (the common case: one small graph); `shipped_compiled_replacing` puts a
 vehicle standing 15 m ahead, so that every decision is replaced (the grid
-graph too). Each variant reports the monitor verdicts it got.
+graph too), as does `baseline_replacing` with the traced monitor.
+Each variant reports the monitor verdicts it got, and `first_ms`: its
+first three decisions right after start-up (the monitor's warm-up must
+have run its graphs' JIT optimisation by then, not the loop's first
+intervention).
 Each figure: median over --runs runs of --n decisions (p50 / p99 / max per
 run), with the spread across runs.
 Targets (issue): p50 <= 0.3 ms, p99 <= 1 ms.
@@ -118,6 +122,7 @@ def main() -> None:
             "mlp_torchscript_no_monitor": (scripted, False, "trace", "torchscript", False),
             "mlp_eager_no_monitor": (eager, False, "trace", "torchscript", False),
             "baseline_monitor": (baseline, True, "trace", "torchscript", False),
+            "baseline_replacing": (baseline, True, "trace", "torchscript", True),
         }
         if not args.no_compile:
             variants["shipped_monitor_compile"] = (shipped, True, "compile", "torchscript", False)
@@ -126,13 +131,16 @@ def main() -> None:
         out: dict = {"benchmark": "decision", "vehicles_in_traffic": 20, "target": {"p50_ms": 0.3, "p99_ms": 1.0}}
         for name, (pol, mon, backend, policy_backend, blocker) in variants.items():
             c, t = make_controller(pol, mon, backend, policy_backend, blocker)
+            first = [run(c, t, 1)["max_ms"] for _ in range(3)]
             run(c, t, 100)  # warm-up
             verdicts: Counter = Counter()
             res = [run(c, t, args.n, verdicts) for _ in range(args.runs)]
             out[name] = {k: median_spread([r[k] for r in res])["median"] for k in ("p50_ms", "p99_ms", "max_ms")}
             out[name]["p50_runs"] = median_spread([r["p50_ms"] for r in res])
             out[name]["verdicts"] = dict(verdicts)
+            out[name]["first_ms"] = first
         out["monitor_share_of_p50"] = 1 - out["shipped_no_monitor"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
+        out["baseline_replacing_first_vs_p50_ratio"] = max(out["baseline_replacing"]["first_ms"]) / out["baseline_replacing"]["p50_ms"]
         out["torchscript_vs_eager_p50_ratio"] = out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_eager_no_monitor"]["p50_ms"]
         if not args.no_compile:
             out["monitor_compile_vs_trace_p50_ratio"] = out["shipped_monitor_compile"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]

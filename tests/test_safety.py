@@ -351,3 +351,19 @@ def test_limiter_config_validated():
         LimiterConfig(speed_points=(5.0, 0.0, 10.0, 20.0))
     with pytest.raises(ValueError, match="finite"):
         LimiterChain().apply(math.nan, 0.0, 0.0, 0.0, 1.0, 0.1)
+
+
+def test_warm_up_runs_both_graphs_past_the_jits_profiling_calls():
+    # The traced graphs are optimised after their first profiled calls (100-250 ms for the grid):
+    # the warm-up must reach the grid graph too, or the first intervention in the loop pays for it.
+    calls = {"one": 0, "grid": 0}
+
+    class Counting(GcbfMonitor):
+        def _build(self):
+            super()._build()
+            one, grid = self._evaluate_one, self._evaluate
+            self._evaluate_one = lambda *a: (calls.__setitem__("one", calls["one"] + 1), one(*a))[1]
+            self._evaluate = lambda *a: (calls.__setitem__("grid", calls["grid"] + 1), grid(*a))[1]
+
+    Counting(MonitorConfig(backend="trace"))
+    assert calls["one"] >= 3 and calls["grid"] >= 3

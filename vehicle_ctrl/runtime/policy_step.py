@@ -61,6 +61,9 @@ def _example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 def _torchscript_step(policy: LoadedPolicy) -> StepFn:
     observer = traced_observer()
+    with torch.inference_mode():
+        for _ in range(3):  # the JIT profiles the first calls, then optimises (10-20 ms): at start-up, not in the loop
+            observer(*_example())
 
     def step(state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[np.ndarray, float, float, float]:
         with torch.inference_mode():

@@ -180,17 +180,23 @@ class GcbfMonitor:
             return torch.jit.trace(module, example, check_trace=False)
 
     def warm_up(self) -> None:
-        """Run `check` a few times on a typical scene through the same input path as the loop.
+        """Run `check` a few times through the same input path as the loop, on both graphs.
 
         The JIT profiles its first calls and then optimises for the inputs it
-        saw (over 100 ms here): that must happen at start-up, not in the loop.
+        saw (100-250 ms each of the grid's first two calls here): that must
+        happen at start-up, not at the loop's first intervention, where it
+        once held two decisions back by 0.1-0.2 s each, just when they matter.
+        The second scene (a car stopped 2 m ahead, overlapping the ego) passes
+        under no setting, so the grid runs; a warm-up that did not reach it raises.
         """
         ego = [6.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2]
         vehicles = np.array([[1.875, -20.0, 5.0, math.pi / 2], [-5.625, 30.0, 8.0, -math.pi / 2]])
         routes = np.array([[0.0, math.pi / 2], [0.0, -math.pi / 2]])
+        stopped_ahead = np.array([[1.875, -38.0, 0.0, math.pi / 2]])
         for _ in range(4):
-            self.check(ego, (0.0, 0.0), vehicles, routes)  # passes
-            self.check(ego, (0.3, 2.0), vehicles[:1], routes[:1])  # replaced
+            self.check(ego, (0.0, 0.0), vehicles, routes)  # the policy's action alone
+            if self.check(ego, (0.0, self.scaling.accel_range[1]), stopped_ahead, routes[:1]).candidates_passing is None:
+                raise RuntimeError("monitor warm-up: the grid was not evaluated (the scene passed)")
 
     def _nearest(self, ego_x: float, ego_y: float, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The n nearest vehicles, nearest first, padded with far stationary ones to a fixed count."""
