@@ -1,4 +1,5 @@
 """The controller on a python-can virtual bus with an injected clock, against the simulated ECU and the real twin."""
+import dataclasses
 import json
 import os
 import signal
@@ -17,7 +18,7 @@ from twin.cases import parse_case
 from twin.session import TwinSession
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.core.paths import PathTracker, path_index
-from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, RouteSection, load_config
+from vehicle_ctrl.runtime.config import ControllerConfig, LoopSection, MonitorSection, RouteSection, load_config
 from vehicle_ctrl.runtime.controller import Controller
 from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
@@ -202,6 +203,35 @@ def test_missed_deadline_leads_to_fallback():
             t += 0.02
         out = c.tick(t, lag=0.2)
         assert out.transition and out.transition.new == State.FALLBACK and out.transition.reason == Reason.DEADLINE_MISSED
+    finally:
+        loop.close()
+
+
+@pytest.mark.parametrize("tolerance", [0.05, 0.3])
+def test_after_a_stall_the_first_tick_decides_and_its_lag_is_checked(tolerance):
+    # A 0.15 s stall right after a decision: the first tick after it decides (not the tick count's
+    # next one, up to a model step later), and the stall's lag meets the deadline check there.
+    loop = make_loop()
+    loop.controller.config = dataclasses.replace(loop.controller.config, loop=LoopSection(deadline_tolerance=tolerance))
+    loop.ecu.config = dataclasses.replace(loop.ecu.config, command_timeout=0.5)  # the car stays in auto mode over the stall
+    run_until(loop, 2.0)
+    try:
+        c = loop.controller
+        loop.step()
+        while c.last_decision_t != pytest.approx(loop.t - 0.01, abs=1e-6):  # just after a deciding tick
+            loop.step()
+        decided_at, tick = c.last_decision_t, c.ticks
+        decisions = c.counts["decisions"]
+        loop.stall_controller(0.15)
+        loop.step()
+        assert c.ticks == tick + 1 and c.last_decision_t == pytest.approx(decided_at + 0.16, abs=1e-6)
+        assert c.counts["decisions"] == decisions + 1  # decided, on fresh inputs
+        assert c.next_decision_tick - tick in (c.decision_every - 1, c.decision_every)  # on the tick count again
+        missed = tolerance < 0.15
+        assert c.counts["deadline_misses"] == int(missed)
+        assert c.sm.state == (State.FALLBACK if missed else State.ENGAGED)
+        if missed:
+            assert c.sm.reason == Reason.DEADLINE_MISSED
     finally:
         loop.close()
 

@@ -8,7 +8,9 @@ machine, and emit the CONTROL_CMD frame (and CONTROLLER_STATUS at 10 Hz).
 Decisions are counted in ticks, not in clock time, so the jitter of the
 ticks' wake-up times never moves them and a replay of the recorded ticks
 decides on the same ones. They are phase-locked to the twin's messages
-(see `_ticks_to_next_decision`).
+(see `_ticks_to_next_decision`). After a stall of the process, though, the
+first tick decides (`_decision_due`): the ticks the stall held back would
+otherwise come in a burst and push the decision further out.
 """
 from __future__ import annotations
 
@@ -96,6 +98,7 @@ class Controller:
         self.ticks = 0
         self.next_decision_tick = 0
         self.last_decision_tick: int | None = None
+        self.last_decision_t = -math.inf
         self.pose_seq = 0
         self.sent = Command()  # the last command put in a frame
         self.planned = Command()  # the engaged command from the last decision
@@ -124,13 +127,13 @@ class Controller:
         out = TickOutput()
         ego = self.reader.ego_state(t)
         traffic_ok, traffic_stale = self.traffic_state(t)
-        if self.ticks >= self.next_decision_tick:
+        if self._decision_due(t):
             late = lag > self.config.loop.deadline_tolerance
             self._flags["deadline_missed"] = late
             self.counts["deadline_misses"] += int(late)
             self.last_lag = lag
             out.decision = self._decide(t, ego, traffic_ok)
-            self.last_decision_tick = self.ticks
+            self.last_decision_tick, self.last_decision_t = self.ticks, t
             self.next_decision_tick = self.ticks + self._ticks_to_next_decision(t)
             if ego.valid:
                 self.pose_seq += 1
@@ -153,6 +156,21 @@ class Controller:
         self.ticks += 1
         self.sent = cmd
         return out
+
+    def _decision_due(self, t: float) -> bool:
+        """On its tick, or at the first tick more than a model step (and half a tick) after the last decision.
+
+        The second happens only after a stall: the ticks it held back come in
+        a burst (the rate keeper catches up) or not at all (it restarts its
+        schedule after 10 periods), and counting them would decide up to a
+        model step later still, on a world that has moved on. This tick also
+        carries the stall's lag to the deadline check, which a decision on a
+        tick after the schedule restarted would not see.
+        """
+        return self.ticks >= self.next_decision_tick or self._decided_late(t)
+
+    def _decided_late(self, t: float) -> bool:
+        return t - self.last_decision_t > self.model_step + 0.5 * self.tick_period
 
     def _ticks_to_next_decision(self, t: float) -> int:
         """One model step of ticks, or one tick fewer while the twin's messages arrive out of phase.
@@ -209,8 +227,11 @@ class Controller:
         self.counts["interventions"] += int(self.last_verdict not in (PASSED, "none"))
         self.counts["monitor_fallbacks"] += int(self.last_verdict == FALLBACK)
         prev = self._previous_for_limiter(ego)
-        # The rate limits act over the time since the last decision (a tick less while locking the phase).
-        since = (self.ticks - self.last_decision_tick) * self.tick_period if self.last_decision_tick is not None else self.model_step
+        # The rate limits act over the ticks since the last decision (a tick less while locking the phase);
+        # a decision after a stall, which may come a tick after the last one, over one model step.
+        since = self.model_step
+        if self.last_decision_tick is not None and not self._decided_late(t):
+            since = (self.ticks - self.last_decision_tick) * self.tick_period
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
         self.planned = Command(limited.steer, limited.accel, True)
         return {

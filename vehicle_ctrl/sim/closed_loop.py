@@ -76,6 +76,7 @@ class ClosedLoop:
         self.twin_phase = twin_phase
         self.pose = None
         self.k = 0
+        self._stall_lag = 0.0
         self.result = LoopResult()
         if recorder:
             recorder.event("meta", T0, config=dataclasses.asdict(ctrl_config), policy=str(policy.path),
@@ -127,12 +128,26 @@ class ClosedLoop:
             self._twin_step(t)
         if self.k % 2 == 0:
             self.host.drain_can(t)
-            out = self.host.step(t)
+            out = self.host.step(t, self._stall_lag)
+            self._stall_lag = 0.0
             if out.ego_pose is not None:
                 self.pose = out.ego_pose
             if out.transition is not None:
                 self.result.transitions.append(out.transition.to_record() | {"t": t - T0})
         self.k += 1
+
+    def stall_controller(self, seconds: float) -> None:
+        """The controller misses its ticks for `seconds` while the car and the twin go on, as in a process stall.
+
+        Its next tick starts that late (the lag the rate keeper reports after a
+        stall that restarted its schedule); the ticks in between never happen.
+        """
+        for _ in range(int(round(seconds / STEP))):
+            self._ecu_io(self.t)
+            if self.k % 10 == self.twin_phase:
+                self._twin_step(self.t)
+            self.k += 1
+        self._stall_lag = seconds
 
     def run(self, duration: float, until: Callable[["ClosedLoop"], bool] | None = None) -> LoopResult:
         for _ in range(int(round(duration / STEP))):
