@@ -64,6 +64,7 @@ def decision(d: dict) -> list[str]:
         ("mlp_torchscript_no_monitor", "2x256 MLP as TorchScript, monitor off"),
         ("mlp_eager_no_monitor", "the same MLP in eager PyTorch, monitor off"),
         ("baseline_monitor", "rule-based tracker + GCBF monitor"),
+        ("baseline_replacing", "the same, every decision replaced, traced monitor"),
     ]
     out = ["## Decision compute on the hot path", "",
            "Validated CAN inputs -> observation -> policy -> monitor -> limiter chain -> packed CONTROL_CMD frame, "
@@ -94,6 +95,12 @@ def decision(d: dict) -> list[str]:
         out.append(f"A replaced decision (the policy's action fails, the grid is evaluated) takes "
                    f"{d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {_ms(rep['p50_ms'])}, p99 {_ms(rep['p99_ms'])} "
                    f"(p99 <= {t['p99_ms']} ms: {_met(rep['p99_ms'] <= t['p99_ms'])}).")
+    if "baseline_replacing_first_vs_p50_ratio" in d:
+        first = d["baseline_replacing"]["first_ms"]
+        out.append(f"The first three decisions after start-up, every one replaced (traced monitor): "
+                   f"{', '.join(_ms(x) for x in first)}, the slowest {d['baseline_replacing_first_vs_p50_ratio']:.1f} x its p50 "
+                   "(the warm-up has run the JIT's profiling calls of both monitor graphs; before it reached the grid, 2026-12-16, "
+                   "the first two took 170 and 192 ms, 15.9 x).")
     out += ["", "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).", "", _provenance(d)]
     return out
 
