@@ -167,9 +167,9 @@ class Controller:
         carries the stall's lag to the deadline check, which a decision on a
         tick after the schedule restarted would not see.
         """
-        return self.ticks >= self.next_decision_tick or self._decided_late(t)
+        return self.ticks >= self.next_decision_tick or self._late_for_decision(t)
 
-    def _decided_late(self, t: float) -> bool:
+    def _late_for_decision(self, t: float) -> bool:
         return t - self.last_decision_t > self.model_step + 0.5 * self.tick_period
 
     def _ticks_to_next_decision(self, t: float) -> int:
@@ -230,7 +230,7 @@ class Controller:
         # The rate limits act over the ticks since the last decision (a tick less while locking the phase);
         # a decision after a stall, which may come a tick after the last one, over one model step.
         since = self.model_step
-        if self.last_decision_tick is not None and not self._decided_late(t):
+        if self.last_decision_tick is not None and not self._late_for_decision(t):
             since = (self.ticks - self.last_decision_tick) * self.tick_period
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
         self.planned = Command(limited.steer, limited.accel, True)
