@@ -99,8 +99,7 @@ def decision(d: dict) -> list[str]:
         first = d["baseline_replacing"]["first_ms"]
         out.append(f"The first three decisions after start-up, every one replaced (traced monitor): "
                    f"{', '.join(_ms(x) for x in first)}, the slowest {d['baseline_replacing_first_vs_p50_ratio']:.1f} x its p50 "
-                   "(the warm-up has run the JIT's profiling calls of both monitor graphs; before it reached the grid, 2026-12-16, "
-                   "the first two took 170 and 192 ms, 15.9 x).")
+                   "(the monitor's warm-up runs the JIT's profiling calls of both its graphs; see docs/design-notes.md).")
     out += ["", "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).", "", _provenance(d)]
     return out
 

@@ -358,12 +358,16 @@ def test_warm_up_runs_both_graphs_past_the_jits_profiling_calls():
     # the warm-up must reach the grid graph too, or the first intervention in the loop pays for it.
     calls = {"one": 0, "grid": 0}
 
+    def counted(name, graph):
+        def call(*inputs):
+            calls[name] += 1
+            return graph(*inputs)
+        return call
+
     class Counting(GcbfMonitor):
         def _build(self):
             super()._build()
-            one, grid = self._evaluate_one, self._evaluate
-            self._evaluate_one = lambda *a: (calls.__setitem__("one", calls["one"] + 1), one(*a))[1]
-            self._evaluate = lambda *a: (calls.__setitem__("grid", calls["grid"] + 1), grid(*a))[1]
+            self._evaluate_one, self._evaluate = counted("one", self._evaluate_one), counted("grid", self._evaluate)
 
     Counting(MonitorConfig(backend="trace"))
     assert calls["one"] >= 3 and calls["grid"] >= 3

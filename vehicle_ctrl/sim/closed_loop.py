@@ -121,11 +121,15 @@ class ClosedLoop:
             d = float(constraints.pair_distances(torch.tensor(ego, dtype=torch.float64), veh).min())
         self.result.snapshots.append(Snapshot(t - T0, ego, vehicles, self.controller.sm.state.name, self.controller.last_verdict, d))
 
-    def step(self) -> None:
-        t = self.t
+    def _world_step(self, t: float) -> None:
+        """The car every 10 ms, the twin once per 0.1 s at its phase: what goes on whether the controller runs or not."""
         self._ecu_io(t)
         if self.k % 10 == self.twin_phase:
             self._twin_step(t)
+
+    def step(self) -> None:
+        t = self.t
+        self._world_step(t)
         if self.k % 2 == 0:
             self.host.drain_can(t)
             out = self.host.step(t, self._stall_lag)
@@ -143,9 +147,7 @@ class ClosedLoop:
         stall that restarted its schedule); the ticks in between never happen.
         """
         for _ in range(int(round(seconds / STEP))):
-            self._ecu_io(self.t)
-            if self.k % 10 == self.twin_phase:
-                self._twin_step(self.t)
+            self._world_step(self.t)
             self.k += 1
         self._stall_lag = seconds
 
