@@ -18,7 +18,7 @@ from twin.cases import parse_case
 from twin.session import TwinSession
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.core.paths import PathTracker, path_index
-from vehicle_ctrl.runtime.config import ControllerConfig, LoopSection, MonitorSection, RouteSection, load_config
+from vehicle_ctrl.runtime.config import ControllerConfig, FallbackSection, LoopSection, MonitorSection, RouteSection, load_config
 from vehicle_ctrl.runtime.controller import Controller
 from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
@@ -38,9 +38,9 @@ def empty_case(route="straight", lane=1):
 
 
 def make_loop(driver=(("mode_on", 0.3),), faults=(), route="straight", lane=1, traffic_filter=None, policy=BASELINE, monitor=True, recorder=None,
-              loop_class=ClosedLoop, twin_phase=0):
+              loop_class=ClosedLoop, twin_phase=0, fallback=FallbackSection()):
     case = empty_case(route, lane)
-    cfg = ControllerConfig(route=RouteSection(route, lane), monitor=MonitorSection(enabled=monitor))
+    cfg = ControllerConfig(route=RouteSection(route, lane), monitor=MonitorSection(enabled=monitor), fallback=fallback)
     ecu = EcuConfig(route=route, exit_lane=lane, start_s=10.0, start_v=6.0,
                     driver=tuple(DriverAction(t, a) for a, t in driver), faults=tuple(faults))
     return loop_class(cfg, load_policy(policy), ecu, TwinSession(case=case), recorder=recorder, traffic_filter=traffic_filter,
@@ -108,12 +108,35 @@ def test_fallback_on_stale_twin_traffic_and_controlled_stop():
     try:
         fb = [s for s in states(loop) if s[1] == "FALLBACK"]
         assert fb[0][2] == "TRAFFIC_STALE" and fb[0][0] <= 3.0 + 0.3 + 0.1
-        # Latched controlled stop: the car has stopped and the steering is held.
+        # Latched controlled stop: the car has stopped and stays stopped.
         assert loop.ecu.state[0] < 0.05
         assert loop.controller.sm.state == State.FALLBACK and loop.controller.sent.enable
         assert loop.controller.sent.accel == pytest.approx(-1.5)
     finally:
         loop.close()
+
+
+def lateral_error(loop, route, lane):
+    v_x, _, _, x, y, phi = loop.ecu.state.tolist()
+    lat, _, _ = PathTracker(torch.float64).track(torch.tensor(x), torch.tensor(y), torch.tensor(phi), path_index(route, lane))
+    return float(lat)
+
+
+@pytest.mark.parametrize("route,lane", [("right", 2), ("left", 0)])
+def test_fallback_stop_that_begins_at_a_turn_keeps_to_the_lane(route, lane):
+    # The traffic stops at 4 s, as the car reaches the turn at 8 m/s: the stop brakes through the curve.
+    drop_after_4s = lambda t, raw: None if t >= 4.0 else raw
+    ends = {}
+    for keep_lane in (True, False):
+        loop = run_until(make_loop(route=route, lane=lane, traffic_filter=drop_after_4s, fallback=FallbackSection(keep_lane=keep_lane)), 9.0)
+        try:
+            assert [s[2] for s in states(loop) if s[1] == "FALLBACK"] == ["TRAFFIC_STALE"]
+            assert loop.ecu.state[0] < 0.05
+            ends[keep_lane] = lateral_error(loop, route, lane)
+        finally:
+            loop.close()
+    assert abs(ends[True]) < 0.5  # stopped in its lane (3.5 m wide)
+    assert abs(ends[False]) > 2.0  # the held steering would have stopped it across the lane line
 
 
 def test_fallback_on_traffic_flagged_invalid_by_the_twin():

@@ -19,6 +19,8 @@ from vehicle_ctrl.runtime.config import load_config
 from vehicle_ctrl.runtime.controller import build_monitor
 from vehicle_ctrl.runtime.policy import load_policy
 from vehicle_ctrl import compiled as compiled_module
+from vehicle_ctrl.core.paths import get_path
+from vehicle_ctrl.safety.lane_keep import LaneKeepingSteer
 from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
 from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 
@@ -371,3 +373,20 @@ def test_warm_up_runs_both_graphs_past_the_jits_profiling_calls():
 
     Counting(MonitorConfig(backend="trace"))
     assert calls["one"] >= 3 and calls["grid"] >= 3
+
+
+def test_lane_keeping_steer_points_back_to_the_path_and_along_its_turns():
+    straight = LaneKeepingSteer(get_path("straight", 1), wheelbase=2.91)
+    x0 = float(get_path("straight", 1).points[0, 0])  # the lane centre, heading north (pi/2)
+    assert straight.steer(x0, -50.0, math.pi / 2, 8.0) == pytest.approx(0.0, abs=1e-9)
+    assert straight.steer(x0 - 1.0, -50.0, math.pi / 2, 8.0) < -0.02  # left of the lane: steer right
+    assert straight.steer(x0 + 1.0, -50.0, math.pi / 2, 8.0) > 0.02
+    assert straight.steer(x0, -50.0, math.pi / 2 + 0.2, 8.0) < -0.02  # heading left of it: steer right
+    # Past the path's end the pursuit point runs on along the last tangent: straight on.
+    assert straight.steer(x0, 70.0, math.pi / 2, 8.0) == pytest.approx(0.0, abs=1e-9)
+    # Where a turn begins within the lookahead, a car on the lane centre steers into it.
+    left, right = (LaneKeepingSteer(get_path(m, lane), wheelbase=2.91) for m, lane in (("left", 0), ("right", 2)))
+    assert left.steer(float(get_path("left", 0).points[0, 0]), -25.0, math.pi / 2, 6.0) > 0.05
+    assert right.steer(float(get_path("right", 2).points[0, 0]), -25.0, math.pi / 2, 6.0) < -0.05
+    with pytest.raises(ValueError):
+        LaneKeepingSteer(get_path("left", 0), wheelbase=0.0)

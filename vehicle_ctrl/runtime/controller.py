@@ -26,6 +26,7 @@ from ..can.codec import CanCodec
 from ..can.parser import EgoState, EgoStateReader
 from ..core.observation import ROUTE_TABLE, select_relevant
 from ..core.paths import get_path, path_index
+from ..safety.lane_keep import LaneKeepingSteer
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 from ..tomlconfig import ConfigError
@@ -89,6 +90,7 @@ class Controller:
         self.route = (config.route.movement, config.route.exit_lane)
         self.path_index = path_index(*self.route)
         self.path_length = get_path(*self.route).length
+        self.lane_keep = LaneKeepingSteer(get_path(*self.route), config.limits.wheelbase) if config.fallback.keep_lane else None
         self._path_tensor = torch.tensor(self.path_index)
         self.traffic: Traffic | None = None
         self._monitor_vehicles = (np.zeros((0, 4)), np.zeros((0, 2)))  # of the newest traffic message
@@ -255,11 +257,30 @@ class Controller:
         if state == State.ENGAGED:
             return self.planned
         if state == State.FALLBACK and not override:
-            # Latched controlled stop: steering held, deceleration built up through the jerk limit.
-            fb = self.config.fallback
-            decel = fb.emergency_decel if self.sm.reason == Reason.MONITOR_FALLBACK else fb.decel
-            target = fb.stop_hold if ego.valid and ego.v_x < 0.1 else decel
-            prev = self.sent if self.sent.enable else Command(ego.steer_meas, ego.a_x, True)
-            lim = self.limiter.apply(prev.steer, target, prev.steer, prev.accel, ego.v_x, self.tick_period)
-            return Command(prev.steer, lim.accel, True)
+            return self._fallback_command(ego)
         return Command(ego.steer_meas if ego.valid else 0.0, 0.0, False)
+
+    def _fallback_command(self, ego: EgoState) -> Command:
+        """Latched controlled stop: deceleration built up through the jerk limit, steering by cause.
+
+        A monitor fallback holds the steering of the monitor's last action, the
+        least violating one it found: steering back into the lane would undo
+        that choice (right_0 with the shipped policy: a collision at 1.78 m
+        where the held steering stops 2.61 m clear). Every other fallback (stale
+        or invalid traffic, missed deadline, NaN, route complete) comes without
+        a checked scene, and there the stop follows the route
+        (`LaneKeepingSteer`) while the pose is valid and the car moves, through
+        the same limiter chain as any command. Without a pose, or once stopped,
+        the steering is held.
+        """
+        fb = self.config.fallback
+        monitor_stop = self.sm.reason == Reason.MONITOR_FALLBACK
+        decel = fb.emergency_decel if monitor_stop else fb.decel
+        stopped = ego.valid and ego.v_x < 0.1
+        target = fb.stop_hold if stopped else decel
+        prev = self.sent if self.sent.enable else Command(ego.steer_meas, ego.a_x, True)
+        steer = prev.steer
+        if self.lane_keep is not None and ego.valid and not stopped and not monitor_stop:
+            steer = self.lane_keep.steer(ego.x, ego.y, ego.phi, ego.v_x)
+        lim = self.limiter.apply(steer, target, prev.steer, prev.accel, ego.v_x, self.tick_period)
+        return Command(lim.steer, lim.accel, True)
