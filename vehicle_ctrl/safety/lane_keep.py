@@ -1,13 +1,12 @@
 """Steering for the fallback stop: pure pursuit on the route's reference path.
 
 A latched stop that holds the steering angle it inherited brakes along the
-arc that angle draws: in a turn, or after a replacement that steered, that
-arc leaves the lane and can leave the road before the car stands (seen in
-right_2 with a trained policy: 6 m/s, held -0.14 rad, off the road at
-10.6 m). Where the ego pose is known, the stop follows the lane instead,
-as Autoware's minimum-risk manoeuvre stops on its planned path. Without a
-valid pose (the CAN input is what failed) there is no path to follow and
-the controller holds the steering, as Autoware's emergency stop does.
+arc that angle draws: where the stop begins at a turn, that arc leaves the
+lane (a stale-traffic stop at 8 m/s ended 2.7-4.5 m off the path). Where
+the ego pose is known, the stop follows the lane instead, as Autoware's
+minimum-risk manoeuvre stops on its planned path. Without a valid pose (the
+CAN input is what failed) there is no path to follow and the controller
+holds the steering, as Autoware's emergency stop does.
 """
 from __future__ import annotations
 
