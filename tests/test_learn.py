@@ -12,17 +12,19 @@ from gymnasium.utils.env_checker import check_env
 import vehicle_ctrl.learn  # noqa: F401  (registers the environment)
 from twin.cases import CaseVehicle
 from vehicle_ctrl.core import dynamics
+from vehicle_ctrl.core.predictor import predict_step as predictor_step
 from vehicle_ctrl.core.action import STEER_ENVELOPE
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
 from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
 from vehicle_ctrl.learn.export import export
-from vehicle_ctrl.learn.gcbf_mbpo import adapt_alpha
+from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, adapt_alpha
 from vehicle_ctrl.learn.networks import GaussianPolicy
 from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.runtime.policy import load_policy
+from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
 # ones (the default) are checked against eager mode and, in rollout workers, against the traced ones below.
@@ -312,19 +314,56 @@ def test_cpo_improves_its_objective_on_a_small_problem():
     assert errors[-1] < 0.5 * errors[0]
 
 
+def test_backup_constraint_is_the_monitors_backup_check():
+    """Training's backup constraint and the monitor's clearance agree pair by pair, so the policy learns what the monitor asks."""
+    monitor = GcbfMonitor(MonitorConfig(n_vehicles=8, check_road=False, backend="eager"))
+    pad = [80.0, 80.0, 0.0, 0.0]
+    scenes = [  # ego (v, 0, 0, x, y, phi) driving north; one crossing vehicle (x, y, v, phi); one follower
+        ([12.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2], [-15.0, -16.0, 6.0, 0.0]),  # too fast to stop short of the crossing car
+        ([3.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2], [-15.0, -16.0, 6.0, 0.0]),  # slow enough
+        ([8.0, 0.0, 0.1, 1.875, -30.0, math.pi / 2], [30.0, 9.0, 9.0, math.pi]),
+    ]
+    worst = []
+    for ego, crossing in scenes:
+        ego_t = torch.tensor(ego, dtype=torch.float64)
+        veh = torch.tensor([crossing, [ego[3], ego[4] - 12.0, 10.0, math.pi / 2]] + [pad] * 6, dtype=torch.float64)
+        routes = torch.zeros(8, 2, dtype=torch.float64)
+        action = torch.tensor([[0.05, -1.0]], dtype=torch.float64)
+        egos, vehs = [ego_t[None]], [veh[None]]
+        for _ in range(monitor.config.m):
+            egos.append(dynamics.step(egos[-1], action))
+            vehs.append(predictor_step(vehs[-1], routes[None]))
+        r = model.Rollout(torch.zeros(1, 3), torch.stack(egos, 1), torch.stack(vehs, 1), None, torch.zeros(1), routes[None])
+        tail = model.backup_constraints(r, monitor.config.m, model.BackupCheck())[0]
+        path = model.constraint_values(r)[0, 1:, :32].amax(0)
+        _, clear = monitor.margins(ego_t, action, veh, routes)
+        torch.testing.assert_close(torch.maximum(path, tail), clear[0])
+        assert float(tail[1]) == -1e3 and float(tail[9]) == -1e3  # the follower's pairs: braking is not to blame
+        worst.append(float(tail.max()))
+    assert worst[0] > 0.0 > worst[1]
+
+
+def test_backup_constraint_gradient_asks_to_slow_down():
+    ego = torch.tensor([[12.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2]], dtype=torch.float64, requires_grad=True)
+    veh = torch.tensor([[[-15.0, -16.0, 6.0, 0.0]] + [[80.0, 80.0, 0.0, 0.0]] * 7], dtype=torch.float64)
+    r = model.Rollout(torch.zeros(1, 0), ego[:, None], veh[:, None], None, torch.zeros(1), torch.zeros(1, 8, 2, dtype=torch.float64))
+    model.backup_constraints(r, 0, model.BackupCheck()).max().backward()
+    assert ego.grad[0, 0] > 0  # more speed, less clearance
+
+
 REQUIRED = {"case", "lam", "nu", "q", "r", "s", "A", "B", "kl", "step_fraction", "ep_return", "ep_violation", "ep_cost", "env_steps"}
 
 
-@pytest.mark.parametrize("algo", ["gcbf", "ada-gcbf", "mbpo", "cpo"])
-def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo):
-    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=FAST)
+@pytest.mark.parametrize("algo,backup_check", [("gcbf", False), ("gcbf", True), ("ada-gcbf", False), ("mbpo", False), ("cpo", False)])
+def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo, backup_check):
+    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=FAST, model_based=ModelBasedConfig(backup_check=backup_check))
     last = train(cfg, tmp_path, progress=False)
     rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and REQUIRED <= set(rows[-1]), set(REQUIRED) - set(rows[-1])
     assert (tmp_path / "config.json").exists() and list((tmp_path / "tb").iterdir())
     if algo == "ada-gcbf":
         assert "alpha" in last and last["alpha"] >= 0.1
-    resumed = train(TrainConfig(algo=algo, steps=600, steps_per_iter=200, env=FAST), tmp_path, resume=True, progress=False)
+    resumed = train(dataclasses.replace(cfg, steps=600), tmp_path, resume=True, progress=False)
     assert resumed["env_steps"] == 600 and resumed["iteration"] == 3
 
 

@@ -69,12 +69,16 @@ DEFAULT_POLICY = "models/gcbf_mbpo"
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.env import EnvConfig
+    from .learn.gcbf_mbpo import ModelBasedConfig
     from .learn.train import TrainConfig, train
 
     try:
         env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, failure_penalty=args.failure_penalty,
                         start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
-        cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env)
+        if args.backup_check and args.algo == "cpo":
+            raise ValueError("--backup-check needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts")
+        cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
+                          model_based=ModelBasedConfig(backup_check=args.backup_check))
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
@@ -240,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--failure-penalty", type=float, default=0.0, metavar="P",
                     help="subtract P from the reward of a step that ends in a collision, off the road or at a red light "
                          "(default 0, the paper's reward: every step costs, so an early end, a crash too, costs less)")
+    tr.add_argument("--backup-check", action="store_true",
+                    help="also constrain the policy so that a straight-line braking stop from each predicted state stays clear, "
+                         "the runtime monitor's backup check (ours, not the paper's; model-based algorithms)")
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)

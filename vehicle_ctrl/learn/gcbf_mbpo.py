@@ -11,6 +11,9 @@ Per iteration, from the sampled states s_t:
              infeasible, backtracking line search);
   critic     V regressed on discounted returns, learning rate annealed 8e-5 -> 8e-6.
 Adaptive alpha: xi = mean_t sum_i [J_i]^+; if xi > xi_c: alpha <- alpha + beta xi.
+`backup_check` (ours, `--backup-check`) adds the runtime monitor's backup-stop
+clearance to the J_i: from s_{t+m} a straight-line stop must stay clear of
+every vehicle, as the monitor asks of every action it passes.
 The objective is the same m-step return for all three, so the comparison
 isolates the constraint.
 """
@@ -40,6 +43,7 @@ class ModelBasedConfig:
     critic_lr_end: float = 8e-6  # paper
     critic_epochs: int = 20
     critic_batch: int = 256
+    backup_check: bool = False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -97,13 +101,16 @@ class ModelBasedLearner:
         return model.rollout(self.policy.mean, ms, self.horizon)
 
     def _constraint(self, r: model.Rollout) -> torch.Tensor:
-        return model.pointwise_constraints(r) if self.cfg.variant == "mbpo" else model.gcbf_constraints(r, self.alpha, self.cfg.m)
+        j = model.pointwise_constraints(r) if self.cfg.variant == "mbpo" else model.gcbf_constraints(r, self.alpha, self.cfg.m)
+        if self.cfg.backup_check:
+            j = torch.cat([j, model.backup_constraints(r, self.cfg.m, model.BackupCheck())], dim=-1)
+        return j
 
     def _objective(self, r: model.Rollout) -> torch.Tensor:
         """m-step model return plus the discounted critic value at s_m (mbpo's longer rollout is cut at m)."""
         m = self.cfg.m
         final_obs = r.final_obs if r.rewards.shape[1] == m else r.observation_at(m)
-        head = model.Rollout(r.rewards[:, :m], r.egos[:, : m + 1], r.vehicles[:, : m + 1], final_obs, r.path)
+        head = model.Rollout(r.rewards[:, :m], r.egos[:, : m + 1], r.vehicles[:, : m + 1], final_obs, r.path, r.routes)
         return model.discounted_return(head, self.critic(final_obs).squeeze(-1), self.cfg.gamma)
 
     def update(self, batch, progress: float) -> dict:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..core import constraints, dynamics, predictor
+from ..core import backup, constraints, dynamics, predictor
 from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from ..core.observation import build_observation, speed_error
 from ..core.paths import PathTracker
@@ -27,6 +27,7 @@ class Rollout:
     vehicles: torch.Tensor  # [B, H + 1, 8, 4]
     final_obs: torch.Tensor  # [B, 41]: observation at s_H, for the critic
     path: torch.Tensor  # [B] reference path index
+    routes: torch.Tensor  # [B, 8, 2] the vehicles' predictor route descriptors
 
     def observation_at(self, k: int) -> torch.Tensor:
         """The policy/critic observation at step k of the rollout: [B, 41]."""
@@ -59,7 +60,7 @@ def rollout(policy_mean, model_states: torch.Tensor, horizon: int) -> Rollout:
         egos.append(ego)
         vehs.append(veh)
     final_obs, _, _ = _observe(ego, path, veh)
-    return Rollout(torch.stack(rewards, 1), torch.stack(egos, 1), torch.stack(vehs, 1), final_obs, path)
+    return Rollout(torch.stack(rewards, 1), torch.stack(egos, 1), torch.stack(vehs, 1), final_obs, path, routes)
 
 
 def constraint_values(r: Rollout, d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
@@ -76,6 +77,35 @@ def gcbf_constraints(r: Rollout, alpha: float, m: int) -> torch.Tensor:
 def pointwise_constraints(r: Rollout) -> torch.Tensor:
     """The MBPO baseline's max_k h_i(s_{t+k}), k = 1..H: [B, 34]."""
     return constraint_values(r)[:, 1:].amax(dim=1)
+
+
+@dataclass(frozen=True)
+class BackupCheck:
+    """The runtime monitor's backup-braking check as a training constraint (ours, not the paper's; the monitor's defaults)."""
+
+    horizon: float = 3.0  # s
+    points: int = 6
+    decel: float = 4.0  # m/s^2
+    delay: float = 0.3  # s before the brakes act
+
+    def taus(self, dtype: torch.dtype) -> torch.Tensor:
+        return torch.linspace(self.horizon / self.points, self.horizon, self.points, dtype=dtype)
+
+
+def backup_constraints(r: Rollout, m: int, check: BackupCheck, d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
+    """max over the braking tail of h_i, braking in a straight line from s_{t+m}: [B, 32] (h <= 0: a stop stays clear).
+
+    What the monitor asks of every action it passes, so a policy that keeps
+    this feasible leaves the monitor nothing to latch a fallback for.
+    Followers (behind the ego, heading its way) count as clear, as there.
+    """
+    taus = check.taus(r.egos.dtype)
+    delay_time, braking_time = backup.braking_times(taus, check.delay)
+    x, y, phi = backup.braking_poses(r.egos[:, m], delay_time, braking_time, check.decel)  # [B, T]
+    veh = predictor.predict_closed_form(r.vehicles[:, m].unsqueeze(1), r.routes.unsqueeze(1), taus)  # [B, T, 8, 4]
+    h = (d_safe - constraints.pair_distances_xy(x, y, phi, veh)).amax(dim=1)  # [B, 32]
+    follower = backup.followers(r.egos[:, 0], r.vehicles[:, m]).repeat(1, 4)  # pair-major, as the constraints
+    return torch.where(follower, torch.full_like(h, -1e3), h)
 
 
 def discounted_return(r: Rollout, final_value: torch.Tensor, gamma: float) -> torch.Tensor:

@@ -65,7 +65,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..core import constraints, dynamics, predictor
+from ..core import backup, constraints, dynamics, predictor
 from .. import compiled
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
 from . import MONITOR_BACKENDS
@@ -143,8 +143,7 @@ class GcbfMonitor:
         self.decay = (1.0 - config.alpha) ** config.m
         self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
         # The braking tail's time split, fixed per monitor: before the brakes act, and braking [1, T].
-        self._delay_time = self.taus.clamp(max=config.backup_delay)[None, :]
-        self._braking_time = (self.taus - config.backup_delay).clamp(min=0.0)[None, :]
+        self._delay_time, self._braking_time = backup.braking_times(self.taus, config.backup_delay)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self.backend = config.backend
         try:
@@ -238,13 +237,13 @@ class GcbfMonitor:
         future_veh = predictor.predict(vehicles, routes, c.m, c.dt)  # [m, N, 4]
         poses, veh = [traj[..., 3], traj[..., 4], traj[..., 5]], torch.cat([vehicles.unsqueeze(0), future_veh])
         if c.backup_horizon > 0:
-            tail = self._backup_poses(traj[:, -1])  # 3 x [K, T]
+            tail = backup.braking_poses(traj[:, -1], self._delay_time, self._braking_time, c.backup_decel)  # 3 x [K, T]
             poses = [torch.cat([p, q], dim=1) for p, q in zip(poses, tail)]
             veh = torch.cat([veh, predictor.predict_closed_form(future_veh[-1], routes, self.taus)])
         h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
         worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
-            follower = self._followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
+            follower = backup.followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
             tail_h = torch.where(follower, torch.full_like(worst, -1e3), h_veh[:, c.m + 1:].amax(dim=1))
             worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
@@ -257,22 +256,6 @@ class GcbfMonitor:
         is larger; [K, C] the worst path value alone)."""
         path = h[:, 1:].amax(dim=1)
         return torch.maximum(h[:, -1] - self.decay * h[:, 0], path), path
-
-    def _backup_poses(self, s_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Poses (x, y, phi) [K, T] while braking to a stop in a straight line from s_{t+m}."""
-        c = self.config
-        v0 = s_m[:, 0:1].clamp(min=0.0)
-        tt = torch.minimum(self._braking_time, v0 / c.backup_decel)  # [K, T] braking time, up to the stop
-        travel = v0 * self._delay_time + v0 * tt - 0.5 * c.backup_decel * tt * tt
-        phi = s_m[:, 5:6]
-        return s_m[:, 3:4] + torch.cos(phi) * travel, s_m[:, 4:5] + torch.sin(phi) * travel, phi.expand_as(travel)
-
-    @staticmethod
-    def _followers(ego: torch.Tensor, veh_m: torch.Tensor) -> torch.Tensor:
-        """[N]: behind the ego and heading within 60 degrees of it (braking cannot be blamed for them)."""
-        rel_x, rel_y = veh_m[:, 0] - ego[3], veh_m[:, 1] - ego[4]
-        behind = rel_x * torch.cos(ego[5]) + rel_y * torch.sin(ego[5]) < 0
-        return behind & (torch.cos(veh_m[:, 3] - ego[5]) > 0.5)
 
     def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
         """Decide on the policy's physical action (front wheel angle, accel) for the current state.

@@ -1,0 +1,33 @@
+"""The backup stop: braking to a standstill in a straight line, and who braking cannot be blamed for.
+
+One model for the runtime monitor's backup-braking check and for the
+training constraint that asks the same of the policy (`--backup-check`), so
+that what the policy learns to keep possible is what the monitor demands.
+Batched over any leading dimensions.
+"""
+from __future__ import annotations
+
+import torch
+
+
+def braking_times(taus: torch.Tensor, delay: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each instant of `taus` [T] split into (time before the brakes act, time braking), each [1, T]."""
+    return taus.clamp(max=delay)[None, :], (taus - delay).clamp(min=0.0)[None, :]
+
+
+def braking_poses(s_m: torch.Tensor, delay_time: torch.Tensor, braking_time: torch.Tensor,
+                  decel: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Poses (x, y, phi), each [B, T], of ego states s_m [B, 6] braking at `decel` in a straight line, up to the stop."""
+    v0 = s_m[:, 0:1].clamp(min=0.0)
+    tt = torch.minimum(braking_time, v0 / decel)
+    travel = v0 * delay_time + v0 * tt - 0.5 * decel * tt * tt
+    phi = s_m[:, 5:6]
+    return s_m[:, 3:4] + torch.cos(phi) * travel, s_m[:, 4:5] + torch.sin(phi) * travel, phi.expand_as(travel)
+
+
+def followers(ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
+    """[..., N]: vehicles [..., N, 4] behind the ego [..., 6] heading within 60 degrees of it."""
+    rel_x, rel_y = vehicles[..., 0] - ego[..., 3, None], vehicles[..., 1] - ego[..., 4, None]
+    phi = ego[..., 5, None]
+    behind = rel_x * torch.cos(phi) + rel_y * torch.sin(phi) < 0
+    return behind & (torch.cos(vehicles[..., 3] - phi) > 0.5)
