@@ -2,6 +2,8 @@
 import dataclasses
 import json
 import math
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -290,6 +292,14 @@ def test_adaptive_alpha_rule():
     assert adapt_alpha(0.1, 0.5, 0.3, 1e-3) == pytest.approx(0.1005)
     assert adapt_alpha(0.1, 0.2, 0.3, 1e-3) == 0.1
     assert adapt_alpha(0.9999, 500.0, 0.3, 1e-3) == 1.0
+
+
+def test_train_cli_refuses_a_bad_tolerance_and_backup_check_for_cpo(tmp_path):
+    for extra in (["--constraint-tolerance", "-1"], ["--algo", "cpo", "--backup-check"]):
+        res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "train", *extra, "--out", str(tmp_path / "run")],
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2 and ("constraint_tolerance" in res.stderr or "--backup-check" in res.stderr), res.stderr
+    assert not (tmp_path / "run").exists()
 
 
 def test_cpo_improves_its_objective_on_a_small_problem():

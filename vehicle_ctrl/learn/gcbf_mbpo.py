@@ -48,6 +48,8 @@ class ModelBasedConfig:
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
             raise ValueError(f"variant must be gcbf, ada-gcbf or mbpo, got {self.variant!r}")
+        if not 0.0 <= self.constraint_tolerance < 10.0:
+            raise ValueError(f"constraint_tolerance must be in [0, 10), got {self.constraint_tolerance}")
 
 
 def adapt_alpha(alpha: float, xi: float, xi_tolerance: float, rate: float) -> float:
