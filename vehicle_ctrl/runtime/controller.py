@@ -265,7 +265,7 @@ class Controller:
 
         A monitor fallback holds the steering of the monitor's last action, the
         least violating one it found: steering back into the lane would undo
-        that choice (right_0 with the shipped policy: a collision at 1.78 m
+        that choice (right_0 with the 2026-12-12 policy: a collision at 1.78 m
         where the held steering stops 2.61 m clear). Every other fallback (stale
         or invalid traffic, missed deadline, NaN, route complete) comes without
         a checked scene, and there the stop follows the route
