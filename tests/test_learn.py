@@ -344,7 +344,7 @@ def test_backup_constraint_is_the_monitors_backup_check():
             egos.append(dynamics.step(egos[-1], action))
             vehs.append(predictor_step(vehs[-1], routes[None]))
         r = model.Rollout(torch.zeros(1, 3), torch.stack(egos, 1), torch.stack(vehs, 1), None, torch.zeros(1), routes[None])
-        tail = model.backup_constraints(r, monitor.config.m, model.BackupCheck())[0]
+        tail = model.backup_constraints(r, monitor.config.m)[0]
         path = model.constraint_values(r)[0, 1:, :32].amax(0)
         _, clear = monitor.margins(ego_t, action, veh, routes)
         torch.testing.assert_close(torch.maximum(path, tail), clear[0])
@@ -357,7 +357,7 @@ def test_backup_constraint_gradient_asks_to_slow_down():
     ego = torch.tensor([[12.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2]], dtype=torch.float64, requires_grad=True)
     veh = torch.tensor([[[-15.0, -16.0, 6.0, 0.0]] + [[80.0, 80.0, 0.0, 0.0]] * 7], dtype=torch.float64)
     r = model.Rollout(torch.zeros(1, 0), ego[:, None], veh[:, None], None, torch.zeros(1), torch.zeros(1, 8, 2, dtype=torch.float64))
-    model.backup_constraints(r, 0, model.BackupCheck()).max().backward()
+    model.backup_constraints(r, 0).max().backward()
     assert ego.grad[0, 0] > 0  # more speed, less clearance
 
 

@@ -7,7 +7,25 @@ Batched over any leading dimensions.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
+
+
+@dataclass(frozen=True)
+class BackupStop:
+    """The backup stop's parameters: the monitor's defaults and the training constraint's."""
+
+    horizon: float = 3.0  # s; 0 disables the monitor's backup-braking check
+    points: int = 6
+    decel: float = 4.0  # m/s^2
+    delay: float = 0.3  # s before the braking acts (actuator lag and transport delay of the car)
+
+
+def instants(horizon: float, points: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """The `points` instants [T] up to `horizon` at which the stop is checked."""
+    n = max(points, 1)
+    return torch.linspace(horizon / n, horizon, n, dtype=dtype)
 
 
 def braking_times(taus: torch.Tensor, delay: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -105,7 +105,7 @@ class ModelBasedLearner:
     def _constraint(self, r: model.Rollout) -> torch.Tensor:
         j = model.pointwise_constraints(r) if self.cfg.variant == "mbpo" else model.gcbf_constraints(r, self.alpha, self.cfg.m)
         if self.cfg.backup_check:
-            j = torch.cat([j, model.backup_constraints(r, self.cfg.m, model.BackupCheck())], dim=-1)
+            j = torch.cat([j, model.backup_constraints(r, self.cfg.m)], dim=-1)
         return j
 
     def _objective(self, r: model.Rollout) -> torch.Tensor:

@@ -79,27 +79,14 @@ def pointwise_constraints(r: Rollout) -> torch.Tensor:
     return constraint_values(r)[:, 1:].amax(dim=1)
 
 
-@dataclass(frozen=True)
-class BackupCheck:
-    """The runtime monitor's backup-braking check as a training constraint (ours, not the paper's; the monitor's defaults)."""
-
-    horizon: float = 3.0  # s
-    points: int = 6
-    decel: float = 4.0  # m/s^2
-    delay: float = 0.3  # s before the brakes act
-
-    def taus(self, dtype: torch.dtype) -> torch.Tensor:
-        return torch.linspace(self.horizon / self.points, self.horizon, self.points, dtype=dtype)
-
-
-def backup_constraints(r: Rollout, m: int, check: BackupCheck, d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
+def backup_constraints(r: Rollout, m: int, check: backup.BackupStop = backup.BackupStop(), d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
     """max over the braking tail of h_i, braking in a straight line from s_{t+m}: [B, 32] (h <= 0: a stop stays clear).
 
     What the monitor asks of every action it passes, so a policy that keeps
     this feasible leaves the monitor nothing to latch a fallback for.
     Followers (behind the ego, heading its way) count as clear, as there.
     """
-    taus = check.taus(r.egos.dtype)
+    taus = backup.instants(check.horizon, check.points, r.egos.dtype)
     delay_time, braking_time = backup.braking_times(taus, check.delay)
     x, y, phi = backup.braking_poses(r.egos[:, m], delay_time, braking_time, check.decel)  # [B, T]
     veh = predictor.predict_closed_form(r.vehicles[:, m].unsqueeze(1), r.routes.unsqueeze(1), taus)  # [B, T, 8, 4]

@@ -89,8 +89,9 @@ class Controller:
         self.sm = StateMachine()
         self.route = (config.route.movement, config.route.exit_lane)
         self.path_index = path_index(*self.route)
-        self.path_length = get_path(*self.route).length
-        self.lane_keep = LaneKeepingSteer(get_path(*self.route), config.limits.wheelbase) if config.fallback.keep_lane else None
+        path = get_path(*self.route)
+        self.path_length = path.length
+        self.lane_keep = LaneKeepingSteer(path, config.limits.wheelbase) if config.fallback.keep_lane else None
         self._path_tensor = torch.tensor(self.path_index)
         self.traffic: Traffic | None = None
         self._monitor_vehicles = (np.zeros((0, 4)), np.zeros((0, 2)))  # of the newest traffic message

@@ -28,21 +28,21 @@ class LaneKeepingSteer:
         self.min_lookahead = min_lookahead
         self.lookahead_time = lookahead_time
 
-    def target(self, x: float, y: float, v: float) -> tuple[float, float, float]:
-        """The pursuit point (x, y) and its lookahead distance; past the path's end, on its last tangent."""
+    def target(self, x: float, y: float, v: float) -> tuple[float, float]:
+        """The pursuit point (x, y); past the path's end, on its last tangent."""
         p = self.path
         lookahead = max(self.min_lookahead, abs(v) * self.lookahead_time)
         nearest = int(np.argmin((p.points[:, 0] - x) ** 2 + (p.points[:, 1] - y) ** 2))
         s = p.s[nearest] + lookahead
         if s <= p.length:
             i = min(int(np.searchsorted(p.s, s)), len(p.s) - 1)
-            return float(p.points[i, 0]), float(p.points[i, 1]), lookahead
+            return float(p.points[i, 0]), float(p.points[i, 1])
         beyond = s - p.length
         return (float(p.points[-1, 0] + beyond * math.cos(p.heading[-1])),
-                float(p.points[-1, 1] + beyond * math.sin(p.heading[-1])), lookahead)
+                float(p.points[-1, 1] + beyond * math.sin(p.heading[-1])))
 
     def steer(self, x: float, y: float, phi: float, v: float) -> float:
-        tx, ty, _ = self.target(x, y, v)
+        tx, ty = self.target(x, y, v)
         chord = max(math.hypot(tx - x, ty - y), 1e-6)
         alpha = math.atan2(ty - y, tx - x) - phi
         return math.atan(2.0 * self.wheelbase * math.sin(alpha) / chord)

@@ -84,10 +84,10 @@ class MonitorConfig:
     accel_candidates: int = 7
     n_vehicles: int = 16
     check_road: bool = True
-    backup_horizon: float = 3.0  # s; 0 disables the backup-braking check
-    backup_points: int = 6
-    backup_decel: float = 4.0  # m/s^2
-    backup_delay: float = 0.3  # s before the braking acts (actuator lag and transport delay of the car)
+    backup_horizon: float = backup.BackupStop.horizon  # s; 0 disables the backup-braking check
+    backup_points: int = backup.BackupStop.points
+    backup_decel: float = backup.BackupStop.decel  # m/s^2
+    backup_delay: float = backup.BackupStop.delay  # s before the braking acts (actuator lag and transport delay of the car)
     backend: str = "trace"  # trace | compile (AOTInductor package, see vehicle_ctrl/compiled.py: about 5x faster, needs g++) | eager
 
     def __post_init__(self) -> None:
@@ -141,7 +141,7 @@ class GcbfMonitor:
         self.brake_rows = torch.nonzero(self.grid[:, 1] == lo).flatten()
         self.norm = torch.tensor([1.0 / scaling.steer_scale, 2.0 / (hi - lo)], dtype=torch.float64)
         self.decay = (1.0 - config.alpha) ** config.m
-        self.taus = torch.linspace(config.backup_horizon / max(config.backup_points, 1), config.backup_horizon, max(config.backup_points, 1), dtype=torch.float64)
+        self.taus = backup.instants(config.backup_horizon, config.backup_points)
         # The braking tail's time split, fixed per monitor: before the brakes act, and braking [1, T].
         self._delay_time, self._braking_time = backup.braking_times(self.taus, config.backup_delay)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
