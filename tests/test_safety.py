@@ -164,6 +164,23 @@ def test_fallback_brakes_when_nothing_passes(monitor):
     assert verdict.worst_constraint.startswith("veh0/")
 
 
+@pytest.mark.parametrize("lateral", [3.3, 3.45])
+def test_just_inside_the_margin_a_car_beside_is_steered_away_from_not_a_latched_stop(monitor, lateral):
+    # A car in the next lane, level with the ego, 3.3-3.45 m centre to centre: inside the 3.5 m
+    # training margin, clear of the 2.5 m violation distance (an overtake ends here). No action
+    # reaches h <= 0 within 0.1 s, so a path check of h <= 0 would fail every candidate and
+    # latch the fallback. Held to "no deeper than now", steering away passes or yields.
+    beside = np.array([[5.625 + lateral, -40.0, 5.0, NORTH]])
+    toward = monitor.check(_ego(5.0), (-0.1, 0.0), beside, np.array([STRAIGHT_N]))
+    assert toward.verdict in (REPLACED, YIELDED) and toward.proposed_margin > 0.0
+    assert toward.action[0] > 0.0 and toward.margin <= 0.0  # away from the car beside, not a latched stop
+    ego, veh = torch.tensor(_ego(5.0), dtype=torch.float64), torch.tensor(beside, dtype=torch.float64)
+    for _ in range(monitor.config.m):
+        ego = dynamics.step(ego, torch.tensor(toward.action, dtype=torch.float64))
+        veh = predictor.predict_step(veh, torch.tensor([STRAIGHT_N], dtype=torch.float64))
+    assert float(constraints.pair_distances(ego, veh).min()) > lateral  # the distance grew
+
+
 @pytest.mark.parametrize("bad", [(math.nan, 0.0), (0.0, math.inf), (0.9, 0.0), (0.0, -9.0)])
 def test_nan_or_out_of_range_actions_never_pass(monitor, bad):
     verdict = monitor.check(_ego(5.0), bad, np.zeros((0, 4)), np.zeros((0, 2)))

@@ -85,6 +85,8 @@ def backup_constraints(r: Rollout, m: int, check: backup.BackupStop = backup.Bac
     What the monitor asks of every action it passes, so a policy that keeps
     this feasible leaves the monitor nothing to latch a fallback for.
     Followers (behind the ego, heading its way) count as clear, as there.
+    Where the car already is inside the margin, the monitor asks only for
+    no deeper than now; training keeps h <= 0, which asks the policy out.
     """
     taus = backup.instants(check.horizon, check.points, r.egos.dtype)
     delay_time, braking_time = backup.braking_times(taus, check.delay)

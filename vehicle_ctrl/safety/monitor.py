@@ -4,7 +4,15 @@ For a candidate action u, the ego model and the surrounding-vehicle
 predictor are rolled out m steps with u held constant, and the candidate
 passes when, for every constraint h_i (h <= 0 safe),
 
-    h_i(s_{t+m}) <= (1 - alpha)^m h_i(s_t)   and   h_i(s_{t+k}) <= 0, k = 1..m.
+    h_i(s_{t+m}) <= (1 - alpha)^m h_i(s_t)   and   h_i(s_{t+k}) <= max(h_i(s_t), 0), k = 1..m.
+
+The path term asks each step to be safe, or, where the car already is
+inside the margin (h_i(s_t) > 0: a car 3.3 m beside it at the end of an
+overtake, still clear of the 2.5 m violation distance), no deeper than now;
+the GCBF term then asks the margin back at its rate. A path term of
+h <= 0 there asked the impossible (no action leaves the margin in 0.1 s),
+failed every candidate and latched the fallback beside a car that was
+never a danger (right_2 of the typical cases; docs/design-notes.md).
 
 Why hold the action instead of rolling the policy out on predicted states:
 the held action is exactly what the controller will send until the next
@@ -17,8 +25,8 @@ The policy's action is checked first, alone: if it passes it is kept, and
 that is all most decisions need. Else a fixed grid of candidates is
 evaluated in one batched pass: the passing candidate closest to the
 policy's action (in normalised action units) replaces it. If none passes
-but a braking candidate stays clear (h <= 0 on the m steps and the braking
-tail, the GCBF rate term left out), the monitor yields: it brakes, steering
+but a braking candidate stays clear (the path term on the m steps and the
+braking tail, the GCBF rate term left out), the monitor yields: it brakes, steering
 as close to the policy as it can, without the latched fallback. Only if no
 braking candidate stays clear is the one with the least violation the
 fallback.
@@ -42,11 +50,11 @@ on once it has passed.
 Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
 at `backup_decel` in a straight line, the vehicle constraints must hold
-(h <= 0) at `backup_points` instants up to `backup_horizon`, against the
-closed-form predictor. The GCBF condition alone, with its 0.3 s horizon,
-only limits the closing rate relative to the current distance; it cannot
-see a crossing vehicle that is 2 s away, and would leave the car nothing
-but a too-late fallback. Vehicles behind the ego moving its way are left
+(the path term: h <= 0, or no deeper than now) at `backup_points` instants
+up to `backup_horizon`, against the closed-form predictor. The GCBF
+condition alone, with its 0.3 s horizon, only limits the closing rate
+relative to the current distance; it cannot see a crossing vehicle that is
+2 s away, and would leave the car nothing but a too-late fallback. Vehicles behind the ego moving its way are left
 out of this check: braking cannot be blamed for a follower.
 
 The monitor checks the `n_vehicles` nearest vehicles, not only the
@@ -218,10 +226,11 @@ class GcbfMonitor:
                 routes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 2 road)].
 
-        The full check is the GCBF condition, h <= 0 on the m steps and the
-        braking tail; the clearance drops the GCBF rate term (h <= 0 on the
-        m steps and the tail only): whether the car stays clear, not whether
-        the distance shrinks slowly enough.
+        The full check is the GCBF condition and the path term (h <= max(h
+        now, 0)) on the m steps and the braking tail; the clearance drops the
+        GCBF rate term (the path term only): whether the car stays clear (or
+        no deeper in the margin than now), not whether the distance shrinks
+        slowly enough.
 
         Every instant the check looks at (now, the m predicted steps, the
         braking tail) goes through one vehicle-constraint evaluation: the
@@ -244,7 +253,8 @@ class GcbfMonitor:
         worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
             follower = backup.followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
-            tail_h = torch.where(follower, torch.full_like(worst, -1e3), h_veh[:, c.m + 1:].amax(dim=1))
+            tail = h_veh[:, c.m + 1:].amax(dim=1) - h_veh[:, 0].clamp(min=0.0)  # no deeper than now, as the path
+            tail_h = torch.where(follower, torch.full_like(worst, -1e3), tail)
             worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
             road_worst, road_clear = self._gcbf_worst(constraints.road_constraints(traj))
@@ -252,9 +262,9 @@ class GcbfMonitor:
         return worst, clear
 
     def _gcbf_worst(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """[K, 1 + m, C] (now, then the path) -> ([K, C] the GCBF value or the worst path value, whichever
-        is larger; [K, C] the worst path value alone)."""
-        path = h[:, 1:].amax(dim=1)
+        """[K, 1 + m, C] (now, then the path) -> ([K, C] the GCBF value or the path term, whichever
+        is larger; [K, C] the path term alone: the worst path value over max(h now, 0))."""
+        path = h[:, 1:].amax(dim=1) - h[:, 0].clamp(min=0.0)
         return torch.maximum(h[:, -1] - self.decay * h[:, 0], path), path
 
     def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
