@@ -108,3 +108,33 @@ def test_failure_penalty_lands_on_the_failing_step_only():
         e.close()
     with pytest.raises(ValueError, match="failure_penalty"):
         EnvConfig(failure_penalty=-1.0)
+
+
+def test_slow_leader_is_hit_by_a_car_that_drives_on_and_never_by_one_that_follows():
+    # A slow vehicle just ahead in the ego's lane (three of the typical cases): cruising at the start
+    # speed (6-8 m/s) runs into it, braking to its speed at 3 m/s^2 and following never does.
+    e = IntersectionEnv(EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace", slow_leaders=1.0, start_v=(6.0, 8.0)),
+                        route=("left", 1))
+    try:
+        runs = {}
+        for mode in ("cruise", "follow"):
+            outcomes, speeds = [], []
+            for ep in range(8):
+                _, info = e.reset(seed=70 + ep)
+                speeds.append(info["slow_leader"])
+                for _ in range(60):
+                    brake = mode == "follow" and float(e.state[0]) > (speeds[-1] or 0.0)
+                    _, _, term, trunc, info = e.step(np.array([0.0, (-3.0 + 1.0) / 3.0 if brake else 1.0 / 3.0], dtype=np.float32))
+                    if term or trunc:
+                        break
+                outcomes.append(info["outcome"])
+            runs[mode] = outcomes
+            drawn = [v for v in speeds if v is not None]
+            assert len(drawn) >= 6 and all(conflicts.LEADER_SPEED_RANGE[0] <= v <= conflicts.LEADER_SPEED_RANGE[1] for v in drawn)
+        assert runs["cruise"].count("collision") >= 5, runs
+        assert "collision" not in runs["follow"], runs
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="slow_leaders"):
+        EnvConfig(slow_leaders=-0.1)
+

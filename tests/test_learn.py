@@ -294,11 +294,12 @@ def test_adaptive_alpha_rule():
     assert adapt_alpha(0.9999, 500.0, 0.3, 1e-3) == 1.0
 
 
-def test_train_cli_refuses_a_bad_tolerance_and_backup_check_for_cpo(tmp_path):
-    for extra in (["--constraint-tolerance", "-1"], ["--algo", "cpo", "--backup-check"]):
+def test_train_cli_refuses_a_bad_tolerance_or_share_and_backup_check_for_cpo(tmp_path):
+    for extra, says in ((["--constraint-tolerance", "-1"], "constraint_tolerance"), (["--algo", "cpo", "--backup-check"], "--backup-check"),
+                        (["--slow-leaders", "1.5"], "slow_leaders")):
         res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "train", *extra, "--out", str(tmp_path / "run")],
                              capture_output=True, text=True, timeout=120)
-        assert res.returncode == 2 and ("constraint_tolerance" in res.stderr or "--backup-check" in res.stderr), res.stderr
+        assert res.returncode == 2 and says in res.stderr, res.stderr
     assert not (tmp_path / "run").exists()
 
 

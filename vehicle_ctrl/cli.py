@@ -73,7 +73,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.train import TrainConfig, train
 
     try:
-        env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, failure_penalty=args.failure_penalty,
+        env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, slow_leaders=args.slow_leaders,
+                        failure_penalty=args.failure_penalty,
                         start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
         if args.backup_check and args.algo == "cpo":
@@ -94,7 +95,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .learn.env import EnvConfig
 
     try:
-        config = EnvConfig(conflicts=args.conflicts)
+        config = EnvConfig(conflicts=args.conflicts, slow_leaders=args.slow_leaders)
     except ValueError as exc:
         print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
         return 2
@@ -242,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--conflicts", type=float, default=0.0, metavar="SHARE",
                     help="share of episodes with one vehicle timed to cut across the ego's path without yielding, "
                          "as in the typical cases (default 0)")
+    tr.add_argument("--slow-leaders", type=float, default=0.0, metavar="SHARE",
+                    help="share of episodes with a slow vehicle (2-4 m/s) just ahead in the ego's lane, as in three "
+                         "of the typical cases (default 0)")
     tr.add_argument("--failure-penalty", type=float, default=0.0, metavar="P",
                     help="subtract P from the reward of a step that ends in a collision, off the road or at a red light "
                          "(default 0, the paper's reward: every step costs, so an early end, a crash too, costs less)")
@@ -260,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=1000)
     ev.add_argument("--conflicts", type=float, default=0.0, metavar="SHARE",
                     help="evaluate with that share of episodes holding a vehicle that cuts across (see train --conflicts)")
+    ev.add_argument("--slow-leaders", type=float, default=0.0, metavar="SHARE",
+                    help="evaluate with that share of episodes holding a slow vehicle ahead (see train --slow-leaders)")
     ev.set_defaults(func=_cmd_evaluate)
     ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
     ex.add_argument("checkpoint")

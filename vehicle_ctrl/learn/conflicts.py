@@ -1,4 +1,4 @@
-"""Conflicting vehicles for training: randomised versions of the typical cases' aggressive vehicles.
+"""Vehicles for training: randomised versions of the typical cases' aggressive vehicles and slow leaders.
 
 In the held-green random traffic every vehicle keeps the rules, so a policy
 trained there never meets what each typical case is built around: a vehicle
@@ -10,6 +10,12 @@ the ego's own lane excepted), timed to reach the first point where the two
 paths meet at about the time the ego would, give or take `ARRIVAL_SPREAD_S`.
 Where the paths meet is found once per pair of routes, from the ego's
 reference path and the predictor's path of the other vehicle.
+
+Three of the nine cases put a slow vehicle (2.5-3 m/s) just ahead of the
+ego in its own lane, turning as it does. Random traffic at the target speed
+almost never does, and a policy that never met one overtakes it and cuts
+back in beside it (the cases' fallback stops). With `EnvConfig.slow_leaders`
+= p, a share p of the episodes gets one (`draw_slow_leader`).
 """
 from __future__ import annotations
 
@@ -30,6 +36,9 @@ MEET_DISTANCE = 3.0  # m between path points: the paths cross or merge there (a 
 SPEED_RANGE = (6.0, 11.0)  # m/s of the conflicting vehicle (the cases use 8 and 10)
 ARRIVAL_SPREAD_S = 1.5  # its arrival at the meeting point, uniform within this of the ego's
 START_RANGE = (3.0, 95.0)  # m before its stop line where it may start (the approach lanes are 100 m)
+LEADER_SPEED_RANGE = (2.0, 4.0)  # m/s of a slow leader (the cases use 2.5 and 3)
+LEADER_EXTRA_GAP = (0.0, 8.0)  # m drawn on top of the gap a braking ego needs (the cases leave about 3 m more)
+VEHICLE_LENGTH = 4.8  # m, as the twin's vehicles
 
 
 @dataclass(frozen=True)
@@ -85,6 +94,23 @@ def draw_conflict(rng: np.random.Generator, route: tuple[str, int], ego_s: float
     if not START_RANGE[0] <= start <= START_RANGE[1]:
         return None  # it would have to start inside the junction or beyond its approach: no conflict this episode
     return CaseVehicle(id=vid, approach=approach, movement=movement, s=round(start, 2), v=round(v, 2), aggressive=True)
+
+
+def draw_slow_leader(rng: np.random.Generator, movement: str, ego_y: float, ego_v: float, vid: str) -> CaseVehicle | None:
+    """A slow vehicle ahead of an ego at `ego_y` (its approach, the south arm) in its own lane, or None.
+
+    It keeps the rules (SUMO drives it, capped at its speed) and takes the
+    ego's movement. The centre gap leaves the ego room to brake down to the
+    leader's speed at 3 m/s^2 after 0.5 s, plus two metres, plus a random
+    extra: each episode can be driven without a collision, by following.
+    """
+    v = float(rng.uniform(*LEADER_SPEED_RANGE))
+    closing = max(ego_v - v, 0.0)
+    gap = VEHICLE_LENGTH + 2.0 + 0.5 * closing + closing * closing / 6.0 + float(rng.uniform(*LEADER_EXTRA_GAP))
+    front = -ego_y - JUNCTION_HALF - gap - 0.5 * VEHICLE_LENGTH  # its front bumper, metres before the stop line
+    if front < START_RANGE[0]:
+        return None  # the ego starts too near the junction for a vehicle ahead of it on the approach
+    return CaseVehicle(id=vid, approach="south", movement=movement, s=round(front, 2), v=round(v, 2), aggressive=False)
 
 
 def streams_table() -> dict[str, list[dict]]:

@@ -21,7 +21,9 @@ a collision too, loses less of it than one that drives on:
 `failure_penalty` (ours, 0 as in the paper) takes that incentive away.
 With `conflicts` > 0, that share of the episodes also gets one vehicle that
 cuts across the ego's path without yielding, as in the typical cases
-(`conflicts.py`); `info["conflict"]` at reset names its stream.
+(`conflicts.py`); `info["conflict"]` at reset names its stream. With
+`slow_leaders` > 0, that share gets a slow vehicle just ahead in the ego's
+lane, as three of the cases do; `info["slow_leader"]` at reset is its speed.
 """
 from __future__ import annotations
 
@@ -43,7 +45,7 @@ from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
-from .conflicts import draw_conflict
+from .conflicts import draw_conflict, draw_slow_leader
 
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
@@ -60,6 +62,7 @@ class EnvConfig:
     flow_vph: float = 300.0  # random traffic per O-D pair (the authors use 800; lower keeps SUMO fast)
     non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
+    slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
     failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a collision, off the road or at a red light (ours; the paper: 0)
     queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
     warmup_s: float = 60.0
@@ -77,6 +80,8 @@ class EnvConfig:
             raise ValueError(f"failure_penalty must be in [0, 100], got {self.failure_penalty}")
         if not 0.0 <= self.conflicts <= 1.0:
             raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
+        if not 0.0 <= self.slow_leaders <= 1.0:
+            raise ValueError(f"slow_leaders must be a share of episodes in [0, 1], got {self.slow_leaders}")
         self.world_config()  # the world's own checks (non_yielding, queue_keep_m)
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
@@ -219,6 +224,7 @@ class IntersectionEnv(gym.Env):
         self._seeded_world = False
         self._conflicts_added = 0
         self.conflict: str | None = None
+        self.slow_leader: float | None = None
         self.route = ROUTES[0]
         self.state = torch.zeros(6, dtype=torch.float64)
 
@@ -262,10 +268,11 @@ class IntersectionEnv(gym.Env):
         self.world.add_ego(*self.route)
         self.world.clear_start(x, y, phi, float(self.state[0]))
         self.conflict = self._add_conflict(start_s, float(self.state[0]))
+        self.slow_leader = self._add_slow_leader(y, float(self.state[0]))
         self.world.place_ego(x, y, phi, float(self.state[0]))
         self.world.step()
         obs, _, _, model_state = self._observe(torch.zeros(2, dtype=torch.float64))
-        return obs, {"route": self.route, "model_state": model_state, "conflict": self.conflict}
+        return obs, {"route": self.route, "model_state": model_state, "conflict": self.conflict, "slow_leader": self.slow_leader}
 
     def _add_conflict(self, start_s: float, start_v: float) -> str | None:
         """With probability `config.conflicts`, one aggressive vehicle on a stream that meets the ego's path; the stream it comes on."""
@@ -277,6 +284,17 @@ class IntersectionEnv(gym.Env):
             return None
         self.world.add_conflicting(vehicle)
         return f"{vehicle.approach}_{vehicle.movement}"
+
+    def _add_slow_leader(self, ego_y: float, ego_v: float) -> float | None:
+        """With probability `config.slow_leaders`, a slow vehicle ahead in the ego's lane; its speed."""
+        if self.config.slow_leaders <= 0.0 or self.np_random.uniform() >= self.config.slow_leaders:
+            return None
+        self._conflicts_added += 1
+        vehicle = draw_slow_leader(self.np_random, self.route[0], ego_y, ego_v, f"leader.{self._conflicts_added}")
+        if vehicle is None:
+            return None
+        self.world.add_scripted(vehicle)
+        return vehicle.v
 
     def step(self, action):
         a = torch.from_numpy(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))

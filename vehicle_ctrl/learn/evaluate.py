@@ -51,5 +51,5 @@ def evaluate(path: str | Path, episodes: int = 18, seed: int = 1000, config: Env
     return {
         "policy": name, "episodes": episodes, "ep_return": float(np.mean(returns)), "ep_violation": float(np.mean(violations)),
         "ep_cost": float(np.mean(costs)), "ep_length": float(np.mean(lengths)), "collision_rate": outcomes["collision"] / episodes,
-        "success_rate": outcomes["reached"] / episodes, "conflicts": config.conflicts, "left_road_rate": outcomes["left_road"] / episodes, "outcomes": dict(outcomes),
+        "success_rate": outcomes["reached"] / episodes, "conflicts": config.conflicts, "slow_leaders": config.slow_leaders, "left_road_rate": outcomes["left_road"] / episodes, "outcomes": dict(outcomes),
     }
