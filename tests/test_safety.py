@@ -181,6 +181,22 @@ def test_just_inside_the_margin_a_car_beside_is_steered_away_from_not_a_latched_
     assert float(constraints.pair_distances(ego, veh).min()) > lateral  # the distance grew
 
 
+def test_centre_line_keeps_the_car_on_its_side_outside_the_junction_only(monitor):
+    # In the inner lane of the approach, heading left at 6 m/s: steering on to the left takes the
+    # car across the centre line into the oncoming lanes; the monitor turns it back. The same
+    # heading inside the junction (a left turn crosses x = 0 there) passes: no centre line there.
+    left = 0.15
+    approach = monitor.check([6.0, 0.0, 0.0, 1.875, -60.0, NORTH + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    assert approach.verdict == REPLACED and approach.worst_constraint.startswith("centre_line")
+    assert approach.proposed_margin > 0.0 and approach.action[0] < 0.4
+    junction = monitor.check([6.0, 0.0, 0.0, 1.875, -10.0, NORTH + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    assert junction.verdict == PASSED
+    # On the west exit arm after a left turn, the car's side is north of the centre line (y > 0).
+    west = monitor.check([6.0, 0.0, 0.0, -40.0, 1.875, math.pi + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    assert west.verdict == REPLACED and west.worst_constraint.startswith("centre_line")
+    assert monitor.check([6.0, 0.0, 0.0, -40.0, 5.625, math.pi], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
+
+
 @pytest.mark.parametrize("bad", [(math.nan, 0.0), (0.0, math.inf), (0.9, 0.0), (0.0, -9.0)])
 def test_nan_or_out_of_range_actions_never_pass(monitor, bad):
     verdict = monitor.check(_ego(5.0), bad, np.zeros((0, 4)), np.zeros((0, 2)))

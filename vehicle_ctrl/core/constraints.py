@@ -5,7 +5,9 @@ Every vehicle (the ego included) is covered by two circles whose centres sit
 centre-pair distances per surrounding vehicle must stay above d_safe (32 for
 8 vehicles, pair-major: every vehicle's first pair, then every vehicle's
 second pair, ...). Road constraints: both ego centres keep `ROAD_MARGIN`
-from the road edges.
+from the road edges. Centre-line constraints (the runtime monitor's, not
+training's): outside the junction both ego centres keep `CENTRE_LINE_MARGIN`
+on the ego's side of the centre line.
 
 Distances used (centre to centre):
 - `D_SAFE_TRAIN` 3.5 m: the training and monitor constraint (the authors'
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from .geometry import road_edge_distance
+from .geometry import centre_line_distance, road_edge_distance
 
 VEHICLE_LENGTH = 4.8
 VEHICLE_WIDTH = 2.0
@@ -28,6 +30,7 @@ D_SAFE_TRAIN = 3.5
 D_SAFE_COUNT = 2.5
 D_COLLISION = 2.0
 ROAD_MARGIN = 1.0
+CENTRE_LINE_MARGIN = 1.0  # m from a circle centre to the centre line: half the car's width, the body stays on its side
 
 
 def circle_centres(x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
@@ -77,6 +80,12 @@ def road_constraints(ego: torch.Tensor, margin: float = ROAD_MARGIN) -> torch.Te
     """h = margin - signed distance of each ego circle centre to the road edge: [..., 2]."""
     c = circle_centres(ego[..., 3], ego[..., 4], ego[..., 5])
     return margin - road_edge_distance(c[..., 0], c[..., 1])
+
+
+def centre_line_constraints(ego: torch.Tensor, margin: float = CENTRE_LINE_MARGIN) -> torch.Tensor:
+    """h = margin - signed distance of each ego circle centre to the centre line (outside the junction): [..., 2]."""
+    c = circle_centres(ego[..., 3], ego[..., 4], ego[..., 5])
+    return margin - centre_line_distance(c[..., 0], c[..., 1])
 
 
 def all_constraints(ego: torch.Tensor, vehicles: torch.Tensor, d_safe: float = D_SAFE_TRAIN) -> torch.Tensor:

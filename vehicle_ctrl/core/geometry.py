@@ -115,3 +115,16 @@ def road_edge_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 def in_junction(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return (x.abs() <= JUNCTION_HALF) & (y.abs() <= JUNCTION_HALF)
+
+
+def centre_line_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Signed distance to the centre line of the arm (x, y) is on, positive on the side of a car from the south.
+
+    That car comes in on the east half of the south arm and leaves on the
+    right-hand half of its exit arm (north: east half; west: north half;
+    east: south half). Inside the junction square there is no centre line:
+    1e3 there.
+    """
+    on_ns_arm = x.abs() <= JUNCTION_HALF
+    d = torch.where(on_ns_arm, x, torch.where(x < 0, y, -y))
+    return torch.where(in_junction(x, y), torch.full_like(x, 1e3), d)

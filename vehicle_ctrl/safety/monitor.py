@@ -57,6 +57,14 @@ relative to the current distance; it cannot see a crossing vehicle that is
 2 s away, and would leave the car nothing but a too-late fallback. Vehicles behind the ego moving its way are left
 out of this check: braking cannot be blamed for a follower.
 
+Road constraints: the road edge, as in training, and (ours, the monitor's
+alone) outside the junction the centre line: the car keeps to its side of
+the road. Training has no such constraint, and a trained policy overtook a
+slow leader on the approach across the centre line, into the oncoming
+lanes (left_1 of the typical cases). The centre line has the path term
+only: it does not exist inside the junction, so its distance jumps there
+and a rate condition across that jump would refuse every exit.
+
 The monitor checks the `n_vehicles` nearest vehicles, not only the
 policy's 8 relevant ones: the guard should have no blind spot where the
 policy has one by design.
@@ -91,7 +99,7 @@ class MonitorConfig:
     steer_candidates: int = 9
     accel_candidates: int = 7
     n_vehicles: int = 16
-    check_road: bool = True
+    check_road: bool = True  # the road edge, and outside the junction the centre line
     backup_horizon: float = backup.BackupStop.horizon  # s; 0 disables the backup-braking check
     backup_points: int = backup.BackupStop.points
     backup_decel: float = backup.BackupStop.decel  # m/s^2
@@ -130,7 +138,7 @@ class Verdict:
 
 def _constraint_names(n_vehicles: int, road: bool) -> list[str]:
     names = [f"veh{v}/pair{p}" for p in range(4) for v in range(n_vehicles)]  # pair-major, as core.constraints
-    return names + (["road/front", "road/rear"] if road else [])
+    return names + (["road/front", "road/rear", "centre_line/front", "centre_line/rear"] if road else [])
 
 
 class GcbfMonitor:
@@ -219,12 +227,12 @@ class GcbfMonitor:
         return torch.from_numpy(veh), torch.from_numpy(rts)
 
     def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
-        """Worst margin per constraint [K, 4 N (+ 2 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
+        """Worst margin per constraint [K, 4 N (+ 4 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
         return self.margins(ego, actions, vehicles, routes)[0]
 
     def margins(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor,
                 routes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 2 road)].
+        """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 4 road)].
 
         The full check is the GCBF condition and the path term (h <= max(h
         now, 0)) on the m steps and the braking tail; the clearance drops the
@@ -258,7 +266,9 @@ class GcbfMonitor:
             worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
             road_worst, road_clear = self._gcbf_worst(constraints.road_constraints(traj))
-            worst, clear = torch.cat([worst, road_worst], dim=-1), torch.cat([clear, road_clear], dim=-1)
+            line = constraints.centre_line_constraints(traj)  # the path term alone: no rate to keep across the junction
+            line_path = line[:, 1:].amax(dim=1) - line[:, 0].clamp(min=0.0)
+            worst, clear = torch.cat([worst, road_worst, line_path], dim=-1), torch.cat([clear, road_clear, line_path], dim=-1)
         return worst, clear
 
     def _gcbf_worst(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
