@@ -294,9 +294,9 @@ def test_adaptive_alpha_rule():
     assert adapt_alpha(0.9999, 500.0, 0.3, 1e-3) == 1.0
 
 
-def test_train_cli_refuses_a_bad_tolerance_or_share_and_backup_check_for_cpo(tmp_path):
+def test_train_cli_refuses_a_bad_tolerance_or_share_and_model_constraints_for_cpo(tmp_path):
     for extra, says in ((["--constraint-tolerance", "-1"], "constraint_tolerance"), (["--algo", "cpo", "--backup-check"], "--backup-check"),
-                        (["--slow-leaders", "1.5"], "slow_leaders")):
+                        (["--slow-leaders", "1.5"], "slow_leaders"), (["--algo", "cpo", "--centre-line"], "--centre-line")):
         res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "train", *extra, "--out", str(tmp_path / "run")],
                              capture_output=True, text=True, timeout=120)
         assert res.returncode == 2 and says in res.stderr, res.stderr
@@ -354,6 +354,24 @@ def test_backup_constraint_is_the_monitors_backup_check():
     assert worst[0] > 0.0 > worst[1]
 
 
+def test_centre_line_constraint_is_the_monitors_and_asks_to_steer_back():
+    """On the approach, heading for the centre line: training's term equals the monitor's, and its gradient asks for less left steer."""
+    monitor = GcbfMonitor(MonitorConfig(n_vehicles=8, backend="eager"))
+    ego = torch.tensor([6.0, 0.0, 0.0, 1.4, -60.0, math.pi / 2 + 0.2], dtype=torch.float64)
+    veh, routes = torch.tensor([[80.0, 80.0, 0.0, 0.0]] * 8, dtype=torch.float64), torch.zeros(8, 2, dtype=torch.float64)
+    action = torch.tensor([[0.2, 0.0]], dtype=torch.float64, requires_grad=True)
+    egos = [ego[None]]
+    for _ in range(monitor.config.m):
+        egos.append(dynamics.step(egos[-1], action))
+    r = model.Rollout(torch.zeros(1, 3), torch.stack(egos, 1), veh.expand(1, 4, 8, 4), None, torch.zeros(1), routes[None])
+    term = model.centre_line_constraints(r, monitor.config.m)[0]
+    _, clear = monitor.margins(ego, action.detach(), veh, routes)
+    torch.testing.assert_close(term.detach(), clear[0, -2:])
+    assert float(term.max()) > 0.0  # it crosses within 0.3 s
+    term.max().backward()
+    assert action.grad[0, 0] > 0  # more left steer, deeper across
+
+
 def test_backup_constraint_gradient_asks_to_slow_down():
     ego = torch.tensor([[12.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2]], dtype=torch.float64, requires_grad=True)
     veh = torch.tensor([[[-15.0, -16.0, 6.0, 0.0]] + [[80.0, 80.0, 0.0, 0.0]] * 7], dtype=torch.float64)
@@ -365,9 +383,10 @@ def test_backup_constraint_gradient_asks_to_slow_down():
 REQUIRED = {"case", "lam", "nu", "q", "r", "s", "A", "B", "kl", "step_fraction", "ep_return", "ep_violation", "ep_cost", "env_steps"}
 
 
-@pytest.mark.parametrize("algo,backup_check", [("gcbf", False), ("gcbf", True), ("ada-gcbf", False), ("mbpo", False), ("cpo", False)])
-def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo, backup_check):
-    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=FAST, model_based=ModelBasedConfig(backup_check=backup_check))
+@pytest.mark.parametrize("algo,ours", [("gcbf", False), ("gcbf", True), ("ada-gcbf", False), ("mbpo", False), ("cpo", False)])
+def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo, ours):
+    # ours: the monitor's backup check and centre line as training constraints too
+    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=FAST, model_based=ModelBasedConfig(backup_check=ours, centre_line=ours))
     last = train(cfg, tmp_path, progress=False)
     rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and REQUIRED <= set(rows[-1]), set(REQUIRED) - set(rows[-1])

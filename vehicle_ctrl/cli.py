@@ -77,10 +77,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
                         failure_penalty=args.failure_penalty,
                         start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
-        if args.backup_check and args.algo == "cpo":
-            raise ValueError("--backup-check needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts")
+        for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line)):
+            if on and args.algo == "cpo":
+                raise ValueError(f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts")
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
-                          model_based=ModelBasedConfig(backup_check=args.backup_check, **tolerance))
+                          model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line, **tolerance))
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
@@ -252,6 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--backup-check", action="store_true",
                     help="also constrain the policy so that a straight-line braking stop from each predicted state stays clear, "
                          "the runtime monitor's backup check (ours, not the paper's; model-based algorithms)")
+    tr.add_argument("--centre-line", action="store_true",
+                    help="also constrain the policy to keep to its side of the centre line outside the junction, "
+                         "as the runtime monitor does (ours, not the paper's; model-based algorithms)")
     tr.add_argument("--constraint-tolerance", type=float, metavar="D",
                     help="d in the aggregated constraint c = mean [max_i J_i]^+ - d of the model-based algorithms: the mean "
                          "predicted violation the step accepts before it turns to recovery (default 0.05)")

@@ -14,6 +14,8 @@ Adaptive alpha: xi = mean_t sum_i [J_i]^+; if xi > xi_c: alpha <- alpha + beta x
 `backup_check` (ours, `--backup-check`) adds the runtime monitor's backup-stop
 clearance to the J_i: from s_{t+m} a straight-line stop must stay clear of
 every vehicle, as the monitor asks of every action it passes.
+`centre_line` (ours, `--centre-line`) adds the monitor's centre-line term:
+outside the junction the car keeps to its side of the road.
 The objective is the same m-step return for all three, so the comparison
 isolates the constraint.
 """
@@ -44,6 +46,7 @@ class ModelBasedConfig:
     critic_epochs: int = 20
     critic_batch: int = 256
     backup_check: bool = False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
+    centre_line: bool = False  # ours: also J = the monitor's centre-line path term over the m steps (model.centre_line_constraints)
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -106,6 +109,8 @@ class ModelBasedLearner:
         j = model.pointwise_constraints(r) if self.cfg.variant == "mbpo" else model.gcbf_constraints(r, self.alpha, self.cfg.m)
         if self.cfg.backup_check:
             j = torch.cat([j, model.backup_constraints(r, self.cfg.m)], dim=-1)
+        if self.cfg.centre_line:
+            j = torch.cat([j, model.centre_line_constraints(r, self.cfg.m)], dim=-1)
         return j
 
     def _objective(self, r: model.Rollout) -> torch.Tensor:

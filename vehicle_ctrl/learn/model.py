@@ -97,6 +97,17 @@ def backup_constraints(r: Rollout, m: int, check: backup.BackupStop = backup.Bac
     return torch.where(follower, torch.full_like(h, -1e3), h)
 
 
+def centre_line_constraints(r: Rollout, m: int) -> torch.Tensor:
+    """The monitor's centre-line path term over the first m steps: max_k h(s_{t+k}) - max(h(s_t), 0), [B, 2] (<= 0: kept).
+
+    Outside the junction both ego circle centres keep 1 m on the car's side
+    of the centre line (`constraints.centre_line_constraints`); the runtime
+    monitor refuses what breaks it, so the policy learns to keep it.
+    """
+    h = constraints.centre_line_constraints(r.egos[:, : m + 1])  # [B, 1 + m, 2]
+    return h[:, 1:].amax(dim=1) - h[:, 0].clamp(min=0.0)
+
+
 def discounted_return(r: Rollout, final_value: torch.Tensor, gamma: float) -> torch.Tensor:
     """sum_j gamma^j r_j + gamma^H V(s_H): [B]."""
     h = r.rewards.shape[1]
