@@ -27,6 +27,7 @@ import torch
 
 from twin.cases import CaseVehicle
 
+from ..core.constraints import VEHICLE_LENGTH
 from ..core.geometry import APPROACH_HEADING, JUNCTION_HALF, MOVEMENT_LANE, lane_point
 from ..core.observation import RELEVANT_GROUPS
 from ..core.paths import TARGET_SPEED, get_path, reference_paths
@@ -38,7 +39,6 @@ ARRIVAL_SPREAD_S = 1.5  # its arrival at the meeting point, uniform within this 
 START_RANGE = (3.0, 95.0)  # m before its stop line where it may start (the approach lanes are 100 m)
 LEADER_SPEED_RANGE = (2.0, 4.0)  # m/s of a slow leader (the cases use 2.5 and 3)
 LEADER_EXTRA_GAP = (0.0, 8.0)  # m drawn on top of the gap a braking ego needs (the cases leave about 3 m more)
-VEHICLE_LENGTH = 4.8  # m, as the twin's vehicles
 
 
 @dataclass(frozen=True)

@@ -222,7 +222,7 @@ class IntersectionEnv(gym.Env):
         kernels = step_kernels(config.kernels)
         self._advance, self._assess, self.kernels = kernels.advance, kernels.assess, kernels.backend
         self._seeded_world = False
-        self._conflicts_added = 0
+        self._scripted_added = 0
         self.conflict: str | None = None
         self.slow_leader: float | None = None
         self.route = ROUTES[0]
@@ -278,8 +278,8 @@ class IntersectionEnv(gym.Env):
         """With probability `config.conflicts`, one aggressive vehicle on a stream that meets the ego's path; the stream it comes on."""
         if self.config.conflicts <= 0.0 or self.np_random.uniform() >= self.config.conflicts:
             return None
-        self._conflicts_added += 1
-        vehicle = draw_conflict(self.np_random, self.route, start_s, start_v, f"conflict.{self._conflicts_added}")
+        self._scripted_added += 1
+        vehicle = draw_conflict(self.np_random, self.route, start_s, start_v, f"conflict.{self._scripted_added}")
         if vehicle is None:
             return None
         self.world.add_conflicting(vehicle)
@@ -289,8 +289,8 @@ class IntersectionEnv(gym.Env):
         """With probability `config.slow_leaders`, a slow vehicle ahead in the ego's lane; its speed."""
         if self.config.slow_leaders <= 0.0 or self.np_random.uniform() >= self.config.slow_leaders:
             return None
-        self._conflicts_added += 1
-        vehicle = draw_slow_leader(self.np_random, self.route[0], ego_y, ego_v, f"leader.{self._conflicts_added}")
+        self._scripted_added += 1
+        vehicle = draw_slow_leader(self.np_random, self.route[0], ego_y, ego_v, f"leader.{self._scripted_added}")
         if vehicle is None:
             return None
         self.world.add_scripted(vehicle)
