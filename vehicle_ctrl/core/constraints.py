@@ -5,9 +5,9 @@ Every vehicle (the ego included) is covered by two circles whose centres sit
 centre-pair distances per surrounding vehicle must stay above d_safe (32 for
 8 vehicles, pair-major: every vehicle's first pair, then every vehicle's
 second pair, ...). Road constraints: both ego centres keep `ROAD_MARGIN`
-from the road edges. Centre-line constraints (the runtime monitor's, not
-training's): outside the junction both ego centres keep `CENTRE_LINE_MARGIN`
-on the ego's side of the centre line.
+from the road edges. Centre-line constraints (the runtime monitor's; in
+training only with `--centre-line`): outside the junction both ego centres
+keep `CENTRE_LINE_MARGIN` on the ego's side of the centre line.
 
 Distances used (centre to centre):
 - `D_SAFE_TRAIN` 3.5 m: the training and monitor constraint (the authors'
@@ -91,6 +91,15 @@ def centre_line_constraints(ego: torch.Tensor, margin: float = CENTRE_LINE_MARGI
 def all_constraints(ego: torch.Tensor, vehicles: torch.Tensor, d_safe: float = D_SAFE_TRAIN) -> torch.Tensor:
     """Vehicle then road constraints: [..., N * 4 + 2]."""
     return torch.cat([vehicle_constraints(ego, vehicles, d_safe), road_constraints(ego)], dim=-1)
+
+
+def path_term(h_now: torch.Tensor, h_after: torch.Tensor) -> torch.Tensor:
+    """max over later instants of h, less max(h now, 0): <= 0 where each is safe, or no deeper than now.
+
+    h_now [..., C], h_after [..., K, C] -> [..., C]. The monitor's path and
+    braking-tail condition, and the centre-line term of training.
+    """
+    return h_after.amax(dim=-2) - h_now.clamp(min=0.0)
 
 
 def gcbf_value(h_now: torch.Tensor, h_future: torch.Tensor, alpha: float | torch.Tensor, m: int) -> torch.Tensor:

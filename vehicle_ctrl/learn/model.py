@@ -105,7 +105,7 @@ def centre_line_constraints(r: Rollout, m: int) -> torch.Tensor:
     monitor refuses what breaks it, so the policy learns to keep it.
     """
     h = constraints.centre_line_constraints(r.egos[:, : m + 1])  # [B, 1 + m, 2]
-    return h[:, 1:].amax(dim=1) - h[:, 0].clamp(min=0.0)
+    return constraints.path_term(h[:, 0], h[:, 1:])
 
 
 def discounted_return(r: Rollout, final_value: torch.Tensor, gamma: float) -> torch.Tensor:

@@ -54,8 +54,9 @@ at `backup_decel` in a straight line, the vehicle constraints must hold
 up to `backup_horizon`, against the closed-form predictor. The GCBF
 condition alone, with its 0.3 s horizon, only limits the closing rate
 relative to the current distance; it cannot see a crossing vehicle that is
-2 s away, and would leave the car nothing but a too-late fallback. Vehicles behind the ego moving its way are left
-out of this check: braking cannot be blamed for a follower.
+2 s away, and would leave the car nothing but a too-late fallback. Vehicles
+behind the ego moving its way are left out of this check: braking cannot be
+blamed for a follower.
 
 Road constraints: the road edge, as in training, and (ours, the monitor's
 alone) outside the junction the centre line: the car keeps to its side of
@@ -261,20 +262,19 @@ class GcbfMonitor:
         worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
             follower = backup.followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
-            tail = h_veh[:, c.m + 1:].amax(dim=1) - h_veh[:, 0].clamp(min=0.0)  # no deeper than now, as the path
-            tail_h = torch.where(follower, torch.full_like(worst, -1e3), tail)
+            tail_h = torch.where(follower, torch.full_like(worst, -1e3), constraints.path_term(h_veh[:, 0], h_veh[:, c.m + 1:]))
             worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
             road_worst, road_clear = self._gcbf_worst(constraints.road_constraints(traj))
             line = constraints.centre_line_constraints(traj)  # the path term alone: no rate to keep across the junction
-            line_path = line[:, 1:].amax(dim=1) - line[:, 0].clamp(min=0.0)
+            line_path = constraints.path_term(line[:, 0], line[:, 1:])
             worst, clear = torch.cat([worst, road_worst, line_path], dim=-1), torch.cat([clear, road_clear, line_path], dim=-1)
         return worst, clear
 
     def _gcbf_worst(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """[K, 1 + m, C] (now, then the path) -> ([K, C] the GCBF value or the path term, whichever
         is larger; [K, C] the path term alone: the worst path value over max(h now, 0))."""
-        path = h[:, 1:].amax(dim=1) - h[:, 0].clamp(min=0.0)
+        path = constraints.path_term(h[:, 0], h[:, 1:])
         return torch.maximum(h[:, -1] - self.decay * h[:, 0], path), path
 
     def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
