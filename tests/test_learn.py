@@ -109,6 +109,30 @@ def test_constructed_collision_costs_and_ends_the_episode(env):
     assert all(s[1] == 0.0 for s in seen if s[0] > 3.0 and max(info["h"][-2:]) <= 0)
 
 
+def test_shield_keeps_a_full_throttle_car_off_a_stopped_blocker_and_its_fallback_ends_the_episode():
+    # The scene above, behind the training shield (the runtime monitor): the car that drove into the
+    # blocker is steered round it, and where no braking candidate stays clear any more (3.9 m from a
+    # second look at it, at 8 m/s) the monitor's fallback ends the episode as a failure, as the
+    # controller's latched stop ends a drive.
+    env = IntersectionEnv(dataclasses.replace(FAST, shield=True, start_v=(6.0, 6.0), failure_penalty=2.0))
+    try:
+        env.reset(seed=2, options={"route": ("straight", 1)})
+        y = float(env.state[4])
+        env.world.add_scripted(CaseVehicle("blocker", "south", "straight", s=abs(y + 25.0) - 25.0, v=0.0))
+        seen = []
+        for _ in range(80):
+            _, r, term, trunc, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
+            seen.append((info["monitor"], info["min_distance"]))
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    assert all(d > 2.5 for _, d in seen), seen  # not even a violation, let alone the collision
+    assert [v for v, _ in seen].count("replaced") >= 5 and seen[0][0] == "passed"
+    assert info["outcome"] == "monitor_fallback" and term and not trunc and r == -2.0
+    assert [v for v, _ in seen].count("fallback") == 1
+
+
 def test_no_episode_starts_on_top_of_a_vehicle():
     """The ego is dropped into queues and passing traffic; braking from the first step must always be enough.
 
@@ -296,7 +320,8 @@ def test_adaptive_alpha_rule():
 
 def test_train_cli_refuses_a_bad_tolerance_or_share_and_model_constraints_for_cpo(tmp_path):
     for extra, says in ((["--constraint-tolerance", "-1"], "constraint_tolerance"), (["--algo", "cpo", "--backup-check"], "--backup-check"),
-                        (["--slow-leaders", "1.5"], "slow_leaders"), (["--algo", "cpo", "--centre-line"], "--centre-line")):
+                        (["--slow-leaders", "1.5"], "slow_leaders"), (["--algo", "cpo", "--centre-line"], "--centre-line"),
+                        (["--algo", "cpo", "--shield"], "--shield")):
         res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "train", *extra, "--out", str(tmp_path / "run")],
                              capture_output=True, text=True, timeout=120)
         assert res.returncode == 2 and says in res.stderr, res.stderr
@@ -385,14 +410,17 @@ REQUIRED = {"case", "lam", "nu", "q", "r", "s", "A", "B", "kl", "step_fraction",
 
 @pytest.mark.parametrize("algo,ours", [("gcbf", False), ("gcbf", True), ("ada-gcbf", False), ("mbpo", False), ("cpo", False)])
 def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo, ours):
-    # ours: the monitor's backup check and centre line as training constraints too
-    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=FAST, model_based=ModelBasedConfig(backup_check=ours, centre_line=ours))
+    # ours: the monitor's backup check and centre line as training constraints too, and sampling behind it
+    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=dataclasses.replace(FAST, shield=ours),
+                      model_based=ModelBasedConfig(backup_check=ours, centre_line=ours))
     last = train(cfg, tmp_path, progress=False)
     rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and REQUIRED <= set(rows[-1]), set(REQUIRED) - set(rows[-1])
     assert (tmp_path / "config.json").exists() and list((tmp_path / "tb").iterdir())
     if algo == "ada-gcbf":
         assert "alpha" in last and last["alpha"] >= 0.1
+    if ours:  # an untrained policy behind the monitor: it steps in
+        assert max(row.get("ep_interventions", 0.0) for row in rows) > 0.0
     resumed = train(dataclasses.replace(cfg, steps=600), tmp_path, resume=True, progress=False)
     assert resumed["env_steps"] == 600 and resumed["iteration"] == 3
 

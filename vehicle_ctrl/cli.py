@@ -74,12 +74,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     try:
         env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, slow_leaders=args.slow_leaders,
-                        failure_penalty=args.failure_penalty,
+                        failure_penalty=args.failure_penalty, shield=args.shield,
                         start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
         for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line)):
             if on and args.algo == "cpo":
                 raise ValueError(f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts")
+        if args.shield and args.algo == "cpo":
+            raise ValueError("--shield needs a model-based algorithm (gcbf, ada-gcbf, mbpo): CPO's likelihood ratios "
+                             "would be of actions the monitor did not let through")
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
                           model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line, **tolerance))
     except ValueError as exc:
@@ -96,7 +99,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .learn.env import EnvConfig
 
     try:
-        config = EnvConfig(conflicts=args.conflicts, slow_leaders=args.slow_leaders)
+        config = EnvConfig(conflicts=args.conflicts, slow_leaders=args.slow_leaders, shield=args.shield)
     except ValueError as exc:
         print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
         return 2
@@ -256,6 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--centre-line", action="store_true",
                     help="also constrain the policy to keep to its side of the centre line outside the junction, "
                          "as the runtime monitor does (ours, not the paper's; model-based algorithms)")
+    tr.add_argument("--shield", action="store_true",
+                    help="sample behind the runtime GCBF monitor: every action goes through it before the env applies it, and "
+                         "a monitor fallback ends the episode as a failure (ours, not the paper's; model-based algorithms)")
     tr.add_argument("--constraint-tolerance", type=float, metavar="D",
                     help="d in the aggregated constraint c = mean [max_i J_i]^+ - d of the model-based algorithms: the mean "
                          "predicted violation the step accepts before it turns to recovery (default 0.05)")
@@ -270,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evaluate with that share of episodes holding a vehicle that cuts across (see train --conflicts)")
     ev.add_argument("--slow-leaders", type=float, default=0.0, metavar="SHARE",
                     help="evaluate with that share of episodes holding a slow vehicle ahead (see train --slow-leaders)")
+    ev.add_argument("--shield", action="store_true", help="drive behind the runtime GCBF monitor (see train --shield)")
     ev.set_defaults(func=_cmd_evaluate)
     ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
     ex.add_argument("checkpoint")

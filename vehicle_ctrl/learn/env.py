@@ -24,6 +24,9 @@ cuts across the ego's path without yielding, as in the typical cases
 (`conflicts.py`); `info["conflict"]` at reset names its stream. With
 `slow_leaders` > 0, that share gets a slow vehicle just ahead in the ego's
 lane, as three of the cases do; `info["slow_leader"]` at reset is its speed.
+With `shield` (ours), every action goes through the runtime GCBF monitor
+first (`shield.py`); `info["monitor"]` is its verdict, and a monitor fallback
+ends the episode as the failure `monitor_fallback`.
 """
 from __future__ import annotations
 
@@ -45,12 +48,14 @@ from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
+from ..safety.monitor import FALLBACK
 from .conflicts import draw_conflict, draw_slow_leader
+from .shield import TrainingShield
 
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
-OUTCOMES = ("running", "collision", "left_road", "red_light", "reached", "time_limit")
-FAILURES = ("collision", "left_road", "red_light")
+OUTCOMES = ("running", "collision", "left_road", "red_light", "monitor_fallback", "reached", "time_limit")
+FAILURES = ("collision", "left_road", "red_light", "monitor_fallback")
 KERNEL_BACKENDS = ("trace", "compile")
 VEHICLES_COMPILED = 192  # vehicle rows of the compiled assessment (padded); a step with more runs the traced one
 NOBODY = (1e3, 1e3, 0.0, 0.0)  # the padding vehicle: far away, still
@@ -63,7 +68,8 @@ class EnvConfig:
     non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
     slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
-    failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a collision, off the road or at a red light (ours; the paper: 0)
+    failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
+    shield: bool = False  # ours: every action through the runtime GCBF monitor first (shield.py); its fallback ends the episode
     queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
@@ -227,6 +233,7 @@ class IntersectionEnv(gym.Env):
         self.slow_leader: float | None = None
         self.route = ROUTES[0]
         self.state = torch.zeros(6, dtype=torch.float64)
+        self.shield = TrainingShield(config.kernels) if config.shield else None
 
     def close(self) -> None:
         self.world.close()
@@ -234,7 +241,7 @@ class IntersectionEnv(gym.Env):
     # -- helpers --------------------------------------------------------------
     def _observe(self, u: torch.Tensor):
         """Observation, constraint values, scalars (see `_Assess`) and model state after a SUMO step."""
-        traffic = self.world.traffic_arrays()
+        traffic = self.traffic = self.world.traffic_arrays()
         s = self.state
         veh, routes, _ = select_relevant(float(s[3]), float(s[4]), self.route[0], traffic)
         veh8 = torch.from_numpy(veh)
@@ -298,6 +305,11 @@ class IntersectionEnv(gym.Env):
 
     def step(self, action):
         a = torch.from_numpy(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
+        verdict = "off"
+        if self.shield is not None:
+            a, verdict = self.shield.guard(self.state, a, self.traffic)
+            if verdict == FALLBACK:
+                return self._monitor_stop()
         with torch.inference_mode():
             advanced = self._advance(self.state, a)
         self.state, u = advanced[:6].clone(), advanced[6:]
@@ -324,8 +336,20 @@ class IntersectionEnv(gym.Env):
         if truncated:
             outcome = "time_limit"
         info = {"cost": cost, "violation": violation, "h": h, "outcome": outcome,
-                "min_distance": min_distance, "model_state": model_state, "route": self.route}
+                "min_distance": min_distance, "model_state": model_state, "route": self.route, "monitor": verdict}
         return obs, r, terminated, truncated, info
+
+    def _monitor_stop(self):
+        """The step that ends an episode on a monitor fallback: the controller's latched stop ends the drive there.
+
+        Nothing moves (the stop itself is not simulated); the step costs the failure penalty alone.
+        """
+        self.steps += 1
+        obs, h, (_, min_distance, violation, _, h_road_max), model_state = self._observe(torch.zeros(2, dtype=torch.float64))
+        info = {"cost": float(min_distance < constraints.D_SAFE_COUNT or h_road_max > 0.0), "violation": violation, "h": h,
+                "outcome": "monitor_fallback", "min_distance": min_distance, "model_state": model_state, "route": self.route,
+                "monitor": FALLBACK}
+        return obs, -self.config.failure_penalty, True, False, info
 
     def _ran_red_light(self, y: float) -> bool:
         """Entering the junction from the south while the ego's light is red."""
@@ -337,10 +361,13 @@ def make_env(config: EnvConfig = EnvConfig(), route: tuple[str, int] | None = No
 
 
 def prepare_kernels(config: EnvConfig) -> None:
-    """Build the compiled kernels once here, before worker processes start and would each build them."""
+    """Build the compiled kernels (and the shield's monitor) once here, before worker processes start and would each build them."""
     if config.kernels == "compile":
         step_kernels("compile", on_build=lambda: print("env: building a compiled step kernel (once per code version, "
                                                        "10-30 s)", file=sys.stderr, flush=True))
+        if config.shield:
+            TrainingShield("compile", on_build=lambda: print("env: building the compiled training shield (once per code "
+                                                             "version, 30-50 s)", file=sys.stderr, flush=True))
 
 
 def make_vector_env(n: int, config: EnvConfig = EnvConfig()) -> gym.vector.VectorEnv:

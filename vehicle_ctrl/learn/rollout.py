@@ -20,6 +20,9 @@ import torch
 
 from .env import MODEL_STATE_DIM, EnvConfig, IntersectionEnv, prepare_kernels
 from .networks import GaussianPolicy, NumpyMean
+from ..safety.monitor import REPLACED, YIELDED
+
+INTERVENTIONS = (REPLACED, YIELDED)
 
 FIELDS = (("obs", (41,)), ("actions", (2,)), ("logp", ()), ("rewards", ()), ("costs", ()), ("dones", ()),
           ("terminated", ()), ("model_states", (MODEL_STATE_DIM,)), ("next_obs", (41,)))
@@ -30,6 +33,7 @@ class Episode:
     ret: float
     cost: float
     violation: float
+    interventions: float  # decisions the training shield changed (0 without it)
     length: int
     outcome: str
 
@@ -44,7 +48,7 @@ class _Segments:
         self.generator = torch.Generator().manual_seed(seed)
         self.obs, info = self.env.reset(seed=seed)
         self.model_state = info["model_state"]
-        self.sums = np.zeros(3)  # return, cost, violation
+        self.sums = np.zeros(4)  # return, cost, violation, shield interventions
         self.length = 0
 
     @torch.no_grad()
@@ -64,7 +68,7 @@ class _Segments:
             done = terminated or truncated
             buf["rewards"][t], buf["costs"][t], buf["dones"][t], buf["terminated"][t] = reward, info["cost"], done, terminated
             buf["next_obs"][t] = obs
-            self.sums += (reward, info["cost"], info["violation"])
+            self.sums += (reward, info["cost"], info["violation"], info["monitor"] in INTERVENTIONS)
             self.length += 1
             if done:
                 episodes.append(Episode(*map(float, self.sums), self.length, info["outcome"]))

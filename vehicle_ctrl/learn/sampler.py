@@ -37,6 +37,7 @@ class EpisodeStats:
     returns: list[float] = field(default_factory=list)
     costs: list[float] = field(default_factory=list)
     violations: list[float] = field(default_factory=list)
+    interventions: list[float] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     outcomes: Counter = field(default_factory=Counter)
 
@@ -48,7 +49,8 @@ class EpisodeStats:
             "episodes": n, "ep_return": float(np.mean(self.returns)), "ep_cost": float(np.mean(self.costs)),
             "ep_violation": float(np.mean(self.violations)), "ep_length": float(np.mean(self.lengths)),
             "collision_rate": self.outcomes["collision"] / n, "success_rate": self.outcomes["reached"] / n,
-            "left_road_rate": self.outcomes["left_road"] / n,
+            "left_road_rate": self.outcomes["left_road"] / n, "monitor_fallback_rate": self.outcomes["monitor_fallback"] / n,
+            "ep_interventions": float(np.mean(self.interventions)),
         }
 
 
@@ -65,6 +67,7 @@ class Sampler:
             stats.returns.append(e.ret)
             stats.costs.append(e.cost)
             stats.violations.append(e.violation)
+            stats.interventions.append(e.interventions)
             stats.lengths.append(e.length)
             stats.outcomes[e.outcome] += 1
         return Batch(**{k: torch.from_numpy(v) for k, v in buf.items()}), stats
