@@ -13,9 +13,10 @@ from gymnasium.utils.env_checker import check_env
 
 import vehicle_ctrl.learn  # noqa: F401  (registers the environment)
 from twin.cases import CaseVehicle
+from twin.world import traffic_arrays
 from vehicle_ctrl.core import dynamics
 from vehicle_ctrl.core.predictor import predict_step as predictor_step
-from vehicle_ctrl.core.action import STEER_ENVELOPE
+from vehicle_ctrl.core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
 from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
@@ -26,7 +27,8 @@ from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.runtime.policy import load_policy
-from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig
+from vehicle_ctrl.learn.shield import TrainingShield
+from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
 # ones (the default) are checked against eager mode and, in rollout workers, against the traced ones below.
@@ -109,28 +111,55 @@ def test_constructed_collision_costs_and_ends_the_episode(env):
     assert all(s[1] == 0.0 for s in seen if s[0] > 3.0 and max(info["h"][-2:]) <= 0)
 
 
-def test_shield_keeps_a_full_throttle_car_off_a_stopped_blocker_and_its_fallback_ends_the_episode():
-    # The scene above, behind the training shield (the runtime monitor): the car that drove into the
-    # blocker is steered round it, and where no braking candidate stays clear any more (3.9 m from a
-    # second look at it, at 8 m/s) the monitor's fallback ends the episode as a failure, as the
-    # controller's latched stop ends a drive.
+def _blocker_scene(gap_m: float) -> tuple[list[tuple[str, float]], dict, float, bool, float]:
+    """Full throttle at a stopped car `gap_m` ahead (the scene above), behind the shield: (verdict, distance) per step, ..."""
     env = IntersectionEnv(dataclasses.replace(FAST, shield=True, start_v=(6.0, 6.0), failure_penalty=2.0))
     try:
         env.reset(seed=2, options={"route": ("straight", 1)})
         y = float(env.state[4])
-        env.world.add_scripted(CaseVehicle("blocker", "south", "straight", s=abs(y + 25.0) - 25.0, v=0.0))
+        env.world.add_scripted(CaseVehicle("blocker", "south", "straight", s=abs(y + gap_m) - 25.0, v=0.0))
         seen = []
         for _ in range(80):
             _, r, term, trunc, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
             seen.append((info["monitor"], info["min_distance"]))
             if term or trunc:
                 break
+        return seen, info, r, term, float(env.state[0])
     finally:
         env.close()
+
+
+def test_shield_stops_a_full_throttle_car_behind_a_stopped_one_and_its_fallback_ends_the_episode():
+    # The car that drove into the blocker above, behind the training shield (the runtime monitor and
+    # limiter chain): 25 m ahead, it is braked to a stop behind it; 20 m ahead it is steered round it
+    # until no braking candidate stays clear, and the monitor's fallback ends the episode as a failure,
+    # as the controller's latched stop ends a drive.
+    seen, info, _, term, speed = _blocker_scene(25.0)
+    verdicts = [v for v, _ in seen]
     assert all(d > 2.5 for _, d in seen), seen  # not even a violation, let alone the collision
-    assert [v for v, _ in seen].count("replaced") >= 5 and seen[0][0] == "passed"
-    assert info["outcome"] == "monitor_fallback" and term and not trunc and r == -2.0
-    assert [v for v, _ in seen].count("fallback") == 1
+    assert verdicts[0] == "passed" and verdicts.count("replaced") >= 20 and FALLBACK not in verdicts
+    assert not term and speed < 0.5  # standing behind it when the 80 steps are up
+    seen, info, r, term, _ = _blocker_scene(20.0)
+    assert all(d > 2.5 for _, d in seen), seen
+    assert info["outcome"] == "monitor_fallback" and term and r == -2.0 and [v for v, _ in seen].count(FALLBACK) == 1
+
+
+def test_shield_applies_the_limiter_chain_after_the_monitor():
+    # Nothing near: the monitor passes full left lock, the limiter chain lets one decision period of
+    # steering rate through (as the controller would), and the next step builds on it.
+    shield = TrainingShield()
+    traffic = traffic_arrays([])
+    state = torch.tensor([6.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64)
+    rate = float(np.interp(6.0, shield.limiter.config.speed_points, shield.limiter.config.max_steer_rate))
+    applied = []
+    for _ in range(2):
+        a, verdict = shield.guard(state, torch.tensor([1.0, 0.0], dtype=torch.float64), traffic)
+        assert verdict == "passed"
+        applied.append(float(SIM_ACTION_SCALING.to_physical(a)[0]))
+    assert applied == pytest.approx([rate * 0.1, 2 * rate * 0.1])
+    shield.reset()
+    a, _ = shield.guard(state, torch.tensor([0.0, 1.0], dtype=torch.float64), traffic)
+    assert float(SIM_ACTION_SCALING.to_physical(a)[1]) == pytest.approx(shield.limiter.config.max_jerk_up * 0.1)  # jerk-limited
 
 
 def test_no_episode_starts_on_top_of_a_vehicle():

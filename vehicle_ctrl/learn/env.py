@@ -24,9 +24,9 @@ cuts across the ego's path without yielding, as in the typical cases
 (`conflicts.py`); `info["conflict"]` at reset names its stream. With
 `slow_leaders` > 0, that share gets a slow vehicle just ahead in the ego's
 lane, as three of the cases do; `info["slow_leader"]` at reset is its speed.
-With `shield` (ours), every action goes through the runtime GCBF monitor
-first (`shield.py`); `info["monitor"]` is its verdict, and a monitor fallback
-ends the episode as the failure `monitor_fallback`.
+With `shield` (ours), every action goes through the runtime GCBF monitor and
+limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict,
+and a monitor fallback ends the episode as the failure `monitor_fallback`.
 """
 from __future__ import annotations
 
@@ -69,7 +69,7 @@ class EnvConfig:
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
     slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
     failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
-    shield: bool = False  # ours: every action through the runtime GCBF monitor first (shield.py); its fallback ends the episode
+    shield: bool = False  # ours: every action through the runtime GCBF monitor and limiter chain first (shield.py); a monitor fallback ends the episode
     queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
@@ -273,6 +273,8 @@ class IntersectionEnv(gym.Env):
         self.reached_s = path.length - STRAIGHT_LENGTH + 25.0
         self.steps = 0
         self.world.add_ego(*self.route)
+        if self.shield is not None:
+            self.shield.reset()
         self.world.clear_start(x, y, phi, float(self.state[0]))
         self.conflict = self._add_conflict(start_s, float(self.state[0]))
         self.slow_leader = self._add_slow_leader(y, float(self.state[0]))
