@@ -111,9 +111,11 @@ def test_constructed_collision_costs_and_ends_the_episode(env):
     assert all(s[1] == 0.0 for s in seen if s[0] > 3.0 and max(info["h"][-2:]) <= 0)
 
 
-def _blocker_scene(gap_m: float) -> tuple[list[tuple[str, float]], dict, float, bool, float]:
-    """Full throttle at a stopped car `gap_m` ahead (the scene above), behind the shield: (verdict, distance) per step, ..."""
-    env = IntersectionEnv(dataclasses.replace(FAST, shield=True, start_v=(6.0, 6.0), failure_penalty=2.0))
+def _blocker_scene(gap_m: float, intervention_penalty: float = 0.0) -> tuple[list[tuple[str, float, float]], dict, float, bool, float]:
+    """Full throttle at a stopped car `gap_m` ahead (the scene above), behind the shield:
+    (verdict, distance, reward) per step, the last info, reward and `terminated`, the final speed."""
+    env = IntersectionEnv(dataclasses.replace(FAST, shield=True, start_v=(6.0, 6.0), failure_penalty=2.0,
+                                              intervention_penalty=intervention_penalty))
     try:
         env.reset(seed=2, options={"route": ("straight", 1)})
         y = float(env.state[4])
@@ -121,7 +123,7 @@ def _blocker_scene(gap_m: float) -> tuple[list[tuple[str, float]], dict, float, 
         seen = []
         for _ in range(80):
             _, r, term, trunc, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
-            seen.append((info["monitor"], info["min_distance"]))
+            seen.append((info["monitor"], info["min_distance"], r))
             if term or trunc:
                 break
         return seen, info, r, term, float(env.state[0])
@@ -135,13 +137,24 @@ def test_shield_stops_a_full_throttle_car_behind_a_stopped_one_and_its_fallback_
     # until no braking candidate stays clear, and the monitor's fallback ends the episode as a failure,
     # as the controller's latched stop ends a drive.
     seen, info, _, term, speed = _blocker_scene(25.0)
-    verdicts = [v for v, _ in seen]
-    assert all(d > 2.5 for _, d in seen), seen  # not even a violation, let alone the collision
+    verdicts = [v for v, _, _ in seen]
+    assert all(d > 2.5 for _, d, _ in seen), seen  # not even a violation, let alone the collision
     assert verdicts[0] == "passed" and verdicts.count("replaced") >= 20 and FALLBACK not in verdicts
     assert not term and speed < 0.5  # standing behind it when the 80 steps are up
     seen, info, r, term, _ = _blocker_scene(20.0)
-    assert all(d > 2.5 for _, d in seen), seen
-    assert info["outcome"] == "monitor_fallback" and term and r == -2.0 and [v for v, _ in seen].count(FALLBACK) == 1
+    assert all(d > 2.5 for _, d, _ in seen), seen
+    assert info["outcome"] == "monitor_fallback" and term and r == -2.0 and [v for v, _, _ in seen].count(FALLBACK) == 1
+
+
+def test_intervention_penalty_costs_exactly_the_steps_the_monitor_changed():
+    plain, _, _, _, _ = _blocker_scene(25.0)
+    punished, _, _, _, _ = _blocker_scene(25.0, intervention_penalty=0.5)
+    assert [(v, d) for v, d, _ in punished] == [(v, d) for v, d, _ in plain]  # the same drive
+    changed = [v in ("replaced", "yielded") for v, _, _ in plain]
+    assert sum(changed) >= 20
+    assert [r0 - r1 for (_, _, r0), (_, _, r1) in zip(plain, punished)] == pytest.approx([0.5 * c for c in changed])
+    with pytest.raises(ValueError, match="needs shield"):
+        EnvConfig(intervention_penalty=0.1)
 
 
 def test_shield_applies_the_limiter_chain_after_the_monitor():

@@ -75,6 +75,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, slow_leaders=args.slow_leaders,
                         failure_penalty=args.failure_penalty, shield=args.shield,
+                        intervention_penalty=args.intervention_penalty,
                         start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
         for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line)):
@@ -262,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--shield", action="store_true",
                     help="sample behind the runtime GCBF monitor: every action goes through it before the env applies it, and "
                          "a monitor fallback ends the episode as a failure (ours, not the paper's; model-based algorithms)")
+    tr.add_argument("--intervention-penalty", type=float, default=0.0, metavar="P",
+                    help="with --shield: subtract P from the reward of each step whose action the monitor changed (default 0)")
     tr.add_argument("--constraint-tolerance", type=float, metavar="D",
                     help="d in the aggregated constraint c = mean [max_i J_i]^+ - d of the model-based algorithms: the mean "
                          "predicted violation the step accepts before it turns to recovery (default 0.05)")

@@ -26,7 +26,8 @@ cuts across the ego's path without yielding, as in the typical cases
 lane, as three of the cases do; `info["slow_leader"]` at reset is its speed.
 With `shield` (ours), every action goes through the runtime GCBF monitor and
 limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict,
-and a monitor fallback ends the episode as the failure `monitor_fallback`.
+a monitor fallback ends the episode as the failure `monitor_fallback`, and
+`intervention_penalty` is taken off each step whose action the monitor changed.
 """
 from __future__ import annotations
 
@@ -50,7 +51,7 @@ from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
 from ..safety.monitor import FALLBACK
 from .conflicts import draw_conflict, draw_slow_leader
-from .shield import TrainingShield
+from .shield import INTERVENTIONS, TrainingShield
 
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
@@ -70,6 +71,7 @@ class EnvConfig:
     slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
     failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
     shield: bool = False  # ours: every action through the runtime GCBF monitor and limiter chain first (shield.py); a monitor fallback ends the episode
+    intervention_penalty: float = 0.0  # ours, with shield: subtracted from the reward of a step whose action the monitor changed
     queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
@@ -84,6 +86,10 @@ class EnvConfig:
             raise ValueError(f"start_v must satisfy 0 <= lo <= hi <= 12 m/s, got {self.start_v}")
         if not 0.0 <= self.failure_penalty <= 100.0:
             raise ValueError(f"failure_penalty must be in [0, 100], got {self.failure_penalty}")
+        if not 0.0 <= self.intervention_penalty <= 10.0:
+            raise ValueError(f"intervention_penalty must be in [0, 10], got {self.intervention_penalty}")
+        if self.intervention_penalty and not self.shield:
+            raise ValueError("intervention_penalty needs shield: without it the monitor never steps in")
         if not 0.0 <= self.conflicts <= 1.0:
             raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
         if not 0.0 <= self.slow_leaders <= 1.0:
@@ -334,6 +340,8 @@ class IntersectionEnv(gym.Env):
         terminated = outcome != "running"
         if outcome in FAILURES:
             r -= self.config.failure_penalty
+        if verdict in INTERVENTIONS:
+            r -= self.config.intervention_penalty
         truncated = not terminated and self.steps >= self.config.max_steps
         if truncated:
             outcome = "time_limit"

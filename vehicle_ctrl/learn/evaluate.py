@@ -10,7 +10,7 @@ import torch
 from ..runtime.policy import load_policy
 from .env import ROUTES, EnvConfig, IntersectionEnv
 from .networks import GaussianPolicy
-from .rollout import INTERVENTIONS
+from .shield import INTERVENTIONS
 
 
 def policy_from(path: str | Path):

@@ -20,9 +20,7 @@ import torch
 
 from .env import MODEL_STATE_DIM, EnvConfig, IntersectionEnv, prepare_kernels
 from .networks import GaussianPolicy, NumpyMean
-from ..safety.monitor import REPLACED, YIELDED
-
-INTERVENTIONS = (REPLACED, YIELDED)
+from .shield import INTERVENTIONS
 
 FIELDS = (("obs", (41,)), ("actions", (2,)), ("logp", ()), ("rewards", ()), ("costs", ()), ("dones", ()),
           ("terminated", ()), ("model_states", (MODEL_STATE_DIM,)), ("next_obs", (41,)))

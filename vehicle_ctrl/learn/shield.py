@@ -15,6 +15,13 @@ period, 0.1 s, apart). A monitor fallback ends the episode (outcome
 controller's latched stop ends the drive, so the critic learns what leads
 there.
 
+Behind a shield a policy need never learn what the shield does for it: it
+meets no collision in training, and on the car, where the monitor judges
+the action before the limiter chain and the actuators lag, it leans on a
+guard that is not perfect (`runs/r19`, docs/shipped-policy.md).
+`EnvConfig.intervention_penalty` makes each changed action cost, as in
+shielded RL with punishment (Alshiekh et al., 2018).
+
 The model-based learners need nothing else: their policy gradient comes
 from model rollouts of the policy's own actions from the sampled states, and
 the critic learns the returns of what was driven (the guarded policy, the
@@ -33,9 +40,10 @@ from twin.world import TrafficArrays
 from ..core.action import SIM_ACTION_SCALING
 from ..core.observation import ROUTE_TABLE
 from ..safety.limiter import LimiterChain
-from ..safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
+from ..safety.monitor import FALLBACK, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 
 DECISION_PERIOD = 0.1  # s: the env's step, the controller's decision period
+INTERVENTIONS = (REPLACED, YIELDED)  # the verdicts that change the policy's action
 
 
 class TrainingShield:
