@@ -197,6 +197,20 @@ def test_centre_line_keeps_the_car_on_its_side_outside_the_junction_only(monitor
     assert monitor.check([6.0, 0.0, 0.0, -40.0, 5.625, math.pi], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
 
 
+def test_a_car_that_will_touch_the_centre_line_margin_whatever_it_does_is_steered_back_not_stopped(monitor):
+    # 1.2 m from the line on the approach, heading 0.25 rad towards it at 6 m/s: no candidate keeps
+    # the 1 m margin. The centre line is soft: the car is steered away (right) at the policy's
+    # acceleration, no latched fallback. A stopped car just ahead as well makes the hard constraints
+    # fail, and then it is the fallback, braking.
+    ego = [6.0, 0.0, 0.0, 1.2, -60.0, NORTH + 0.25]
+    verdict = monitor.check(ego, (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    assert verdict.verdict == REPLACED and verdict.candidates_passing == 0
+    assert verdict.worst_constraint.startswith("centre_line") and verdict.margin > 0.0
+    assert verdict.action[0] <= -0.2 and verdict.action[1] == pytest.approx(0.0)
+    blocked = monitor.check(ego, (0.4, 0.0), np.array([[0.0, -57.0, 0.0, NORTH]]), np.array([[0.0, NORTH]]))
+    assert blocked.verdict == FALLBACK and blocked.worst_constraint.startswith("veh") and blocked.action[1] == -4.0
+
+
 @pytest.mark.parametrize("bad", [(math.nan, 0.0), (0.0, math.inf), (0.9, 0.0), (0.0, -9.0)])
 def test_nan_or_out_of_range_actions_never_pass(monitor, bad):
     verdict = monitor.check(_ego(5.0), bad, np.zeros((0, 4)), np.zeros((0, 2)))

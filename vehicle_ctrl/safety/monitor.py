@@ -25,10 +25,13 @@ The policy's action is checked first, alone: if it passes it is kept, and
 that is all most decisions need. Else a fixed grid of candidates is
 evaluated in one batched pass: the passing candidate closest to the
 policy's action (in normalised action units) replaces it. If none passes
-but a braking candidate stays clear (the path term on the m steps and the
-braking tail, the GCBF rate term left out), the monitor yields: it brakes, steering
+but some keep every hard constraint (all but the centre line, below), the
+one closest to the policy within `SOFT_SLACK` of the least centre-line
+violation replaces it. If none keeps the hard constraints but a braking
+candidate stays clear (their path term on the m steps and the braking
+tail, the GCBF rate term left out), the monitor yields: it brakes, steering
 as close to the policy as it can, without the latched fallback. Only if no
-braking candidate stays clear is the one with the least violation the
+braking candidate stays clear is the one with the least hard violation the
 fallback.
 
 The single check and the grid pass are fixed-shape graphs, traced or compiled ahead of time
@@ -58,13 +61,20 @@ relative to the current distance; it cannot see a crossing vehicle that is
 behind the ego moving its way are left out of this check: braking cannot be
 blamed for a follower.
 
-Road constraints: the road edge, as in training, and (ours, the monitor's
-alone) outside the junction the centre line: the car keeps to its side of
-the road. Training has no such constraint, and a trained policy overtook a
-slow leader on the approach across the centre line, into the oncoming
-lanes (left_1 of the typical cases). The centre line has the path term
-only: it does not exist inside the junction, so its distance jumps there
-and a rate condition across that jump would refuse every exit.
+Road constraints: the road edge, as in training, and (ours) outside the
+junction the centre line: the car keeps to its side of the road. A trained
+policy overtook a slow leader on the approach across the centre line, into
+the oncoming lanes (left_1 of the typical cases). The centre line has the
+path term only: it does not exist inside the junction, so its distance
+jumps there and a rate condition across that jump would refuse every exit.
+It is the one soft constraint: a car that will come within 1 m of the line
+whatever it does is steered back as well as it can be, never stopped by
+the latched fallback. The line is a rule of the road, not an obstacle (an
+oncoming car is a vehicle constraint of its own), and an emergency stop in
+the lane for a margin 0.1 m short is a hazard of its own: continued
+policies latched there in every left turn, 0.9-1.1 s after the start, where
+their first steering to the left, rate-limited on the car, came back too late
+(docs/design-notes.md).
 
 The monitor checks the `n_vehicles` nearest vehicles, not only the
 policy's 8 relevant ones: the guard should have no blind spot where the
@@ -88,6 +98,10 @@ from ..core.action import SIM_ACTION_SCALING, ActionScaling
 from . import MONITOR_BACKENDS
 
 PASSED, REPLACED, YIELDED, FALLBACK = "passed", "replaced", "yielded", "fallback"
+# m: soft replacements within this of the least centre-line violation count as equal, so the one
+# closest to the policy is taken. Without it the least violation was always the hardest braking
+# (less travel, less depth), and a car stopped at the line never moved again (left_1).
+SOFT_SLACK = 0.05
 log = logging.getLogger(__name__)
 
 
@@ -162,6 +176,7 @@ class GcbfMonitor:
         # The braking tail's time split, fixed per monitor: before the brakes act, and braking [1, T].
         self._delay_time, self._braking_time = backup.braking_times(self.taus, config.backup_delay)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
+        self.soft_columns = 2 if config.check_road else 0  # the centre line: the last two constraint columns
         self.backend = config.backend
         try:
             self._build()
@@ -301,10 +316,13 @@ class GcbfMonitor:
             proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).tolist()
             if proposed_margin <= 0.0:
                 return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), None, t0)
-        n_pass, *replaced, fb_k, fb_m, fb_w, y_k, y_m, y_w = self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
+        (n_pass, *replaced, n_hard, s_k, s_m, s_w, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(
+            ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
         n_pass = int(n_pass)
         if n_pass:
             verdict, (k, margin, worst) = REPLACED, replaced
+        elif n_hard:
+            verdict, (k, margin, worst) = REPLACED, (s_k, s_m, s_w)
         elif y_m <= 0.0:
             verdict, (k, margin, worst) = YIELDED, (y_k, y_m, y_w)
         else:
@@ -345,13 +363,16 @@ class _Evaluation(torch.nn.Module):
     """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads ten numbers back.
 
     Input `target` [1, 2]: the action a replacement should be closest to (in
-    normalised action units). Output [10]: grid candidates passing; the
+    normalised action units). Output [14]: grid candidates passing; the
     replacement (grid index, margin, worst constraint): the passing candidate
-    closest to the target; the fallback (the same three): the braking
-    candidate with the least violation; the yield (the same three, with the
-    clearance margin): of the braking candidates that stay clear, the one
-    steering closest to the target (its margin > 0 when none stays clear).
-    Ties go to the lowest grid index.
+    closest to the target; candidates keeping every hard constraint; the soft
+    replacement (the same three, with the centre-line margin): of those, the
+    one closest to the target within `SOFT_SLACK` of the least centre-line
+    violation; the fallback (the same three): the braking candidate with the
+    least hard violation; the yield (the same three, with the hard clearance
+    margin): of the braking candidates that stay clear, the one steering
+    closest to the target (its margin > 0 when none stays clear). Ties go to
+    the lowest grid index.
     """
 
     def __init__(self, monitor: GcbfMonitor) -> None:
@@ -361,17 +382,27 @@ class _Evaluation(torch.nn.Module):
     def forward(self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
         m = self.monitor
         full, clear = m.margins(ego, m.grid, vehicles, routes)
+        soft = m.soft_columns
         grid_margin, which = full.max(dim=-1)
         grid_which = which.to(grid_margin.dtype)
-        clear_margin, clear_which = clear[m.brake_rows].max(dim=-1)
+        n_hard = full.shape[-1] - soft
+        hard_margin, hard_which = full[:, :n_hard].max(dim=-1)
+        clear_margin, clear_which = clear[m.brake_rows, :n_hard].max(dim=-1)
         steer_gap = (m.grid[m.brake_rows, 0] - target[0, 0]).abs()
         y = torch.where(clear_margin <= 0.0, steer_gap, torch.full_like(steer_gap, math.inf)).argmin()
         passing = grid_margin <= 0.0
-        dist = torch.where(passing, (((m.grid - target[0]) * m.norm) ** 2).sum(-1), torch.full_like(grid_margin, math.inf))
-        k = dist.argmin()
-        fb = m.brake_rows[grid_margin[m.brake_rows].argmin()]
+        gap = (((m.grid - target[0]) * m.norm) ** 2).sum(-1)
+        k = torch.where(passing, gap, torch.full_like(grid_margin, math.inf)).argmin()
+        # None passes: of those that keep every hard constraint, the nearest within SOFT_SLACK of the least soft violation.
+        soft_margin = full[:, n_hard:].max(dim=-1).values if soft else torch.zeros_like(grid_margin)
+        hard_ok = hard_margin <= 0.0
+        best_soft = torch.where(hard_ok, soft_margin, torch.full_like(grid_margin, math.inf)).min()
+        near_best = hard_ok & (soft_margin <= best_soft + SOFT_SLACK)
+        ks = torch.where(near_best, gap, torch.full_like(grid_margin, math.inf)).argmin()
+        fb = m.brake_rows[hard_margin[m.brake_rows].argmin()]
         return torch.stack([passing.sum().to(grid_margin.dtype), k.to(grid_margin.dtype), grid_margin[k], grid_which[k],
-                            fb.to(grid_margin.dtype), grid_margin[fb], grid_which[fb],
+                            hard_ok.sum().to(grid_margin.dtype), ks.to(grid_margin.dtype), soft_margin[ks], grid_which[ks],
+                            fb.to(grid_margin.dtype), hard_margin[fb], hard_which[fb].to(grid_margin.dtype),
                             m.brake_rows[y].to(grid_margin.dtype), clear_margin[y], clear_which[y].to(grid_margin.dtype)])
 
 
