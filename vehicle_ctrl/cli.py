@@ -261,8 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also constrain the policy to keep to its side of the centre line outside the junction, "
                          "as the runtime monitor does (ours, not the paper's; model-based algorithms)")
     tr.add_argument("--shield", action="store_true",
-                    help="sample behind the runtime GCBF monitor: every action goes through it before the env applies it, and "
-                         "a monitor fallback ends the episode as a failure (ours, not the paper's; model-based algorithms)")
+                    help="sample behind the runtime guard: every action goes through the GCBF monitor and the limiter chain "
+                         "before the env applies it, and a monitor fallback ends the episode as a failure (ours, not the "
+                         "paper's; model-based algorithms)")
     tr.add_argument("--intervention-penalty", type=float, default=0.0, metavar="P",
                     help="with --shield: subtract P from the reward of each step whose action the monitor changed (default 0)")
     tr.add_argument("--constraint-tolerance", type=float, metavar="D",
@@ -279,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evaluate with that share of episodes holding a vehicle that cuts across (see train --conflicts)")
     ev.add_argument("--slow-leaders", type=float, default=0.0, metavar="SHARE",
                     help="evaluate with that share of episodes holding a slow vehicle ahead (see train --slow-leaders)")
-    ev.add_argument("--shield", action="store_true", help="drive behind the runtime GCBF monitor (see train --shield)")
+    ev.add_argument("--shield", action="store_true", help="drive behind the runtime GCBF monitor and limiter chain (see train --shield)")
     ev.set_defaults(func=_cmd_evaluate)
     ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
     ex.add_argument("checkpoint")
