@@ -8,7 +8,8 @@ SUMO alone in one process (step + reading the vehicles, no env work): the
 ceiling of one worker. The env's per-step graphs run compiled (the default);
 the rollout workers are measured again with them traced, side by side, and
 SUMO alone and the 2 rollout workers again with the held-red queues kept
-whole (`queue_keep_m = 0`).
+whole (`queue_keep_m = 0`), and the 2 rollout workers behind the training
+shield (`shield = True`: the runtime monitor and limiter chain on every step).
 Target: 2,000 steps/s with 2 workers.
 """
 from __future__ import annotations
@@ -116,6 +117,9 @@ def main() -> None:
     whole_rollout = measure_rollout(2, args.steps, args.runs, dataclasses.replace(config, queue_keep_m=0.0))
     out["rollout_queues_whole_2"] = whole_rollout
     out["rollout_trimmed_vs_whole_queues_2_workers"] = out["rollout_steps_per_s"]["2"] / whole_rollout["median"]
+    shielded = measure_rollout(2, args.steps, args.runs, dataclasses.replace(config, shield=True))
+    out["rollout_shield_2"] = shielded
+    out["rollout_shield_vs_plain_2_workers"] = shielded["median"] / out["rollout_steps_per_s"]["2"]
     out["env_1_worker_share_of_sumo_alone"] = out["steps_per_s"]["1"] / ceiling["median"]
     emit(out)
 
