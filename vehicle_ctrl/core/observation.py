@@ -183,6 +183,16 @@ def _selection(ego_movement: str) -> _Selection:
     return _Selection(group_of, pad_vehicles, pad_routes)
 
 
+def all_vehicles(traffic: TrafficArrays) -> tuple[np.ndarray, np.ndarray]:
+    """Every vehicle [N, 4] (x, y, v, phi) and its predictor route descriptor [N, 2]: the monitor's input.
+
+    The controller (per traffic message) and the training shield (per step) both build it here.
+    """
+    if not len(traffic):
+        return np.zeros((0, 4)), np.zeros((0, 2))
+    return np.stack([traffic.x, traffic.y, traffic.v, traffic.phi], axis=-1), ROUTE_TABLE[traffic.approach, traffic.movement]
+
+
 def select_relevant(ego_x: float, ego_y: float, ego_movement: str, traffic: TrafficArrays):
     """The 8 relevant vehicles for the ego's route.
 

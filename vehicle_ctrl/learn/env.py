@@ -326,8 +326,7 @@ class IntersectionEnv(gym.Env):
         self.world.step()
         self.steps += 1
         obs, h, (r, min_distance, violation, prog, h_road_max), model_state = self._observe(u)
-        # Safety against every vehicle in the world (not only the 8 the policy sees).
-        cost = float(min_distance < constraints.D_SAFE_COUNT or h_road_max > 0.0)
+        cost = _step_cost(min_distance, h_road_max)
         outcome = "running"
         if min_distance < constraints.D_COLLISION:
             outcome = "collision"
@@ -356,7 +355,7 @@ class IntersectionEnv(gym.Env):
         """
         self.steps += 1
         obs, h, (_, min_distance, violation, _, h_road_max), model_state = self._observe(torch.zeros(2, dtype=torch.float64))
-        info = {"cost": float(min_distance < constraints.D_SAFE_COUNT or h_road_max > 0.0), "violation": violation, "h": h,
+        info = {"cost": _step_cost(min_distance, h_road_max), "violation": violation, "h": h,
                 "outcome": "monitor_fallback", "min_distance": min_distance, "model_state": model_state, "route": self.route,
                 "monitor": FALLBACK}
         return obs, -self.config.failure_penalty, True, False, info
@@ -364,6 +363,11 @@ class IntersectionEnv(gym.Env):
     def _ran_red_light(self, y: float) -> bool:
         """Entering the junction from the south while the ego's light is red."""
         return -geometry.JUNCTION_HALF < y < -geometry.JUNCTION_HALF + 2.0 and self.world.light().get("south") == "red"
+
+
+def _step_cost(min_distance: float, h_road_max: float) -> float:
+    """The safety-gymnasium cost: 1 on a step with any violation, against every vehicle in the world (not only the 8 the policy sees)."""
+    return float(min_distance < constraints.D_SAFE_COUNT or h_road_max > 0.0)
 
 
 def make_env(config: EnvConfig = EnvConfig(), route: tuple[str, int] | None = None) -> IntersectionEnv:

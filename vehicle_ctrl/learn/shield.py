@@ -32,13 +32,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import numpy as np
 import torch
 
 from twin.world import TrafficArrays
 
 from ..core.action import SIM_ACTION_SCALING
-from ..core.observation import ROUTE_TABLE
+from ..core.observation import all_vehicles
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 
@@ -62,13 +61,8 @@ class TrainingShield:
 
     def guard(self, state: torch.Tensor, action: torch.Tensor, traffic: TrafficArrays) -> tuple[torch.Tensor, str]:
         """`state` the env's ego [6], `action` normalised [2]; `traffic` every vehicle in the world."""
-        if len(traffic):
-            vehicles = np.stack([traffic.x, traffic.y, traffic.v, traffic.phi], axis=-1)
-            routes = ROUTE_TABLE[traffic.approach, traffic.movement]
-        else:
-            vehicles, routes = np.zeros((0, 4)), np.zeros((0, 2))
         ego = state.tolist()
-        verdict = self.monitor.check(ego, self.scaling.to_physical(action).tolist(), vehicles, routes)
+        verdict = self.monitor.check(ego, self.scaling.to_physical(action).tolist(), *all_vehicles(traffic))
         if verdict.verdict == FALLBACK:  # it ends the episode; its action is never applied
             return action, verdict.verdict
         limited = self.limiter.apply(*verdict.action, *self.last, ego[0], DECISION_PERIOD)

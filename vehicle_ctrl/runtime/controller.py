@@ -24,7 +24,7 @@ import torch
 
 from ..can.codec import CanCodec
 from ..can.parser import EgoState, EgoStateReader
-from ..core.observation import ROUTE_TABLE, select_relevant
+from ..core.observation import all_vehicles, select_relevant
 from ..core.paths import get_path, path_index
 from ..safety.lane_keep import LaneKeepingSteer
 from ..safety.limiter import LimiterChain
@@ -117,7 +117,7 @@ class Controller:
     def on_traffic(self, traffic: Traffic, t: float) -> None:
         self.traffic, self.traffic_rx_t = traffic, t
         if self.monitor is not None:
-            self._monitor_vehicles = self._vehicles()  # once per message, not on the decision's path
+            self._monitor_vehicles = all_vehicles(self.traffic.arrays)  # once per message, not on the decision's path
 
     def traffic_state(self, t: float) -> tuple[bool, bool]:
         """(valid, stale) of the newest traffic message at time t."""
@@ -196,13 +196,6 @@ class Controller:
         return "CONTROL_CMD", {"STEER_ANGLE_CMD": ego.get("STEER_ANGLE_MEAS", 0.0), "ACCEL_CMD": 0.0, "ENABLE": 0}
 
     # -- decision -------------------------------------------------------------
-    def _vehicles(self) -> tuple[np.ndarray, np.ndarray]:
-        """The newest message's vehicles [N, 4] and predictor route descriptors [N, 2], the monitor's input."""
-        tr = self.traffic.arrays
-        vehicles = np.stack([tr.x, tr.y, tr.v, tr.phi], axis=-1) if len(tr) else np.zeros((0, 4))
-        routes = ROUTE_TABLE[tr.approach, tr.movement] if len(tr) else np.zeros((0, 2))
-        return vehicles, routes
-
     def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:
         self._flags["policy_nan"] = self._flags["monitor_fallback"] = False
         if not (ego.valid and traffic_ok):

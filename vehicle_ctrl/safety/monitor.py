@@ -360,7 +360,7 @@ class _ActionCheck(torch.nn.Module):
 
 
 class _Evaluation(torch.nn.Module):
-    """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads ten numbers back.
+    """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads fourteen numbers back.
 
     Input `target` [1, 2]: the action a replacement should be closest to (in
     normalised action units). Output [14]: grid candidates passing; the
