@@ -4,6 +4,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -17,6 +18,7 @@ from twin.world import traffic_arrays
 from vehicle_ctrl.core import dynamics
 from vehicle_ctrl.core.predictor import predict_step as predictor_step
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
+from vehicle_ctrl.cli import main
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
 from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
@@ -33,6 +35,7 @@ from vehicle_ctrl.safety.limiter import UNLIMITED
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
 # ones (the default) are checked against eager mode and, in rollout workers, against the traced ones below.
+REPO = Path(__file__).resolve().parents[1]
 FAST = EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace")
 
 
@@ -478,3 +481,28 @@ def test_export_then_load_in_the_runtime(tmp_path):
     meta = json.loads(pt.with_suffix(".json").read_text())
     assert meta["metrics"]["env_steps"] == 200 and meta["config"]["algo"] == "gcbf"
 
+
+def test_a_fresh_run_starts_from_an_exported_policy_and_holds_it_while_the_critic_warms_up(tmp_path, capsys):
+    # Fine-tuning the shipped policy: its mean network goes in, the critic learns alone first, then the policy moves.
+    shipped = load_policy(REPO / "models" / "gcbf_mbpo")
+    obs = torch.randn(64, 41, generator=torch.Generator().manual_seed(2))
+    cfg = TrainConfig(algo="gcbf", steps=600, steps_per_iter=200, env=FAST, init_policy=str(REPO / "models" / "gcbf_mbpo"),
+                      critic_warmup=2, checkpoint_every=1)
+    train(dataclasses.replace(cfg, steps=400), tmp_path, progress=False)  # the two warm-up iterations
+    rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [row["case"] for row in rows] == [-1, -1] and all(row["critic_loss"] > 0.0 for row in rows)
+    policy = GaussianPolicy()
+    policy.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["learner"]["policy"])
+    with torch.no_grad():
+        torch.testing.assert_close(policy.mean(obs), shipped.module(obs))  # held: still the shipped policy
+    train(cfg, tmp_path, resume=True, progress=False)  # the third iteration updates the policy
+    rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["case"] >= 0
+    policy.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["learner"]["policy"])
+    with torch.no_grad():
+        assert not torch.allclose(policy.mean(obs), shipped.module(obs))
+    # A file that is no policy stops the command with a message that names it.
+    (tmp_path / "bad.pt").write_bytes(b"not torchscript")
+    (tmp_path / "bad.json").write_text(json.dumps(json.loads((REPO / "models" / "gcbf_mbpo.json").read_text())))
+    code = main(["train", "--steps", "200", "--init-policy", str(tmp_path / "bad"), "--out", str(tmp_path / "run2")])
+    assert code == 2 and "bad.pt: not a loadable TorchScript file" in capsys.readouterr().err

@@ -71,6 +71,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.env import EnvConfig
     from .learn.gcbf_mbpo import ModelBasedConfig
     from .learn.train import TrainConfig, train
+    from .runtime.policy import PolicyError
 
     try:
         env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, slow_leaders=args.slow_leaders,
@@ -85,11 +86,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise ValueError("--shield needs a model-based algorithm (gcbf, ada-gcbf, mbpo): CPO's likelihood ratios "
                              "would be of actions the monitor did not let through")
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
+                          init_policy=args.init_policy, critic_warmup=args.critic_warmup,
                           model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line, **tolerance))
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
-    last = train(cfg, Path(args.out), resume=args.resume)
+    try:
+        last = train(cfg, Path(args.out), resume=args.resume)
+    except PolicyError as exc:
+        print(f"vehicle-ctrl train: --init-policy: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps({k: last.get(k) for k in ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")}))
     return 0
 
@@ -269,6 +275,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--constraint-tolerance", type=float, metavar="D",
                     help="d in the aggregated constraint c = mean [max_i J_i]^+ - d of the model-based algorithms: the mean "
                          "predicted violation the step accepts before it turns to recovery (default 0.05)")
+    tr.add_argument("--init-policy", metavar="POLICY",
+                    help="start a fresh run from an exported policy (a models/ NAME, e.g. models/gcbf_mbpo): its mean network, "
+                         "with a new critic and exploration noise (ignored when --resume finds a checkpoint)")
+    tr.add_argument("--critic-warmup", type=int, default=0, metavar="N",
+                    help="fit the critic alone for the first N iterations, the policy held (model-based algorithms; "
+                         "use with --init-policy, whose critic starts afresh)")
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)

@@ -1,4 +1,4 @@
-"""Export a training checkpoint as a controller policy: TorchScript + metadata in models/."""
+"""Export a training checkpoint as a controller policy (TorchScript + metadata in models/), and read one back to train on."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import torch
 
 from ..core.action import SIM_ACTION_SCALING
-from ..runtime.policy import save_policy
+from ..runtime.policy import PolicyError, load_policy, save_policy
 from .networks import DeployedPolicy, GaussianPolicy
 
 ALGORITHM_NAMES = {"gcbf": "GCBF-MBPO", "ada-gcbf": "Adaptive-alpha GCBF-MBPO", "mbpo": "MBPO (10-step pointwise constraints)", "cpo": "CPO"}
@@ -23,3 +23,21 @@ def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = No
         metrics["evaluation"] = evaluation
     return save_policy(DeployedPolicy(pol), out, name=Path(out).name, algorithm=ALGORITHM_NAMES[cfg["algo"]], alpha=min(max(alpha, 0.01), 1.0),
                        m=int(cfg["model_based"]["m"]), scaling=SIM_ACTION_SCALING, model_step=0.1, config=cfg, metrics=metrics)
+
+
+def import_policy(path: str | Path, policy: GaussianPolicy) -> None:
+    """Load an exported policy's mean network into `policy` (`train --init-policy`), or raise PolicyError.
+
+    An exported file holds the mean alone: the exploration noise (log_std)
+    and the critic start afresh, which is why `train --critic-warmup` exists.
+    """
+    loaded = load_policy(path)
+    meta = loaded.metadata
+    if meta.scaling != SIM_ACTION_SCALING or abs(meta.model_step - 0.1) > 1e-9:
+        raise PolicyError(f"{loaded.path}: trained for action scaling {meta.scaling.to_dict()} and step {meta.model_step} s; "
+                          f"training uses {SIM_ACTION_SCALING.to_dict()} and 0.1 s")
+    state = {k.removeprefix("net."): v for k, v in loaded.module.state_dict().items() if k.startswith("net.")}
+    try:
+        policy.net.load_state_dict(state)
+    except RuntimeError as exc:
+        raise PolicyError(f"{loaded.path}: not this project's policy network: {exc}") from None

@@ -89,6 +89,10 @@ def returns_to_go(rewards: torch.Tensor, dones: torch.Tensor, terminated: torch.
     return out
 
 
+# The update log of an iteration that held the policy (critic warm-up): case -1, no step taken.
+HELD_POLICY_LOG = {"case": -1, "accepted": False, "step_fraction": 0.0, "kl": 0.0}
+
+
 class ModelBasedLearner:
     def __init__(self, cfg: ModelBasedConfig, tr_cfg: TrustRegionConfig, seed: int) -> None:
         torch.manual_seed(seed)
@@ -120,21 +124,24 @@ class ModelBasedLearner:
         head = model.Rollout(r.rewards[:, :m], r.egos[:, : m + 1], r.vehicles[:, : m + 1], final_obs, r.path, r.routes)
         return model.discounted_return(head, self.critic(final_obs).squeeze(-1), self.cfg.gamma)
 
-    def update(self, batch, progress: float) -> dict:
+    def update(self, batch, progress: float, actor: bool = True) -> dict:
+        """One iteration: the constrained policy step (unless `actor` is False: critic warm-up), then the critic."""
         cfg = self.cfg
         ms = batch.flat("model_states")
         obs = batch.flat("obs")
-        for p in self.critic.parameters():
-            p.requires_grad_(False)
+        log = HELD_POLICY_LOG
+        if actor:
+            for p in self.critic.parameters():
+                p.requires_grad_(False)
 
-        def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
-            r = self._rollout(ms)
-            j = self._constraint(r)
-            return -self._objective(r).mean(), torch.relu(j.amax(dim=-1)).mean() - cfg.constraint_tolerance
+            def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
+                r = self._rollout(ms)
+                j = self._constraint(r)
+                return -self._objective(r).mean(), torch.relu(j.amax(dim=-1)).mean() - cfg.constraint_tolerance
 
-        log = constrained_update(self.policy, obs, evaluate, self.tr_cfg)
-        for p in self.critic.parameters():
-            p.requires_grad_(True)
+            log = constrained_update(self.policy, obs, evaluate, self.tr_cfg)
+            for p in self.critic.parameters():
+                p.requires_grad_(True)
         with torch.no_grad():
             j = self._constraint(self._rollout(ms))
             xi = float(torch.relu(j).sum(-1).mean())

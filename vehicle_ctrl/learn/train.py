@@ -5,6 +5,12 @@ record per iteration: environment interactions, episode return/cost/
 violation/collision and success rates, and the update's CPO diagnostics:
 case, lambda, nu, q, r, s, A, B, KL, accepted step fraction), TensorBoard
 events under tb/, and checkpoint.pt (latest; `--resume` continues from it).
+
+A fresh run may start from an exported policy (`init_policy`, a models/
+folder or NAME): its mean network, with a new critic and exploration noise.
+The model-based objective leans on the critic's value at s_m, so for the
+first `critic_warmup` iterations only the critic learns, on what the
+imported policy drives, and the policy is held.
 """
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ from tqdm import tqdm
 
 from .cpo import CpoConfig, CpoLearner
 from .env import EnvConfig
+from .export import import_policy
 from .gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
 from .rollout import RolloutWorkers
 from .sampler import Sampler
@@ -38,6 +45,8 @@ class TrainConfig:
     envs: int = 2  # worker processes
     steps_per_iter: int = 1000  # interactions per policy update (all workers)
     checkpoint_every: int = 10  # iterations
+    init_policy: str | None = None  # an exported policy to start a fresh run from (export.import_policy)
+    critic_warmup: int = 0  # first iterations that fit the critic alone, the policy held (model-based algorithms)
     env: EnvConfig = field(default_factory=EnvConfig)
     trust_region: TrustRegionConfig = field(default_factory=TrustRegionConfig)
     model_based: ModelBasedConfig = field(default_factory=ModelBasedConfig)
@@ -48,6 +57,10 @@ class TrainConfig:
             raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
         if self.steps_per_iter % self.envs:
             raise ValueError("steps_per_iter must be a multiple of envs")
+        if self.critic_warmup < 0:
+            raise ValueError("critic_warmup must be >= 0")
+        if self.critic_warmup and self.algo == "cpo":
+            raise ValueError("critic_warmup needs a model-based algorithm (gcbf, ada-gcbf, mbpo)")
 
 
 def make_learner(cfg: TrainConfig):
@@ -76,6 +89,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
         iteration, steps_done, wall_before = state["iteration"], state["steps"], state.get("wall_s", 0.0)
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
+    elif cfg.init_policy:
+        import_policy(cfg.init_policy, learner.policy)
     workers = RolloutWorkers(cfg.envs, cfg.env, cfg.seed + iteration * 1000)
     writer = SummaryWriter(str(out / "tb"))
     metrics = open(out / "metrics.jsonl", "a" if resume else "w")
@@ -95,7 +110,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
             if cfg.algo == "cpo":
                 upd = learner.update(batch, frac, summary.get("ep_cost"))
             else:
-                upd = learner.update(batch, frac)
+                upd = learner.update(batch, frac, actor=iteration >= cfg.critic_warmup)
             t_update = time.perf_counter() - t1
             steps_done += cfg.steps_per_iter
             iteration += 1
