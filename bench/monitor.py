@@ -25,7 +25,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median_spread, percentiles_ms  # noqa: E402
 
 from vehicle_ctrl.core import predictor  # noqa: E402
-from vehicle_ctrl.safety.limiter import LimiterChain  # noqa: E402
 from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig  # noqa: E402
 
 NORTH = math.pi / 2
@@ -43,11 +42,10 @@ def scenario(name: str):
 
 def run(monitor: GcbfMonitor, case: str, n: int) -> tuple[dict, str]:
     ego, action, vehicles, routes = scenario(case)
-    reach = LimiterChain().reach(*action, ego[0], 0.1)  # as in the controller: the last command was this action
     samples = []
     for _ in range(n):
         t0 = time.perf_counter()
-        verdict = monitor.check(ego, action, vehicles, routes, reach=reach)
+        verdict = monitor.check(ego, action, vehicles, routes)
         samples.append(time.perf_counter() - t0)
     return percentiles_ms(samples), verdict.verdict
 

@@ -31,7 +31,6 @@ from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.runtime.policy import load_policy
 from vehicle_ctrl.learn.shield import TrainingShield
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
-from vehicle_ctrl.safety.limiter import UNLIMITED
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
 # ones (the default) are checked against eager mode and, in rollout workers, against the traced ones below.
@@ -418,7 +417,7 @@ def test_backup_constraint_is_the_monitors_backup_check():
         r = model.Rollout(torch.zeros(1, 3), torch.stack(egos, 1), torch.stack(vehs, 1), None, torch.zeros(1), routes[None])
         tail = model.backup_constraints(r, monitor.config.m)[0]
         path = model.constraint_values(r)[0, 1:, :32].amax(0)
-        _, clear = monitor.margins(ego_t, action, veh, routes, UNLIMITED.as_tensor())  # training applies actions as asked
+        _, clear = monitor.margins(ego_t, action, veh, routes)
         torch.testing.assert_close(torch.maximum(path, tail), clear[0])
         assert float(tail[1]) == -1e3 and float(tail[9]) == -1e3  # the follower's pairs: braking is not to blame
         worst.append(float(tail.max()))
@@ -436,7 +435,7 @@ def test_centre_line_constraint_is_the_monitors_and_asks_to_steer_back():
         egos.append(dynamics.step(egos[-1], action))
     r = model.Rollout(torch.zeros(1, 3), torch.stack(egos, 1), veh.expand(1, 4, 8, 4), None, torch.zeros(1), routes[None])
     term = model.centre_line_constraints(r, monitor.config.m)[0]
-    _, clear = monitor.margins(ego, action.detach(), veh, routes, UNLIMITED.as_tensor())
+    _, clear = monitor.margins(ego, action.detach(), veh, routes)
     torch.testing.assert_close(term.detach(), clear[0, -2:])
     assert float(term.max()) > 0.0  # it crosses within 0.3 s
     term.max().backward()

@@ -21,7 +21,7 @@ from vehicle_ctrl.runtime.policy import load_policy
 from vehicle_ctrl import compiled as compiled_module
 from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.safety.lane_keep import LaneKeepingSteer
-from vehicle_ctrl.safety.limiter import LIMITER_ORDER, UNLIMITED, LimiterChain, LimiterConfig, ramp
+from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
 from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -84,10 +84,9 @@ def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, 
     ego = torch.tensor(_ego(speed), dtype=torch.float64)
     veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
     rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
-    reach = LimiterChain().reach(0.0, 0.0, speed, 0.1)
     with torch.inference_mode():
-        alone = float(monitor.evaluate(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts, reach.as_tensor()).max())
-    verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy(), reach=reach)
+        alone = float(monitor.evaluate(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).max())
+    verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
     assert verdict.proposed_margin == pytest.approx(alone, abs=1e-9)
     assert (verdict.verdict == PASSED) == (alone <= 0.0)
     if verdict.verdict == PASSED:
@@ -115,11 +114,10 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
         ego = torch.tensor(_ego(speed), dtype=torch.float64)
         veh = torch.tensor([other] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
         rts = torch.tensor([route] + [[0.0, 0.0]] * 15, dtype=torch.float64)
-        reach = LimiterChain().reach(rng.uniform(-0.2, 0.2), rng.uniform(-2.0, 2.0), speed, 0.1)  # behind the limiter chain
         with torch.inference_mode():
-            full, clear = monitor.margins(ego, monitor.grid, veh, rts, reach.as_tensor())
+            full, clear = monitor.margins(ego, monitor.grid, veh, rts)
         margins, clear = full.amax(dim=-1).numpy(), clear.amax(dim=-1).numpy()
-        verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy(), reach=reach)
+        verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
         seen[verdict.verdict] += 1
         passing = margins <= 0.0
         if verdict.verdict == PASSED:
@@ -136,34 +134,6 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
         assert verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
         assert verdict.margin == pytest.approx(float((clear if verdict_want == YIELDED else margins)[want]), abs=1e-9)
     assert min(seen.values()) >= 5, seen
-
-
-def _full_throttle_at_a_stopped_car(monitor, gap, limiter_aware, decisions=80):
-    """Closed loop as on the car: policy full throttle, the monitor, the limiter chain, the vehicle model."""
-    chain, ego, prev = LimiterChain(), _ego(8.0), (0.0, 2.0)
-    stopped = np.array([[5.625, -40.0 + gap, 0.0, NORTH]])
-    closest, verdicts = math.inf, []
-    for _ in range(decisions):
-        reach = chain.reach(*prev, ego[0], 0.1) if limiter_aware else UNLIMITED
-        verdict = monitor.check(ego, (0.0, 2.0), stopped, np.array([STRAIGHT_N]), reach=reach)
-        verdicts.append(verdict.verdict)
-        limited = chain.apply(*verdict.action, *prev, ego[0], 0.1)
-        prev = (limited.steer, limited.accel)
-        s = dynamics.step(torch.tensor(ego, dtype=torch.float64), torch.tensor(prev, dtype=torch.float64))
-        ego = s.tolist()
-        closest = min(closest, float(constraints.pair_distances(s, torch.tensor(stopped)).min()))
-    return closest, verdicts, ego
-
-
-@pytest.mark.parametrize("gap", [25.0, 40.0])
-def test_checked_as_the_limiter_chain_applies_it_the_car_stops_behind_a_stopped_car_without_the_fallback(monitor, gap):
-    # Full throttle at 8 m/s toward a stopped car. Checked as asked, the monitor passes throttle
-    # that the jerk limit then takes 0.2-0.3 s to turn into braking, and ends in the latched fallback;
-    # checked as the limiter chain applies it, it brakes in time, stops clear and never latches.
-    closest, verdicts, ego = _full_throttle_at_a_stopped_car(monitor, gap, limiter_aware=True)
-    assert FALLBACK not in verdicts and closest >= constraints.D_SAFE_TRAIN - 0.05 and ego[0] < 0.5
-    _, as_asked, _ = _full_throttle_at_a_stopped_car(monitor, gap, limiter_aware=False)
-    assert FALLBACK in as_asked
 
 
 def test_yields_without_latching_when_only_the_other_vehicle_closes_the_gap(monitor):
@@ -336,15 +306,13 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
     eager = GcbfMonitor(dataclasses.replace(compiled.config, backend="eager"), scaling=compiled.scaling)
     rng = np.random.default_rng(3)
     verdicts = set()
-    for i in range(60):
+    for _ in range(60):
         ego = [rng.uniform(0, 12), 0.0, 0.0, rng.uniform(-10, 10), rng.uniform(-40, 10), rng.uniform(-math.pi, math.pi)]
         k = int(rng.integers(0, 8))
         veh = np.c_[rng.uniform(-40, 40, (k, 2)), rng.uniform(0, 12, k), rng.uniform(-math.pi, math.pi, k)]
         rts = np.c_[rng.choice([0.0, 1 / 26.875, -1 / 15.625], k), rng.uniform(-math.pi, math.pi, k)]
         action = (rng.uniform(-0.4, 0.4), rng.uniform(-4.0, 2.0))
-        # Every other scene behind the limiter chain (from a random last command), the rest as asked.
-        reach = LimiterChain().reach(rng.uniform(-0.2, 0.2), rng.uniform(-2.0, 2.0), ego[0], 0.1) if i % 2 else UNLIMITED
-        a, b = compiled.check(ego, action, veh, rts, reach=reach), eager.check(ego, action, veh, rts, reach=reach)
+        a, b = compiled.check(ego, action, veh, rts), eager.check(ego, action, veh, rts)
         assert (a.verdict, a.action, a.worst_constraint, a.candidates_passing) == (b.verdict, b.action, b.worst_constraint, b.candidates_passing)
         assert a.margin == pytest.approx(b.margin, abs=1e-9)
         verdicts.add(a.verdict)
@@ -387,18 +355,6 @@ def test_limits_hold_for_any_input(steer, accel, prev_steer, prev_accel, speed, 
     if not out.acted["lateral_accel"] and abs(prev_steer) <= float(np.interp(speed, c.speed_points, c.max_steer)):
         assert abs(out.steer - prev_steer) <= float(np.interp(speed, c.speed_points, c.max_steer_rate)) * dt + 1e-12
     assert list(out.acted) == list(LIMITER_ORDER)
-
-
-@settings(max_examples=300, deadline=None)
-@given(steer=finite, accel=finite, prev_steer=st.floats(-0.4, 0.4), prev_accel=st.floats(-4, 2), speed=st.floats(0, 30), dt=st.floats(0.01, 0.2))
-def test_the_monitors_first_step_is_what_the_limiter_chain_sends(steer, accel, prev_steer, prev_accel, speed, dt):
-    chain = LimiterChain()
-    sent = chain.apply(steer, accel, prev_steer, prev_accel, speed, dt)
-    first = ramp(torch.tensor([[steer, accel]], dtype=torch.float64), chain.reach(prev_steer, prev_accel, speed, dt).as_tensor(), 1)
-    assert first[0].tolist() == pytest.approx([sent.steer, sent.accel], abs=1e-12)
-    # Held, the target is reached at the chain's rates: no faster than k steps, and it stays there.
-    later = ramp(torch.tensor([[steer, accel]], dtype=torch.float64), chain.reach(prev_steer, prev_accel, speed, dt).as_tensor(), 400)
-    assert later[0, 1].item() == pytest.approx(min(max(accel, chain.config.accel_min), chain.config.accel_max))
 
 
 @settings(max_examples=300, deadline=None)

@@ -62,8 +62,7 @@ class TrainingShield:
     def guard(self, state: torch.Tensor, action: torch.Tensor, traffic: TrafficArrays) -> tuple[torch.Tensor, str]:
         """`state` the env's ego [6], `action` normalised [2]; `traffic` every vehicle in the world."""
         ego = state.tolist()
-        reach = self.limiter.reach(*self.last, ego[0], DECISION_PERIOD)
-        verdict = self.monitor.check(ego, self.scaling.to_physical(action).tolist(), *all_vehicles(traffic), reach=reach)
+        verdict = self.monitor.check(ego, self.scaling.to_physical(action).tolist(), *all_vehicles(traffic))
         if verdict.verdict == FALLBACK:  # it ends the episode; its action is never applied
             return action, verdict.verdict
         limited = self.limiter.apply(*verdict.action, *self.last, ego[0], DECISION_PERIOD)

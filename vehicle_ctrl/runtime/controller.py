@@ -210,15 +210,8 @@ class Controller:
         self._flags["policy_nan"] = nan
         self.counts["policy_nan"] += int(nan)
         self._flags["route_complete"] = self._progress >= self.path_length - self.config.loop.route_complete_margin
-        prev = self._previous_for_limiter(ego)
-        # The rate limits act over the ticks since the last decision (a tick less while locking the phase);
-        # a decision after a stall, which may come a tick after the last one, over one model step.
-        since = self.model_step
-        if self.last_decision_tick is not None and not self._late_for_decision(t):
-            since = (self.ticks - self.last_decision_tick) * self.tick_period
-        if self.monitor is not None:  # it checks the action as the limiter chain will apply it
-            reach = self.limiter.reach(prev.steer, prev.accel, ego.v_x, since)
-            verdict = self.monitor.check(ego_vector, proposed, *self._monitor_vehicles, reach=reach)
+        if self.monitor is not None:
+            verdict = self.monitor.check(ego_vector, proposed, *self._monitor_vehicles)
             action, vrec = verdict.action, verdict.to_record()
             self.last_verdict = verdict.verdict
         else:
@@ -229,6 +222,12 @@ class Controller:
         self.counts["decisions"] += 1
         self.counts["interventions"] += int(self.last_verdict not in (PASSED, "none"))
         self.counts["monitor_fallbacks"] += int(self.last_verdict == FALLBACK)
+        prev = self._previous_for_limiter(ego)
+        # The rate limits act over the ticks since the last decision (a tick less while locking the phase);
+        # a decision after a stall, which may come a tick after the last one, over one model step.
+        since = self.model_step
+        if self.last_decision_tick is not None and not self._late_for_decision(t):
+            since = (self.ticks - self.last_decision_tick) * self.tick_period
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
         self.planned = Command(limited.steer, limited.accel, True)
         return {

@@ -10,12 +10,6 @@ Limits given at speed points are interpolated linearly and held constant
 beyond the end points. The previous values are those of the last sent
 command, so a limit holds on the wire, not only on paper. Braking is allowed
 a larger jerk than accelerating so the monitor's braking is not blunted.
-
-`reach` gives the same limits as numbers, for the monitor: it checks each
-action as this chain will apply it over the next decisions, not as asked
-(the monitor once passed a steering of 0.4 rad of which the chain let 0.05
-through, and the car it thought steered away drove on into the fallback;
-right_2 of the typical cases, docs/design-notes.md).
 """
 from __future__ import annotations
 
@@ -23,7 +17,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..core.action import STEER_ENVELOPE
 
@@ -60,46 +53,6 @@ class LimiterConfig:
 
 
 @dataclass(frozen=True)
-class Reach:
-    """The limits of one decision as numbers: what the chain lets through from the last sent command.
-
-    Applied to a target held for k decisions (`ramp`), the steering goes
-    through the angle cap, then moves at most k steering steps from the last
-    sent one, then the lateral-acceleration cap; the acceleration through its
-    range, then at most k jerk steps: the chain's own order, so the first
-    decision's value is exactly what `LimiterChain.apply` sends.
-    """
-
-    steer: float  # rad, the last sent command
-    accel: float  # m/s^2
-    steer_cap: float  # rad, the angle cap at the measured speed
-    steer_step: float  # rad per decision
-    lateral_cap: float  # rad, the lateral-acceleration cap at the measured speed
-    accel_min: float  # m/s^2
-    accel_max: float
-    accel_step_down: float  # m/s^2 per decision
-    accel_step_up: float
-
-    def as_tensor(self) -> torch.Tensor:
-        """[9] float64, in field order: the monitor's graph input."""
-        return torch.tensor([self.steer, self.accel, self.steer_cap, self.steer_step, self.lateral_cap,
-                             self.accel_min, self.accel_max, self.accel_step_down, self.accel_step_up], dtype=torch.float64)
-
-
-UNLIMITED = Reach(0.0, 0.0, 1e3, 1e3, 1e3, -1e3, 1e3, 1e3, 1e3)  # every target applied as asked, from the first decision
-
-
-def ramp(targets: torch.Tensor, reach: torch.Tensor, k: int) -> torch.Tensor:
-    """The command of the k-th decision (k >= 1) for targets [K, 2] held from now; `reach` as `Reach.as_tensor`."""
-    steer = torch.minimum(torch.maximum(targets[:, 0], -reach[2]), reach[2])
-    steer = torch.minimum(torch.maximum(steer, reach[0] - k * reach[3]), reach[0] + k * reach[3])
-    steer = torch.minimum(torch.maximum(steer, -reach[4]), reach[4])
-    accel = torch.minimum(torch.maximum(targets[:, 1], reach[5]), reach[6])
-    accel = torch.minimum(torch.maximum(accel, reach[1] - k * reach[7]), reach[1] + k * reach[8])
-    return torch.stack([steer, accel], dim=-1)
-
-
-@dataclass(frozen=True)
 class LimitResult:
     steer: float
     accel: float
@@ -117,33 +70,31 @@ class LimiterChain:
     def _at(self, values: tuple[float, ...], speed: float) -> float:
         return float(np.interp(abs(speed), self.config.speed_points, values))
 
-    def reach(self, prev_steer: float, prev_accel: float, speed: float, dt: float) -> Reach:
-        """The limits of a decision dt after the last sent command (prev_steer, prev_accel), at the measured speed."""
-        c = self.config
-        v2 = speed * speed
-        lateral_cap = math.atan(self._at(c.max_lat_accel, speed) * c.wheelbase / v2) if v2 > 1e-6 else math.inf
-        return Reach(prev_steer, prev_accel, self._at(c.max_steer, speed), self._at(c.max_steer_rate, speed) * dt, lateral_cap,
-                     c.accel_min, c.accel_max, c.max_jerk_down * dt, c.max_jerk_up * dt)
-
     def apply(self, steer: float, accel: float, prev_steer: float, prev_accel: float, speed: float, dt: float) -> LimitResult:
         """Limit (steer, accel) against the last sent command and the measured speed."""
+        c = self.config
         if not (math.isfinite(steer) and math.isfinite(accel)):
             raise ValueError("limiter input must be finite (non-finite actions are the monitor's to reject)")
-        r = self.reach(prev_steer, prev_accel, speed, dt)
         acted = dict.fromkeys(LIMITER_ORDER, False)
 
-        s = min(max(steer, -r.steer_cap), r.steer_cap)
+        lim = self._at(c.max_steer, speed)
+        s = min(max(steer, -lim), lim)
         acted["steer_angle"] = s != steer
 
-        s2 = min(max(s, prev_steer - r.steer_step), prev_steer + r.steer_step)
+        step = self._at(c.max_steer_rate, speed) * dt
+        s2 = min(max(s, prev_steer - step), prev_steer + step)
         acted["steer_rate"] = s2 != s
 
-        a = min(max(accel, r.accel_min), r.accel_max)
+        a = min(max(accel, c.accel_min), c.accel_max)
         acted["accel_range"] = a != accel
 
-        a2 = min(max(a, prev_accel - r.accel_step_down), prev_accel + r.accel_step_up)
+        a2 = min(max(a, prev_accel - c.max_jerk_down * dt), prev_accel + c.max_jerk_up * dt)
         acted["jerk"] = a2 != a
 
-        s3 = min(max(s2, -r.lateral_cap), r.lateral_cap)
+        v2 = speed * speed
+        s3 = s2
+        if v2 > 1e-6:
+            max_delta = math.atan(self._at(c.max_lat_accel, speed) * c.wheelbase / v2)
+            s3 = min(max(s2, -max_delta), max_delta)
         acted["lateral_accel"] = s3 != s2
         return LimitResult(s3, a2, acted)

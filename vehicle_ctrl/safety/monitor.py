@@ -14,21 +14,12 @@ h <= 0 there asked the impossible (no action leaves the margin in 0.1 s),
 failed every candidate and latched the fallback beside a car that was
 never a danger (right_2 of the typical cases; docs/design-notes.md).
 
-Why hold the target instead of rolling the policy out on predicted states:
-the held target is exactly what the controller will send if the next
-decisions (each 0.1 s later, each checked again) keep it, it needs no policy
-evaluations inside the monitor (so the monitor stays independent of the
-thing it guards), and every candidate of the search means the same thing as
-the policy's action.
-
-Each target is rolled out as the limiter chain behind the monitor will
-apply it (`limiter.Reach`, `limiter.ramp`, from the last sent command: the
-steering rate, the angle and lateral caps at the measured speed, the jerk
-limit), so the action checked is the action sent. Checked as asked instead,
-a steering of 0.4 rad back out of a slow car's path passed where the chain
-let 0.05 rad through, and the car drove on toward it until no candidate
-passed (right_2 of the typical cases, docs/design-notes.md). `check`
-without a reach applies every target as asked (no limiter behind).
+Why hold the action instead of rolling the policy out on predicted states:
+the held action is exactly what the controller will send until the next
+decision (0.1 s later it is checked again), it needs no policy evaluations
+inside the monitor (so the monitor stays independent of the thing it
+guards), and every candidate of the search means the same thing as the
+policy's action.
 
 The policy's action is checked first, alone: if it passes it is kept, and
 that is all most decisions need. Else a fixed grid of candidates is
@@ -105,7 +96,6 @@ from ..core import backup, constraints, dynamics, predictor
 from .. import compiled
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
 from . import MONITOR_BACKENDS
-from .limiter import UNLIMITED, Reach, ramp
 
 PASSED, REPLACED, YIELDED, FALLBACK = "passed", "replaced", "yielded", "fallback"
 # m: soft replacements within this of the least centre-line violation count as equal, so the one
@@ -204,9 +194,8 @@ class GcbfMonitor:
         n = self.config.n_vehicles
         ego, veh, rts = (torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
                          torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64), torch.zeros(n, 2, dtype=torch.float64))
-        action, reach = torch.tensor([[0.1, 1.0]], dtype=torch.float64), UNLIMITED.as_tensor()
-        self._evaluate_one = self._graph("monitor_one", _ActionCheck(self), (ego, action, veh, rts, reach))
-        self._evaluate = self._graph("monitor", _Evaluation(self), (ego, action, veh, rts, reach))
+        self._evaluate_one = self._graph("monitor_one", _ActionCheck(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts))
+        self._evaluate = self._graph("monitor", _Evaluation(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts))
 
     def _graph(self, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]) -> Callable[..., torch.Tensor]:
         if self.backend == "eager":
@@ -253,14 +242,12 @@ class GcbfMonitor:
             rts[: len(idx)] = routes[idx]
         return torch.from_numpy(veh), torch.from_numpy(rts)
 
-    def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor,
-                 reach: torch.Tensor) -> torch.Tensor:
-        """Worst margin per constraint [K, 4 N (+ 4 road)] for ego [6], target actions [K, 2], vehicles [N, 4],
-        routes [N, 2] and the limiter's reach [9] (`Reach.as_tensor`)."""
-        return self.margins(ego, actions, vehicles, routes, reach)[0]
+    def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+        """Worst margin per constraint [K, 4 N (+ 4 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
+        return self.margins(ego, actions, vehicles, routes)[0]
 
     def margins(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor,
-                routes: torch.Tensor, reach: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                routes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 4 road)].
 
         The full check is the GCBF condition and the path term (h <= max(h
@@ -276,8 +263,8 @@ class GcbfMonitor:
         c = self.config
         k = actions.shape[0]
         states, s = [ego.expand(k, 6)], ego.expand(k, 6)
-        for step in range(1, c.m + 1):  # each target as the limiter chain applies it, decision by decision
-            s = dynamics.step(s, ramp(actions, reach, step), self.params, c.dt)
+        for _ in range(c.m):
+            s = dynamics.step(s, actions, self.params, c.dt)
             states.append(s)
         traj = torch.stack(states, dim=1)  # [K, 1 + m, 6]: now, then the m predicted steps
         future_veh = predictor.predict(vehicles, routes, c.m, c.dt)  # [m, N, 4]
@@ -305,20 +292,17 @@ class GcbfMonitor:
         path = constraints.path_term(h[:, 0], h[:, 1:])
         return torch.maximum(h[:, -1] - self.decay * h[:, 0], path), path
 
-    def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray,
-              reach: Reach = UNLIMITED) -> Verdict:
+    def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
         """Decide on the policy's physical action (front wheel angle, accel) for the current state.
 
         `vehicles` [N, 4] (x, y, v, phi) and `routes` [N, 2] (predictor route
-        descriptors) describe every known surrounding vehicle. `reach` is what
-        the limiter chain behind lets through this decision
-        (`LimiterChain.reach`); the verdict's action is a target for it.
+        descriptors) describe every known surrounding vehicle.
         """
         t0 = time.perf_counter()
         with torch.inference_mode():
-            return self._check(ego_state, proposed, vehicles, routes, reach.as_tensor(), t0)
+            return self._check(ego_state, proposed, vehicles, routes, t0)
 
-    def _check(self, ego_state, proposed, vehicles, routes, reach: torch.Tensor, t0: float) -> Verdict:
+    def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
         ego = torch.as_tensor(ego_state, dtype=torch.float64)
         veh, rts = self._nearest(float(ego_state[3]), float(ego_state[4]), np.asarray(vehicles, dtype=np.float64).reshape(-1, 4),
                                  np.asarray(routes, dtype=np.float64).reshape(-1, 2))
@@ -329,11 +313,11 @@ class GcbfMonitor:
         target = (min(max(steer, -scale), scale) if math.isfinite(steer) else 0.0, min(max(accel, lo), hi) if math.isfinite(accel) else 0.0)
         proposed_margin = math.nan
         if valid:  # the policy's action alone first: most decisions pass and need no grid
-            proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts, reach).tolist()
+            proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).tolist()
             if proposed_margin <= 0.0:
                 return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), None, t0)
         (n_pass, *replaced, n_hard, s_k, s_m, s_w, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(
-            ego, torch.tensor([target], dtype=torch.float64), veh, rts, reach).tolist()
+            ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
         n_pass = int(n_pass)
         if n_pass:
             verdict, (k, margin, worst) = REPLACED, replaced
@@ -370,9 +354,8 @@ class _ActionCheck(torch.nn.Module):
         super().__init__()
         self.monitor = monitor
 
-    def forward(self, ego: torch.Tensor, action: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor,
-                reach: torch.Tensor) -> torch.Tensor:
-        worst, which = self.monitor.evaluate(ego, action, vehicles, routes, reach)[0].max(dim=-1)
+    def forward(self, ego: torch.Tensor, action: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+        worst, which = self.monitor.evaluate(ego, action, vehicles, routes)[0].max(dim=-1)
         return torch.stack([worst, which.to(worst.dtype)])
 
 
@@ -396,10 +379,9 @@ class _Evaluation(torch.nn.Module):
         super().__init__()
         self.monitor = monitor
 
-    def forward(self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor,
-                reach: torch.Tensor) -> torch.Tensor:
+    def forward(self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
         m = self.monitor
-        full, clear = m.margins(ego, m.grid, vehicles, routes, reach)
+        full, clear = m.margins(ego, m.grid, vehicles, routes)
         soft = m.soft_columns
         grid_margin, which = full.max(dim=-1)
         grid_which = which.to(grid_margin.dtype)
@@ -425,5 +407,4 @@ class _Evaluation(torch.nn.Module):
 
 
 # The modules whose code the compiled evaluation contains (the compiled package's cache key).
-_EVALUATION_MODULES = (__name__, constraints.__name__, dynamics.__name__, predictor.__name__, "vehicle_ctrl.core.geometry",
-                       "vehicle_ctrl.safety.limiter")
+_EVALUATION_MODULES = (__name__, constraints.__name__, dynamics.__name__, predictor.__name__, "vehicle_ctrl.core.geometry")
