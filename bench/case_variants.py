@@ -1,0 +1,57 @@
+"""The nine typical cases, each from a grid of ego starts: how robust a policy and monitor are, beyond nine drives.
+
+The nine cases are deterministic: one drive each, and a change to the
+monitor or the policy that moves a decision by 0.1 s can turn an exit into a
+fallback stop or back (docs/design-notes.md). This drives every case from
+each ego start speed in --speeds and each shift of the start position in
+--shifts (metres along the route; the scripted vehicles unchanged), with the
+monitor on, and counts the outcomes. Prints JSON: counts over all drives,
+per case, and the closest approach.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import emit  # noqa: E402
+
+from twin.cases import case_names, load_case  # noqa: E402
+from vehicle_ctrl.runtime.policy import load_policy  # noqa: E402
+from vehicle_ctrl.sim.case_run import run_case  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--policy", default=str(REPO / "models" / "gcbf_mbpo"), help="default: the shipped policy")
+    ap.add_argument("--speeds", type=float, nargs="+", default=[4.0, 6.0, 8.0], help="ego start speeds, m/s")
+    ap.add_argument("--shifts", type=float, nargs="+", default=[-3.0, 0.0, 3.0], help="ego start shifts, m (+: nearer the junction)")
+    ap.add_argument("--no-monitor", action="store_true")
+    args = ap.parse_args()
+    policy = load_policy(args.policy)
+    drives = [(name, v, ds) for name in case_names() for v in args.speeds for ds in args.shifts]
+    total: collections.Counter[str] = collections.Counter()
+    per_case: dict[str, collections.Counter[str]] = {}
+    closest = {}
+    for name, v, ds in tqdm(drives, unit="drive", desc="case variants"):
+        case = load_case(name)
+        case = dataclasses.replace(case, ego_v=v, ego_s=max(case.ego_s + ds, 0.0))  # ego_s: metres along the route
+        s = run_case(case, policy, monitor=not args.no_monitor, out=None)
+        total[s["outcome"]] += 1
+        per_case.setdefault(name, collections.Counter())[s["outcome"]] += 1
+        closest[f"{name}@{v:g}m/s{ds:+g}m"] = s["min_distance_m"]
+    worst = sorted(closest.items(), key=lambda kv: kv[1])[:5]
+    emit({"benchmark": "case_variants", "policy": policy.metadata.name, "monitor": "off" if args.no_monitor else "on",
+          "drives": len(drives), "outcomes": dict(total), "per_case": {k: dict(c) for k, c in per_case.items()},
+          "closest_m": dict(worst)})
+
+
+if __name__ == "__main__":
+    main()
