@@ -6,7 +6,9 @@ fallback stop or back (docs/design-notes.md). This drives every case from
 each ego start speed in --speeds and each shift of the start position in
 --shifts (metres along the route; the scripted vehicles unchanged), with the
 monitor on, and counts the outcomes. Prints JSON: counts over all drives,
-per case, and the closest approach.
+per case, the drives that collided or left the road, and the closest
+approaches. Some starts (8 m/s, 3 m nearer a slow leader) leave little
+room to brake; they are in the grid as they are, not filtered.
 """
 from __future__ import annotations
 
@@ -33,24 +35,28 @@ def main() -> None:
     ap.add_argument("--policy", default=str(REPO / "models" / "gcbf_mbpo"), help="default: the shipped policy")
     ap.add_argument("--speeds", type=float, nargs="+", default=[4.0, 6.0, 8.0], help="ego start speeds, m/s")
     ap.add_argument("--shifts", type=float, nargs="+", default=[-3.0, 0.0, 3.0], help="ego start shifts, m (+: nearer the junction)")
+    ap.add_argument("--cases", nargs="+", default=None, help="default: all nine")
     ap.add_argument("--no-monitor", action="store_true")
     args = ap.parse_args()
     policy = load_policy(args.policy)
-    drives = [(name, v, ds) for name in case_names() for v in args.speeds for ds in args.shifts]
+    drives = [(name, v, ds) for name in args.cases or case_names() for v in args.speeds for ds in args.shifts]
     total: collections.Counter[str] = collections.Counter()
     per_case: dict[str, collections.Counter[str]] = {}
-    closest = {}
+    closest, failures = {}, {}
     for name, v, ds in tqdm(drives, unit="drive", desc="case variants"):
         case = load_case(name)
         case = dataclasses.replace(case, ego_v=v, ego_s=max(case.ego_s + ds, 0.0))  # ego_s: metres along the route
         s = run_case(case, policy, monitor=not args.no_monitor, out=None)
         total[s["outcome"]] += 1
         per_case.setdefault(name, collections.Counter())[s["outcome"]] += 1
-        closest[f"{name}@{v:g}m/s{ds:+g}m"] = s["min_distance_m"]
+        drive = f"{name}@{v:g}m/s{ds:+g}m"
+        closest[drive] = s["min_distance_m"]
+        if s["outcome"] in ("collision", "left_road"):
+            failures[drive] = s["outcome"]
     worst = sorted(closest.items(), key=lambda kv: kv[1])[:5]
     emit({"benchmark": "case_variants", "policy": policy.metadata.name, "monitor": "off" if args.no_monitor else "on",
           "drives": len(drives), "outcomes": dict(total), "per_case": {k: dict(c) for k, c in per_case.items()},
-          "closest_m": dict(worst)})
+          "failures": failures, "closest_m": dict(worst)})
 
 
 if __name__ == "__main__":

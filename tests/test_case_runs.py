@@ -52,6 +52,21 @@ def test_monitor_prevents_the_collision_the_policy_alone_makes(tmp_path, baselin
     assert "decelerating" in on["behaviors"]
 
 
+def test_a_latched_stop_steers_where_the_monitor_finds_braking_clear_not_into_a_slow_leader(tmp_path):
+    # right_2 started at 4 m/s, 3 m further on, the shipped policy: it pulls out beside the slow leader and
+    # asks to cut back; the monitor's fallback latches level with it. Holding the steering of that last
+    # decision turned the car into the slow leader (a collision at 1.89 m); the stop now steers, decision
+    # by decision, by the monitor's choice among the braking candidates, and stops clear.
+    import dataclasses
+
+    case = dataclasses.replace(load_case("right_2"), ego_v=4.0, ego_s=load_case("right_2").ego_s + 3.0)
+    summary = run_case(case, load_policy(REPO / "models" / "gcbf_mbpo"), out=tmp_path, figure=False)
+    assert summary["outcome"] == "fallback_stop" and summary["min_distance_m"] > 2.5, summary
+    stops = [e["monitor"]["stop"] for e in read_events(tmp_path) if e["k"] == "decision" and "stop" in e["monitor"]]
+    assert stops and {s["verdict"] for s in stops} <= {"yielded", "fallback"}
+    assert all(s["action"][1] == SIM_ACTION_SCALING.accel_range[0] for s in stops)  # braking candidates only
+
+
 def test_any_case_file_runs(tmp_path):
     f = tmp_path / "mine.toml"
     f.write_text((REPO / "twin" / "cases" / "straight_1.toml").read_text().replace('name = "straight_1"', 'name = "mine"').replace("duration = 25.0", "duration = 3.0"))

@@ -136,6 +136,32 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
     assert min(seen.values()) >= 5, seen
 
 
+def test_a_latched_stop_steers_by_the_braking_candidate_that_stays_clear_nearest_now_else_the_least_violating(monitor):
+    # `brake` chooses among the braking candidates only, recomputed here from the eager margins in numpy.
+    rng = np.random.default_rng(7)
+    grid = monitor.grid.numpy()
+    brake = np.flatnonzero(grid[:, 1] == monitor.scaling.accel_range[0])
+    seen = {YIELDED: 0, FALLBACK: 0}
+    for _ in range(40):
+        speed, gap, lateral = rng.uniform(2.0, 10.0), rng.uniform(4.0, 16.0), rng.uniform(-3.0, 3.0)
+        steer = rng.uniform(-0.4, 0.4)
+        ego = torch.tensor(_ego(speed), dtype=torch.float64)
+        veh = torch.tensor([[5.625 + lateral, -40.0 + gap, 2.5, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
+        rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
+        with torch.inference_mode():
+            full, clear = monitor.margins(ego, monitor.grid, veh, rts)
+        hard = full[:, :-2].amax(dim=-1).numpy()  # the centre line (the last two columns) is soft
+        clear = clear[:, :-2].amax(dim=-1).numpy()
+        verdict = monitor.brake(ego.tolist(), steer, veh[:1].numpy(), rts[:1].numpy())
+        seen[verdict.verdict] += 1
+        if (clear[brake] <= 0.0).any():
+            want, kind = int(brake[np.where(clear[brake] <= 0.0, np.abs(grid[brake, 0] - steer), np.inf).argmin()]), YIELDED
+        else:
+            want, kind = int(brake[hard[brake].argmin()]), FALLBACK
+        assert verdict.verdict == kind and verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
+    assert min(seen.values()) >= 3, seen
+
+
 def test_yields_without_latching_when_only_the_other_vehicle_closes_the_gap(monitor):
     # The ego stands at the stop line; a vehicle crosses 5 m ahead at 8-12 m/s. The distance
     # shrinks faster than the GCBF condition allows whatever the ego does, so no candidate

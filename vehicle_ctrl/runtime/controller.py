@@ -105,6 +105,7 @@ class Controller:
         self.pose_seq = 0
         self.sent = Command()  # the last command put in a frame
         self.planned = Command()  # the engaged command from the last decision
+        self.brake_steer = 0.0  # rad: the steering of the monitor's braking choice, for a stop its fallback latched
         self.last_verdict = "none"
         self.last_lag = 0.0
         self.counts = {"decisions": 0, "interventions": 0, "monitor_fallbacks": 0, "fallbacks": 0, "deadline_misses": 0, "policy_nan": 0}
@@ -214,6 +215,12 @@ class Controller:
             verdict = self.monitor.check(ego_vector, proposed, *self._monitor_vehicles)
             action, vrec = verdict.action, verdict.to_record()
             self.last_verdict = verdict.verdict
+            if self.sm.state == State.FALLBACK and self.sm.reason == Reason.MONITOR_FALLBACK:
+                stop = self.monitor.brake(ego_vector, self.sent.steer, *self._monitor_vehicles)
+                self.brake_steer = stop.action[0]
+                vrec["stop"] = stop.to_record()
+            elif verdict.verdict == FALLBACK:
+                self.brake_steer = verdict.action[0]  # the stop this latches starts on the candidate it chose
         else:
             action = proposed if not nan else (self.sent.steer, self.config.fallback.decel)
             vrec = {"verdict": "off"}
@@ -257,15 +264,20 @@ class Controller:
     def _fallback_command(self, ego: EgoState) -> Command:
         """Latched controlled stop: deceleration built up through the jerk limit, steering by cause.
 
-        A monitor fallback holds the steering of the monitor's last action, the
-        least violating one it found: steering back into the lane would undo
-        that choice (right_0 with the 2026-12-12 policy: a collision at 1.78 m
-        where the held steering stops 2.61 m clear). Every other fallback (stale
-        or invalid traffic, missed deadline, NaN, route complete) comes without
-        a checked scene, and there the stop follows the route
-        (`LaneKeepingSteer`) while the pose is valid and the car moves, through
-        the same limiter chain as any command. Without a pose, or once stopped,
-        the steering is held.
+        A monitor fallback steers by the monitor: at each decision of the stop
+        it chooses again among its braking candidates (`GcbfMonitor.brake`:
+        of those that stay clear, the one nearest the steering now, else the
+        least violating), starting from the candidate of the decision that
+        latched it. Holding that decision's steering, as this did until
+        2026-12-17, turned the car into a slow leader it was level with, and
+        keeping that decision's candidate steered it off the road once the
+        scene had changed; steering back into the lane undoes the choice
+        altogether (right_0 with the 2026-12-12 policy: a collision at 1.78
+        m). Every other fallback (stale or invalid traffic, missed deadline,
+        NaN, route complete) comes without a checked scene, and there the stop
+        follows the route (`LaneKeepingSteer`) while the pose is valid and the
+        car moves, through the same limiter chain as any command. Without a
+        pose, or once stopped, the steering is held.
         """
         fb = self.config.fallback
         monitor_stop = self.sm.reason == Reason.MONITOR_FALLBACK
@@ -274,7 +286,9 @@ class Controller:
         target = fb.stop_hold if stopped else decel
         prev = self.sent if self.sent.enable else Command(ego.steer_meas, ego.a_x, True)
         steer = prev.steer
-        if self.lane_keep is not None and ego.valid and not stopped and not monitor_stop:
+        if monitor_stop and ego.valid and not stopped:
+            steer = self.brake_steer
+        elif self.lane_keep is not None and ego.valid and not stopped:
             steer = self.lane_keep.steer(ego.x, ego.y, ego.phi, ego.v_x)
         lim = self.limiter.apply(steer, target, prev.steer, prev.accel, ego.v_x, self.tick_period)
         return Command(lim.steer, lim.accel, True)

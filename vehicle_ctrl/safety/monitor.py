@@ -329,6 +329,29 @@ class GcbfMonitor:
             verdict, (k, margin, worst) = FALLBACK, (fb_k, fb_m, fb_w)
         return self._verdict(verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), n_pass, t0)
 
+    def brake(self, ego_state, steer: float, vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
+        """The steering of a stop the monitor's fallback latched, chosen again at each decision.
+
+        Among the braking candidates: of those that stay clear, the one
+        steering closest to `steer` (the steering now; YIELDED), else the one
+        with the least hard violation (FALLBACK), from the same grid pass as
+        `check`. Holding the steering of the decision that latched the stop
+        turned the car into a slow leader it was level with (right_2 started
+        at 4 m/s, 3 m further on: a collision); steering to that decision's
+        choice and keeping it drove the car off the road once the scene had
+        changed (bench/case_variants.py, docs/design-notes.md).
+        """
+        t0 = time.perf_counter()
+        lo = self.scaling.accel_range[0]
+        with torch.inference_mode():
+            ego = torch.as_tensor(ego_state, dtype=torch.float64)
+            veh, rts = self._nearest(float(ego_state[3]), float(ego_state[4]), np.asarray(vehicles, dtype=np.float64).reshape(-1, 4),
+                                     np.asarray(routes, dtype=np.float64).reshape(-1, 2))
+            target = min(max(float(steer), -self.scaling.steer_scale), self.scaling.steer_scale) if math.isfinite(steer) else 0.0
+            (n_pass, *_, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(ego, torch.tensor([[target, lo]], dtype=torch.float64), veh, rts).tolist()
+        verdict, (k, margin, worst) = (YIELDED, (y_k, y_m, y_w)) if y_m <= 0.0 else (FALLBACK, (fb_k, fb_m, fb_w))
+        return self._verdict(verdict, self._grid_list[int(k)], (steer, lo), margin, math.nan, int(worst), int(n_pass), t0)
+
     def _verdict(self, verdict: str, chosen, proposed, margin: float, proposed_margin: float,
                  worst: int, n_pass: int | None, t0: float) -> Verdict:
         return Verdict(
