@@ -77,7 +77,7 @@ class FallbackSection:
     decel: float = -3.0  # m/s^2 controlled stop (stale input, deadline, route complete)
     emergency_decel: float = -4.0  # m/s^2 when the monitor found no safe action: the braking it assumed
     stop_hold: float = -1.5  # m/s^2 once stopped (Autoware's stop_hold_acceleration)
-    keep_lane: bool = True  # steer along the route while stopping (pose valid); False: hold the steering angle
+    keep_lane: bool = True  # steer along the route while stopping (pose valid; a monitor stop the monitor steers); False: hold
 
     def __post_init__(self) -> None:
         if not all(-4.0 <= a < 0.0 for a in (self.decel, self.emergency_decel, self.stop_hold)):
