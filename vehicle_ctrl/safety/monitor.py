@@ -302,10 +302,14 @@ class GcbfMonitor:
         with torch.inference_mode():
             return self._check(ego_state, proposed, vehicles, routes, t0)
 
-    def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
-        ego = torch.as_tensor(ego_state, dtype=torch.float64)
+    def _inputs(self, ego_state, vehicles, routes) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The graphs' scene inputs: ego [6], the n nearest vehicles [n, 4] and their routes [n, 2]."""
         veh, rts = self._nearest(float(ego_state[3]), float(ego_state[4]), np.asarray(vehicles, dtype=np.float64).reshape(-1, 4),
                                  np.asarray(routes, dtype=np.float64).reshape(-1, 2))
+        return torch.as_tensor(ego_state, dtype=torch.float64), veh, rts
+
+    def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
+        ego, veh, rts = self._inputs(ego_state, vehicles, routes)
         steer, accel = (float(v) for v in proposed)
         lo, hi = self.scaling.accel_range
         valid = math.isfinite(steer) and math.isfinite(accel) and abs(steer) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= accel <= hi + 1e-9
@@ -344,9 +348,7 @@ class GcbfMonitor:
         t0 = time.perf_counter()
         lo = self.scaling.accel_range[0]
         with torch.inference_mode():
-            ego = torch.as_tensor(ego_state, dtype=torch.float64)
-            veh, rts = self._nearest(float(ego_state[3]), float(ego_state[4]), np.asarray(vehicles, dtype=np.float64).reshape(-1, 4),
-                                     np.asarray(routes, dtype=np.float64).reshape(-1, 2))
+            ego, veh, rts = self._inputs(ego_state, vehicles, routes)
             target = min(max(float(steer), -self.scaling.steer_scale), self.scaling.steer_scale) if math.isfinite(steer) else 0.0
             (n_pass, *_, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(ego, torch.tensor([[target, lo]], dtype=torch.float64), veh, rts).tolist()
         verdict, (k, margin, worst) = (YIELDED, (y_k, y_m, y_w)) if y_m <= 0.0 else (FALLBACK, (fb_k, fb_m, fb_w))
