@@ -245,6 +245,18 @@ def test_nan_or_out_of_range_actions_never_pass(monitor, bad):
     assert abs(verdict.action[0]) <= 0.4 and -4.0 <= verdict.action[1] <= 2.0
 
 
+def test_the_braking_stop_must_stay_on_the_road_too(monitor):
+    # 8 m/s, 2.75 m from the right road edge, heading 0.15 rad towards it: the 0.3 s GCBF check alone
+    # passes holding on, but a straight braking stop from there would end 0.6 m from the edge (1 m asked).
+    ego = [8.0, 0.0, 0.0, 8.5, -60.0, NORTH - 0.15]
+    gcbf_only = GcbfMonitor(MonitorConfig(backend="eager", backup_horizon=0.0))
+    assert gcbf_only.check(ego, (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
+    verdict = monitor.check(ego, (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    assert verdict.verdict == REPLACED and verdict.worst_constraint == "road/front" and verdict.action[0] > 0.0  # steered back left
+    # Heading along the lane there, it passes.
+    assert monitor.check([8.0, 0.0, 0.0, 8.5, -60.0, NORTH], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
+
+
 def test_road_constraint_replaces_steering_off_the_road(monitor):
     # At the right road edge lane, steering hard right heads off the road.
     ego = [8.0, 0.0, -0.6, 9.4, -60.0, NORTH - 0.3]

@@ -54,7 +54,10 @@ Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
 at `backup_decel` in a straight line, the vehicle constraints must hold
 (the path term: h <= 0, or no deeper than now) at `backup_points` instants
-up to `backup_horizon`, against the closed-form predictor. The GCBF
+up to `backup_horizon`, against the closed-form predictor, and so must the
+road edge (with `check_road`): a car heading for the edge at speed passed
+the 0.3 s check until its stop could no longer stay on the road (left_2 with
+a fine-tuned policy, bench/case_variants.py; docs/design-notes.md). The GCBF
 condition alone, with its 0.3 s horizon, only limits the closing rate
 relative to the current distance; it cannot see a crossing vehicle that is
 2 s away, and would leave the car nothing but a too-late fallback. Vehicles
@@ -280,7 +283,12 @@ class GcbfMonitor:
             tail_h = torch.where(follower, torch.full_like(worst, -1e3), constraints.path_term(h_veh[:, 0], h_veh[:, c.m + 1:]))
             worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
-            road_worst, road_clear = self._gcbf_worst(constraints.road_constraints(traj))
+            road = constraints.road_constraints(traj)
+            road_worst, road_clear = self._gcbf_worst(road)
+            if c.backup_horizon > 0:  # the braking stop must stay on the road too: its poses as ego states [K, T, 6]
+                tail_states = torch.stack([torch.zeros_like(tail[0])] * 3 + list(tail), dim=-1)
+                road_tail = constraints.path_term(road[:, 0], constraints.road_constraints(tail_states))
+                road_worst, road_clear = torch.maximum(road_worst, road_tail), torch.maximum(road_clear, road_tail)
             line = constraints.centre_line_constraints(traj)  # the path term alone: no rate to keep across the junction
             line_path = constraints.path_term(line[:, 0], line[:, 1:])
             worst, clear = torch.cat([worst, road_worst, line_path], dim=-1), torch.cat([clear, road_clear, line_path], dim=-1)
