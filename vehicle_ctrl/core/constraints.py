@@ -78,7 +78,12 @@ def vehicle_constraints(ego: torch.Tensor, vehicles: torch.Tensor, d_safe: float
 
 def road_constraints(ego: torch.Tensor, margin: float = ROAD_MARGIN) -> torch.Tensor:
     """h = margin - signed distance of each ego circle centre to the road edge: [..., 2]."""
-    c = circle_centres(ego[..., 3], ego[..., 4], ego[..., 5])
+    return road_constraints_xy(ego[..., 3], ego[..., 4], ego[..., 5], margin)
+
+
+def road_constraints_xy(x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor, margin: float = ROAD_MARGIN) -> torch.Tensor:
+    """`road_constraints` for an ego given by its pose alone (the monitor's braking tail)."""
+    c = circle_centres(x, y, phi)
     return margin - road_edge_distance(c[..., 0], c[..., 1])
 
 

@@ -285,9 +285,8 @@ class GcbfMonitor:
         if c.check_road:
             road = constraints.road_constraints(traj)
             road_worst, road_clear = self._gcbf_worst(road)
-            if c.backup_horizon > 0:  # the braking stop must stay on the road too: its poses as ego states [K, T, 6]
-                tail_states = torch.stack([torch.zeros_like(tail[0])] * 3 + list(tail), dim=-1)
-                road_tail = constraints.path_term(road[:, 0], constraints.road_constraints(tail_states))
+            if c.backup_horizon > 0:  # the braking stop must stay on the road too
+                road_tail = constraints.path_term(road[:, 0], constraints.road_constraints_xy(*tail))
                 road_worst, road_clear = torch.maximum(road_worst, road_tail), torch.maximum(road_clear, road_tail)
             line = constraints.centre_line_constraints(traj)  # the path term alone: no rate to keep across the junction
             line_path = constraints.path_term(line[:, 0], line[:, 1:])
@@ -316,13 +315,17 @@ class GcbfMonitor:
                                  np.asarray(routes, dtype=np.float64).reshape(-1, 2))
         return torch.as_tensor(ego_state, dtype=torch.float64), veh, rts
 
+    def _clamped_steer(self, steer: float) -> float:
+        """A steering angle inside the grid's range (0 when not finite): what a replacement is chosen nearest to."""
+        scale = self.scaling.steer_scale
+        return min(max(steer, -scale), scale) if math.isfinite(steer) else 0.0
+
     def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
         ego, veh, rts = self._inputs(ego_state, vehicles, routes)
         steer, accel = (float(v) for v in proposed)
         lo, hi = self.scaling.accel_range
         valid = math.isfinite(steer) and math.isfinite(accel) and abs(steer) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= accel <= hi + 1e-9
-        scale = self.scaling.steer_scale
-        target = (min(max(steer, -scale), scale) if math.isfinite(steer) else 0.0, min(max(accel, lo), hi) if math.isfinite(accel) else 0.0)
+        target = (self._clamped_steer(steer), min(max(accel, lo), hi) if math.isfinite(accel) else 0.0)
         proposed_margin = math.nan
         if valid:  # the policy's action alone first: most decisions pass and need no grid
             proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).tolist()
@@ -357,8 +360,8 @@ class GcbfMonitor:
         lo = self.scaling.accel_range[0]
         with torch.inference_mode():
             ego, veh, rts = self._inputs(ego_state, vehicles, routes)
-            target = min(max(float(steer), -self.scaling.steer_scale), self.scaling.steer_scale) if math.isfinite(steer) else 0.0
-            (n_pass, *_, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(ego, torch.tensor([[target, lo]], dtype=torch.float64), veh, rts).tolist()
+            target = torch.tensor([[self._clamped_steer(float(steer)), lo]], dtype=torch.float64)
+            (n_pass, *_, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(ego, target, veh, rts).tolist()
         verdict, (k, margin, worst) = (YIELDED, (y_k, y_m, y_w)) if y_m <= 0.0 else (FALLBACK, (fb_k, fb_m, fb_w))
         return self._verdict(verdict, self._grid_list[int(k)], (steer, lo), margin, math.nan, int(worst), int(n_pass), t0)
 
