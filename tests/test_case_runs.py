@@ -69,7 +69,7 @@ def test_a_latched_stop_steers_where_the_monitor_finds_braking_clear_not_into_a_
 
 def test_any_case_file_runs(tmp_path):
     f = tmp_path / "mine.toml"
-    f.write_text((REPO / "twin" / "cases" / "straight_1.toml").read_text().replace('name = "straight_1"', 'name = "mine"').replace("duration = 25.0", "duration = 3.0"))
+    f.write_text((REPO / "twin" / "cases" / "straight_1.toml").read_text().replace('name = "straight_1"', 'name = "mine"').replace("duration = 45.0", "duration = 3.0"))
     res = subprocess.run([*CLI, "case", "run", str(f), "--json"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and json.loads(res.stdout)["case"] == "mine"
     assert json.loads(res.stdout)["duration_s"] <= 3.0
