@@ -9,6 +9,9 @@ monitor on, and counts the outcomes. Prints JSON: counts over all drives,
 per case, the drives that collided or left the road, and the closest
 approaches. Some starts (8 m/s, 3 m nearer a slow leader) leave little
 room to brake; they are in the grid as they are, not filtered.
+`--release-after 0` latches the monitor's stop (the controller's default
+ends it at standstill once the policy passes again); `--duration` overrides
+each case's own.
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit  # noqa: E402
 
 from twin.cases import case_names, load_case  # noqa: E402
+from vehicle_ctrl.runtime.config import MonitorSection  # noqa: E402
 from vehicle_ctrl.runtime.policy import load_policy  # noqa: E402
 from vehicle_ctrl.sim.case_run import run_case  # noqa: E402
 
@@ -37,6 +41,9 @@ def main() -> None:
     ap.add_argument("--shifts", type=float, nargs="+", default=[-3.0, 0.0, 3.0], help="ego start shifts, m (+: nearer the junction)")
     ap.add_argument("--cases", nargs="+", default=None, help="default: all nine")
     ap.add_argument("--no-monitor", action="store_true")
+    ap.add_argument("--release-after", type=int, default=MonitorSection.release_after,
+                    help="decisions of passing policy actions that end a monitor stop; 0: the stop is latched")
+    ap.add_argument("--duration", type=float, default=None, help="s per drive; default: each case's own")
     args = ap.parse_args()
     policy = load_policy(args.policy)
     drives = [(name, v, ds) for name in args.cases or case_names() for v in args.speeds for ds in args.shifts]
@@ -45,8 +52,9 @@ def main() -> None:
     closest, failures = {}, {}
     for name, v, ds in tqdm(drives, unit="drive", desc="case variants"):
         case = load_case(name)
-        case = dataclasses.replace(case, ego_v=v, ego_s=max(case.ego_s + ds, 0.0))  # ego_s: metres along the route
-        s = run_case(case, policy, monitor=not args.no_monitor, out=None)
+        case = dataclasses.replace(case, ego_v=v, ego_s=max(case.ego_s + ds, 0.0),  # ego_s: metres along the route
+                                   duration=args.duration or case.duration)
+        s = run_case(case, policy, monitor=MonitorSection(enabled=not args.no_monitor, release_after=args.release_after), out=None)
         total[s["outcome"]] += 1
         per_case.setdefault(name, collections.Counter())[s["outcome"]] += 1
         drive = f"{name}@{v:g}m/s{ds:+g}m"
@@ -55,6 +63,7 @@ def main() -> None:
             failures[drive] = s["outcome"]
     worst = sorted(closest.items(), key=lambda kv: kv[1])[:5]
     emit({"benchmark": "case_variants", "policy": policy.metadata.name, "monitor": "off" if args.no_monitor else "on",
+          "release_after": args.release_after, "duration_s": args.duration or "per case",
           "drives": len(drives), "outcomes": dict(total), "per_case": {k: dict(c) for k, c in per_case.items()},
           "failures": failures, "closest_m": dict(worst)})
 

@@ -9,6 +9,7 @@ import torch
 
 from twin.cases import load_case
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+from vehicle_ctrl.runtime.config import MonitorSection
 from vehicle_ctrl.runtime.policy import load_policy, save_policy
 from vehicle_ctrl.runtime.recorder import read_events
 from vehicle_ctrl.runtime.replay import RecordingError, replay
@@ -60,11 +61,41 @@ def test_a_latched_stop_steers_where_the_monitor_finds_braking_clear_not_into_a_
     import dataclasses
 
     case = dataclasses.replace(load_case("right_2"), ego_v=4.0, ego_s=load_case("right_2").ego_s + 3.0)
-    summary = run_case(case, load_policy(REPO / "models" / "gcbf_mbpo"), out=tmp_path, figure=False)
+    latched = MonitorSection(release_after=0)  # the stop kept to its end, to see where it steers
+    summary = run_case(case, load_policy(REPO / "models" / "gcbf_mbpo"), monitor=latched, out=tmp_path, figure=False)
     assert summary["outcome"] == "fallback_stop" and summary["min_distance_m"] > 2.5, summary
     stops = [e["monitor"]["stop"] for e in read_events(tmp_path) if e["k"] == "decision" and "stop" in e["monitor"]]
     assert stops and {s["verdict"] for s in stops} <= {"yielded", "fallback"}
     assert all(s["action"][1] == SIM_ACTION_SCALING.accel_range[0] for s in stops)  # braking candidates only
+
+
+def test_a_monitor_stop_ends_at_standstill_once_the_policy_passes_again(tmp_path):
+    # right_2, the shipped policy: it pulls out beside the slow leader, the monitor finds no safe action and
+    # stops the car. Latched, that stop ends the drive; with the release the car waits, goes on once the
+    # policy's own action has passed the longer release check 5 decisions in a row, and reaches the exit.
+    policy = load_policy(REPO / "models" / "gcbf_mbpo")
+    latched = run_case(load_case("right_2"), policy, monitor=MonitorSection(release_after=0))
+    assert latched["outcome"] == "fallback_stop"
+    released = run_case(load_case("right_2"), policy, out=tmp_path, figure=False)
+    assert released["outcome"] == "reached" and released["min_distance_m"] > 2.5, released
+    events = read_events(tmp_path)
+    ends = [e["t"] for e in events if e["k"] == "transition" and e["reason"] == "MONITOR_CLEAR"]
+    assert ends and all(e["from"] == "FALLBACK" for e in events if e["k"] == "transition" and e["reason"] == "MONITOR_CLEAR")
+    decisions = [e for e in events if e["k"] == "decision"]
+    for t in ends:  # released at standstill, after 5 decisions in the stop (the policy's own action passing)
+        before = [d for d in decisions if d["t"] <= t][-5:]
+        assert all(d["ego"][0] < 0.1 and d["state"] == "FALLBACK" for d in before), before
+
+
+def test_a_monitor_stop_released_only_at_standstill_keeps_the_tracker_out_of_the_oncoming_lanes():
+    # The tracker in left_2 from 8 m/s, 3 m on: the monitor stops it at the junction. Released while still
+    # braking (3.8 m/s), it accelerated on into the oncoming lanes, was stopped there again and was hit
+    # (1.93 m). Released only from a standstill it waits where it stopped, clear.
+    import dataclasses
+
+    case = dataclasses.replace(load_case("left_2"), ego_v=8.0, ego_s=load_case("left_2").ego_s + 3.0, duration=20.0)
+    summary = run_case(case, load_policy(REPO / "models" / "tracker_baseline"))
+    assert summary["outcome"] != "collision" and summary["min_distance_m"] > 2.5 and summary["fallbacks"] >= 1, summary
 
 
 def test_any_case_file_runs(tmp_path):

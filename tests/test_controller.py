@@ -370,9 +370,33 @@ def test_state_machine_table():
     assert sm.update(0, Health(auto_mode=True, **ok)).new == State.ENGAGED
     assert sm.update(0, Health(auto_mode=True, monitor_fallback=True, **ok)).reason == Reason.MONITOR_FALLBACK
     assert sm.update(0, Health(auto_mode=True, **ok)) is None  # latched
+    assert sm.update(0, Health(auto_mode=False, **(ok | {"ego_valid": False}))).reason == Reason.EGO_INVALID  # now latched by it
     assert sm.update(0, Health(auto_mode=False, **(ok | {"ego_valid": False}))) is None  # inputs still invalid
     assert sm.update(0, Health(auto_mode=False, **ok)).reason == Reason.ACKNOWLEDGED
     assert sm.fault(0, Reason.BUS_GONE).new == State.FAULT
+
+
+def test_only_a_monitor_stop_ends_by_itself_when_the_monitor_clears_it():
+    ok = dict(ego_valid=True, traffic_valid=True, traffic_stale=False, brake=False, steer_override=False, auto_mode=True)
+
+    def stopped_by(**cause):
+        sm = StateMachine()
+        sm.update(0, Health(**(ok | {"auto_mode": False})))
+        sm.update(0, Health(**ok))
+        assert sm.update(0, Health(**(ok | cause))).new == State.FALLBACK
+        return sm
+
+    sm = stopped_by(monitor_fallback=True)
+    assert sm.update(0, Health(**(ok | {"monitor_clear": True, "brake": True}))) is None  # the driver's brake wins
+    tr = sm.update(0, Health(**(ok | {"monitor_clear": True})))
+    assert (tr.new, tr.reason) == (State.ENGAGED, Reason.MONITOR_CLEAR)
+    sm = stopped_by(monitor_fallback=True)
+    tr = sm.update(0, Health(**(ok | {"traffic_stale": True})))  # an input fault during a monitor stop latches it
+    assert (tr.new, tr.reason) == (State.FALLBACK, Reason.TRAFFIC_STALE)
+    assert sm.update(0, Health(**(ok | {"monitor_clear": True}))) is None
+    for cause in ({"policy_nan": True}, {"deadline_missed": True}, {"traffic_valid": False}, {"route_complete": True}):
+        sm = stopped_by(**cause)
+        assert sm.update(0, Health(**(ok | {"monitor_clear": True}))) is None, cause  # latched: only the driver ends it
 
 
 def test_recording_reads_back_complete(tmp_path):

@@ -64,10 +64,11 @@ class MonitorSection:
     m: int = 0  # 0: take m from the policy metadata
     n_vehicles: int = 16
     backend: str = "trace"  # trace | compile (AOTInductor: about 5x faster checks, needs g++, builds once in 30-50 s) | eager
+    release_after: int = 5  # decisions at standstill in a row the policy's own action must pass to end a monitor stop; 0: latched
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64):
-            raise ValueError("alpha in [0, 1], m in 0..20, n_vehicles in 1..64")
+        if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64 and 0 <= self.release_after <= 100):
+            raise ValueError("alpha in [0, 1], m in 0..20, n_vehicles in 1..64, release_after in 0..100")
         if self.backend not in MONITOR_BACKENDS:
             raise ValueError(f"backend must be trace, compile or eager, got {self.backend!r}")
 

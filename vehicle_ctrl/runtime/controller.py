@@ -36,6 +36,7 @@ from .policy import LoadedPolicy
 from .policy_step import build_policy_step
 from .state_machine import Health, Reason, State, StateMachine, Transition
 
+STOPPED_SPEED = 0.1  # m/s: below this the car counts as stopped (hold braking; a monitor stop may end)
 MONITOR_CODES = {PASSED: 0, REPLACED: 1, YIELDED: 1, FALLBACK: 2}  # a yield replaces the action too (the DBC's 2-bit field)
 
 
@@ -109,7 +110,9 @@ class Controller:
         self.last_verdict = "none"
         self.last_lag = 0.0
         self.counts = {"decisions": 0, "interventions": 0, "monitor_fallbacks": 0, "fallbacks": 0, "deadline_misses": 0, "policy_nan": 0}
-        self._flags = {"policy_nan": False, "monitor_fallback": False, "deadline_missed": False, "route_complete": False}
+        self._flags = {"policy_nan": False, "monitor_fallback": False, "deadline_missed": False, "route_complete": False,
+                       "monitor_clear": False}
+        self.passes_in_stop = 0  # decisions in a row, during a monitor stop, at which the policy's own action passed
 
     # -- inputs ---------------------------------------------------------------
     def on_can(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
@@ -198,7 +201,7 @@ class Controller:
 
     # -- decision -------------------------------------------------------------
     def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:
-        self._flags["policy_nan"] = self._flags["monitor_fallback"] = False
+        self._flags["policy_nan"] = self._flags["monitor_fallback"] = self._flags["monitor_clear"] = False
         if not (ego.valid and traffic_ok):
             return None
         t0 = time.perf_counter()
@@ -219,8 +222,11 @@ class Controller:
                 stop = self.monitor.brake(ego_vector, self.sent.steer, *self._monitor_vehicles)
                 self.brake_steer = stop.action[0]
                 vrec["stop"] = stop.to_record()
+                self._flags["monitor_clear"] = self._stop_may_end(ego, verdict.verdict)
             elif verdict.verdict == FALLBACK:
                 self.brake_steer = verdict.action[0]  # the stop this latches starts on the candidate it chose
+            if self.sm.state != State.FALLBACK:
+                self.passes_in_stop, self._flags["monitor_clear"] = 0, False
         else:
             action = proposed if not nan else (self.sent.steer, self.config.fallback.decel)
             vrec = {"verdict": "off"}
@@ -244,6 +250,21 @@ class Controller:
             "traffic_seq": self.traffic.seq, "ego_age_ms": (t - ego.stamp) * 1000.0, "traffic_age_ms": (t - self.traffic_rx_t) * 1000.0,
             "compute_ms": (time.perf_counter() - t0) * 1000.0,
         }
+
+    def _stop_may_end(self, ego: EgoState, verdict: str) -> bool:
+        """Whether a monitor stop may end: stopped, and the policy's own action passed at `release_after` decisions in a row.
+
+        The stop completes first. Released while still braking, the
+        rule-based tracker accelerated from 3.8 m/s into the junction and
+        stopped again in an oncoming lane, where it was hit (left_2 from 8
+        m/s, 3 m on; 2 collisions and 1 drive off the road in 81 perturbed
+        starts, none once the car must stand still; docs/design-notes.md).
+        A driver sees stop, then go, never a brake pulse.
+        """
+        release = self.config.monitor.release_after
+        ok = release > 0 and ego.v_x < STOPPED_SPEED and verdict == PASSED
+        self.passes_in_stop = self.passes_in_stop + 1 if ok else 0
+        return ok and self.passes_in_stop >= release
 
     def _previous_for_limiter(self, ego: EgoState) -> Command:
         """The last sent command while active; the vehicle's own state while inactive (no jump on engagement)."""
@@ -282,7 +303,7 @@ class Controller:
         fb = self.config.fallback
         monitor_stop = self.sm.reason == Reason.MONITOR_FALLBACK
         decel = fb.emergency_decel if monitor_stop else fb.decel
-        stopped = ego.valid and ego.v_x < 0.1
+        stopped = ego.valid and ego.v_x < STOPPED_SPEED
         target = fb.stop_hold if stopped else decel
         prev = self.sent if self.sent.enable else Command(ego.steer_meas, ego.a_x, True)
         steer = prev.steer

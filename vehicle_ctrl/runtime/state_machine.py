@@ -11,6 +11,11 @@ ENGAGED  -> FALLBACK  stale/invalid input, monitor fallback, policy NaN,
 FALLBACK -> STANDBY   only when inputs are valid again AND the driver has
                       switched the mode off (the explicit acknowledgement);
                       a new engagement then needs the mode switched on again
+FALLBACK -> ENGAGED   a monitor stop only: the policy's own action passed the
+                      monitor at `monitor.release_after` decisions in a row,
+                      inputs valid, no driver action (0: latched like the rest).
+                      The monitor is a filter on every decision; its stop is
+                      its answer while it finds no safe action, not a fault.
 any      -> FAULT     what cannot be recovered (policy unusable, bus gone):
                       inactive frames, then the service exits non-zero
 """
@@ -48,6 +53,7 @@ class Reason(IntEnum):
     ENGAGE_REQUEST = 14
     ACKNOWLEDGED = 15
     SHUTDOWN = 16
+    MONITOR_CLEAR = 17
 
 
 @dataclass(frozen=True)
@@ -64,6 +70,7 @@ class Health:
     monitor_fallback: bool = False
     deadline_missed: bool = False
     route_complete: bool = False
+    monitor_clear: bool = False  # a monitor stop may end: the policy's own action passed the monitor long enough
 
     @property
     def inputs_valid(self) -> bool:
@@ -99,6 +106,16 @@ class Transition:
         return {"t": self.t, "from": self.old.name, "to": self.new.name, "reason": self.reason.name}
 
 
+def _stop_cause(h: Health, monitor: bool) -> Reason | None:
+    """Why the car must stop, the first that applies; the monitor's cause only where `monitor`."""
+    why = h.input_fault()
+    for flag, reason in ((h.policy_nan, Reason.POLICY_NAN), (monitor and h.monitor_fallback, Reason.MONITOR_FALLBACK),
+                         (h.deadline_missed, Reason.DEADLINE_MISSED), (h.route_complete, Reason.ROUTE_COMPLETE)):
+        if why is None and flag:
+            why = reason
+    return why
+
+
 class StateMachine:
     def __init__(self) -> None:
         self.state = State.STARTUP
@@ -128,14 +145,15 @@ class StateMachine:
         if s == State.ENGAGED:
             if h.ego_valid and (why := h.override()) is not None:
                 return self._go(t, State.STANDBY, why)
-            why = h.input_fault()
-            for flag, reason in ((h.policy_nan, Reason.POLICY_NAN), (h.monitor_fallback, Reason.MONITOR_FALLBACK),
-                                 (h.deadline_missed, Reason.DEADLINE_MISSED), (h.route_complete, Reason.ROUTE_COMPLETE)):
-                if why is None and flag:
-                    why = reason
+            why = _stop_cause(h, monitor=True)
             return self._go(t, State.FALLBACK, why) if why is not None else None
         if s == State.FALLBACK:
             if ego_mode_seen_off and h.inputs_valid:  # engaging again needs the mode switched on
                 return self._go(t, State.STANDBY, Reason.ACKNOWLEDGED)
+            if self.reason == Reason.MONITOR_FALLBACK:  # the one stop that may end by itself, unless a latching cause comes
+                if (why := _stop_cause(h, monitor=False)) is not None:
+                    return self._go(t, State.FALLBACK, why)
+                if h.monitor_clear and h.override() is None:
+                    return self._go(t, State.ENGAGED, Reason.MONITOR_CLEAR)
             return None
         return None

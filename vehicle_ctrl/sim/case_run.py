@@ -4,8 +4,10 @@ Outcome, first that applies on the 10 Hz samples of the true ego state:
   collision      a centre-pair distance below D_COLLISION (2.0 m)
   left_road      an ego circle centre off the paved area
   reached        25 m past the junction along the reference path
-  fallback_stop  the controller is in FALLBACK and the car has stopped
-  timeout        the case's duration ran out
+  fallback_stop  the car has stopped in a FALLBACK that only the driver ends
+                 (not a monitor stop, which ends by itself once the monitor
+                 clears the policy again, unless `release_after` is 0)
+  timeout        the case's duration ran out (standing in a monitor stop, too)
 Behaviours (the paper's Table III), decided from the trajectory while the
 controller is engaged or falling back:
   decelerating   the speed dropped by 2 m/s or more below its running maximum while still moving (> 0.5 m/s)
@@ -53,9 +55,17 @@ def _outcome(loop: ClosedLoop, case: Case, tracker: PathTracker, reached_s: floa
                             torch.tensor(phi, dtype=torch.float64), path_index(case.route, case.exit_lane))
     if float(s) >= reached_s:
         return "reached"
-    if snap.state == "FALLBACK" and v < 0.1 and loop.controller.sm.reason.name != "ROUTE_COMPLETE":
+    if snap.state == "FALLBACK" and v < 0.1 and _latched(loop):
         return "fallback_stop"
     return None
+
+
+def _latched(loop: ClosedLoop) -> bool:
+    """Still in a stop that only the driver ends (a monitor stop with release_after > 0 may end by itself)."""
+    sm = loop.controller.sm
+    if sm.state.name != "FALLBACK" or sm.reason.name == "ROUTE_COMPLETE":
+        return False
+    return sm.reason.name != "MONITOR_FALLBACK" or loop.controller.config.monitor.release_after == 0
 
 
 def behaviors(result: LoopResult, case: Case) -> list[str]:
@@ -85,10 +95,15 @@ def behaviors(result: LoopResult, case: Case) -> list[str]:
     return found
 
 
-def run_case(case: Case, policy: LoadedPolicy, monitor: bool = True, out: Path | None = None, figure: bool = True) -> dict:
-    """Run one case; returns the summary (and writes summary.json, birdseye.png, recording/ to `out`)."""
+def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = True, out: Path | None = None,
+             figure: bool = True) -> dict:
+    """Run one case; returns the summary (and writes summary.json, birdseye.png, recording/ to `out`).
+
+    `monitor`: on or off with the controller's defaults, or a [monitor] section of its own.
+    """
     torch.set_num_threads(1)
-    cfg = ControllerConfig(route=RouteSection(case.route, case.exit_lane), monitor=MonitorSection(enabled=monitor))
+    monitor_cfg = monitor if isinstance(monitor, MonitorSection) else MonitorSection(enabled=monitor)
+    cfg = ControllerConfig(route=RouteSection(case.route, case.exit_lane), monitor=monitor_cfg)
     ecu = EcuConfig(route=case.route, exit_lane=case.exit_lane, start_s=case.ego_s, start_v=case.ego_v,
                     driver=(DriverAction(ENGAGE_AT, "mode_on"),), seed=case.seed)
     recorder = Recorder(out / "recording", new_drive_folder=False) if out else None
@@ -119,7 +134,7 @@ def run_case(case: Case, policy: LoadedPolicy, monitor: bool = True, out: Path |
             veh = torch.tensor([[v[1], v[2], v[3], v[4]] for v in s.vehicles], dtype=torch.float64)
             violation += float(constraints.violation_distance(constraints.pair_distances(torch.tensor(s.ego, dtype=torch.float64), veh)))
     summary = {
-        "case": case.name, "policy": policy.metadata.name, "monitor": "on" if monitor else "off",
+        "case": case.name, "policy": policy.metadata.name, "monitor": "on" if monitor_cfg.enabled else "off",
         "outcome": state["outcome"] or "timeout", "min_distance_m": round(float(distances.min()), 4),
         "violation": round(violation, 6), "monitor_interventions": loop.controller.counts["interventions"],
         "fallbacks": loop.controller.counts["fallbacks"], "duration_s": round(snaps[-1].t if snaps else 0.0, 2),
