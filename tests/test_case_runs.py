@@ -71,8 +71,8 @@ def test_a_latched_stop_steers_where_the_monitor_finds_braking_clear_not_into_a_
 
 def test_a_monitor_stop_ends_at_standstill_once_the_policy_passes_again(tmp_path):
     # right_2, the shipped policy: it pulls out beside the slow leader, the monitor finds no safe action and
-    # stops the car. Latched, that stop ends the drive; with the release the car waits, goes on once the
-    # policy's own action has passed the longer release check 5 decisions in a row, and reaches the exit.
+    # stops the car. Latched, that stop ends the drive; with the release the car stops, goes on once the
+    # policy's own action has passed the monitor 5 decisions in a row at standstill, and reaches the exit.
     policy = load_policy(REPO / "models" / "gcbf_mbpo")
     latched = run_case(load_case("right_2"), policy, monitor=MonitorSection(release_after=0))
     assert latched["outcome"] == "fallback_stop"

@@ -257,8 +257,8 @@ class Controller:
         The stop completes first. Released while still braking, the
         rule-based tracker accelerated from 3.8 m/s into the junction and
         stopped again in an oncoming lane, where it was hit (left_2 from 8
-        m/s, 3 m on; 2 collisions and 1 drive off the road in 81 perturbed
-        starts, none once the car must stand still; docs/design-notes.md).
+        m/s, 3 m on; over its 81 perturbed starts 2 collisions and 1 drive
+        off the road, none once the car must stand still; docs/design-notes.md).
         A driver sees stop, then go, never a brake pulse.
         """
         release = self.config.monitor.release_after

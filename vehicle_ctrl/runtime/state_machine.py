@@ -6,14 +6,17 @@ STANDBY  -> ENGAGED   the vehicle reports autonomous mode, inputs valid, no
                       the last disengagement (engaging is always an explicit act)
 ENGAGED  -> STANDBY   driver override: brake, steering override, mode off
                       (inactive frames at once)
-ENGAGED  -> FALLBACK  stale/invalid input, monitor fallback, policy NaN,
-                      missed deadline, route complete: latched controlled stop
+ENGAGED  -> FALLBACK  stale/invalid input, policy NaN, missed deadline,
+                      route complete: latched controlled stop; monitor
+                      fallback: a stop that may end by itself (below)
 FALLBACK -> STANDBY   only when inputs are valid again AND the driver has
                       switched the mode off (the explicit acknowledgement);
                       a new engagement then needs the mode switched on again
-FALLBACK -> ENGAGED   a monitor stop only: the policy's own action passed the
-                      monitor at `monitor.release_after` decisions in a row,
-                      inputs valid, no driver action (0: latched like the rest).
+FALLBACK -> ENGAGED   a monitor stop only: the car stands still and the
+                      policy's own action passed the monitor at
+                      `monitor.release_after` decisions in a row, inputs valid,
+                      no driver action (0: latched like the rest). A latching
+                      cause during a monitor stop makes it a latched stop.
                       The monitor is a filter on every decision; its stop is
                       its answer while it finds no safe action, not a fault.
 any      -> FAULT     what cannot be recovered (policy unusable, bus gone):
@@ -70,7 +73,7 @@ class Health:
     monitor_fallback: bool = False
     deadline_missed: bool = False
     route_complete: bool = False
-    monitor_clear: bool = False  # a monitor stop may end: the policy's own action passed the monitor long enough
+    monitor_clear: bool = False  # a monitor stop may end (stopped, the policy's own action passing again; Controller._stop_may_end)
 
     @property
     def inputs_valid(self) -> bool:
