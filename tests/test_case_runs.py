@@ -78,13 +78,14 @@ def test_a_monitor_stop_ends_at_standstill_once_the_policy_passes_again(tmp_path
     assert latched["outcome"] == "fallback_stop"
     released = run_case(load_case("right_2"), policy, out=tmp_path, figure=False)
     assert released["outcome"] == "reached" and released["min_distance_m"] > 2.5, released
-    events = read_events(tmp_path)
-    ends = [e["t"] for e in events if e["k"] == "transition" and e["reason"] == "MONITOR_CLEAR"]
-    assert ends and all(e["from"] == "FALLBACK" for e in events if e["k"] == "transition" and e["reason"] == "MONITOR_CLEAR")
+    events = list(read_events(tmp_path))
+    ends = [e for e in events if e["k"] == "transition" and e["reason"] == "MONITOR_CLEAR"]
+    assert ends and all(e["from"] == "FALLBACK" and e["to"] == "ENGAGED" for e in ends)
     decisions = [e for e in events if e["k"] == "decision"]
-    for t in ends:  # released at standstill, after 5 decisions in the stop (the policy's own action passing)
-        before = [d for d in decisions if d["t"] <= t][-5:]
-        assert all(d["ego"][0] < 0.1 and d["state"] == "FALLBACK" for d in before), before
+    for end in ends:  # released at standstill, after 5 decisions in the stop at which the policy's own action passed
+        before = [d for d in decisions if d["t"] <= end["t"]][-5:]
+        assert len(before) == 5 and all(d["ego"][0] < 0.1 and d["state"] == "FALLBACK" and d["monitor"]["verdict"] == "passed"
+                                        for d in before), before
 
 
 def test_a_monitor_stop_released_only_at_standstill_keeps_the_tracker_out_of_the_oncoming_lanes():
