@@ -162,6 +162,20 @@ def test_a_latched_stop_steers_by_the_braking_candidate_that_stays_clear_nearest
     assert min(seen.values()) >= 3, seen
 
 
+def test_during_a_stop_a_refused_action_gets_the_stops_choice_not_a_grid_search(monitor):
+    # In a monitor stop only the braking choice is sent: the policy's action is checked alone, and
+    # when it fails it is answered by the stop's verdict (one grid pass per decision, not two).
+    too_close, rts = np.array([[5.625, -35.0, 0.0, NORTH]]), np.array([STRAIGHT_N])
+    stop = monitor.brake(_ego(6.0), 0.1, too_close, rts)
+    refused = monitor.check(_ego(6.0), (0.0, 1.0), too_close, rts, otherwise=stop)
+    assert (refused.verdict, refused.action, refused.margin) == (stop.verdict, stop.action, stop.margin)
+    assert refused.proposed == (0.0, 1.0) and refused.proposed_margin > 0.0
+    assert refused.candidates_passing == stop.candidates_passing
+    clear = np.array([[5.625, 20.0, 8.0, NORTH]])
+    passed = monitor.check(_ego(6.0), (0.0, 0.5), clear, rts, otherwise=monitor.brake(_ego(6.0), 0.0, clear, rts))
+    assert passed.verdict == PASSED and passed.action == (0.0, 0.5)
+
+
 def test_yields_without_latching_when_only_the_other_vehicle_closes_the_gap(monitor):
     # The ego stands at the stop line; a vehicle crosses 5 m ahead at 8-12 m/s. The distance
     # shrinks faster than the GCBF condition allows whatever the ego does, so no candidate

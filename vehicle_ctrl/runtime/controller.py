@@ -215,18 +215,19 @@ class Controller:
         self.counts["policy_nan"] += int(nan)
         self._flags["route_complete"] = self._progress >= self.path_length - self.config.loop.route_complete_margin
         if self.monitor is not None:
-            verdict = self.monitor.check(ego_vector, proposed, *self._monitor_vehicles)
+            in_stop = self.sm.state == State.FALLBACK and self.sm.reason == Reason.MONITOR_FALLBACK
+            stop = self.monitor.brake(ego_vector, self.sent.steer, *self._monitor_vehicles) if in_stop else None
+            verdict = self.monitor.check(ego_vector, proposed, *self._monitor_vehicles, otherwise=stop)
             action, vrec = verdict.action, verdict.to_record()
             self.last_verdict = verdict.verdict
-            if self.sm.state == State.FALLBACK and self.sm.reason == Reason.MONITOR_FALLBACK:
-                stop = self.monitor.brake(ego_vector, self.sent.steer, *self._monitor_vehicles)
+            if stop is not None:
                 self.brake_steer = stop.action[0]
                 vrec["stop"] = stop.to_record()
                 self._flags["monitor_clear"] = self._stop_may_end(ego, verdict.verdict)
-            elif verdict.verdict == FALLBACK:
-                self.brake_steer = verdict.action[0]  # the stop this latches starts on the candidate it chose
-            if self.sm.state != State.FALLBACK:
-                self.passes_in_stop, self._flags["monitor_clear"] = 0, False
+            else:
+                self.passes_in_stop = 0
+                if verdict.verdict == FALLBACK:
+                    self.brake_steer = verdict.action[0]  # the stop this latches starts on the candidate it chose
         else:
             action = proposed if not nan else (self.sent.steer, self.config.fallback.decel)
             vrec = {"verdict": "off"}

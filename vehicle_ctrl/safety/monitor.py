@@ -90,7 +90,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -299,15 +299,20 @@ class GcbfMonitor:
         path = constraints.path_term(h[:, 0], h[:, 1:])
         return torch.maximum(h[:, -1] - self.decay * h[:, 0], path), path
 
-    def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
+    def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray,
+              otherwise: Verdict | None = None) -> Verdict:
         """Decide on the policy's physical action (front wheel angle, accel) for the current state.
 
         `vehicles` [N, 4] (x, y, v, phi) and `routes` [N, 2] (predictor route
-        descriptors) describe every known surrounding vehicle.
+        descriptors) describe every known surrounding vehicle. With
+        `otherwise` (the stop's choice, `brake`), an action that does not pass
+        gets that verdict instead of a grid search for a replacement: during a
+        monitor stop only the braking choice is sent, and one grid pass per
+        decision is enough.
         """
         t0 = time.perf_counter()
         with torch.inference_mode():
-            return self._check(ego_state, proposed, vehicles, routes, t0)
+            return self._check(ego_state, proposed, vehicles, routes, t0, otherwise)
 
     def _inputs(self, ego_state, vehicles, routes) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The graphs' scene inputs: ego [6], the n nearest vehicles [n, 4] and their routes [n, 2]."""
@@ -320,7 +325,7 @@ class GcbfMonitor:
         scale = self.scaling.steer_scale
         return min(max(steer, -scale), scale) if math.isfinite(steer) else 0.0
 
-    def _check(self, ego_state, proposed, vehicles, routes, t0: float) -> Verdict:
+    def _check(self, ego_state, proposed, vehicles, routes, t0: float, otherwise: Verdict | None) -> Verdict:
         ego, veh, rts = self._inputs(ego_state, vehicles, routes)
         steer, accel = (float(v) for v in proposed)
         lo, hi = self.scaling.accel_range
@@ -331,6 +336,9 @@ class GcbfMonitor:
             proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).tolist()
             if proposed_margin <= 0.0:
                 return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), None, t0)
+        if otherwise is not None:
+            return replace(otherwise, proposed=(float(proposed[0]), float(proposed[1])), proposed_margin=proposed_margin,
+                                       elapsed_ms=(time.perf_counter() - t0) * 1000.0)
         (n_pass, *replaced, n_hard, s_k, s_m, s_w, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(
             ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
         n_pass = int(n_pass)
