@@ -33,6 +33,7 @@ from ..core.paths import STRAIGHT_LENGTH, TARGET_SPEED, PathTracker, get_path, p
 from ..runtime.config import ControllerConfig, MonitorSection, RouteSection
 from ..runtime.policy import LoadedPolicy
 from ..runtime.recorder import Recorder
+from ..runtime.state_machine import Reason, State
 from .closed_loop import ClosedLoop, LoopResult
 from .ecu import DriverAction, EcuConfig
 
@@ -63,9 +64,9 @@ def _outcome(loop: ClosedLoop, case: Case, tracker: PathTracker, reached_s: floa
 def _latched(loop: ClosedLoop) -> bool:
     """Still in a stop that only the driver ends (a monitor stop with release_after > 0 may end by itself)."""
     sm = loop.controller.sm
-    if sm.state.name != "FALLBACK" or sm.reason.name == "ROUTE_COMPLETE":
+    if sm.state != State.FALLBACK or sm.reason == Reason.ROUTE_COMPLETE:
         return False
-    return sm.reason.name != "MONITOR_FALLBACK" or loop.controller.config.monitor.release_after == 0
+    return sm.reason != Reason.MONITOR_FALLBACK or loop.controller.config.monitor.release_after == 0
 
 
 def behaviors(result: LoopResult, case: Case) -> list[str]:
