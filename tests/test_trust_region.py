@@ -83,25 +83,51 @@ def test_constraint_exactly_on_the_boundary_is_feasible():
     assert step.case in (2, 3) and math.isfinite(step.lam) and math.isfinite(step.nu)
 
 
-def test_multi_constraint_dual_agrees_with_single_formula_and_direct_solution():
-    g, b, c, delta = np.array([1.0, 0.0]), np.array([-1.0, 0.2]), -0.05, 0.1
-    step = tr.cpo_dual(g @ g, g @ b, b @ b, c, delta, b @ b)
-    x_single = tr.cpo_direction(torch.tensor(g), torch.tensor(b), step).numpy()
-    x_multi, lam, nu = tr.multi_constraint_dual(g, b[:, None], np.array([c]), np.eye(2), delta)
-    assert np.allclose(-x_multi * 1.0, -x_single, atol=1e-4)
-    assert lam == pytest.approx(step.lam, rel=1e-3) and nu[0] == pytest.approx(step.nu, rel=1e-3, abs=1e-6)
-    # Two constraints in 3-D, with a non-identity metric.
-    rng = np.random.default_rng(1)
-    g3 = rng.normal(size=3)
-    B = rng.normal(size=(3, 2))
-    cs = np.array([-0.05, -0.1])
-    H = np.diag([1.0, 2.0, 0.5])
-    x, _, _ = tr.multi_constraint_dual(g3, B, cs, H, delta)
-    d = -x
-    cons = [{"type": "ineq", "fun": lambda d, i=i: -(cs[i] + B[:, i] @ d)} for i in range(2)]
+def _solve_direct_several(g, B, c, H, delta):
+    """min g^T d s.t. c + B^T d <= 0, 1/2 d^T H d <= delta, by SLSQP."""
+    cons = [{"type": "ineq", "fun": lambda d, i=i: -(c[i] + B[:, i] @ d)} for i in range(B.shape[1])]
     cons.append({"type": "ineq", "fun": lambda d: delta - 0.5 * d @ H @ d})
-    direct = scipy.optimize.minimize(lambda d: g3 @ d, np.zeros(3), constraints=cons, method="SLSQP", options={"ftol": 1e-12}).x
-    assert np.allclose(d, direct, atol=2e-3)
+    return scipy.optimize.minimize(lambda d: g @ d, np.zeros(len(g)), constraints=cons, method="SLSQP",
+                                   options={"ftol": 1e-14, "maxiter": 1000}).x
+
+
+def _several(g, B, c, H, delta):
+    Hinv = np.linalg.inv(H)
+    v, W = Hinv @ g, Hinv @ B
+    step = tr.multi_constraint_step(g @ v, B.T @ v, B.T @ W, np.asarray(c), delta)
+    return step, tr.multi_direction(torch.tensor(v), torch.tensor(W), step).numpy()
+
+
+@pytest.mark.parametrize("g,b,c", [([1.0, 0.0], [-1.0, 0.2], -0.05), ([1.0, 0.5], [0.3, 1.0], 0.05), ([1.0, 0.0], [0.0, 1.0], 3.0),
+                                   ([1.0, 0.0], [0.0, 1.0], -5.0)])
+def test_several_constraint_step_with_one_constraint_is_cpos_closed_form(g, b, c):
+    g, b, delta = np.array(g), np.array(b), 0.1
+    closed = tr.cpo_dual(g @ g, g @ b, b @ b, c, delta, b @ b)
+    step, x = _several(g, b[:, None], [c], np.eye(2), delta)
+    assert step.case == closed.case
+    assert step.A == pytest.approx(closed.A, abs=1e-6)
+    if c >= 0:  # B is CPO's where the constraint is violated; where it holds, the margin 2 delta (nothing to remove)
+        assert step.B == pytest.approx(closed.B, abs=1e-6)
+    assert np.allclose(x, tr.cpo_direction(torch.tensor(g), torch.tensor(b), closed).numpy(), atol=1e-4)
+
+
+def test_several_constraint_step_trades_return_for_each_constraint_as_a_direct_solution():
+    rng = np.random.default_rng(1)
+    H, delta = np.diag([1.0, 2.0, 0.5, 1.5]), 0.1
+    seen = set()
+    for trial in range(40):
+        g, B = rng.normal(size=4), rng.normal(size=(4, 3))
+        c = rng.normal(scale=0.3, size=3)
+        step, x = _several(g, B, c, H, delta)
+        seen.add(step.case)
+        d = -x
+        if step.case == 0:  # no step in the region meets all three: the least-norm constraint step, at the region's edge
+            assert 0.5 * d @ H @ d == pytest.approx(delta, rel=1e-4)
+            assert np.all(B.T @ d <= 1e-9) or np.max(c + B.T @ d) < np.max(c)
+            continue
+        assert np.allclose(d, _solve_direct_several(g, B, c, H, delta), atol=3e-3), trial
+        assert np.all(c + B.T @ d <= 1e-5) and 0.5 * d @ H @ d <= delta + 1e-6
+    assert {0, 1, 2} <= seen  # the mixed cases occur, not only recovery and the plain step
 
 
 def test_line_search_accepts_first_good_fraction_or_restores():

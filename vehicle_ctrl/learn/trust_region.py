@@ -127,27 +127,69 @@ def cpo_direction(v: torch.Tensor, w: torch.Tensor, step: CpoStep) -> torch.Tens
     return (v + step.nu * w) / (step.lam + EPS)
 
 
-def multi_constraint_dual(g: np.ndarray, B: np.ndarray, c: np.ndarray, H: np.ndarray, delta: float) -> tuple[np.ndarray, float, np.ndarray]:
-    """Dual of min g^T x s.t. c + B^T x <= 0 (M constraints), 1/2 x^T H x <= delta, solved with scipy.
+@dataclass(frozen=True)
+class MultiStep:
+    """The several-constraint step: case (as `cpo_case`), lambda and nu [K]; x = (v + W nu) / lambda, or W nu in case 0."""
 
-    With explicit H (small problems, or the projection of the problem onto the
-    span of H^-1 g and H^-1 b_i): the dual is
-        max_{lam > 0, nu >= 0}  -1/(2 lam) (g + B nu)^T H^-1 (g + B nu) + nu^T c - lam delta,
-    and x = H^-1 (g + B nu) / lam. Returns (x, lam, nu); assumes a feasible problem.
+    case: int
+    lam: float
+    nu: np.ndarray
+    A: float  # q - r^T S^-1 r: the return gradient outside the constraints' span (CPO's A for one)
+    B: float  # 2 delta - 2 x the least-norm constraint step's size: < 0 when infeasible (CPO's B for one violated)
+
+
+def _min_norm_multipliers(c: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, float]:
+    """mu >= 0 of the smallest step that meets every linearised constraint, and its 1/2 d^T H d.
+
+    min 1/2 d^T H d s.t. c + B^T d <= 0 has d = -W mu with mu the maximiser
+    of mu^T c - 1/2 mu^T S mu (S = B^T H^-1 B), whose value is that norm.
     """
-    Hinv = np.linalg.inv(H)
-    m = B.shape[1]
+    def neg(mu: np.ndarray) -> tuple[float, np.ndarray]:
+        return -(mu @ c - 0.5 * mu @ S @ mu), -(c - S @ mu)
 
-    def negdual(z: np.ndarray) -> float:
-        lam, nu = z[0], z[1:]
-        gb = g + B @ nu
-        return 0.5 / lam * gb @ Hinv @ gb - nu @ c + lam * delta
+    res = scipy.optimize.minimize(neg, np.zeros_like(c), jac=True, method="L-BFGS-B", bounds=[(0.0, None)] * len(c),
+                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 500})
+    return res.x, float(-res.fun)
 
-    res = scipy.optimize.minimize(negdual, np.concatenate([[1.0], np.zeros(m)]), method="L-BFGS-B",
-                                  bounds=[(1e-8, None)] + [(0.0, None)] * m, options={"ftol": 1e-14, "gtol": 1e-10, "maxiter": 1000})
-    lam, nu = float(res.x[0]), res.x[1:]
-    x = Hinv @ (g + B @ nu) / lam
-    return x, lam, nu
+
+def multi_constraint_step(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray, delta: float) -> MultiStep:
+    """The paper's dual over several constraints, in the span of v = H^-1 g and W = H^-1 B.
+
+    q = g^T v, r = B^T v [K], S = B^T W [K, K], c [K] (<= 0 feasible). With
+    Q(nu) = q + 2 r^T nu + nu^T S nu the dual is max_{nu >= 0} nu^T c -
+    sqrt(2 delta Q(nu)), lambda = sqrt(Q / (2 delta)). Cases as `cpo_case`:
+    3 the trust-region step meets every constraint, 2 / 1 the dual trades
+    return for the constraints (1: some violated now), 0 no step in the region
+    meets them all: recovery along the least-norm constraint step.
+    """
+    c = np.asarray(c, dtype=float)
+    lam_trpo = math.sqrt(max(q, EPS) / (2 * delta))
+    feasible_now = bool(np.all(c < 0))
+    mu, norm = _min_norm_multipliers(c, S)
+    A, B = float(q - r @ np.linalg.lstsq(S, r, rcond=None)[0]), 2 * delta - 2 * norm
+    if np.all(c - r / lam_trpo <= 0):
+        return MultiStep(3 if feasible_now else 1, lam_trpo, np.zeros_like(c), A, B)
+    if norm > delta:
+        return MultiStep(0, 0.0, mu * math.sqrt(2 * delta / max(mu @ S @ mu, EPS)), A, B)
+
+    def neg_dual(nu: np.ndarray) -> tuple[float, np.ndarray]:
+        Q = max(q + 2 * r @ nu + nu @ S @ nu, EPS)
+        root = math.sqrt(2 * delta * Q)
+        return root - nu @ c, (2 * delta) * (r + S @ nu) / root - c
+
+    res = scipy.optimize.minimize(neg_dual, mu, jac=True, method="L-BFGS-B", bounds=[(0.0, None)] * len(c),
+                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 1000})
+    nu = res.x
+    lam = math.sqrt(max(q + 2 * r @ nu + nu @ S @ nu, EPS) / (2 * delta))
+    return MultiStep(2 if feasible_now else 1, lam, nu, A, B)
+
+
+def multi_direction(v: torch.Tensor, W: torch.Tensor, step: MultiStep) -> torch.Tensor:
+    """x with theta <- theta - x for W = [w_1 .. w_K] as columns: (v + W nu) / lambda, or W nu in case 0."""
+    wnu = W @ torch.as_tensor(step.nu, dtype=W.dtype)
+    if step.case == 0:
+        return wnu
+    return (v + wnu) / (step.lam + EPS)
 
 
 @dataclass(frozen=True)
@@ -156,24 +198,25 @@ class SearchResult:
     fraction: float
     kl: float
     loss: float
-    constraint: float
+    constraint: np.ndarray | float
     iterations: int
 
 
-def line_search(apply: Callable[[float], tuple[float, float, float]], loss_old: float, surr_c_old: float, c: float, delta: float,
-                case: int, backtrack: float = 0.8, iters: int = 10) -> SearchResult:
+def line_search(apply: Callable[[float], tuple[float, np.ndarray | float, float]], loss_old: float, surr_c_old: np.ndarray | float,
+                c: np.ndarray | float, delta: float, case: int, backtrack: float = 0.8, iters: int = 10) -> SearchResult:
     """Backtracking on step fractions backtrack^k (k < iters).
 
-    `apply(frac)` sets theta = theta_old - frac * x and returns (loss, constraint surrogate, KL).
+    `apply(frac)` sets theta = theta_old - frac * x and returns (loss, constraint surrogates [K], KL).
     Accept when KL <= delta, the loss did not get worse (only when the start was feasible,
-    cases 2-4), and the constraint rose by at most max(-c, 0). Otherwise restore (frac 0).
+    cases 2-4), and each constraint rose by at most max(-c_k, 0). Otherwise restore (frac 0).
     """
+    c_old, allowed = np.atleast_1d(surr_c_old), np.maximum(-np.atleast_1d(c), 0.0) + 1e-12
     for k in range(iters):
         frac = backtrack**k
         loss, surr_c, kl = apply(frac)
         ok_kl = math.isfinite(kl) and kl <= delta
         ok_loss = loss <= loss_old if case > 1 else True
-        ok_c = surr_c - surr_c_old <= max(-c, 0.0) + 1e-12
+        ok_c = bool(np.all(np.atleast_1d(surr_c) - c_old <= allowed))
         if ok_kl and ok_loss and ok_c:
             return SearchResult(True, frac, kl, loss, surr_c, k + 1)
     apply(0.0)
