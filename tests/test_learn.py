@@ -474,7 +474,7 @@ def test_export_then_load_in_the_runtime(tmp_path):
     train(TrainConfig(algo="gcbf", steps=200, steps_per_iter=200, env=FAST), tmp_path / "run", progress=False)
     pt = export(tmp_path / "run" / "checkpoint.pt", tmp_path / "models" / "gcbf_test")
     policy = load_policy(pt)
-    assert policy.metadata.algorithm == "GCBF-MBPO" and policy.metadata.m == 3 and policy.metadata.alpha == pytest.approx(0.3)
+    assert policy.metadata.algorithm == "GCBF-MBPO" and policy.metadata.m == 3 and policy.metadata.alpha == pytest.approx(ModelBasedConfig().alpha)
     a = policy.act(np.zeros(41, dtype=np.float32))
     assert all(-1.0 <= v <= 1.0 for v in a)
     meta = json.loads(pt.with_suffix(".json").read_text())

@@ -1,15 +1,22 @@
 """GCBF-MBPO (the paper's Algorithm 1), adaptive-alpha GCBF-MBPO (Algorithm 2) and the MBPO baseline.
 
 Per iteration, from the sampled states s_t:
-  objective  G = sum_{j<m} gamma^j r(s_j, pi(s_j)) + gamma^m V(s_m), on an m-step
+  objective  G = sum_{j<m} gamma^j r(s_{j+1}, pi(s_j)) + gamma^m V(s_m), on an m-step
              rollout of the differentiable core model (loss = -mean G);
   constraint gcbf / ada-gcbf: J_i = h_i(s_{t+m}) - (1 - alpha)^m h_i(s_t);
              mbpo: J_i = max_{k=1..10} h_i(s_{t+k}) (pointwise on a 10-step rollout);
-             aggregated to one constraint c = mean_t [max_i J_i]^+ - tolerance
-             (<= 0 feasible), so violating states drive b = grad c;
-  step       the constrained trust-region step (CPO case analysis, recovery when
-             infeasible, backtracking line search);
-  critic     V regressed on discounted returns, learning rate annealed 8e-5 -> 8e-6.
+             one constraint per group of J_i (vehicles, road, and the optional
+             backup and centre-line terms): c_k = mean_t [max_{i in k} J_i]^+ - d,
+             so a state that violates any J_i of a group counts in full;
+  step       the paper's dual over the K constraints (trust_region.multi_constraint_step),
+             recovery when no step in the trust region meets them all, backtracking;
+             a violated c_k is asked to fall by `violation_share` of what a recovery
+             step would take off it (update.constrained_update), not to 0 at once;
+  critic     V(s_t) regressed on the model return G of the updated policy (the paper's
+             critic update; `critic_target = "returns"`: on sampled discounted returns),
+             learning rate annealed 8e-5 -> 8e-6.
+Exploration: the rollouts use the policy mean, so no update moves log_std; it
+follows `log_std` (start, end), linear in training progress, and is logged.
 Adaptive alpha: xi = mean_t sum_i [J_i]^+; if xi > xi_c: alpha <- alpha + beta xi.
 `backup_check` (ours, `--backup-check`) adds the runtime monitor's backup-stop
 clearance to the J_i: from s_{t+m} a straight-line stop must stay clear of
@@ -17,7 +24,8 @@ every vehicle, as the monitor asks of every action it passes.
 `centre_line` (ours, `--centre-line`) adds the monitor's centre-line term:
 outside the junction the car keeps to its side of the road.
 The objective is the same m-step return for all three, so the comparison
-isolates the constraint.
+isolates the constraint. Where and why this departs from the paper:
+docs/decisions/gcbf-update.md.
 """
 from __future__ import annotations
 
@@ -33,16 +41,19 @@ from .update import TrustRegionConfig, constrained_update
 @dataclass(frozen=True)
 class ModelBasedConfig:
     variant: str = "gcbf"  # gcbf | ada-gcbf | mbpo
-    alpha: float = 0.3  # paper (ada-gcbf starts at alpha_init)
+    alpha: float = 0.1  # paper: 0.3, which lets a car at 8 m/s close to 1.7 m on a slow leader (docs/decisions/gcbf-update.md)
     m: int = 3  # paper: relative degree used for the GCBF
     alpha_init: float = 0.1  # paper (adaptive)
     xi_tolerance: float = 0.3  # paper (adaptive)
     alpha_lr: float = 1e-3  # paper (adaptive)
     mbpo_horizon: int = 10  # paper
     gamma: float = 0.99
-    constraint_tolerance: float = 0.05  # ours: d in c = mean [max_i J_i]^+ - d
+    constraint_tolerance: float = 0.0  # d in c_k = mean [max_{i in k} J_i]^+ - d (the paper: none)
+    violation_share: float = 0.5  # a violated c_k must fall by this share of a recovery step's decrease (ours; 1: the paper)
     critic_lr_start: float = 8e-5  # paper
     critic_lr_end: float = 8e-6  # paper
+    critic_target: str = "model"  # model: the paper's G | returns: sampled discounted returns
+    log_std: tuple[float, float] = (-1.0, -2.0)  # exploration noise, start -> end of training (ours: the paper gives none)
     critic_epochs: int = 20
     critic_batch: int = 256
     backup_check: bool = False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
@@ -51,6 +62,12 @@ class ModelBasedConfig:
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
             raise ValueError(f"variant must be gcbf, ada-gcbf or mbpo, got {self.variant!r}")
+        if self.critic_target not in ("model", "returns"):
+            raise ValueError(f"critic_target must be model or returns, got {self.critic_target!r}")
+        if not all(-5.0 <= x <= 1.0 for x in self.log_std):
+            raise ValueError(f"log_std must lie in [-5, 1], got {self.log_std}")
+        if not 0.0 < self.violation_share <= 1.0:
+            raise ValueError(f"violation_share must be in (0, 1], got {self.violation_share}")
         if not 0.0 <= self.constraint_tolerance < 10.0:
             raise ValueError(f"constraint_tolerance must be in [0, 10), got {self.constraint_tolerance}")
 
@@ -93,11 +110,18 @@ def returns_to_go(rewards: torch.Tensor, dones: torch.Tensor, terminated: torch.
 HELD_POLICY_LOG = {"case": -1, "accepted": False, "step_fraction": 0.0, "kl": 0.0}
 
 
+def exploration_log_std(bounds: tuple[float, float], progress: float) -> float:
+    """log_std at this share of training: linear from bounds[0] to bounds[1]."""
+    start, end = bounds
+    return start + (end - start) * min(max(progress, 0.0), 1.0)
+
+
 class ModelBasedLearner:
     def __init__(self, cfg: ModelBasedConfig, tr_cfg: TrustRegionConfig, seed: int) -> None:
         torch.manual_seed(seed)
         self.cfg, self.tr_cfg = cfg, tr_cfg
-        self.policy = GaussianPolicy()
+        self.policy = GaussianPolicy(log_std=cfg.log_std[0])
+        self.policy.log_std.requires_grad_(False)  # scheduled, not learned: no model gradient reaches it
         self.critic = mlp(41, 1)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr_start)
         self.alpha = cfg.alpha_init if cfg.variant == "ada-gcbf" else cfg.alpha
@@ -106,16 +130,27 @@ class ModelBasedLearner:
     def horizon(self) -> int:
         return self.cfg.mbpo_horizon if self.cfg.variant == "mbpo" else self.cfg.m
 
+    @property
+    def constraint_groups(self) -> tuple[str, ...]:
+        """The names of the K constraints of the step, in order."""
+        return ("vehicles", "road") + ("backup",) * self.cfg.backup_check + ("centre_line",) * self.cfg.centre_line
+
     def _rollout(self, ms: torch.Tensor) -> model.Rollout:
         return model.rollout(self.policy.mean, ms, self.horizon)
 
-    def _constraint(self, r: model.Rollout) -> torch.Tensor:
+    def _constraint_terms(self, r: model.Rollout) -> list[torch.Tensor]:
+        """J per state for each group of `constraint_groups`: [B, n_k] each."""
         j = model.pointwise_constraints(r) if self.cfg.variant == "mbpo" else model.gcbf_constraints(r, self.alpha, self.cfg.m)
+        terms = [j[:, : model.N_VEHICLE_CONSTRAINTS], j[:, model.N_VEHICLE_CONSTRAINTS :]]
         if self.cfg.backup_check:
-            j = torch.cat([j, model.backup_constraints(r, self.cfg.m)], dim=-1)
+            terms.append(model.backup_constraints(r, self.cfg.m))
         if self.cfg.centre_line:
-            j = torch.cat([j, model.centre_line_constraints(r, self.cfg.m)], dim=-1)
-        return j
+            terms.append(model.centre_line_constraints(r, self.cfg.m))
+        return terms
+
+    def _constraints(self, r: model.Rollout) -> torch.Tensor:
+        """c_k = mean over states of [max_{i in k} J_i]^+ - d: [K]."""
+        return torch.stack([torch.relu(t.amax(dim=-1)).mean() for t in self._constraint_terms(r)]) - self.cfg.constraint_tolerance
 
     def _objective(self, r: model.Rollout) -> torch.Tensor:
         """m-step model return plus the discounted critic value at s_m (mbpo's longer rollout is cut at m)."""
@@ -136,26 +171,31 @@ class ModelBasedLearner:
 
             def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
                 r = self._rollout(ms)
-                j = self._constraint(r)
-                return -self._objective(r).mean(), torch.relu(j.amax(dim=-1)).mean() - cfg.constraint_tolerance
+                return -self._objective(r).mean(), self._constraints(r)
 
-            log = constrained_update(self.policy, obs, evaluate, self.tr_cfg)
+            log = constrained_update(self.policy, obs, evaluate, self.tr_cfg, cfg.violation_share)
             for p in self.critic.parameters():
                 p.requires_grad_(True)
         with torch.no_grad():
-            j = self._constraint(self._rollout(ms))
-            xi = float(torch.relu(j).sum(-1).mean())
-            violating = float((j.amax(-1) > 0).float().mean())
+            r = self._rollout(ms)
+            worst = torch.stack([t.amax(-1) for t in self._constraint_terms(r)], dim=-1)  # [B, K]
+            xi = float(torch.relu(torch.cat(self._constraint_terms(r), dim=-1)).sum(-1).mean())
+            violating = {f"violating_{name}": float((worst[:, k] > 0).float().mean()) for k, name in enumerate(self.constraint_groups)}
+            targets = self._objective(r) if cfg.critic_target == "model" else self._sampled_returns(batch)
         if cfg.variant == "ada-gcbf":
             self.alpha = adapt_alpha(self.alpha, xi, cfg.xi_tolerance, cfg.alpha_lr)
-        # Critic on discounted returns of the sampled trajectories.
-        with torch.no_grad():
-            T, N = batch.rewards.shape
-            bootstrap = self.critic(batch.flat("next_obs")).squeeze(-1).reshape(T, N)
-            targets = returns_to_go(batch.rewards, batch.dones, batch.terminated, bootstrap, cfg.gamma).reshape(-1)
         lr = cfg.critic_lr_start + (cfg.critic_lr_end - cfg.critic_lr_start) * min(max(progress, 0.0), 1.0)
         critic_loss = fit_critic(self.critic, self.critic_opt, obs, targets, cfg.critic_epochs, cfg.critic_batch, lr)
-        return {**log, "alpha": self.alpha, "xi": xi, "violating_states": violating, "critic_loss": critic_loss, "critic_lr": lr}
+        with torch.no_grad():
+            self.policy.log_std.fill_(exploration_log_std(cfg.log_std, progress))
+        return {**log, "alpha": self.alpha, "xi": xi, "violating_states": float((worst > 0).any(-1).float().mean()), **violating,
+                "critic_loss": critic_loss, "critic_lr": lr, "log_std": float(self.policy.log_std[0])}
+
+    def _sampled_returns(self, batch) -> torch.Tensor:
+        """Discounted returns of the sampled trajectories, bootstrapped with V at cuts: [T * N]."""
+        T, N = batch.rewards.shape
+        bootstrap = self.critic(batch.flat("next_obs")).squeeze(-1).reshape(T, N)
+        return returns_to_go(batch.rewards, batch.dones, batch.terminated, bootstrap, self.cfg.gamma).reshape(-1)
 
     def state_dict(self) -> dict:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(), "critic_opt": self.critic_opt.state_dict(), "alpha": self.alpha}

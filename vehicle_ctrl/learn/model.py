@@ -14,10 +14,12 @@ import torch
 
 from ..core import backup, constraints, dynamics, predictor
 from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
-from ..core.observation import build_observation, speed_error
+from ..core.observation import N_RELEVANT, build_observation, speed_error
 from ..core.paths import PathTracker
 from ..core.reward import reward
 from .env import split_model_state
+
+N_VEHICLE_CONSTRAINTS = 4 * N_RELEVANT  # the centre-pair constraints come first in `constraint_values`, then the 2 road ones
 
 
 @dataclass
@@ -49,18 +51,19 @@ def _observe(ego: torch.Tensor, path: torch.Tensor, veh: torch.Tensor) -> tuple[
 
 
 def rollout(policy_mean, model_states: torch.Tensor, horizon: int) -> Rollout:
+    """The reward of a step is taken on the state it leads to, with the action applied, as the env's."""
     ego, path, veh, routes = split_model_state(model_states)
     egos, vehs, rewards = [ego], [veh], []
+    obs, _, _ = _observe(ego, path, veh)
     for _ in range(horizon):
-        obs, lat, head = _observe(ego, path, veh)
         u = STEER_ENVELOPE.apply(SIM_ACTION_SCALING.to_physical(policy_mean(obs)), ego[:, 0])
-        rewards.append(reward(ego[:, 0], lat, head, ego[:, 2], u[:, 0], u[:, 1]))
         ego = dynamics.step(ego, u)
         veh = predictor.predict_step(veh, routes)
+        obs, lat, head = _observe(ego, path, veh)
+        rewards.append(reward(ego[:, 0], lat, head, ego[:, 2], u[:, 0], u[:, 1]))
         egos.append(ego)
         vehs.append(veh)
-    final_obs, _, _ = _observe(ego, path, veh)
-    return Rollout(torch.stack(rewards, 1), torch.stack(egos, 1), torch.stack(vehs, 1), final_obs, path, routes)
+    return Rollout(torch.stack(rewards, 1), torch.stack(egos, 1), torch.stack(vehs, 1), obs, path, routes)
 
 
 def constraint_values(r: Rollout, d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:

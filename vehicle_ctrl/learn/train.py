@@ -4,7 +4,9 @@ Writes to OUT: config.json (the exact configuration), metrics.jsonl (one
 record per iteration: environment interactions, episode return/cost/
 violation/collision and success rates, and the update's CPO diagnostics:
 case, lambda, nu, q, r, s, A, B, KL, accepted step fraction), TensorBoard
-events under tb/, and checkpoint.pt (latest; `--resume` continues from it).
+events under tb/, checkpoint.pt (latest; `--resume` continues from it) and,
+with `snapshot_every`, the policy every that many interactions under
+snapshots/ (the candidates a validation suite chooses among).
 
 A fresh run may start from an exported policy (`init_policy`, a models/
 folder or NAME): its mean network, with a new critic and exploration noise.
@@ -45,6 +47,7 @@ class TrainConfig:
     envs: int = 2  # worker processes
     steps_per_iter: int = 1000  # interactions per policy update (all workers)
     checkpoint_every: int = 10  # iterations
+    snapshot_every: int = 0  # interactions between policy snapshots (OUT/snapshots/ckpt_N.pt) to select from; 0: none
     init_policy: str | None = None  # an exported policy to start a fresh run from (export.import_policy)
     critic_warmup: int = 0  # first iterations that fit the critic alone, the policy held (model-based algorithms)
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -57,6 +60,8 @@ class TrainConfig:
             raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
         if self.steps_per_iter % self.envs:
             raise ValueError("steps_per_iter must be a multiple of envs")
+        if self.snapshot_every < 0 or self.snapshot_every % self.steps_per_iter:
+            raise ValueError("snapshot_every must be a non-negative multiple of steps_per_iter")
         if self.critic_warmup < 0:
             raise ValueError("critic_warmup must be >= 0")
         if self.critic_warmup and self.algo == "cpo":
@@ -73,6 +78,12 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def save_snapshot(path: Path, learner, steps: int, metrics: dict) -> None:
+    """The policy alone at this point of the run, loadable wherever a checkpoint is (evaluate, export)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"learner": {"policy": learner.policy.state_dict()}, "steps": steps, "metrics": metrics}, path)
 
 
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
@@ -130,6 +141,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
                 torch.save({"learner": learner.state_dict(), "iteration": iteration, "steps": steps_done, "config": dataclasses.asdict(cfg),
                             "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(), "metrics": last,
                             "wall_s": last["wall_s"]}, ckpt)
+            if cfg.snapshot_every and steps_done % cfg.snapshot_every == 0:
+                save_snapshot(out / "snapshots" / f"ckpt_{steps_done}.pt", learner, steps_done, last)
         bar.close()
     finally:
         metrics.close()

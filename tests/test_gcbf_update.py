@@ -1,0 +1,150 @@
+"""The GCBF-MBPO update's design choices, each on a case that fails without it (docs/decisions/gcbf-update.md)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vehicle_ctrl.core import constraints, dynamics, predictor
+from vehicle_ctrl.learn import model
+from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
+from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner, exploration_log_std
+from vehicle_ctrl.learn.sampler import Batch
+from vehicle_ctrl.learn.update import TrustRegionConfig, step_targets
+
+ACCELS = torch.linspace(-4.0, 2.0, 61, dtype=torch.float64)  # the car's braking limit to its largest acceleration
+
+
+def _follow_slow_leader(alpha: float, m: int, v0: float, v_leader: float = 2.5, gap: float = 30.0, steps: int = 150) -> float:
+    """An ego keeping 8 m/s behind a slow leader, the GCBF condition enforced at every step; its closest centre-pair distance.
+
+    At each step the acceleration nearest the speed keeper's is taken among those
+    that, held for m steps, meet h(s_{t+m}) <= (1 - alpha)^m h(s_t) for every
+    pair; where none does, full braking.
+    """
+    ego = torch.tensor([v0, 0.0, 0.0, 5.625, -60.0, math.pi / 2], dtype=torch.float64)
+    leader = torch.tensor([[5.625, -60.0 + gap, v_leader, math.pi / 2]], dtype=torch.float64)
+    route = torch.tensor([[0.0, math.pi / 2]], dtype=torch.float64)
+    closest = math.inf
+    for _ in range(steps):
+        wanted = min(max(8.0 - float(ego[0]), -4.0), 2.0)
+        e, veh = ego.expand(len(ACCELS), 6), leader.expand(len(ACCELS), 1, 4)
+        h_now = constraints.vehicle_constraints(e, veh)
+        for _ in range(m):
+            e = dynamics.step(e, torch.stack([torch.zeros_like(ACCELS), ACCELS], -1))
+            veh = predictor.predict_step(veh, route.expand(len(ACCELS), 1, 2))
+        ok = (constraints.gcbf_value(h_now, constraints.vehicle_constraints(e, veh), alpha, m) <= 0).all(-1)
+        a = ACCELS[ok][(ACCELS[ok] - wanted).abs().argmin()] if ok.any() else ACCELS[0]
+        ego = dynamics.step(ego, torch.stack([torch.tensor(0.0, dtype=torch.float64), a]))
+        leader = predictor.predict_step(leader, route)
+        closest = min(closest, float(constraints.pair_distances(ego, leader).min()))
+    return closest
+
+
+@pytest.mark.parametrize("v0", [8.0, 10.0])
+def test_the_default_gcbf_condition_keeps_a_car_clear_of_a_slow_leader_under_its_braking_limit(v0):
+    cfg = ModelBasedConfig()
+    assert _follow_slow_leader(cfg.alpha, cfg.m, v0) >= constraints.D_SAFE_TRAIN - 0.02
+    # The paper's alpha = 0.3 binds too late for -4 m/s^2: the same drive ends in a collision.
+    assert _follow_slow_leader(0.3, cfg.m, v0) < constraints.D_COLLISION
+
+
+@pytest.fixture(scope="module")
+def scene_batch():
+    """States of an ego at 8 m/s closing on a car that stands 9-13 m ahead, many of them violating the GCBF condition."""
+    env = IntersectionEnv(EnvConfig(flow_vph=0.0, warmup_s=0.0, kernels="trace"))
+    try:
+        _, info = env.reset(seed=3, options={"route": ("straight", 1)})
+        base = torch.tensor(info["model_state"], dtype=torch.float64)
+    finally:
+        env.close()
+    n = 64
+    ms = base.repeat(n, 1)
+    ego_y = ms[:, 4]
+    gaps = torch.linspace(9.0, 13.0, n, dtype=torch.float64)
+    ms[:, 0] = 8.0
+    ms[:, 7:11] = torch.stack([ms[:, 3], ego_y + gaps, torch.zeros(n, dtype=torch.float64), ms[:, 5]], -1)  # vehicle 0
+    ego, path, veh, _ = model.split_model_state(ms)
+    obs = model._observe(ego, path, veh)[0].float()
+    T = 1
+    return Batch(obs=obs[None], actions=torch.zeros(T, n, 2), logp=torch.zeros(T, n), rewards=torch.zeros(T, n),
+                 costs=torch.zeros(T, n), dones=torch.zeros(T, n), terminated=torch.zeros(T, n), model_states=ms.float()[None],
+                 next_obs=obs[None])
+
+
+def _vehicle_constraint(learner, batch) -> float:
+    with torch.no_grad():
+        return float(learner._constraints(learner._rollout(batch.flat("model_states")))[0])
+
+
+def test_a_gcbf_update_lowers_the_predicted_violation_on_a_batch_of_violating_states(scene_batch):
+    torch.manual_seed(0)
+    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1), TrustRegionConfig(), seed=0)
+    with torch.no_grad():  # a policy that keeps accelerating: it drives into the standing car
+        learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 2.0]))
+    before = _vehicle_constraint(learner, scene_batch)
+    assert before > 0.0
+    log = learner.update(scene_batch, progress=0.0)
+    assert log["accepted"] and log["case"] in (0, 1)
+    assert _vehicle_constraint(learner, scene_batch) < before
+
+
+def test_exploration_noise_follows_its_schedule_and_is_outside_the_trust_region(scene_batch):
+    cfg = ModelBasedConfig(critic_epochs=1, log_std=(-1.0, -2.0))
+    learner = ModelBasedLearner(cfg, TrustRegionConfig(), seed=0)
+    assert not learner.policy.log_std.requires_grad
+    log = learner.update(scene_batch, progress=0.5)
+    assert log["log_std"] == pytest.approx(-1.5)
+    assert torch.allclose(learner.policy.log_std, torch.full((2,), -1.5))
+    assert exploration_log_std((-1.0, -2.0), 2.0) == -2.0
+
+
+def test_the_critic_regresses_on_the_model_return_not_on_the_sampled_rewards(scene_batch):
+    batch = Batch(**{**scene_batch.__dict__, "rewards": torch.full_like(scene_batch.rewards, 5.0)})  # sampled rewards far off
+    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=300, critic_lr_start=3e-3, critic_lr_end=3e-3), TrustRegionConfig(), 0)
+    obs = batch.flat("obs")
+    with torch.no_grad():
+        target = learner._objective(learner._rollout(batch.flat("model_states")))
+    learner.update(batch, progress=0.0, actor=False)
+    with torch.no_grad():
+        fitted = learner.critic(obs).squeeze(-1)
+    assert float((fitted - target).abs().mean()) < 0.05 * float((5.0 - target).abs().mean())
+
+
+def test_the_model_reward_is_the_envs_reward_of_the_same_step():
+    env = IntersectionEnv(EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace"))
+    try:
+        _, info = env.reset(seed=11, options={"route": ("left", 0)})
+        rewards = []
+        for a in ([0.3, 0.5], [-0.2, -0.4], [0.0, 1.0]):
+            ms = torch.tensor(info["model_state"], dtype=torch.float64)[None]
+            action = torch.tensor([a], dtype=torch.float64)
+            r = model.rollout(lambda obs: action, ms, 1).rewards[0, 0]
+            _, env_reward, _, _, info = env.step(np.array(a, dtype=np.float32))
+            rewards.append((float(r), env_reward))
+    finally:
+        env.close()
+    for model_reward, env_reward in rewards:
+        assert model_reward == pytest.approx(env_reward, rel=1e-4, abs=1e-6)
+
+
+def test_asking_violations_for_a_share_of_recovery_trades_return_where_asking_for_zero_only_recovers(scene_batch):
+    logs, after = {}, {}
+    for share in (1.0, 0.5):
+        torch.manual_seed(0)
+        learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, violation_share=share), TrustRegionConfig(), seed=0)
+        with torch.no_grad():
+            learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 2.0]))
+        before = _vehicle_constraint(learner, scene_batch)
+        logs[share] = learner.update(scene_batch, progress=0.0)
+        after[share] = _vehicle_constraint(learner, scene_batch)
+        assert logs[share]["accepted"] and after[share] < before
+    assert logs[1.0]["case"] == 0 and logs[0.5]["case"] == 1  # recovery only / the dual trades
+    assert logs[0.5]["loss_after"] < logs[1.0]["loss_after"]  # more return for it
+
+
+def test_step_targets_ask_a_violated_constraint_for_its_share_of_a_recovery_step():
+    c, s = np.array([2.0, 0.001, -0.5]), np.array([0.5, 0.5, 0.5])
+    targets = step_targets(c, s, delta=0.01, share=0.5)
+    assert targets[0] == pytest.approx(0.5 * math.sqrt(2 * 0.01 * 0.5)) and targets[1] == 0.001 and targets[2] == -0.5
+    assert np.array_equal(step_targets(c, s, 0.01, 1.0), c)
