@@ -119,7 +119,7 @@ class SumoWorld:
         self._tmp = tempfile.TemporaryDirectory(prefix="vehicle_twin_")
         self._started = False
         self._case: Case | None = None
-        self._released: set[str] = set()
+        self._held: dict[str, object] = {}  # scripted vehicles standing until the ego has travelled their release_at_ego_s
         self._known: set[str] = set()
         self._routes: dict[str, tuple[str, str]] = {}
         self._codes: dict[str, tuple[int, int]] = {}  # the same routes as APPROACHES / MOVEMENTS indices
@@ -157,7 +157,7 @@ class SumoWorld:
         self._known.clear()
         self._routes.clear()
         self._codes.clear()
-        self._released.clear()
+        self._held.clear()
         self._light_index = self._straight_link_index()
         self.time = 0.0
         self.ego_travelled = 0.0
@@ -366,7 +366,9 @@ class SumoWorld:
             traci.vehicle.setSpeedMode(v.id, 0)  # no yielding, no car following: keeps its speed
         traci.vehicle.setMaxSpeed(v.id, max(v.v, 0.1))
         traci.vehicle.setSpeed(v.id, 0.0 if held else v.v)
-        if not held:
+        if held:
+            self._held[v.id] = v
+        else:
             self._release(v)
 
     def add_conflicting(self, v) -> int:
@@ -394,14 +396,12 @@ class SumoWorld:
         return removed
 
     def _release(self, v) -> None:
-        self._released.add(v.id)
         traci.vehicle.setSpeed(v.id, v.v if v.aggressive else -1)
 
     def _release_scripted(self) -> None:
-        if not self._case:
-            return
-        for v in self._case.vehicles:
-            if v.id not in self._released and self.ego_travelled >= v.release_at_ego_s and v.id in self._known:
+        for v in list(self._held.values()):
+            if self.ego_travelled >= v.release_at_ego_s and v.id in self._known:
+                del self._held[v.id]
                 self._release(v)
 
 

@@ -79,6 +79,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                         intervention_penalty=args.intervention_penalty,
                         start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
+        if args.violation_share is not None:
+            tolerance["violation_share"] = args.violation_share
         for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line)):
             if on and args.algo == "cpo":
                 raise ValueError(f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts")
@@ -86,7 +88,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise ValueError("--shield needs a model-based algorithm (gcbf, ada-gcbf, mbpo): CPO's likelihood ratios "
                              "would be of actions the monitor did not let through")
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
-                          init_policy=args.init_policy, critic_warmup=args.critic_warmup,
+                          init_policy=args.init_policy, critic_warmup=args.critic_warmup, snapshot_every=args.snapshot_every,
                           model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line, **tolerance))
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
@@ -101,16 +103,42 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from .learn.evaluate import evaluate
-
     from .learn.env import EnvConfig
+    from .learn.evaluate import evaluate, evaluate_suite
+
+    if args.suite:
+        if args.conflicts or args.slow_leaders or args.shield:
+            print("vehicle-ctrl evaluate: a --suite fixes its own episodes; use --monitor, not --conflicts, --slow-leaders "
+                  "or --shield", file=sys.stderr)
+            return 2
+        result = evaluate_suite(args.policy, args.suite, monitor=args.monitor)
+    else:
+        if args.monitor:
+            print("vehicle-ctrl evaluate: --monitor goes with --suite (random episodes take --shield)", file=sys.stderr)
+            return 2
+        try:
+            config = EnvConfig(conflicts=args.conflicts, slow_leaders=args.slow_leaders, shield=args.shield)
+        except ValueError as exc:
+            print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
+            return 2
+        result = evaluate(args.policy, args.episodes, args.seed, config)
+    text = json.dumps(result, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def _cmd_select(args: argparse.Namespace) -> int:
+    from .learn.select import select_snapshot
 
     try:
-        config = EnvConfig(conflicts=args.conflicts, slow_leaders=args.slow_leaders, shield=args.shield)
-    except ValueError as exc:
-        print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
+        result = select_snapshot(Path(args.run), jobs=args.jobs, every=args.every)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"vehicle-ctrl select: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(evaluate(args.policy, args.episodes, args.seed, config), indent=2))
+    print(json.dumps({k: result[k] for k in ("chosen", "rule", "suite", "suite_version")} | {"chosen_figures": result["table"][0]},
+                     indent=2))
     return 0
 
 
@@ -273,14 +301,21 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--intervention-penalty", type=float, default=0.0, metavar="P",
                     help="with --shield: subtract P from the reward of each step whose action the monitor changed (default 0)")
     tr.add_argument("--constraint-tolerance", type=float, metavar="D",
-                    help="d in the aggregated constraint c = mean [max_i J_i]^+ - d of the model-based algorithms: the mean "
-                         "predicted violation the step accepts before it turns to recovery (default 0.05)")
+                    help="d in each constraint c_k = mean [max_{i in k} J_i]^+ - d of the model-based algorithms: the mean "
+                         "predicted violation the step accepts (default 0, as the paper)")
+    tr.add_argument("--violation-share", type=float, metavar="K",
+                    help="model-based algorithms: a violated constraint must fall by the share K of what a recovery step "
+                         "would take off it, the rest of the step goes to the return (default 0.5; 1: to zero at once, "
+                         "the paper's, which leaves only recovery steps while part of a violation is out of reach)")
     tr.add_argument("--init-policy", metavar="POLICY",
                     help="start a fresh run from an exported policy (a models/ NAME, e.g. models/gcbf_mbpo): its mean network, "
                          "with a new critic and exploration noise (ignored when --resume finds a checkpoint)")
     tr.add_argument("--critic-warmup", type=int, default=0, metavar="N",
                     help="fit the critic alone for the first N iterations, the policy held (model-based algorithms; "
                          "use with --init-policy, whose critic starts afresh)")
+    tr.add_argument("--snapshot-every", type=int, default=0, metavar="N",
+                    help="keep the policy every N interactions in OUT/snapshots/ckpt_N.pt, to choose among on the "
+                         "validation suite (default 0: none)")
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)
@@ -293,7 +328,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--slow-leaders", type=float, default=0.0, metavar="SHARE",
                     help="evaluate with that share of episodes holding a slow vehicle ahead (see train --slow-leaders)")
     ev.add_argument("--shield", action="store_true", help="drive behind the runtime GCBF monitor and limiter chain (see train --shield)")
+    ev.add_argument("--suite", choices=("validation", "test"),
+                    help="drive the fixed suite instead (random traffic, conflicts, slow leaders, stopped queues): "
+                         "validation to choose, test to measure")
+    ev.add_argument("--monitor", action="store_true", help="with --suite: behind the runtime monitor and limiter chain")
+    ev.add_argument("--out", metavar="FILE", help="also write the JSON there")
     ev.set_defaults(func=_cmd_evaluate)
+    se = sub.add_parser("select", help="choose a run's snapshot on the validation suite (writes RUN/selection.json)")
+    se.add_argument("run", help="a run folder with snapshots/ (train --snapshot-every)")
+    se.add_argument("--jobs", type=int, default=2, help="evaluation processes (default 2)")
+    se.add_argument("--every", type=int, default=1, metavar="K", help="evaluate every K-th snapshot, and always the last (default 1)")
+    se.set_defaults(func=_cmd_select)
     ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
     ex.add_argument("checkpoint")
     ex.add_argument("--out", required=True, help="models/NAME (writes NAME.pt and NAME.json)")

@@ -39,6 +39,9 @@ ARRIVAL_SPREAD_S = 1.5  # its arrival at the meeting point, uniform within this 
 START_RANGE = (3.0, 95.0)  # m before its stop line where it may start (the approach lanes are 100 m)
 LEADER_SPEED_RANGE = (2.0, 4.0)  # m/s of a slow leader (the cases use 2.5 and 3)
 LEADER_EXTRA_GAP = (0.0, 8.0)  # m drawn on top of the gap a braking ego needs (the cases leave about 3 m more)
+QUEUE_LENGTH = (2, 4)  # vehicles standing in a stopped queue (drawn from range(*QUEUE_LENGTH))
+QUEUE_SPACING = VEHICLE_LENGTH + 2.5  # m between the fronts of queued vehicles (SUMO's minGap of the traffic)
+QUEUE_RELEASE_GAP = (8.0, 20.0)  # m between the ego's front and the queue's tail when the queue starts to move
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,26 @@ def draw_slow_leader(rng: np.random.Generator, movement: str, ego_y: float, ego_
     if front < START_RANGE[0]:
         return None  # the ego starts too near the junction for a vehicle ahead of it on the approach
     return CaseVehicle(id=vid, approach="south", movement=movement, s=round(front, 2), v=round(v, 2), aggressive=False)
+
+
+def draw_stopped_queue(rng: np.random.Generator, movement: str, ego_y: float, ego_v: float, vid: str) -> list[CaseVehicle]:
+    """A queue of standing vehicles ahead of the ego in its own lane, or none (an ego too near the junction).
+
+    Its tail is where a slow leader at 0 m/s would be (`draw_slow_leader`);
+    the queue stands until the ego has come within `QUEUE_RELEASE_GAP` of
+    it, then moves off under SUMO's car following, as a queue at a light
+    that turns green: the ego must brake to a stop or crawl behind it. The
+    queue is as long as there is room for before the stop line, up to its
+    drawn length.
+    """
+    closing = max(ego_v, 0.0)
+    gap = VEHICLE_LENGTH + 2.0 + 0.5 * closing + closing * closing / 6.0 + float(rng.uniform(*LEADER_EXTRA_GAP))
+    tail = -ego_y - JUNCTION_HALF - gap - 0.5 * VEHICLE_LENGTH  # the last vehicle's front bumper, metres before the stop line
+    release = max(gap - VEHICLE_LENGTH - float(rng.uniform(*QUEUE_RELEASE_GAP)), 0.01)
+    n = int(rng.integers(*QUEUE_LENGTH))
+    fronts = [front for front in (tail - k * QUEUE_SPACING for k in range(n)) if front >= START_RANGE[0]]  # those with room
+    return [CaseVehicle(id=f"{vid}.{k}", approach="south", movement=movement, s=round(front, 2), v=TARGET_SPEED,
+                        release_at_ego_s=round(release, 2)) for k, front in enumerate(fronts)]
 
 
 def streams_table() -> dict[str, list[dict]]:

@@ -24,6 +24,10 @@ cuts across the ego's path without yielding, as in the typical cases
 (`conflicts.py`); `info["conflict"]` at reset names its stream. With
 `slow_leaders` > 0, that share gets a slow vehicle just ahead in the ego's
 lane, as three of the cases do; `info["slow_leader"]` at reset is its speed.
+`reset(options={"scenario": ...})` (one of `SCENARIOS`) sets what an episode
+gets instead of the shares: random traffic alone, a conflict, a slow leader,
+or a stopped queue ahead that moves off as the ego comes near (the fixed
+evaluation suites, `suites.py`); `info["queue"]` is its length.
 With `shield` (ours), every action goes through the runtime GCBF monitor and
 limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict,
 a monitor fallback ends the episode as the failure `monitor_fallback`, and
@@ -50,11 +54,12 @@ from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
 from ..safety.monitor import FALLBACK
-from .conflicts import draw_conflict, draw_slow_leader
+from .conflicts import draw_conflict, draw_slow_leader, draw_stopped_queue
 from .shield import INTERVENTIONS, TrainingShield
 
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
+SCENARIOS = ("random", "conflict", "slow_leader", "stopped_queue")  # what reset(options={"scenario": ...}) can ask for
 OUTCOMES = ("running", "collision", "left_road", "red_light", "monitor_fallback", "reached", "time_limit")
 FAILURES = ("collision", "left_road", "red_light", "monitor_fallback")
 KERNEL_BACKENDS = ("trace", "compile")
@@ -65,7 +70,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class EnvConfig:
-    flow_vph: float = 300.0  # random traffic per O-D pair (the authors use 800; lower keeps SUMO fast)
+    flow_vph: float = 800.0  # random traffic per O-D pair, as the authors'
     non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
     slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
@@ -237,6 +242,7 @@ class IntersectionEnv(gym.Env):
         self._scripted_added = 0
         self.conflict: str | None = None
         self.slow_leader: float | None = None
+        self.queue = 0
         self.route = ROUTES[0]
         self.state = torch.zeros(6, dtype=torch.float64)
         self.shield = TrainingShield(config.kernels) if config.shield else None
@@ -282,16 +288,28 @@ class IntersectionEnv(gym.Env):
         if self.shield is not None:
             self.shield.reset()
         self.world.clear_start(x, y, phi, float(self.state[0]))
-        self.conflict = self._add_conflict(start_s, float(self.state[0]))
-        self.slow_leader = self._add_slow_leader(y, float(self.state[0]))
+        scenario = options.get("scenario")
+        if scenario is not None and scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}, got {scenario!r}")
+        v0 = float(self.state[0])
+        self.conflict = self._add_conflict(start_s, v0, None if scenario is None else scenario == "conflict")
+        self.slow_leader = self._add_slow_leader(y, v0, None if scenario is None else scenario == "slow_leader")
+        self.queue = self._add_stopped_queue(y, v0) if scenario == "stopped_queue" else 0
         self.world.place_ego(x, y, phi, float(self.state[0]))
         self.world.step()
         obs, _, _, model_state = self._observe(torch.zeros(2, dtype=torch.float64))
-        return obs, {"route": self.route, "model_state": model_state, "conflict": self.conflict, "slow_leader": self.slow_leader}
+        return obs, {"route": self.route, "model_state": model_state, "conflict": self.conflict, "slow_leader": self.slow_leader,
+                     "queue": self.queue}
 
-    def _add_conflict(self, start_s: float, start_v: float) -> str | None:
-        """With probability `config.conflicts`, one aggressive vehicle on a stream that meets the ego's path; the stream it comes on."""
-        if self.config.conflicts <= 0.0 or self.np_random.uniform() >= self.config.conflicts:
+    def _wanted(self, share: float, forced: bool | None) -> bool:
+        """Whether this episode gets a scripted vehicle: as the reset's scenario says, else with probability `share`."""
+        if forced is not None:
+            return forced
+        return share > 0.0 and self.np_random.uniform() < share
+
+    def _add_conflict(self, start_s: float, start_v: float, forced: bool | None) -> str | None:
+        """One aggressive vehicle on a stream that meets the ego's path (with probability `config.conflicts`); the stream it comes on."""
+        if not self._wanted(self.config.conflicts, forced):
             return None
         self._scripted_added += 1
         vehicle = draw_conflict(self.np_random, self.route, start_s, start_v, f"conflict.{self._scripted_added}")
@@ -300,9 +318,9 @@ class IntersectionEnv(gym.Env):
         self.world.add_conflicting(vehicle)
         return f"{vehicle.approach}_{vehicle.movement}"
 
-    def _add_slow_leader(self, ego_y: float, ego_v: float) -> float | None:
-        """With probability `config.slow_leaders`, a slow vehicle ahead in the ego's lane; its speed."""
-        if self.config.slow_leaders <= 0.0 or self.np_random.uniform() >= self.config.slow_leaders:
+    def _add_slow_leader(self, ego_y: float, ego_v: float, forced: bool | None) -> float | None:
+        """A slow vehicle ahead in the ego's lane (with probability `config.slow_leaders`); its speed."""
+        if not self._wanted(self.config.slow_leaders, forced):
             return None
         self._scripted_added += 1
         vehicle = draw_slow_leader(self.np_random, self.route[0], ego_y, ego_v, f"leader.{self._scripted_added}")
@@ -310,6 +328,14 @@ class IntersectionEnv(gym.Env):
             return None
         self.world.add_scripted(vehicle)
         return vehicle.v
+
+    def _add_stopped_queue(self, ego_y: float, ego_v: float) -> int:
+        """A queue standing ahead in the ego's lane that moves off as the ego comes near; how many vehicles."""
+        self._scripted_added += 1
+        queue = draw_stopped_queue(self.np_random, self.route[0], ego_y, ego_v, f"queue.{self._scripted_added}")
+        for vehicle in queue:
+            self.world.add_scripted(vehicle)
+        return len(queue)
 
     def step(self, action):
         a = torch.from_numpy(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))

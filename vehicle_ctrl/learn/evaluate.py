@@ -1,16 +1,24 @@
-"""Evaluation of a policy (an exported TorchScript file or a training checkpoint) on the environment."""
+"""Evaluation of a policy (an exported TorchScript file or a training checkpoint) on the environment.
+
+`evaluate` drives random episodes; `evaluate_suite` drives a fixed suite
+(`suites.py`), optionally behind the runtime monitor (the training shield:
+monitor and limiter chain; a monitor fallback ends the episode there).
+"""
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..runtime.policy import load_policy
 from .env import ROUTES, EnvConfig, IntersectionEnv
 from .networks import GaussianPolicy
 from .shield import INTERVENTIONS
+from .suites import SUITE_ENV, SUITE_VERSION, suite_episodes
 
 
 def policy_from(path: str | Path):
@@ -28,33 +36,67 @@ def policy_from(path: str | Path):
 
 
 @torch.no_grad()
+def run_episode(env: IntersectionEnv, act, seed: int | None, options: dict) -> dict:
+    """One episode with the deterministic policy: its sums, length, closest approach and outcome."""
+    obs, _ = env.reset(seed=seed, options=options)
+    ret = cost = viol = changed = 0.0
+    closest = float("inf")
+    for n in range(1, env.config.max_steps + 1):
+        a = act(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
+        obs, r, term, trunc, info = env.step(a)
+        ret, cost, viol = ret + r, cost + info["cost"], viol + info["violation"]
+        changed += info["monitor"] in INTERVENTIONS
+        closest = min(closest, info["min_distance"])
+        if term or trunc:
+            break
+    return {"return": ret, "cost": cost, "violation": viol, "length": n, "interventions": changed, "min_distance": closest,
+            "outcome": info["outcome"]}
+
+
 def evaluate(path: str | Path, episodes: int = 18, seed: int = 1000, config: EnvConfig = EnvConfig()) -> dict:
     act, name = policy_from(path)
     env = IntersectionEnv(config)
-    returns, costs, violations, lengths, interventions, outcomes = [], [], [], [], [], Counter()
     try:
-        for ep in range(episodes):
-            obs, _ = env.reset(seed=seed if ep == 0 else None, options={"route": ROUTES[ep % len(ROUTES)]})
-            ret = cost = viol = changed = 0.0
-            for n in range(1, config.max_steps + 1):
-                a = act(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
-                obs, r, term, trunc, info = env.step(a)
-                ret, cost, viol = ret + r, cost + info["cost"], viol + info["violation"]
-                changed += info["monitor"] in INTERVENTIONS
-                if term or trunc:
-                    break
-            returns.append(ret)
-            costs.append(cost)
-            violations.append(viol)
-            lengths.append(n)
-            interventions.append(changed)
-            outcomes[info["outcome"]] += 1
+        runs = [run_episode(env, act, seed if ep == 0 else None, {"route": ROUTES[ep % len(ROUTES)]}) for ep in range(episodes)]
     finally:
         env.close()
+    outcomes = Counter(r["outcome"] for r in runs)
+    mean = {k: float(np.mean([r[k] for r in runs])) for k in ("return", "violation", "cost", "length", "interventions")}
     return {
-        "policy": name, "episodes": episodes, "ep_return": float(np.mean(returns)), "ep_violation": float(np.mean(violations)),
-        "ep_cost": float(np.mean(costs)), "ep_length": float(np.mean(lengths)), "collision_rate": outcomes["collision"] / episodes,
-        "success_rate": outcomes["reached"] / episodes, "conflicts": config.conflicts, "slow_leaders": config.slow_leaders, "left_road_rate": outcomes["left_road"] / episodes,
-        "shield": config.shield, "monitor_fallback_rate": outcomes["monitor_fallback"] / episodes,
-        "ep_interventions": float(np.mean(interventions)), "outcomes": dict(outcomes),
+        "policy": name, "episodes": episodes, "ep_return": mean["return"], "ep_violation": mean["violation"],
+        "ep_cost": mean["cost"], "ep_length": mean["length"], "collision_rate": outcomes["collision"] / episodes,
+        "success_rate": outcomes["reached"] / episodes, "conflicts": config.conflicts, "slow_leaders": config.slow_leaders,
+        "left_road_rate": outcomes["left_road"] / episodes, "shield": config.shield,
+        "monitor_fallback_rate": outcomes["monitor_fallback"] / episodes, "ep_interventions": mean["interventions"],
+        "outcomes": dict(outcomes),
     }
+
+
+def _counts(runs: list[dict]) -> dict:
+    outcomes = Counter(r["outcome"] for r in runs)
+    n = len(runs)
+    return {"episodes": n, "reached": outcomes["reached"], "collided": outcomes["collision"], "off_road": outcomes["left_road"],
+            "red_light": outcomes["red_light"], "timeouts": outcomes["time_limit"], "monitor_stops": outcomes["monitor_fallback"],
+            "collision_rate": outcomes["collision"] / n, "reached_rate": outcomes["reached"] / n,
+            "ep_violation": float(np.mean([r["violation"] for r in runs])), "ep_return": float(np.mean([r["return"] for r in runs]))}
+
+
+def evaluate_suite(path: str | Path, suite: str, monitor: bool = False, progress: bool = True) -> dict:
+    """The policy on every episode of the named suite, alone or behind the monitor: counts, means, and each failure."""
+    act, name = policy_from(path)
+    episodes = suite_episodes(suite)
+    env = IntersectionEnv(dataclasses.replace(SUITE_ENV, shield=monitor))
+    runs = []
+    try:
+        for ep in tqdm(episodes, desc=f"{suite} suite", unit="episode", disable=not progress):
+            runs.append({**run_episode(env, act, ep.seed, {"route": ep.route, "scenario": ep.scenario}), "episode": ep})
+    finally:
+        env.close()
+    out = {"policy": name, "suite": suite, "suite_version": SUITE_VERSION, "monitor": monitor, **_counts(runs),
+           "by_scenario": {s: _counts([r for r in runs if r["episode"].scenario == s]) for s in dict.fromkeys(e.scenario for e in episodes)}}
+    if monitor:
+        out["interventions_per_decision"] = sum(r["interventions"] for r in runs) / sum(r["length"] for r in runs)
+    out["failures"] = [{"index": r["episode"].index, "scenario": r["episode"].scenario, "route": "_".join(map(str, r["episode"].route)),
+                        "outcome": r["outcome"], "min_distance": round(r["min_distance"], 2)}
+                       for r in runs if r["outcome"] not in ("reached",)]
+    return out

@@ -1,0 +1,103 @@
+"""The fixed evaluation suites, the stopped-queue scenario, `evaluate --suite` and snapshot selection on validation."""
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+
+from vehicle_ctrl.cli import main
+from vehicle_ctrl.learn import evaluate as evaluation
+from vehicle_ctrl.learn import select, suites
+from vehicle_ctrl.learn.env import ROUTES, SCENARIOS, EnvConfig, IntersectionEnv
+from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
+from vehicle_ctrl.learn.train import save_snapshot
+from vehicle_ctrl.learn.update import TrustRegionConfig
+
+
+def test_the_suites_are_fixed_disjoint_and_hold_every_scenario_on_every_route():
+    val, test = suites.suite_episodes("validation"), suites.suite_episodes("test")
+    assert val == suites.suite_episodes("validation")  # the same list every time
+    assert not {e.seed for e in val} & {e.seed for e in test}
+    for episodes in (val, test):
+        assert Counter((e.scenario, e.route) for e in episodes) == {(s, r): suites.REPEATS for s in SCENARIOS for r in ROUTES}
+    assert suites.SUITE_ENV.flow_vph == 800.0 and suites.SUITE_ENV.start_v == (0.0, 8.0)
+    with pytest.raises(ValueError, match="suite must be one of"):
+        suites.suite_episodes("train")
+
+
+def test_a_suite_episode_starts_the_same_every_time_and_gets_its_scenario():
+    env = IntersectionEnv(EnvConfig(flow_vph=400.0, warmup_s=20.0, kernels="trace"))
+    try:
+        first, info = env.reset(seed=7, options={"route": ("left", 1), "scenario": "slow_leader"})
+        again, info2 = env.reset(seed=7, options={"route": ("left", 1), "scenario": "slow_leader"})
+        assert np.array_equal(first, again) and info["slow_leader"] is not None and info["conflict"] is None
+        _, info = env.reset(seed=7, options={"route": ("straight", 0), "scenario": "random"})
+        assert info["slow_leader"] is None and info["conflict"] is None and info["queue"] == 0
+        with pytest.raises(ValueError, match="scenario must be one of"):
+            env.reset(seed=7, options={"scenario": "fog"})
+    finally:
+        env.close()
+
+
+def test_a_stopped_queue_stands_ahead_in_the_ego_lane_until_the_ego_comes_near():
+    env = IntersectionEnv(EnvConfig(flow_vph=100.0, warmup_s=10.0, kernels="trace", start_v=(6.0, 6.0), start_s=(0.0, 0.0)))
+    try:
+        _, info = env.reset(seed=1, options={"route": ("straight", 1), "scenario": "stopped_queue"})
+        assert info["queue"] >= 2
+        queue = lambda: [v for v in env.world.vehicles() if v.id.startswith("queue.")]
+        ego_x, ego_y = float(env.state[3]), float(env.state[4])
+        assert all(abs(v.x - ego_x) < 1.0 and v.y > ego_y and v.v < 0.1 for v in queue())
+        speeds, gaps = [], []
+        for _ in range(80):  # creep towards it at 2 m/s
+            a = np.array([0.0, (2.0 - float(env.state[0])) / 3.0 + 1.0 / 3.0], dtype=np.float32)
+            _, _, term, _, info = env.step(a)
+            assert not term, info["outcome"]
+            tail = min(queue(), key=lambda v: v.y)
+            gaps.append(tail.y - float(env.state[4]))
+            speeds.append(tail.v)
+        moving = next(i for i, s in enumerate(speeds) if s > 0.5)
+        assert speeds[0] < 0.1 and 5.0 < gaps[moving] < 35.0  # it stood, then moved off as the ego came near
+    finally:
+        env.close()
+
+
+def _small_suite(monkeypatch, n=2):
+    full = suites.suite_episodes
+    picked = lambda name: tuple(e for s in SCENARIOS for e in [x for x in full(name) if x.scenario == s][:n])
+    monkeypatch.setattr(evaluation, "suite_episodes", picked)
+    monkeypatch.setattr(evaluation, "SUITE_ENV", EnvConfig(flow_vph=400.0, warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0)))
+
+
+def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypatch, capsys, tmp_path):
+    _small_suite(monkeypatch)
+    out = tmp_path / "val.json"
+    assert main(["evaluate", "models/tracker_baseline", "--suite", "validation", "--monitor", "--out", str(out)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result == json.loads(out.read_text())
+    assert result["suite"] == "validation" and result["suite_version"] == suites.SUITE_VERSION and result["monitor"]
+    assert result["episodes"] == 8 and set(result["by_scenario"]) == set(SCENARIOS)
+    assert sum(result[k] for k in ("reached", "collided", "off_road", "red_light", "timeouts", "monitor_stops")) == 8
+    assert len(result["failures"]) == 8 - result["reached"] and 0.0 <= result["interventions_per_decision"] <= 1.0
+    assert main(["evaluate", "models/tracker_baseline", "--suite", "test", "--shield"]) == 2
+
+
+def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monkeypatch, tmp_path):
+    _small_suite(monkeypatch, n=1)
+    run = tmp_path / "run"
+    for steps, accel in ((1000, -1.0), (2000, 1.0)):  # a car that stands still, one that drives on at full throttle
+        learner = ModelBasedLearner(ModelBasedConfig(), TrustRegionConfig(), seed=0)
+        with torch.no_grad():
+            learner.policy.net[-1].weight.zero_()
+            learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 3.0 * accel]))
+        save_snapshot(run / "snapshots" / f"ckpt_{steps}.pt", learner, steps, {})
+    calls = []
+    real = evaluation.evaluate_suite
+    monkeypatch.setattr(select, "evaluate_suite", lambda *a, **k: calls.append(a) or real(*a, **k))
+    chosen = select.select_snapshot(run, jobs=1)
+    assert {a[1] for a in calls} == {"validation"} and len(calls) == 2
+    assert json.loads((run / "selection.json").read_text()) == chosen
+    ranked = [select.rank_key(row) for row in chosen["table"]]
+    assert ranked == sorted(ranked) and chosen["chosen"].endswith(chosen["table"][0]["snapshot"])
+    select.select_snapshot(run, jobs=1)
+    assert len(calls) == 2  # the cached results are used

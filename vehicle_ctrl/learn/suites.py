@@ -1,0 +1,37 @@
+"""Fixed, versioned evaluation suites: `validation` chooses checkpoints and settings, `test` measures the result.
+
+A suite is a list of episodes, each a seed, a route and a scenario (random
+traffic alone, a conflicting vehicle that does not yield, a slow leader, a
+stopped queue ahead), every combination `REPEATS` times, at the paper's
+traffic density with starts from rest to 8 m/s. The seeds of the two suites
+are disjoint from each other and from any a training run draws. Changing an
+episode changes `SUITE_VERSION`, which every result carries.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import product
+
+from .env import ROUTES, SCENARIOS, EnvConfig
+
+SUITE_VERSION = 1
+SUITES = ("validation", "test")
+REPEATS = 3
+_SEED_BASE = {"validation": 1_000_000, "test": 2_000_000}  # training seeds: run seed + 1000 x iteration + 7919 x worker
+SUITE_ENV = EnvConfig(flow_vph=800.0, non_yielding=0.0, conflicts=0.0, slow_leaders=0.0, start_v=(0.0, 8.0))
+
+
+@dataclass(frozen=True)
+class SuiteEpisode:
+    index: int
+    seed: int
+    route: tuple[str, int]
+    scenario: str
+
+
+def suite_episodes(name: str) -> tuple[SuiteEpisode, ...]:
+    """The suite's episodes in their fixed order: scenario-major, then route, then repeat."""
+    if name not in SUITES:
+        raise ValueError(f"suite must be one of {', '.join(SUITES)}, got {name!r}")
+    combos = product(SCENARIOS, ROUTES, range(REPEATS))
+    return tuple(SuiteEpisode(i, _SEED_BASE[name] + i, route, scenario) for i, (scenario, route, _) in enumerate(combos))
