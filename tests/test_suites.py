@@ -1,6 +1,7 @@
 """The fixed evaluation suites, the stopped-queue scenario, `evaluate --suite` and snapshot selection on validation."""
 import json
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +12,8 @@ from vehicle_ctrl.learn import evaluate as evaluation
 from vehicle_ctrl.learn import select, suites
 from vehicle_ctrl.learn.env import ROUTES, SCENARIOS, EnvConfig, IntersectionEnv
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
-from vehicle_ctrl.learn.train import save_snapshot
+from vehicle_ctrl.learn.export import export, suite_summaries
+from vehicle_ctrl.learn.train import TrainConfig, save_snapshot
 from vehicle_ctrl.learn.update import TrustRegionConfig
 
 
@@ -90,7 +92,7 @@ def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monk
         with torch.no_grad():
             learner.policy.net[-1].weight.zero_()
             learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 3.0 * accel]))
-        save_snapshot(run / "snapshots" / f"ckpt_{steps}.pt", learner, steps, {})
+        save_snapshot(run / "snapshots" / f"ckpt_{steps}.pt", learner, TrainConfig(), steps // 1000, steps, {})
     calls = []
     real = evaluation.evaluate_suite
     monkeypatch.setattr(select, "evaluate_suite", lambda *a, **k: calls.append(a) or real(*a, **k))
@@ -101,3 +103,8 @@ def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monk
     assert ranked == sorted(ranked) and chosen["chosen"].endswith(chosen["table"][0]["snapshot"])
     select.select_snapshot(run, jobs=1)
     assert len(calls) == 2  # the cached results are used
+    chosen_suites = suite_summaries([json.loads((run / "validation" / f"{Path(chosen['chosen']).stem}.json").read_text())])
+    assert set(chosen_suites) == {"validation"} and "failures" not in chosen_suites["validation"]
+    pt = export(chosen["chosen"], tmp_path / "models" / "chosen", suites=chosen_suites)
+    meta = json.loads(pt.with_suffix(".json").read_text())
+    assert meta["metrics"]["suites"] == chosen_suites and meta["metrics"]["env_steps"] == chosen["table"][0]["steps"]

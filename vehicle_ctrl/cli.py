@@ -144,12 +144,13 @@ def _cmd_select(args: argparse.Namespace) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from .learn.evaluate import evaluate
-    from .learn.export import export
+    from .learn.export import export, suite_summaries
 
     ckpt = Path(args.checkpoint)
     ckpt = ckpt / "checkpoint.pt" if ckpt.is_dir() else ckpt
     evaluation = evaluate(ckpt, args.evaluate) if args.evaluate else None
-    print(export(ckpt, args.out, evaluation))
+    suites = suite_summaries([json.loads(Path(f).read_text()) for f in args.suite_results]) if args.suite_results else None
+    print(export(ckpt, args.out, evaluation, suites))
     return 0
 
 
@@ -343,6 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("checkpoint")
     ex.add_argument("--out", required=True, help="models/NAME (writes NAME.pt and NAME.json)")
     ex.add_argument("--evaluate", type=int, default=0, metavar="EPISODES", help="also evaluate and store the metrics")
+    ex.add_argument("--suite-results", nargs="+", metavar="FILE",
+                    help="JSON files from evaluate --suite ... --out FILE, stored in the metadata (their failure lists left out)")
     ex.set_defaults(func=_cmd_export)
     cmp_ = sub.add_parser("compare", help="the paper's comparison: all four algorithms, same budget and seeds, report and plots")
     cmp_.add_argument("--steps", type=int, default=100_000)

@@ -12,7 +12,14 @@ from .networks import DeployedPolicy, GaussianPolicy
 ALGORITHM_NAMES = {"gcbf": "GCBF-MBPO", "ada-gcbf": "Adaptive-alpha GCBF-MBPO", "mbpo": "MBPO (10-step pointwise constraints)", "cpo": "CPO"}
 
 
-def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = None) -> Path:
+def suite_summaries(results: list[dict]) -> dict:
+    """`evaluate --suite` results keyed "<suite>" or "<suite>_monitor", without their per-episode failure lists."""
+    return {f"{r['suite']}{'_monitor' if r['monitor'] else ''}": {k: v for k, v in r.items() if k not in ("failures", "policy")}
+            for r in results}
+
+
+def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = None, suites: dict | None = None) -> Path:
+    """`suites` (from `suite_summaries`) go into the metadata beside the training metrics."""
     state = torch.load(checkpoint, weights_only=False)
     cfg = state["config"]
     pol = GaussianPolicy()
@@ -21,6 +28,8 @@ def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = No
     metrics = {"training": state["metrics"], "env_steps": state["steps"], "iterations": state["iteration"]}
     if evaluation:
         metrics["evaluation"] = evaluation
+    if suites:
+        metrics["suites"] = suites
     return save_policy(DeployedPolicy(pol), out, name=Path(out).name, algorithm=ALGORITHM_NAMES[cfg["algo"]], alpha=min(max(alpha, 0.01), 1.0),
                        m=int(cfg["model_based"]["m"]), scaling=SIM_ACTION_SCALING, model_step=0.1, config=cfg, metrics=metrics)
 

@@ -80,10 +80,11 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def save_snapshot(path: Path, learner, steps: int, metrics: dict) -> None:
+def save_snapshot(path: Path, learner, cfg: TrainConfig, iteration: int, steps: int, metrics: dict) -> None:
     """The policy alone at this point of the run, loadable wherever a checkpoint is (evaluate, export)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"learner": {"policy": learner.policy.state_dict()}, "steps": steps, "metrics": metrics}, path)
+    policy = {"policy": learner.policy.state_dict(), **({"alpha": learner.alpha} if hasattr(learner, "alpha") else {})}
+    torch.save({"learner": policy, "config": dataclasses.asdict(cfg), "iteration": iteration, "steps": steps, "metrics": metrics}, path)
 
 
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
@@ -142,7 +143,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
                             "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(), "metrics": last,
                             "wall_s": last["wall_s"]}, ckpt)
             if cfg.snapshot_every and steps_done % cfg.snapshot_every == 0:
-                save_snapshot(out / "snapshots" / f"ckpt_{steps_done}.pt", learner, steps_done, last)
+                save_snapshot(out / "snapshots" / f"ckpt_{steps_done}.pt", learner, cfg, iteration, steps_done, last)
         bar.close()
     finally:
         metrics.close()
