@@ -21,6 +21,8 @@ from vehicle_ctrl.core.geometry import APPROACHES
 from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.twin_link import schema
 from vehicle_ctrl.twin_link.client import TrafficSubscriber
+from vehicle_ctrl.twin_link.sequence import ACCEPTED, OUT_OF_ORDER, RESYNC, SequenceGate
+from twin.session import SessionConfig, TwinSession
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -328,3 +330,62 @@ def test_service_bad_config_and_case_exit_with_message(tmp_path):
 def test_traffic_decoder_rejects_malformed(payload):
     with pytest.raises(schema.SchemaError):
         schema.decode_traffic(payload)
+
+
+def test_sequence_gate_takes_a_new_stream_after_a_silence_and_survives_a_huge_jump():
+    gate = SequenceGate(resync_after=0.5)
+    assert [gate.check(s, t) for s, t in ((1, 0.0), (2, 0.1), (2, 0.2), (1, 0.3))] == [ACCEPTED, ACCEPTED, OUT_OF_ORDER, OUT_OF_ORDER]
+    assert gate.check(2**64 - 1, 0.4) == ACCEPTED  # a stray message with a huge number
+    assert gate.check(3, 0.5) == OUT_OF_ORDER and gate.check(4, 0.9) == OUT_OF_ORDER
+    assert gate.check(5, 0.95) == RESYNC and gate.check(6, 1.0) == ACCEPTED  # blocked for at most resync_after
+    assert gate.check(7, 1.1, newer=False) == OUT_OF_ORDER  # the caller's own test (a stamp) counts too
+
+
+def test_a_restarted_controllers_poses_are_taken_by_the_twin_within_the_resync_time():
+    session = TwinSession(SessionConfig(world=WorldConfig(flow_vph=100.0, warmup_s=5.0)))
+    try:
+        pose = lambda seq, stamp: schema.EgoPose(seq, stamp, 1.875, -50.0, math.pi / 2, 5.0, "left", 0)
+        assert all(session.on_ego_pose(pose(seq, 100.0 + 0.02 * seq), 100.0 + 0.02 * seq) for seq in range(1, 500))
+        # The controller restarts: its sequence starts at 1 again, 0.3 s after its last pose.
+        accepted = [session.on_ego_pose(pose(seq, 110.3 + 0.02 * seq), 110.3 + 0.02 * seq) for seq in range(1, 40)]
+        first = accepted.index(True)
+        assert 0.02 * first <= session.config.resync_after + 0.05 and all(accepted[first:])
+        assert session.counts["ego_resync"] == 1
+    finally:
+        session.close()
+
+
+def test_a_restarted_twin_is_taken_by_the_controller_within_a_second_of_its_first_message(tmp_path):
+    ctx = zmq.Context()
+    proc, port = _start_twin(tmp_path, "realtime")
+    sub = TrafficSubscriber(f"tcp://127.0.0.1:{port}", ctx)
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and sub.counts["accepted"] < 40:  # about 4 s of traffic: seq ~40
+            sub.poll()
+            time.sleep(0.01)
+        assert sub.counts["accepted"] >= 40, proc.stderr.read()
+        proc.terminate()
+        proc.communicate(timeout=20)
+        while sub.poll() is not None or sub.sock.poll(100):  # the old twin's last message, still queued
+            pass
+        proc, _ = _start_twin(tmp_path, "realtime")  # the same endpoints: the new twin counts from 1 again
+        first_received = first_taken = None
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and first_taken is None:
+            try:
+                data = sub.sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                time.sleep(0.005)
+                continue
+            now = time.monotonic()
+            first_received = first_received or now
+            if sub.accept(data, now) is not None:
+                first_taken = now
+        assert first_taken is not None and first_taken - first_received <= 1.0, (sub.counts, sub.gate)
+        assert sub.counts["resync"] == 1, (sub.counts, sub.gate)
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=20)
+        sub.close()
+        ctx.term()

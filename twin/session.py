@@ -1,9 +1,11 @@
 """One twin session: the SUMO world, the ego poses it is sent, and the traffic messages it emits.
 
 Transport-free, so the ZeroMQ service and the in-process case runner share it.
-Ego messages out of order or malformed are counted and ignored; when no
-fresh ego pose has arrived for `ego_timeout`, the ego is held where it was
-and the published traffic says `valid: false, reason: "no_ego_pose"`.
+Ego messages out of order or malformed are counted and ignored (a
+restarted controller's poses are taken once the old stream has been silent
+for `resync_after`: `twin_link.sequence`); when no fresh ego pose has
+arrived for `ego_timeout`, the ego is held where it was and the published
+traffic says `valid: false, reason: "no_ego_pose"`.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from dataclasses import dataclass
 
 from vehicle_ctrl.twin_link import schema
 from vehicle_ctrl.twin_link.schema import EgoPose, SchemaError
+from vehicle_ctrl.twin_link.sequence import OUT_OF_ORDER, SequenceGate
 
 from .cases import Case
 from .world import SumoWorld, WorldConfig
@@ -20,6 +23,7 @@ from .world import SumoWorld, WorldConfig
 @dataclass(frozen=True)
 class SessionConfig:
     ego_timeout: float = 0.5  # s without an ego pose before the traffic is flagged invalid
+    resync_after: float = 0.5  # s without an accepted pose before an older sequence number starts a new stream
     seed: int = 0
     world: WorldConfig = WorldConfig()
 
@@ -35,6 +39,7 @@ class TwinSession:
         self._ego: EgoPose | None = None
         self._ego_rx_time: float | None = None
         self._ego_route: tuple[str, int] | None = None
+        self._gate = SequenceGate(config.resync_after)
 
     def close(self) -> None:
         self.world.close()
@@ -49,14 +54,14 @@ class TwinSession:
         return self.on_ego_pose(pose, now)
 
     def on_ego_pose(self, pose: EgoPose, now: float) -> bool:
-        if self._ego is not None and (pose.seq <= self._ego.seq or pose.stamp < self._ego.stamp):
-            self.counts["ego_out_of_order"] += 1
-            return False
         if self.case is not None and (pose.route, pose.exit_lane) != (self.case.route, self.case.exit_lane):
             self.counts["ego_wrong_route"] += 1
             return False
+        verdict = self._gate.check(pose.seq, now, newer=self._ego is None or pose.stamp >= self._ego.stamp)
+        self.counts[f"ego_{verdict}"] += 1
+        if verdict == OUT_OF_ORDER:
+            return False
         self._ego, self._ego_rx_time = pose, now
-        self.counts["ego_accepted"] += 1
         return True
 
     def ego_fresh(self, now: float) -> bool:

@@ -1,23 +1,27 @@
 """Car-side ZeroMQ endpoints: the traffic subscriber (latest message only) and the ego publisher."""
 from __future__ import annotations
 
+import time
 from collections import Counter
 
 import zmq
 
 from . import schema
 from .schema import EgoPose, SchemaError, Traffic
+from .sequence import OUT_OF_ORDER, SequenceGate
 
 
 class TrafficSubscriber:
     """SUB with CONFLATE: only the newest traffic message is kept; malformed ones are counted.
 
-    `poll()` never blocks; it returns (traffic, receive time) for a new valid
-    message, else None. Ages are measured with the receiver's clock, since
-    the twin's monotonic stamp is only meaningful on the twin's host.
+    `poll()` never blocks; it returns the traffic of a new valid message,
+    else None. Ages are measured with the receiver's clock, since the twin's
+    monotonic stamp is only meaningful on the twin's host. A restarted twin's
+    stream is taken once the old one has been silent for `resync_after`
+    (`sequence.SequenceGate`).
     """
 
-    def __init__(self, endpoint: str, ctx: zmq.Context | None = None) -> None:
+    def __init__(self, endpoint: str, ctx: zmq.Context | None = None, resync_after: float = 0.5) -> None:
         self.sock = (ctx or zmq.Context.instance()).socket(zmq.SUB)
         self.sock.setsockopt(zmq.CONFLATE, 1)
         self.sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
@@ -25,21 +29,20 @@ class TrafficSubscriber:
         self.sock.setsockopt(zmq.LINGER, 0)
         self.sock.connect(endpoint)
         self.counts: Counter[str] = Counter()
-        self.last_seq: int | None = None
+        self.gate = SequenceGate(resync_after)
         self.last_raw: bytes = b""  # the bytes of the last accepted message (for the recording)
 
-    def accept(self, data: bytes) -> Traffic | None:
+    def accept(self, data: bytes, now: float | None = None) -> Traffic | None:
         try:
             traffic = schema.decode_traffic(data)
         except SchemaError:
             self.counts["malformed"] += 1
             return None
-        if self.last_seq is not None and traffic.seq <= self.last_seq:
-            self.counts["out_of_order"] += 1
+        verdict = self.gate.check(traffic.seq, time.monotonic() if now is None else now)
+        self.counts[verdict] += 1
+        if verdict == OUT_OF_ORDER:
             return None
-        self.last_seq = traffic.seq
         self.last_raw = data
-        self.counts["accepted"] += 1
         return traffic
 
     def poll(self) -> Traffic | None:
