@@ -175,6 +175,20 @@ def test_unknown_ids_counted_and_error_frames_surface_bus_off(codec):
     assert reader.parser.health.bus_off is False
 
 
+def test_extended_id_and_can_fd_frames_on_the_ego_ids_are_not_ego_data(codec):
+    parser = CanParser(codec, ["EGO_MOTION"])
+    fid, data = codec.pack("EGO_MOTION", {"VX": 2.0}, 0)
+    parser.update(0.0, fid, data)
+    for counter, flags in ((1, {"is_extended_id": True}), (2, {"is_fd": True})):
+        fid, data = codec.pack("EGO_MOTION", {"VX": 9.0}, counter)  # a well-formed frame of the right number
+        parser.update(0.01 * counter, fid, data, **flags)
+    assert parser.values("EGO_MOTION")["VX"] == pytest.approx(2.0) and parser.last_good_t("EGO_MOTION") == 0.0
+    assert parser.errors["extended_id"] == 1 and parser.errors["can_fd"] == 1
+    fid, data = codec.pack("EGO_MOTION", {"VX": 3.0}, 1)  # the real stream goes on unharmed
+    parser.update(0.03, fid, data)
+    assert parser.values("EGO_MOTION")["VX"] == pytest.approx(3.0) and parser.errors["bad_counter"] == 0
+
+
 @settings(max_examples=300, deadline=None)
 @given(frames=st.lists(st.tuples(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8)), max_size=60))
 def test_fuzzed_rx_never_raises_and_never_validates_garbage(codec, frames):

@@ -87,11 +87,19 @@ class CanParser:
         self.errors: Counter[str] = Counter()
         self.health = BusHealth()
 
-    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
-        """Feed one received frame; never raises on bad input, counts it instead."""
+    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
+               is_fd: bool = False) -> None:
+        """Feed one received frame; never raises on bad input, counts it instead.
+
+        The matrix holds standard-id classic frames only: a 29-bit or CAN-FD frame
+        is another message whatever its number, so it is counted and changes no state.
+        """
         if is_error_frame:
             self.health.on_error_frame(frame_id)
             self.errors["error_frame"] += 1
+            return
+        if is_extended_id or is_fd:
+            self.errors["extended_id" if is_extended_id else "can_fd"] += 1
             return
         entry = self.states.get(frame_id)
         if entry is None:
@@ -157,8 +165,9 @@ class EgoStateReader:
     def __init__(self, codec: CanCodec, timeout_periods: int = TIMEOUT_PERIODS) -> None:
         self.parser = CanParser(codec, list(EGO_MESSAGES), timeout_periods)
 
-    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
-        self.parser.update(t, frame_id, data, is_error_frame)
+    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
+               is_fd: bool = False) -> None:
+        self.parser.update(t, frame_id, data, is_error_frame, is_extended_id, is_fd)
 
     def ego_state(self, now: float) -> EgoState:
         p = self.parser

@@ -115,8 +115,9 @@ class Controller:
         self.passes_in_stop = 0  # decisions in a row, during a monitor stop, at which the policy's own action passed
 
     # -- inputs ---------------------------------------------------------------
-    def on_can(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False) -> None:
-        self.reader.update(t, frame_id, data, is_error_frame)
+    def on_can(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
+               is_fd: bool = False) -> None:
+        self.reader.update(t, frame_id, data, is_error_frame, is_extended_id, is_fd)
 
     def on_traffic(self, traffic: Traffic, t: float) -> None:
         self.traffic, self.traffic_rx_t = traffic, t

@@ -48,9 +48,10 @@ class ControllerHost:
             if msg is None:
                 break
             data = bytes(msg.data)
-            if msg.arbitration_id in self._ego_ids and not msg.is_error_frame:
+            classic = not (msg.is_error_frame or msg.is_extended_id or msg.is_fd)
+            if msg.arbitration_id in self._ego_ids and classic:
                 self.newest_ego_stamp = max(self.newest_ego_stamp or msg.timestamp, msg.timestamp)
-            self.controller.on_can(now, msg.arbitration_id, data, msg.is_error_frame)
+            self.controller.on_can(now, msg.arbitration_id, data, msg.is_error_frame, msg.is_extended_id, msg.is_fd)
             if self.recorder:
                 self.recorder.frame(now, msg.arbitration_id, data, True, msg.is_error_frame)
         else:

@@ -113,7 +113,8 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
     di = 0
     for t, _, _, (kind, item) in stream:
         if kind == "can":
-            controller.on_can(item.timestamp, item.arbitration_id, bytes(item.data), item.is_error_frame)
+            controller.on_can(item.timestamp, item.arbitration_id, bytes(item.data), item.is_error_frame, item.is_extended_id,
+                              item.is_fd)
         elif kind == "traffic":
             try:
                 controller.on_traffic(schema.decode_traffic(msgpack.packb(item["msg"])), t)
