@@ -108,3 +108,6 @@ def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monk
     pt = export(chosen["chosen"], tmp_path / "models" / "chosen", suites=chosen_suites)
     meta = json.loads(pt.with_suffix(".json").read_text())
     assert meta["metrics"]["suites"] == chosen_suites and meta["metrics"]["env_steps"] == chosen["table"][0]["steps"]
+    deviations = meta["config"]["deviations_from_paper"]
+    assert any(d.startswith("alpha 0.1") for d in deviations) and any("0.5 of a recovery step" in d for d in deviations)
+    assert not any("veh/h" in d for d in deviations)  # the paper's traffic

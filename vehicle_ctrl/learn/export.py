@@ -12,6 +12,44 @@ from .networks import DeployedPolicy, GaussianPolicy
 ALGORITHM_NAMES = {"gcbf": "GCBF-MBPO", "ada-gcbf": "Adaptive-alpha GCBF-MBPO", "mbpo": "MBPO (10-step pointwise constraints)", "cpo": "CPO"}
 
 
+PAPER = {"alpha": 0.3, "alpha_init": 0.1, "m": 3, "violation_share": 1.0, "constraint_tolerance": 0.0, "flow_vph": 800.0}
+
+
+def deviations_from_paper(cfg: dict) -> list[str]:
+    """What a run's configuration (TrainConfig as a dict) does that the paper does not, one line each."""
+    mb, env, out = cfg["model_based"], cfg["env"], []
+    if cfg["algo"] == "cpo":
+        mb = {}
+    if cfg["algo"] == "gcbf" and mb["alpha"] != PAPER["alpha"]:
+        out.append(f"alpha {mb['alpha']} (paper 0.3): 0.3 is not forward invariant under the braking limit (docs/decisions/gcbf-update.md)")
+    if mb and mb["violation_share"] != PAPER["violation_share"]:
+        out.append(f"a violated constraint asked to fall by {mb['violation_share']} of a recovery step per update (paper: to 0)")
+    if mb and mb["constraint_tolerance"] != PAPER["constraint_tolerance"]:
+        out.append(f"constraint tolerance {mb['constraint_tolerance']} (paper: none)")
+    if mb and mb.get("critic_target") != "model":
+        out.append("critic regressed on sampled returns (paper: on the model return)")
+    if mb:
+        out.append(f"exploration log_std scheduled {mb['log_std'][0]} -> {mb['log_std'][1]} (paper: not given)")
+    for key, what in (("backup_check", "the monitor's backup stop as a constraint"), ("centre_line", "the centre line as a constraint")):
+        if mb.get(key):
+            out.append(what)
+    if env["flow_vph"] != PAPER["flow_vph"]:
+        out.append(f"random traffic {env['flow_vph']} veh/h (paper 800)")
+    for key, what in (("non_yielding", "of the traffic ignores right of way"), ("conflicts", "of the episodes with a non-yielding conflict"),
+                      ("slow_leaders", "of the episodes with a slow leader")):
+        if env[key]:
+            out.append(f"{env[key]:g} {what}")
+    if tuple(env["start_v"]) != (2.0, 8.0):
+        out.append(f"start speeds {env['start_v'][0]:g}-{env['start_v'][1]:g} m/s")
+    if env["failure_penalty"]:
+        out.append(f"failure penalty {env['failure_penalty']:g} in the env reward")
+    if env["shield"]:
+        out.append("sampled behind the runtime monitor and limiter chain")
+    if cfg.get("init_policy"):
+        out.append(f"started from {cfg['init_policy']} (critic warm-up {cfg['critic_warmup']} iterations)")
+    return out
+
+
 def suite_summaries(results: list[dict]) -> dict:
     """`evaluate --suite` results keyed "<suite>" or "<suite>_monitor", without their per-episode failure lists."""
     return {f"{r['suite']}{'_monitor' if r['monitor'] else ''}": {k: v for k, v in r.items() if k not in ("failures", "policy")}
@@ -31,7 +69,8 @@ def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = No
     if suites:
         metrics["suites"] = suites
     return save_policy(DeployedPolicy(pol), out, name=Path(out).name, algorithm=ALGORITHM_NAMES[cfg["algo"]], alpha=min(max(alpha, 0.01), 1.0),
-                       m=int(cfg["model_based"]["m"]), scaling=SIM_ACTION_SCALING, model_step=0.1, config=cfg, metrics=metrics)
+                       m=int(cfg["model_based"]["m"]), scaling=SIM_ACTION_SCALING, model_step=0.1,
+                       config={**cfg, "deviations_from_paper": deviations_from_paper(cfg)}, metrics=metrics)
 
 
 def import_policy(path: str | Path, policy: GaussianPolicy) -> None:
