@@ -178,8 +178,9 @@ class ModelBasedLearner:
                 p.requires_grad_(True)
         with torch.no_grad():
             r = self._rollout(ms)
-            worst = torch.stack([t.amax(-1) for t in self._constraint_terms(r)], dim=-1)  # [B, K]
-            xi = float(torch.relu(torch.cat(self._constraint_terms(r), dim=-1)).sum(-1).mean())
+            terms = self._constraint_terms(r)
+            worst = torch.stack([t.amax(-1) for t in terms], dim=-1)  # [B, K]
+            xi = float(torch.relu(torch.cat(terms, dim=-1)).sum(-1).mean())
             violating = {f"violating_{name}": float((worst[:, k] > 0).float().mean()) for k, name in enumerate(self.constraint_groups)}
             targets = self._objective(r) if cfg.critic_target == "model" else self._sampled_returns(batch)
         if cfg.variant == "ada-gcbf":
