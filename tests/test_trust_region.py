@@ -146,3 +146,14 @@ def test_line_search_accepts_first_good_fraction_or_restores():
     # In recovery (case 1) the objective test is dropped; the constraint must not rise.
     res = tr.line_search(lambda f: (5.0, -f, 0.001), 1.0, 0.0, 0.5, 0.01, case=1)
     assert res.accepted and res.fraction == 1.0
+
+
+def test_several_constraint_step_stays_finite_when_the_estimated_s_is_singular_or_indefinite():
+    # Conjugate gradient's S need not be positive definite; a violated constraint in its null space made the dual
+    # unbounded (multipliers of 1e160) and the step infinite.
+    q, r, c, delta = 2.6e-4, np.array([7.5e-6, -9.7e-6, 2.4e-10]), np.array([0.067, 0.0015, 1e-5]), 0.01
+    for S in (np.diag([9.7e-6, 3.2e-6, 0.0]), np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, -1e-3]])):
+        step = tr.multi_constraint_step(q, r, S, c, delta)
+        assert np.abs(step.nu).max() < 1e6 and math.isfinite(step.lam) and abs(step.B) < 1e6
+        x = tr.multi_direction(torch.ones(5, dtype=torch.float64), torch.ones(5, 3, dtype=torch.float64), step)
+        assert torch.isfinite(x).all()

@@ -138,6 +138,18 @@ class MultiStep:
     B: float  # 2 delta - 2 x the least-norm constraint step's size: < 0 when infeasible (CPO's B for one violated)
 
 
+def psd(S: np.ndarray, floor: float = 1e-6) -> np.ndarray:
+    """S made symmetric positive definite: eigenvalues kept above `floor` x the largest.
+
+    S = B^T H^-1 B is, but its conjugate-gradient estimate need not be; an
+    indefinite or singular S makes the dual unbounded (multipliers of 1e160).
+    """
+    S = 0.5 * (S + S.T)
+    values, vectors = np.linalg.eigh(S)
+    values = np.maximum(values, floor * max(float(values.max()), EPS))
+    return (vectors * values) @ vectors.T
+
+
 def _min_norm_multipliers(c: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, float]:
     """mu >= 0 of the smallest step that meets every linearised constraint, and its 1/2 d^T H d.
 
@@ -163,6 +175,7 @@ def multi_constraint_step(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray,
     meets them all: recovery along the least-norm constraint step.
     """
     c = np.asarray(c, dtype=float)
+    S = psd(S)
     lam_trpo = math.sqrt(max(q, EPS) / (2 * delta))
     feasible_now = bool(np.all(c < 0))
     mu, norm = _min_norm_multipliers(c, S)

@@ -40,7 +40,7 @@ def _single_step(g: torch.Tensor, v: torch.Tensor, b: torch.Tensor, w: torch.Ten
 def _several_step(g: torch.Tensor, v: torch.Tensor, bs: list[torch.Tensor], ws: list[torch.Tensor], c: np.ndarray,
                   delta: float) -> tuple[torch.Tensor, int, dict]:
     """Each constraint scaled by 1 / |b_k| (c_k and b_k alike: the paper's normalisation, the feasible set unchanged)."""
-    active = [k for k, b in enumerate(bs) if float(b @ b) > NO_GRADIENT]
+    active = [k for k, (b, w) in enumerate(zip(bs, ws)) if float(b @ b) > NO_GRADIENT and float(b @ w) > NO_GRADIENT]
     if not active:
         step = tr.cpo_dual(float(g @ v), 0.0, 0.0, -1.0, delta, 0.0)  # no constraint can move: a plain TRPO step
         return tr.cpo_direction(v, torch.zeros_like(v), step), step.case, {"lam": step.lam, "nu": [0.0] * len(bs), "q": step.q,
@@ -50,7 +50,6 @@ def _several_step(g: torch.Tensor, v: torch.Tensor, bs: list[torch.Tensor], ws: 
     B = torch.stack([bs[k] for k in active], dim=1) / torch.as_tensor(norms, dtype=g.dtype)
     W = torch.stack([ws[k] for k in active], dim=1) / torch.as_tensor(norms, dtype=g.dtype)
     q, r, S = float(g @ v), (B.T @ v).numpy(), (B.T @ W).numpy()
-    S = 0.5 * (S + S.T)
     step = tr.multi_constraint_step(q, r, S, c[active] / norms, delta)
     nu = np.zeros(len(bs))
     nu[active] = step.nu / norms  # in the units of the unscaled constraints
@@ -104,9 +103,11 @@ def constrained_update(policy: GaussianPolicy, kl_obs: torch.Tensor, evaluate: C
         x, case, dual = _several_step(g, v, bs, ws, c, cfg.target_kl)
     flat0 = tr.get_flat(params)
     loss_old = float(loss.detach())
+    if not bool(torch.isfinite(x).all()):  # a degenerate dual: no step rather than a broken policy
+        x = torch.zeros_like(x)
 
     def apply(frac: float) -> tuple[float, np.ndarray, float]:
-        tr.set_flat(params, flat0 - frac * x)
+        tr.set_flat(params, flat0 - frac * x if frac else flat0)
         with torch.no_grad():
             loss_new, c_new = evaluate()
             return float(loss_new), c_new.reshape(-1).numpy().astype(float), float(kl())
