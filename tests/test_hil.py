@@ -18,6 +18,7 @@ from vehicle_ctrl.core import constraints
 from vehicle_ctrl.runtime.recorder import read_can, read_events
 from vehicle_ctrl.runtime.replay import format_report, replay
 
+from vehicle_ctrl.sim.mcap_export import convert, frame_count
 from vehicle_ctrl.sim.hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
 
 pytestmark = pytest.mark.hil
@@ -132,6 +133,10 @@ def test_typical_case_end_to_end_then_controller_killed(transport, tmp_path):
     # The real-time drive replays to a match in lock-step.
     report = replay(rec)
     assert report.match and report.decisions > 100, format_report(report)
+    # And converts to MCAP like any other recording.
+    counts = frame_count(convert(rec, tmp_path / "hil.mcap"))
+    assert counts["/decision"] == sum(e["k"] == "decision" for e in events) and counts["/scene"] > 100
+    assert counts["/can/CONTROL_CMD"] >= len(tx)
 
 
 def read_can_log(path):

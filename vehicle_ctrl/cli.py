@@ -199,6 +199,18 @@ def _cmd_case_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_mcap(args: argparse.Namespace) -> int:
+    from .sim.mcap_export import convert, frame_count
+
+    try:
+        out = convert(args.recording, args.out)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"vehicle-ctrl mcap: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({"mcap": str(out), "messages": frame_count(out)}, indent=2))
+    return 0
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from .runtime.policy import PolicyError
     from .runtime.replay import RecordingError, format_report, replay
@@ -265,6 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--policy", help="another policy: what would it have done on the same inputs?")
     rep.add_argument("--json", action="store_true")
     rep.set_defaults(func=_cmd_replay)
+    mc = sub.add_parser("mcap", help="convert a recording to MCAP for Foxglove (scene, CAN raw and decoded, decisions)")
+    mc.add_argument("recording", help="a recording folder, or a case run's --out folder")
+    mc.add_argument("--out", help="the MCAP file (default: drive.mcap beside the recording folder)")
+    mc.set_defaults(func=_cmd_mcap)
     demo = sub.add_parser("demo", help="the nine typical cases with the default policy and the monitor")
     demo.add_argument("--policy", help=f"policy file (default: {DEFAULT_POLICY})")
     demo.add_argument("--out", default="out/demo", help="folder for the figures, summaries and table (default out/demo)")

@@ -83,7 +83,7 @@ class Service:
         self.last_watchdog = 0.0
         if self.recorder:
             self.recorder.event("meta", now, config=dataclasses.asdict(cfg), policy=str(policy.path), policy_metadata=policy.metadata.raw,
-                                dbc=str(codec.path))
+                                dbc=str(codec.path), wall_clock=time.time())
 
     def _healthy(self, now: float) -> bool:
         """Fresh ego input and deadlines met. Twin outages are handled states, not reasons to restart."""

@@ -34,6 +34,7 @@ from ..runtime.config import ControllerConfig, MonitorSection, RouteSection
 from ..runtime.policy import LoadedPolicy
 from ..runtime.recorder import Recorder
 from ..runtime.state_machine import Reason, State
+from . import mcap_export
 from .closed_loop import ClosedLoop, LoopResult
 from .ecu import DriverAction, EcuConfig
 
@@ -98,7 +99,7 @@ def behaviors(result: LoopResult, case: Case) -> list[str]:
 
 def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = True, out: Path | None = None,
              figure: bool = True) -> dict:
-    """Run one case; returns the summary (and writes summary.json, birdseye.png, recording/ to `out`).
+    """Run one case; returns the summary (and writes summary.json, birdseye.png, recording/ and drive.mcap to `out`).
 
     `monitor`: on or off with the controller's defaults, or a [monitor] section of its own.
     """
@@ -143,6 +144,7 @@ def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = 
     }
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        mcap_export.convert(out / "recording", out / "drive.mcap")
         if figure:
             from .birdseye import draw
 

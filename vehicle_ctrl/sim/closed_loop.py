@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -80,7 +81,7 @@ class ClosedLoop:
         self.result = LoopResult()
         if recorder:
             recorder.event("meta", T0, config=dataclasses.asdict(ctrl_config), policy=str(policy.path),
-                           policy_metadata=policy.metadata.raw, dbc=str(self.codec.path), clock="injected")
+                           policy_metadata=policy.metadata.raw, dbc=str(self.codec.path), clock="injected", wall_clock=time.time())
 
     @property
     def t(self) -> float:
