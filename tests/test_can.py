@@ -225,9 +225,12 @@ def test_guarded_sender_on_virtual_bus(codec):
         sender = GuardedSender(tx, codec)
         assert sender.send("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.1, "ACCEL_CMD": 0.5, "ENABLE": 1}) is not None
         assert sender.send("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.48, "ENABLE": 1}) is None
+        for bad in (float("nan"), float("inf")):  # raised in the packer before; now refused like any bad frame
+            assert sender.send("CONTROL_CMD", {"STEER_ANGLE_CMD": bad, "ACCEL_CMD": 0.5, "ENABLE": 1}) is None
+            assert "not a number" in sender.last_error
         got = rx.recv(1.0)
         assert got.arbitration_id == 0x200 and rx.recv(0.05) is None
-        assert sender.stats["sent"] == 1 and sender.stats["refused"] == 1
+        assert sender.stats["sent"] == 1 and sender.stats["refused"] == 3
 
 
 def _write_log(path, frames):

@@ -7,6 +7,8 @@ writes `CHECKSUM` = CRC-8/SAE-J1850 over every payload byte except its own.
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,12 +93,14 @@ class CanCodec:
             raise KeyError(f"no message {name!r} in {self.path}; known: {sorted(self.by_name)}") from None
 
     def clamp(self, name: str, values: dict[str, float]) -> dict[str, float]:
-        """Each value clamped to its DBC range; unknown signal names raise KeyError."""
+        """Each value clamped to its DBC range; unknown signal names raise KeyError, NaN or infinity FrameError."""
         limits = self.spec(name).limits
         out = {}
         for key, value in values.items():
             if key not in limits:
                 raise KeyError(f"message {name} has no signal {key!r}")
+            if not math.isfinite(float(value)):
+                raise FrameError("non_finite", f"{name}.{key} = {value}: not a number a frame can carry")
             lo, hi = limits[key]
             out[key] = min(max(float(value), lo), hi)
         return out

@@ -80,10 +80,10 @@ class GuardedSender:
         self.last_error: str = ""
 
     def send(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message | None:
-        frame_id, data = self.packer.pack(name, values)
         try:
+            frame_id, data = self.packer.pack(name, values)
             self.guard.check(frame_id, data)
-        except TxRefused as exc:
+        except (TxRefused, FrameError) as exc:
             self.stats["refused"] += 1
             self.last_error = str(exc)
             return None
