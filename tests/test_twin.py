@@ -332,6 +332,26 @@ def test_traffic_decoder_rejects_malformed(payload):
         schema.decode_traffic(payload)
 
 
+def _traffic(version=1, **vehicle):
+    cols = {"id": ["a"], "x": [0.0], "y": [0.0], "v": [5.0], "phi": [0.0], "length": [4.8], "width": [2.0], "approach": [0], "movement": [0]}
+    cols.update(vehicle)
+    return msgpack.packb({"schema": "twin.traffic", "version": version, "seq": 1, "sim_time": 0.0, "stamp": 0.0, "valid": True,
+                          "reason": "", "light": {}, "vehicles": cols})
+
+
+@pytest.mark.parametrize("version,vehicle,match", [
+    (1, {"x": [1e308]}, "x outside"), (1, {"v": [-50.0]}, "v outside"), (1, {"v": [1e300]}, "v outside"),
+    (1, {"length": [0.0]}, "length outside"), (1, {"width": [-1.0]}, "width outside"),
+    (1, {"id": ["a", "a"], **{c: [v[0]] * 2 for c, v in {"x": [0.0], "y": [0.0], "v": [5.0], "phi": [0.0], "length": [4.8],
+                                                       "width": [2.0], "approach": [0], "movement": [0]}.items()}}, "duplicates"),
+    (True, {}, "unsupported version"),
+])
+def test_traffic_decoder_refuses_implausible_values_a_test_engineer_injected(version, vehicle, match):
+    schema.decode_traffic(_traffic())  # the message they were made from is fine
+    with pytest.raises(schema.SchemaError, match=match):
+        schema.decode_traffic(_traffic(version, **vehicle))
+
+
 def test_sequence_gate_takes_a_new_stream_after_a_silence_and_survives_a_huge_jump():
     gate = SequenceGate(resync_after=0.5)
     assert [gate.check(s, t) for s, t in ((1, 0.0), (2, 0.1), (2, 0.2), (1, 0.3))] == [ACCEPTED, ACCEPTED, OUT_OF_ORDER, OUT_OF_ORDER]

@@ -37,6 +37,9 @@ STEP = "twin.step"
 VEHICLE_FLOAT_COLUMNS = ("x", "y", "v", "phi", "length", "width")
 VEHICLE_INT_COLUMNS = ("approach", "movement")
 MAX_VEHICLES = 512
+# Physically plausible ranges of a vehicle's columns (closed intervals; lengths and widths must be > 0).
+PLAUSIBLE = {"x": (-2000.0, 2000.0), "y": (-2000.0, 2000.0), "v": (0.0, 60.0), "phi": (-4 * math.pi, 4 * math.pi),
+             "length": (0.5, 30.0), "width": (0.5, 5.0)}
 
 
 class SchemaError(ValueError):
@@ -90,7 +93,7 @@ def _unpack(data: bytes, schema: str) -> dict:
         raise SchemaError("message must be a map")
     if msg.get("schema") != schema:
         raise SchemaError(f"expected schema {schema!r}, got {msg.get('schema')!r}")
-    if msg.get("version") != VERSION:
+    if type(msg.get("version")) is not int or msg.get("version") != VERSION:  # True == 1 in Python
         raise SchemaError(f"{schema}: unsupported version {msg.get('version')!r} (this build speaks {VERSION})")
     return msg
 
@@ -138,7 +141,11 @@ def decode_traffic(data: bytes) -> Traffic:
             raise SchemaError(f"vehicles.{c} holds non-numeric values") from None
         if arr.shape != (n,) or not np.isfinite(arr).all():
             raise SchemaError(f"vehicles.{c} must hold finite numbers")
+        if c in PLAUSIBLE and n and (arr.min() < PLAUSIBLE[c][0] or arr.max() > PLAUSIBLE[c][1]):
+            raise SchemaError(f"vehicles.{c} outside its plausible range {PLAUSIBLE[c]}")
         arrays[c] = arr
+    if len(set(ids)) != n:
+        raise SchemaError("vehicles.id holds duplicates")
     if n and (arrays["approach"].min() < 0 or arrays["approach"].max() >= len(APPROACHES) or arrays["movement"].min() < 0 or arrays["movement"].max() >= len(MOVEMENTS)):
         raise SchemaError("vehicles.approach/movement code out of range")
     traffic = TrafficArrays(arrays["x"], arrays["y"], arrays["v"], arrays["phi"], arrays["approach"], arrays["movement"])
