@@ -166,6 +166,20 @@ def test_driver_override_goes_inactive_at_once_then_re_engage():
         loop.close()
 
 
+def test_out_of_drive_the_controller_goes_inactive_and_does_not_engage():
+    loop = run_until(make_loop(driver=(("mode_on", 0.3), ("gear_neutral", 2.0), ("mode_on", 2.5), ("gear_drive", 3.5),
+                                       ("mode_off", 3.6), ("mode_on", 3.8))), 4.5)
+    try:
+        seq = states(loop)
+        out = [s for s in seq if s[2] == "NOT_IN_DRIVE"]
+        assert out and out[0][1] == "STANDBY" and 2.0 <= out[0][0] <= 2.06
+        assert not any(s[1] == "ENGAGED" and 2.0 <= s[0] < 3.5 for s in seq)  # switching the mode on in N does not engage
+        assert seq[-1][1] == "ENGAGED" and seq[-1][0] >= 3.8
+        assert not any(s[1] == "FALLBACK" for s in seq)
+    finally:
+        loop.close()
+
+
 def test_re_engage_after_fallback_needs_valid_inputs_and_mode_cycle():
     drop = lambda t, raw: None if 2.0 <= t < 3.0 else raw
     loop = run_until(make_loop(driver=(("mode_on", 0.3), ("mode_off", 4.0), ("mode_on", 5.0)), traffic_filter=drop), 6.0)
@@ -365,6 +379,10 @@ def test_state_machine_table():
     assert sm.update(0, Health(auto_mode=False, **ok)).new == State.STANDBY
     assert sm.update(0, Health(auto_mode=True, **ok)).new == State.ENGAGED
     assert sm.update(0, Health(auto_mode=True, **(ok | {"steer_override": True}))).reason == Reason.DRIVER_STEER
+    sm.update(0, Health(auto_mode=False, **ok))
+    assert sm.update(0, Health(auto_mode=True, in_drive=False, **ok)) is None  # not in D: no engaging
+    assert sm.update(0, Health(auto_mode=True, **ok)).new == State.ENGAGED
+    assert sm.update(0, Health(auto_mode=True, in_drive=False, **ok)).reason == Reason.NOT_IN_DRIVE
     assert sm.update(0, Health(auto_mode=True, **ok)) is None  # needs the mode switched off first
     sm.update(0, Health(auto_mode=False, **ok))
     assert sm.update(0, Health(auto_mode=True, **ok)).new == State.ENGAGED

@@ -15,6 +15,7 @@ from .codec import COUNTER, CanCodec, FrameError
 
 TIMEOUT_PERIODS = 5
 MAX_BAD_COUNTER = 5
+GEAR_DRIVE = 3  # VEHICLE_STATUS.GEAR: VAL_ 272 GEAR 0 "P" 1 "R" 2 "N" 3 "D"
 
 # linux/can/error.h: the error class lives in the id of an error frame.
 CAN_ERR_CRTL = 0x004
@@ -151,6 +152,10 @@ class EgoState:
     brake_pressed: bool = False
     steer_override: bool = False
     gear: int = 0
+
+    @property
+    def in_drive(self) -> bool:
+        return self.gear == GEAR_DRIVE
 
     def state_vector(self) -> list[float]:
         return [self.v_x, self.v_y, self.yaw_rate, self.x, self.y, self.phi]

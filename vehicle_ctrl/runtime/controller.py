@@ -148,7 +148,7 @@ class Controller:
                 out.ego_pose = EgoPose(self.pose_seq, t, ego.x, ego.y, ego.phi, max(ego.v_x, 0.0), *self.route)
         health = Health(
             ego_valid=ego.valid, traffic_valid=traffic_ok, traffic_stale=traffic_stale, auto_mode=ego.auto_mode,
-            brake=ego.brake_pressed, steer_override=ego.steer_override, **self._flags,
+            brake=ego.brake_pressed, steer_override=ego.steer_override, in_drive=ego.in_drive, **self._flags,
         )
         out.transition = self.sm.update(t, health)
         if out.transition and out.transition.new == State.FALLBACK:

@@ -4,7 +4,7 @@ STARTUP  -> STANDBY   inputs valid and the policy loaded
 STANDBY  -> ENGAGED   the vehicle reports autonomous mode, inputs valid, no
                       driver action, and the mode switch was seen off since
                       the last disengagement (engaging is always an explicit act)
-ENGAGED  -> STANDBY   driver override: brake, steering override, mode off
+ENGAGED  -> STANDBY   driver override: brake, steering override, gear out of D, mode off
                       (inactive frames at once)
 ENGAGED  -> FALLBACK  stale/invalid input, policy NaN, missed deadline,
                       route complete: latched controlled stop; monitor
@@ -57,6 +57,7 @@ class Reason(IntEnum):
     ACKNOWLEDGED = 15
     SHUTDOWN = 16
     MONITOR_CLEAR = 17
+    NOT_IN_DRIVE = 18
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,7 @@ class Health:
     deadline_missed: bool = False
     route_complete: bool = False
     monitor_clear: bool = False  # a monitor stop may end (stopped, the policy's own action passing again; Controller._stop_may_end)
+    in_drive: bool = True  # the gear is D: the controller engages and stays engaged only in drive
 
     @property
     def inputs_valid(self) -> bool:
@@ -93,6 +95,8 @@ class Health:
             return Reason.DRIVER_BRAKE
         if self.steer_override:
             return Reason.DRIVER_STEER
+        if not self.in_drive:
+            return Reason.NOT_IN_DRIVE
         if not self.auto_mode:
             return Reason.MODE_OFF
         return None

@@ -24,13 +24,14 @@ import numpy as np
 import torch
 
 from ..can.codec import CanCodec, FrameError
-from ..can.parser import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, MessageState
+from ..can.parser import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, GEAR_DRIVE, MessageState
 from ..core import dynamics
 from ..core.paths import get_path
 
-DRIVER_ACTIONS = ("mode_on", "mode_off", "brake_on", "brake_off", "steer_on", "steer_off")
+DRIVER_ACTIONS = ("mode_on", "mode_off", "brake_on", "brake_off", "steer_on", "steer_off", "gear_neutral", "gear_drive")
 FAULT_KINDS = ("drop", "freeze_counter", "corrupt_checksum", "silence", "error_frames")
 ECU_MESSAGES = ("EGO_MOTION", "EGO_POSE", "VEHICLE_STATUS")
+GEAR_NEUTRAL = 2
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,7 @@ class SimulatedVehicle:
         self.mode_switch = config.auto_mode_at_start
         self.brake = False
         self.steer_override = False
+        self.gear = GEAR_DRIVE
         self.auto_mode = False
         self.counters: Counter[str] = Counter()
         self.stats = EcuStats()
@@ -180,6 +182,8 @@ class SimulatedVehicle:
                 self.mode_switch = True
             elif a == "mode_off":
                 self.mode_switch = False
+            elif a in ("gear_neutral", "gear_drive"):
+                self.gear = GEAR_DRIVE if a == "gear_drive" else GEAR_NEUTRAL
             elif a in ("brake_on", "steer_on"):
                 setattr(self, "brake" if a == "brake_on" else "steer_override", True)
                 self.mode_switch = False  # the gateway disengages on driver action
@@ -234,7 +238,7 @@ class SimulatedVehicle:
             heading = math.atan2(math.sin(phi + c.noise_heading * n[3]), math.cos(phi + c.noise_heading * n[3]))
             return {"POS_X": x + c.noise_position * n[1], "POS_Y": y + c.noise_position * n[2], "HEADING": heading}
         return {"STEER_ANGLE_MEAS": self.act.steer, "AUTO_MODE": int(self.mode_switch and not self.brake and not self.steer_override),
-                "BRAKE_PRESSED": int(self.brake), "STEER_OVERRIDE": int(self.steer_override), "AUTO_ACTIVE": int(active), "GEAR": 3}
+                "BRAKE_PRESSED": int(self.brake), "STEER_OVERRIDE": int(self.steer_override), "AUTO_ACTIVE": int(active), "GEAR": self.gear}
 
     def _frames(self, t: float, rel: float, active: bool) -> list[tuple[int, bytes, bool]]:
         faults = self.config.faults
