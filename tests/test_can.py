@@ -220,6 +220,24 @@ def test_tx_guard_refuses_out_of_range_and_foreign_frames(codec):
         guard.check(ok_id, ok[:7] + bytes([ok[7] ^ 1]))
 
 
+def test_tx_guard_refuses_a_steering_angle_the_measured_speed_makes_dangerous(codec):
+    guard = TxGuard(codec)
+    cmd = lambda steer: codec.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": steer, "ACCEL_CMD": 0.0, "ENABLE": 1}, 0)
+    guard.check(*cmd(0.4))  # no speed seen yet: the static bounds only
+    for speed, steer, ok in ((2.0, 0.4, True), (19.0, 0.02, True), (19.0, 0.4, False), (10.0, 0.15, False)):
+        guard.observe(*codec.pack("EGO_MOTION", {"VX": speed}, 0))
+        if ok:
+            guard.check(*cmd(steer))
+        else:
+            with pytest.raises(TxRefused, match="lateral"):
+                guard.check(*cmd(steer))
+    fid, bad = codec.pack("EGO_MOTION", {"VX": 1.0}, 1)
+    guard.observe(fid, bad[:7] + bytes([bad[7] ^ 1]))  # a corrupt frame does not change the speed it knows
+    assert guard.speed == pytest.approx(10.0)
+    _, inactive = codec.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.4, "ACCEL_CMD": 0.0, "ENABLE": 0}, 0)
+    guard.check(codec.spec("CONTROL_CMD").frame_id, inactive)  # an inactive frame holds any angle
+
+
 def test_guarded_sender_on_virtual_bus(codec):
     with can.Bus(interface="virtual", channel="tx_test") as tx, can.Bus(interface="virtual", channel="tx_test") as rx:
         sender = GuardedSender(tx, codec)

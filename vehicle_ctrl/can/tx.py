@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
+import math
+
 import can
 
 from .codec import CanCodec, FrameError
@@ -28,6 +30,8 @@ class TxBounds:
     max_steer: float = 0.45  # rad, front wheel
     accel_min: float = -4.5  # m/s^2
     accel_max: float = 2.5
+    max_lat_accel: float = 4.0  # m/s^2 at the measured speed (the limiter chain: 3.0)
+    wheelbase: float = 2.91  # m
 
 
 class Packer:
@@ -44,10 +48,24 @@ class Packer:
 
 
 class TxGuard:
+    """Checks every frame before it leaves; knows the car's speed from its own reading of the bus (panda style)."""
+
     def __init__(self, codec: CanCodec, bounds: TxBounds = TxBounds(), whitelist: tuple[str, ...] = TX_WHITELIST) -> None:
         self.codec = codec
         self.bounds = bounds
         self.allowed_ids = {codec.spec(n).frame_id for n in whitelist}
+        self._motion_id = codec.spec("EGO_MOTION").frame_id
+        self.speed: float | None = None  # m/s, from the newest good EGO_MOTION frame seen
+
+    def observe(self, frame_id: int, data: bytes) -> None:
+        """Take the measured speed from a received frame, independently of the controller's parser."""
+        if frame_id != self._motion_id:
+            return
+        try:
+            _, values = self.codec.unpack(frame_id, data)
+        except FrameError:
+            return
+        self.speed = abs(values["VX"])
 
     def check(self, frame_id: int, data: bytes) -> None:
         """Raise TxRefused unless the frame may go on the bus."""
@@ -67,6 +85,10 @@ class TxGuard:
             raise TxRefused(f"accel {accel:.3f} m/s^2 outside [{b.accel_min}, {b.accel_max}]")
         if not enable and accel != 0.0:
             raise TxRefused("inactive frame (ENABLE=0) must request zero acceleration")
+        if enable and self.speed is not None:
+            lateral = self.speed**2 * math.tan(abs(steer)) / b.wheelbase
+            if lateral > b.max_lat_accel:
+                raise TxRefused(f"steer {steer:.4f} rad at {self.speed:.2f} m/s: {lateral:.2f} m/s^2 lateral, over {b.max_lat_accel}")
 
 
 class GuardedSender:

@@ -49,6 +49,8 @@ class ControllerHost:
                 break
             data = bytes(msg.data)
             classic = not (msg.is_error_frame or msg.is_extended_id or msg.is_fd)
+            if classic:
+                self.sender.guard.observe(msg.arbitration_id, data)
             if msg.arbitration_id in self._ego_ids and classic:
                 self.newest_ego_stamp = max(self.newest_ego_stamp or msg.timestamp, msg.timestamp)
             self.controller.on_can(now, msg.arbitration_id, data, msg.is_error_frame, msg.is_extended_id, msg.is_fd)
