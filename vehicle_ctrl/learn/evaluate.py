@@ -98,5 +98,5 @@ def evaluate_suite(path: str | Path, suite: str, monitor: bool = False, progress
         out["interventions_per_decision"] = sum(r["interventions"] for r in runs) / sum(r["length"] for r in runs)
     out["failures"] = [{"index": r["episode"].index, "scenario": r["episode"].scenario, "route": "_".join(map(str, r["episode"].route)),
                         "outcome": r["outcome"], "min_distance": round(r["min_distance"], 2)}
-                       for r in runs if r["outcome"] not in ("reached",)]
+                       for r in runs if r["outcome"] != "reached"]
     return out
