@@ -20,7 +20,7 @@ from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.core.paths import PathTracker, path_index
 from vehicle_ctrl.runtime.config import ControllerConfig, FallbackSection, LoopSection, MonitorSection, RouteSection, load_config
 from vehicle_ctrl.runtime.controller import Controller
-from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy
+from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy, weights_digest
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
 from vehicle_ctrl.runtime.replay import format_report, replay
 from vehicle_ctrl.runtime.sdnotify import Notifier
@@ -206,25 +206,32 @@ def test_ecu_drops_to_manual_when_commands_stop():
         loop.close()
 
 
-def _nan_policy(tmp_path):
-    class Nan(torch.nn.Module):
+def _broken_policy(tmp_path, bad: float):
+    """Drives straight at +0.8 m/s^2, then outputs `bad` once y > -30 m."""
+    class Broken(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.bad = bad
+
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
-            out = torch.cat([torch.zeros(obs.shape[0], 1), torch.full((obs.shape[0], 1), 0.6)], dim=1)  # straight, +0.8 m/s^2
+            out = torch.cat([torch.zeros(obs.shape[0], 1), torch.full((obs.shape[0], 1), 0.6)], dim=1)
             y = obs[:, 4:5]
-            return torch.where((y > -1.0) & (y < -0.01), torch.full_like(out, float("nan")), out)  # NaN once y > -30 m
+            return torch.where((y > -1.0) & (y < -0.01), torch.full_like(out, self.bad), out)
 
     from vehicle_ctrl.core.action import SIM_ACTION_SCALING
 
-    return save_policy(Nan(), tmp_path / "nan_policy", name="nan", algorithm="test", alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
+    return save_policy(Broken(), tmp_path / "broken_policy", name="broken", algorithm="test", alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
 
 
 @pytest.mark.parametrize("monitor", [True, False])
-def test_policy_nan_leads_to_fallback(tmp_path, monitor):
-    loop = run_until(make_loop(policy=_nan_policy(tmp_path), monitor=monitor), 6.0)
+@pytest.mark.parametrize("bad, reason, count", [(float("nan"), "POLICY_NAN", "policy_nan"),
+                                                (1e6, "POLICY_OUT_OF_RANGE", "policy_out_of_range")])
+def test_unusable_policy_output_leads_to_fallback(tmp_path, monitor, bad, reason, count):
+    loop = run_until(make_loop(policy=_broken_policy(tmp_path, bad), monitor=monitor), 6.0)
     try:
         fb = [s for s in states(loop) if s[1] == "FALLBACK"]
-        assert fb and fb[0][2] == "POLICY_NAN"
-        assert loop.controller.counts["policy_nan"] >= 1
+        assert fb and fb[0][2] == reason
+        assert loop.controller.counts[count] >= 1
         assert not any(k.startswith("cmd_bad") for k in loop.ecu.stats.counts)
     finally:
         loop.close()
@@ -511,9 +518,55 @@ def test_metadata_mismatch_refused(tmp_path):
     with pytest.raises(PolicyError, match="metadata file not found"):
         load_policy(tmp_path / "tracker_baseline")
     (tmp_path / "junk.pt").write_bytes(b"not torchscript")
-    (tmp_path / "junk.json").write_text(json.dumps(json.loads((BASELINE.with_suffix(".json")).read_text())))
+    junk = json.loads(BASELINE.with_suffix(".json").read_text()) | {"weights_sha256": weights_digest(tmp_path / "junk.pt")}
+    (tmp_path / "junk.json").write_text(json.dumps(junk))
     with pytest.raises(PolicyError, match="not a loadable TorchScript"):
         load_policy(tmp_path / "junk")
+
+
+def test_swapped_weights_and_a_missing_hash_are_refused(tmp_path):
+    shipped = REPO / "models" / "gcbf_mbpo"
+    (tmp_path / "p.json").write_bytes(shipped.with_suffix(".json").read_bytes())
+    (tmp_path / "p.pt").write_bytes(BASELINE.with_suffix(".pt").read_bytes())  # other weights, same layout
+    with pytest.raises(PolicyError, match=r"p.json: weights_sha256 is .* but p.pt hashes to"):
+        load_policy(tmp_path / "p")
+    meta = json.loads(shipped.with_suffix(".json").read_text())
+    del meta["weights_sha256"]
+    (tmp_path / "p.json").write_text(json.dumps(meta))
+    with pytest.raises(PolicyError, match="metadata lacks weights_sha256"):
+        load_policy(tmp_path / "p")
+
+
+@pytest.mark.parametrize("scaling, key", [({"steer_scale": 5.0}, "action_scaling.steer_scale"),
+                                          ({"accel_scale": 50.0}, "action_scaling.accel_scale/accel_offset"),
+                                          ({"accel_scale": -3.0}, "action_scaling.accel_scale")])
+def test_an_action_scaling_beyond_a_car_is_refused_naming_the_key(tmp_path, scaling, key):
+    for suffix in (".pt", ".json"):
+        (tmp_path / f"p{suffix}").write_bytes(BASELINE.with_suffix(suffix).read_bytes())
+    meta = json.loads(BASELINE.with_suffix(".json").read_text())
+    meta["action_scaling"] |= scaling
+    (tmp_path / "p.json").write_text(json.dumps(meta))
+    with pytest.raises(PolicyError, match=key):
+        load_policy(tmp_path / "p")
+
+
+class _Outputs(torch.nn.Module):
+    def __init__(self, width: int, value: float) -> None:
+        super().__init__()
+        self.width, self.value = width, value
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.full((obs.shape[0], self.width), self.value)
+
+
+@pytest.mark.parametrize("width, value, message", [(3, 0.0, r"returns \(1, 3\) .* an action is \[1, 2\]"),
+                                                   (2, 1e6, r"finite and in \[-1, 1\]")])
+def test_a_module_with_another_output_is_refused(tmp_path, width, value, message):
+    from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+
+    save_policy(_Outputs(width, value), tmp_path / "p", name="p", algorithm="test", alpha=0.1, m=3, scaling=SIM_ACTION_SCALING)
+    with pytest.raises(PolicyError, match=message):
+        load_policy(tmp_path / "p")
 
 
 def _service_config(tmp_path, policy="models/tracker_baseline"):

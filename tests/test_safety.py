@@ -454,6 +454,30 @@ def test_limiter_config_validated():
         LimiterChain().apply(math.nan, 0.0, 0.0, 0.0, 1.0, 0.1)
 
 
+@pytest.mark.parametrize("key, value, message", [
+    ("max_steer", (5.0, 0.4, 0.3, 0.15), r"max_steer values must be in \(0, 0.6\]"),
+    ("max_lat_accel", (100.0, 3.0, 3.0, 2.5), r"max_lat_accel values must be in \(0, 5\]"),
+    ("accel_min", -50.0, r"accel_min must be in \[-6, 0\)"),
+    ("accel_max", 50.0, r"accel_max must be in \(0, 3\]"),
+    ("max_jerk_down", 1e9, r"max_jerk_down must be in \(0, 50\]"),
+    ("speed_points", (0.0, 5.0, 10.0, 1e6), r"speed_points must lie in \[0, 50\]"),
+    ("wheelbase", 0.1, r"wheelbase must be in \[1.5, 5\]"),
+])
+def test_limits_wider_than_a_car_are_refused(key, value, message):
+    with pytest.raises(ValueError, match=message):
+        LimiterConfig(**{key: value})
+
+
+def test_a_config_with_an_unbounded_limit_stops_start_up_naming_the_key(tmp_path):
+    from vehicle_ctrl.runtime.config import load_config
+    from vehicle_ctrl.tomlconfig import ConfigError
+
+    f = tmp_path / "wide.toml"
+    f.write_text("[limits]\naccel_max = 50.0\n")
+    with pytest.raises(ConfigError, match=r"wide.toml.limits: accel_max must be in"):
+        load_config(str(f))
+
+
 def test_warm_up_runs_both_graphs_past_the_jits_profiling_calls():
     # The traced graphs are optimised after their first profiled calls (100-250 ms for the grid):
     # the warm-up must reach the grid graph too, or the first intervention in the loop pays for it.

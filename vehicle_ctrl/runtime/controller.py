@@ -32,7 +32,7 @@ from ..safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, M
 from ..tomlconfig import ConfigError
 from ..twin_link.schema import EgoPose, Traffic
 from .config import ControllerConfig
-from .policy import LoadedPolicy
+from .policy import LoadedPolicy, output_usable
 from .policy_step import build_policy_step
 from .state_machine import Health, Reason, State, StateMachine, Transition
 
@@ -109,8 +109,9 @@ class Controller:
         self.brake_steer = 0.0  # rad: the steering of the monitor's braking choice, for a stop its fallback latched
         self.last_verdict = "none"
         self.last_lag = 0.0
-        self.counts = {"decisions": 0, "interventions": 0, "monitor_fallbacks": 0, "fallbacks": 0, "deadline_misses": 0, "policy_nan": 0}
-        self._flags = {"policy_nan": False, "monitor_fallback": False, "deadline_missed": False, "route_complete": False,
+        self.counts = {"decisions": 0, "interventions": 0, "monitor_fallbacks": 0, "fallbacks": 0, "deadline_misses": 0, "policy_nan": 0,
+                       "policy_out_of_range": 0}
+        self._flags = {"policy_nan": False, "policy_out_of_range": False, "monitor_fallback": False, "deadline_missed": False, "route_complete": False,
                        "monitor_clear": False}
         self.passes_in_stop = 0  # decisions in a row, during a monitor stop, at which the policy's own action passed
 
@@ -202,7 +203,8 @@ class Controller:
 
     # -- decision -------------------------------------------------------------
     def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:
-        self._flags["policy_nan"] = self._flags["monitor_fallback"] = self._flags["monitor_clear"] = False
+        for flag in ("policy_nan", "policy_out_of_range", "monitor_fallback", "monitor_clear"):
+            self._flags[flag] = False
         if not (ego.valid and traffic_ok):
             return None
         t0 = time.perf_counter()
@@ -212,8 +214,10 @@ class Controller:
         obs, self._progress, a0, a1 = self.policy_step(state, self._path_tensor, torch.from_numpy(veh8))
         proposed = (self.scaling.steer_scale * a0, self.scaling.accel_scale * a1 + self.scaling.accel_offset)
         nan = not (math.isfinite(a0) and math.isfinite(a1))
-        self._flags["policy_nan"] = nan
-        self.counts["policy_nan"] += int(nan)
+        out_of_range = not nan and not output_usable(a0, a1)
+        for flag, value in (("policy_nan", nan), ("policy_out_of_range", out_of_range)):
+            self._flags[flag] = value
+            self.counts[flag] += int(value)
         self._flags["route_complete"] = self._progress >= self.path_length - self.config.loop.route_complete_margin
         if self.monitor is not None:
             in_stop = self.sm.state == State.FALLBACK and self.sm.reason == Reason.MONITOR_FALLBACK
@@ -230,7 +234,7 @@ class Controller:
                 if verdict.verdict == FALLBACK:
                     self.brake_steer = verdict.action[0]  # the stop this latches starts on the candidate it chose
         else:
-            action = proposed if not nan else (self.sent.steer, self.config.fallback.decel)
+            action = proposed if not (nan or out_of_range) else (self.sent.steer, self.config.fallback.decel)
             vrec = {"verdict": "off"}
             self.last_verdict = "none"
         self._flags["monitor_fallback"] = self.last_verdict == FALLBACK

@@ -2,12 +2,14 @@
 
 The metadata says what the policy expects (observation layout, version and
 digest), how its action is scaled, its model step, the monitor's alpha and
-m, and where it came from (algorithm, config, metrics, source commit).
-Loading refuses a file whose layout does not match this code's, with an
-error that names the file and the field.
+m, the SHA-256 of the .pt it belongs to, and where it came from (algorithm,
+config, metrics, source commit). Loading refuses a file whose layout,
+scaling or weights do not match, with an error that names the file and the
+field.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import subprocess
@@ -22,7 +24,11 @@ from ..core.action import ActionScaling
 from ..core.observation import OBS_DIM, layout_description
 
 METADATA_FORMAT = 1
-REQUIRED_KEYS = ("format", "name", "observation", "action_scaling", "model_step", "monitor", "algorithm")
+REQUIRED_KEYS = ("format", "name", "observation", "action_scaling", "model_step", "monitor", "algorithm", "weights_sha256")
+# What a passenger car's actuators can be asked for: a scaling beyond these is a broken file, not a policy.
+STEER_SCALE_MAX = 0.6  # rad, front wheel
+ACCEL_RANGE_LIMITS = (-6.0, 3.0)  # m/s^2
+OUTPUT_TOLERANCE = 1e-3  # a tanh-squashed action is in [-1, 1]; beyond it by more than this, the module is broken
 
 
 class PolicyError(ValueError):
@@ -71,7 +77,28 @@ def parse_metadata(meta: dict, where: str) -> PolicyMetadata:
         raise PolicyError(f"{where}: bad action_scaling/model_step/monitor: {exc}") from None
     if not (0.01 <= step <= 1.0 and 0.0 < alpha <= 1.0 and 1 <= m <= 20):
         raise PolicyError(f"{where}: model_step {step}, alpha {alpha} or m {m} out of range")
+    _check_scaling(scaling, where)
     return PolicyMetadata(str(meta["name"]), str(meta["algorithm"]), step, alpha, m, scaling, meta)
+
+
+def _check_scaling(scaling: ActionScaling, where: str) -> None:
+    lo, hi = scaling.accel_range
+    if not 0.0 < scaling.steer_scale <= STEER_SCALE_MAX:
+        raise PolicyError(f"{where}: action_scaling.steer_scale {scaling.steer_scale} must be in (0, {STEER_SCALE_MAX}] rad")
+    if not scaling.accel_scale > 0.0:
+        raise PolicyError(f"{where}: action_scaling.accel_scale {scaling.accel_scale} must be positive")
+    if not (ACCEL_RANGE_LIMITS[0] <= lo and hi <= ACCEL_RANGE_LIMITS[1]):
+        raise PolicyError(f"{where}: action_scaling.accel_scale/accel_offset give [{lo:g}, {hi:g}] m/s^2, "
+                          f"outside [{ACCEL_RANGE_LIMITS[0]:g}, {ACCEL_RANGE_LIMITS[1]:g}]")
+
+
+def weights_digest(pt: Path) -> str:
+    return hashlib.sha256(pt.read_bytes()).hexdigest()
+
+
+def output_usable(a0: float, a1: float) -> bool:
+    """A finite action within the squashed range: anything else means a broken module, never a command."""
+    return all(math.isfinite(v) and abs(v) <= 1.0 + OUTPUT_TOLERANCE for v in (a0, a1))
 
 
 class LoadedPolicy:
@@ -103,6 +130,9 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     if not isinstance(meta, dict):
         raise PolicyError(f"{js}: metadata must be a JSON object")
     metadata = parse_metadata(meta, str(js))
+    if meta["weights_sha256"] != (digest := weights_digest(pt)):
+        raise PolicyError(f"{js}: weights_sha256 is {meta['weights_sha256']!r} but {pt.name} hashes to {digest!r}: "
+                          "the weights are not the ones this metadata describes")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -112,12 +142,16 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     module.eval()
     policy = LoadedPolicy(module, metadata, pt)
     try:
-        for _ in range(3):  # also warms the JIT up, so the first decisions are not slow
-            probe = policy.act(np.zeros(OBS_DIM, dtype=np.float32))
+        with torch.inference_mode():
+            for _ in range(3):  # also warms the JIT up, so the first decisions are not slow
+                out = module(torch.zeros(1, OBS_DIM))
     except Exception as exc:
         raise PolicyError(f"{pt}: the module does not map a [1, {OBS_DIM}] observation to an action: {exc}") from None
-    if not all(math.isfinite(v) for v in probe):
-        raise PolicyError(f"{pt}: the module returns non-finite actions on a zero observation")
+    if not isinstance(out, torch.Tensor) or tuple(out.shape) != (1, 2):
+        shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise PolicyError(f"{pt}: the module returns {shape} for a [1, {OBS_DIM}] observation; an action is [1, 2]")
+    if not output_usable(float(out[0, 0]), float(out[0, 1])):
+        raise PolicyError(f"{pt}: the module returns {out[0].tolist()} on a zero observation; an action is finite and in [-1, 1]")
     return policy
 
 
@@ -133,6 +167,7 @@ def source_commit() -> str:
 def save_policy(module: torch.nn.Module, out: str | Path, *, name: str, algorithm: str, alpha: float, m: int,
                 scaling: ActionScaling, model_step: float = 0.1, config: dict | None = None, metrics: dict | None = None) -> Path:
     """Script `module` and write NAME.pt + NAME.json; returns the .pt path."""
+    _check_scaling(scaling, "save_policy")
     pt, js = _paths(out)
     pt.parent.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
@@ -142,7 +177,7 @@ def save_policy(module: torch.nn.Module, out: str | Path, *, name: str, algorith
     meta = {
         "format": METADATA_FORMAT, "name": name, "algorithm": algorithm, "observation": layout_description(),
         "action_scaling": scaling.to_dict(), "model_step": model_step, "monitor": {"alpha": alpha, "m": m},
-        "config": config or {}, "metrics": metrics or {}, "source_commit": source_commit(),
+        "config": config or {}, "metrics": metrics or {}, "source_commit": source_commit(), "weights_sha256": weights_digest(pt),
     }
     js.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return pt

@@ -58,6 +58,7 @@ class Reason(IntEnum):
     SHUTDOWN = 16
     MONITOR_CLEAR = 17
     NOT_IN_DRIVE = 18
+    POLICY_OUT_OF_RANGE = 19
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,7 @@ class Health:
     brake: bool
     steer_override: bool
     policy_nan: bool = False
+    policy_out_of_range: bool = False  # a finite action outside [-1, 1]: a broken module
     monitor_fallback: bool = False
     deadline_missed: bool = False
     route_complete: bool = False
@@ -116,7 +118,7 @@ class Transition:
 def _stop_cause(h: Health, monitor: bool) -> Reason | None:
     """Why the car must stop, the first that applies; the monitor's cause only where `monitor`."""
     why = h.input_fault()
-    for flag, reason in ((h.policy_nan, Reason.POLICY_NAN), (monitor and h.monitor_fallback, Reason.MONITOR_FALLBACK),
+    for flag, reason in ((h.policy_nan, Reason.POLICY_NAN), (h.policy_out_of_range, Reason.POLICY_OUT_OF_RANGE), (monitor and h.monitor_fallback, Reason.MONITOR_FALLBACK),
                          (h.deadline_missed, Reason.DEADLINE_MISSED), (h.route_complete, Reason.ROUTE_COMPLETE)):
         if why is None and flag:
             why = reason

@@ -21,6 +21,17 @@ import numpy as np
 from ..core.action import STEER_ENVELOPE
 
 LIMITER_ORDER = ("steer_angle", "steer_rate", "accel_range", "jerk", "lateral_accel")
+# The widest limits a config may set: what a passenger car's actuators and its occupants take. A limit is a
+# promise about the wire; one beyond these is a typo, and widening past them needs a code change and a review.
+SPEED_POINT_MAX = 50.0  # m/s
+MAX_STEER = 0.6  # rad, front wheel
+MAX_STEER_RATE = 1.0  # rad/s, front wheel
+MAX_LAT_ACCEL = 5.0  # m/s^2
+ACCEL_MIN_FLOOR = -6.0  # m/s^2
+ACCEL_MAX_CEILING = 3.0  # m/s^2
+MAX_JERK_UP = 10.0  # m/s^3
+MAX_JERK_DOWN = 50.0  # m/s^3
+WHEELBASE_RANGE = (1.5, 5.0)  # m
 
 
 @dataclass(frozen=True)
@@ -40,16 +51,23 @@ class LimiterConfig:
         n = len(self.speed_points)
         if n == 0 or list(self.speed_points) != sorted(self.speed_points):
             raise ValueError("speed_points must be a non-empty increasing list")
-        for name in ("max_steer", "max_steer_rate", "max_lat_accel"):
+        if not (0.0 <= self.speed_points[0] and self.speed_points[-1] <= SPEED_POINT_MAX):
+            raise ValueError(f"speed_points must lie in [0, {SPEED_POINT_MAX:g}] m/s")
+        for name, top in (("max_steer", MAX_STEER), ("max_steer_rate", MAX_STEER_RATE), ("max_lat_accel", MAX_LAT_ACCEL)):
             values = getattr(self, name)
             if len(values) != n:
                 raise ValueError(f"{name} needs {n} values, one per speed point")
-            if min(values) <= 0:
-                raise ValueError(f"{name} values must be positive")
-        if not self.accel_min < 0 < self.accel_max:
-            raise ValueError("need accel_min < 0 < accel_max")
-        if self.max_jerk_up <= 0 or self.max_jerk_down <= 0 or self.wheelbase <= 0:
-            raise ValueError("jerk limits and wheelbase must be positive")
+            if not all(0.0 < v <= top for v in values):
+                raise ValueError(f"{name} values must be in (0, {top:g}], got {list(values)}")
+        if not ACCEL_MIN_FLOOR <= self.accel_min < 0.0:
+            raise ValueError(f"accel_min must be in [{ACCEL_MIN_FLOOR:g}, 0) m/s^2, got {self.accel_min:g}")
+        if not 0.0 < self.accel_max <= ACCEL_MAX_CEILING:
+            raise ValueError(f"accel_max must be in (0, {ACCEL_MAX_CEILING:g}] m/s^2, got {self.accel_max:g}")
+        for name, top in (("max_jerk_up", MAX_JERK_UP), ("max_jerk_down", MAX_JERK_DOWN)):
+            if not 0.0 < getattr(self, name) <= top:
+                raise ValueError(f"{name} must be in (0, {top:g}] m/s^3, got {getattr(self, name):g}")
+        if not WHEELBASE_RANGE[0] <= self.wheelbase <= WHEELBASE_RANGE[1]:
+            raise ValueError(f"wheelbase must be in [{WHEELBASE_RANGE[0]:g}, {WHEELBASE_RANGE[1]:g}] m, got {self.wheelbase:g}")
 
 
 @dataclass(frozen=True)
