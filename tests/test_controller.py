@@ -1,6 +1,7 @@
 """The controller on a python-can virtual bus with an injected clock, against the simulated ECU and the real twin."""
 import dataclasses
 import json
+import math
 import os
 import signal
 import socket
@@ -9,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import msgpack
 import numpy as np
 import pytest
@@ -17,9 +19,12 @@ import torch
 from twin.cases import parse_case
 from twin.session import TwinSession
 from vehicle_ctrl.can.codec import CanCodec
+from vehicle_ctrl.can.tools import check_log
+from vehicle_ctrl.can.tx import GuardedSender, Packer
 from vehicle_ctrl.core.paths import PathTracker, path_index
 from vehicle_ctrl.runtime.config import ControllerConfig, FallbackSection, LoopSection, MonitorSection, RouteSection, load_config
 from vehicle_ctrl.runtime.controller import Controller
+from vehicle_ctrl.runtime.host import ControllerHost
 from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy, weights_digest
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
 from vehicle_ctrl.runtime.replay import format_report, replay
@@ -194,14 +199,19 @@ def test_re_engage_after_fallback_needs_valid_inputs_and_mode_cycle():
         loop.close()
 
 
-def test_ecu_drops_to_manual_when_commands_stop():
+@pytest.mark.parametrize("on_timeout", ["coast", "brake"])
+def test_ecu_drops_to_manual_when_commands_stop_and_coasts_or_brakes_as_configured(on_timeout):
     loop = run_until(make_loop(), 2.0)
+    loop.ecu.config = dataclasses.replace(loop.ecu.config, on_command_timeout=on_timeout)
     try:
         assert loop.ecu.auto_mode
-        for _ in range(30):  # controller silent: only the ECU runs
+        v_before = float(loop.ecu.state[0])
+        for _ in range(150):  # controller silent for 1.5 s: only the ECU runs
             loop.k += 1
             loop._ecu_io(loop.t)
         assert not loop.ecu.auto_mode and loop.ecu.stats.counts["command_timeout"] == 1
+        slowed = v_before - float(loop.ecu.state[0])
+        assert (slowed < 0.5) if on_timeout == "coast" else (slowed > 2.5), (v_before, slowed)
     finally:
         loop.close()
 
@@ -295,11 +305,6 @@ def test_frames_leave_at_their_send_slot_and_late_ticks_count():
 
 
 def test_host_tracks_the_receive_stamp_of_the_newest_ego_frame():
-    import can
-
-    from vehicle_ctrl.can.tx import Packer
-    from vehicle_ctrl.runtime.host import ControllerHost
-
     loop = run_until(make_loop(), 0.2)
     rx = can.Bus(interface="virtual", channel="stamp-test")
     tx = can.Bus(interface="virtual", channel="stamp-test")
@@ -442,6 +447,78 @@ def test_recording_reads_back_complete(tmp_path):
     assert ts == sorted(ts)
     res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(next((tmp_path / "rec").glob("can*.log")))], capture_output=True, text=True)
     assert res.returncode == 0, res.stdout
+
+
+class EchoingLoop(ClosedLoop):
+    """The closed loop on a bus that hands the controller its own frames back, as udp_multicast does."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.ctrl_bus.shutdown()
+        self.ctrl_bus = can.Bus(interface="virtual", channel=self.ecu_bus.channel_id, receive_own_messages=True)
+        self.sender = GuardedSender(self.ctrl_bus, self.codec)
+        self.host = ControllerHost(self.controller, self.ctrl_bus, self.sender, self.recorder)
+
+
+def test_an_echoing_bus_records_each_sent_frame_once_and_the_recording_checks(tmp_path):
+    rec = Recorder(tmp_path / "rec", flush_interval=0.05, new_drive_folder=False)
+    loop = run_until(make_loop(recorder=rec, loop_class=EchoingLoop), 3.0)
+    loop.close()
+    rec.close()
+    assert loop.host.counts["own_echo"] >= 150 and loop.host.counts["foreign_on_tx_id"] == 0
+    frames = list(read_can(tmp_path / "rec"))
+    assert not [f for f in frames if f.is_rx and f.arbitration_id in (0x200, 0x210)]
+    assert check_log(CanCodec(), next((tmp_path / "rec").glob("can*.log")))["ok"]
+    events = list(read_events(tmp_path / "rec"))
+    assert sum(e["rx"] for e in events if e["k"] == "tick") == sum(f.is_rx for f in frames)
+    report = replay(tmp_path / "rec")
+    assert report.match and report.decisions > 20, format_report(report)
+
+
+def test_a_frame_on_our_id_that_we_did_not_send_is_counted_and_recorded():
+    loop = run_until(make_loop(), 0.2)
+    rx = can.Bus(interface="virtual", channel="foreign-test")
+    other = can.Bus(interface="virtual", channel="foreign-test")
+    try:
+        host = ControllerHost(loop.controller, rx, loop.sender, None)
+        frame_id, data = Packer(CanCodec()).pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.3, "ACCEL_CMD": 1.0, "ENABLE": 1})
+        other.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        host.drain_can(loop.t)
+        assert host.counts == {"own_echo": 0, "foreign_on_tx_id": 1} and host.rx_in_tick == 1
+    finally:
+        rx.shutdown()
+        other.shutdown()
+        loop.close()
+
+
+def test_received_frames_are_recorded_at_their_receive_time_on_a_real_bus(tmp_path):
+    loop = run_until(make_loop(), 0.2)
+    rx = can.Bus(interface="virtual", channel="rx-stamp-test")
+    tx = can.Bus(interface="virtual", channel="rx-stamp-test")
+    rec = Recorder(tmp_path / "rec", flush_interval=0.05, new_drive_folder=False)
+    try:
+        host = ControllerHost(loop.controller, rx, loop.sender, rec, wall_clock=True)
+        frame_id, data = Packer(CanCodec()).pack("EGO_MOTION", {"VX": 5.0})
+        sent = time.monotonic()
+        tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        time.sleep(0.05)
+        host.drain_can(time.monotonic())  # the tick comes 50 ms after the frame
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+        loop.close()
+        rec.close()
+    (frame,) = [f for f in read_can(tmp_path / "rec") if f.is_rx]
+    assert abs(frame.timestamp - sent) < 0.02
+
+
+def test_non_finite_numbers_are_recorded_as_null_in_strict_json(tmp_path):
+    rec = Recorder(tmp_path / "rec", flush_interval=0.05, new_drive_folder=False)
+    rec.event("decision", 1.0, traffic_age_ms=math.inf, policy_action=[math.nan, 0.5], nested={"x": -math.inf})
+    rec.close()
+    (line,) = (tmp_path / "rec" / "events-0000.jsonl").read_text().splitlines()
+    record = json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))
+    assert record == {"k": "decision", "t": 1.0, "traffic_age_ms": None, "policy_action": [None, 0.5], "nested": {"x": None}}
 
 
 def test_sd_notify_over_a_real_unix_datagram_socket(tmp_path):
@@ -611,6 +688,49 @@ def test_unusable_policy_is_a_fault_exit(tmp_path):
                          capture_output=True, text=True, timeout=60, cwd=REPO)
     assert res.returncode == 1
     assert "policy unusable" in res.stderr and "missing.pt" in res.stderr
+
+
+def test_a_recording_folder_that_cannot_be_made_is_a_message_not_a_traceback(tmp_path):
+    (tmp_path / "a_file").write_text("")
+    cfg = _service_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace(str(tmp_path / "rec"), str(tmp_path / "a_file" / "rec")))
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)], capture_output=True, text=True,
+                         timeout=60, cwd=REPO)
+    assert res.returncode == 1
+    assert "cannot start" in res.stdout and "a_file" in res.stdout and "Traceback" not in res.stderr
+
+
+def test_a_malformed_endpoint_stops_start_up_naming_the_key(tmp_path):
+    cfg = _service_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace('traffic_endpoint = "tcp://127.0.0.1:1"', 'traffic_endpoint = "tcp//127.0.0.1:99999"'))
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)], capture_output=True, text=True,
+                         timeout=60, cwd=REPO)
+    assert res.returncode == 2 and "twin: traffic_endpoint: 'tcp//127.0.0.1:99999' is not a ZeroMQ endpoint" in res.stdout
+    assert "Traceback" not in res.stderr
+
+
+def test_the_watchdogs_sigabrt_ends_in_inactive_frames_in_the_state_directory(tmp_path):
+    cfg = _service_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace(f'folder = "{tmp_path / "rec"}"', 'folder = "recordings"'))
+    state = tmp_path / "state"
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=os.environ | {"STATE_DIRECTORY": str(state)})
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list(state.glob("recordings/*/events-0000.jsonl")):
+            time.sleep(0.2)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGABRT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    stopped = [json.loads(line) for line in err.splitlines() if line.startswith("{") and '"stopped"' in line]
+    assert stopped and stopped[0]["reason"] == "SIGABRT"
+    (drive,) = state.glob("recordings/*")
+    tx = [f for f in read_can(drive) if not f.is_rx and f.arbitration_id == 0x200]
+    assert CanCodec().unpack(0x200, bytes(tx[-1].data))[1]["ENABLE"] == 0
 
 
 def test_systemd_units_verify(tmp_path):

@@ -20,6 +20,7 @@ import zmq
 from vehicle_ctrl.signals import StopFlag
 from vehicle_ctrl.tomlconfig import ConfigError, load
 from vehicle_ctrl.twin_link import schema
+from vehicle_ctrl.twin_link.endpoint import check_endpoint
 
 from .cases import CaseError, load_case
 from .session import SessionConfig, TwinSession
@@ -52,6 +53,8 @@ class TwinSection:
             raise ValueError("step must be 0.1 s (the SUMO step the networks and policies use)")
         if self.light not in ("green", "cycle"):
             raise ValueError(f"light must be 'green' or 'cycle', got {self.light!r}")
+        for key in ("traffic_endpoint", "ego_endpoint", "lockstep_endpoint"):
+            check_endpoint(getattr(self, key), key)
         self.world_config()  # the world's own checks (queue_keep_m) at load time, with the file named
 
     def world_config(self) -> WorldConfig:

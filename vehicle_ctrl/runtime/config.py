@@ -7,6 +7,7 @@ from ..core.geometry import MOVEMENTS
 from ..safety import MONITOR_BACKENDS
 from ..safety.limiter import LimiterConfig
 from ..tomlconfig import load
+from ..twin_link.endpoint import check_endpoint
 
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
 POLICY_BACKENDS = ("torchscript", "compile")
@@ -35,6 +36,8 @@ class TwinSection:
     def __post_init__(self) -> None:
         if not 0.05 <= self.traffic_timeout <= 5.0:
             raise ValueError(f"traffic_timeout must be in [0.05, 5] s, got {self.traffic_timeout}")
+        for key in ("traffic_endpoint", "ego_endpoint"):
+            check_endpoint(getattr(self, key), key)
 
 
 @dataclass(frozen=True)
@@ -108,7 +111,7 @@ class LoopSection:
 @dataclass(frozen=True)
 class RecordingSection:
     enabled: bool = True
-    folder: str = "recordings"
+    folder: str = "recordings"  # relative: under $STATE_DIRECTORY when systemd sets it (StateDirectory=), else the working directory
     max_bytes: int = 50_000_000  # per file before rotation
     flush_interval: float = 0.2  # s: a crash loses at most this much
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 
 import can
 
@@ -20,13 +21,15 @@ from .state_machine import Reason
 log = logging.getLogger("vehicle_ctrl.run")
 BUS_GONE_AFTER = 0.5  # s of continuous bus errors before FAULT
 MAX_RX_PER_TICK = 500
+ECHO_WINDOW = 16  # sent frames remembered to recognise their echo (a bus that loops our frames back: udp_multicast)
 
 
 class ControllerHost:
     def __init__(self, controller: Controller, bus: can.BusABC, sender: GuardedSender, recorder: Recorder | None,
                  wall_clock: bool = False) -> None:
         """`wall_clock`: the bus stamps frames on the wall clock (a real bus), so the age of the newest
-        ego frame (its receive stamp to the decision) can be measured and recorded with each tick."""
+        ego frame (its receive stamp to the decision) can be measured and recorded with each tick, and
+        a received frame is recorded at its receive time (on the recording's monotonic clock)."""
         self.controller = controller
         self.bus = bus
         self.sender = sender
@@ -36,8 +39,22 @@ class ControllerHost:
         self.slot_misses = 0  # ticks whose frames were ready only after their send slot
         self.newest_ego_stamp: float | None = None  # the bus's receive stamp of the newest ego frame
         self._ego_ids = set(controller.reader.parser.states)
+        self._sent: deque[tuple[int, bytes]] = deque(maxlen=ECHO_WINDOW)
+        self.rx_in_tick = 0  # frames handed to the controller since the last tick record (a replay feeds the same)
+        self.counts = {"own_echo": 0, "foreign_on_tx_id": 0}
+
+    def _is_echo(self, msg: can.Message, data: bytes) -> bool:
+        """Our own frame coming back; a frame on one of our ids that we did not send is another node's, and counted."""
+        if msg.arbitration_id not in self.sender.guard.allowed_ids or msg.is_extended_id:
+            return False
+        if (msg.arbitration_id, data) in self._sent:
+            self.counts["own_echo"] += 1
+            return True
+        self.counts["foreign_on_tx_id"] += 1
+        return False
 
     def drain_can(self, now: float) -> None:
+        wall_offset = time.time() - time.monotonic()
         for _ in range(MAX_RX_PER_TICK):
             try:
                 msg = self.bus.recv(0.0)
@@ -48,14 +65,18 @@ class ControllerHost:
             if msg is None:
                 break
             data = bytes(msg.data)
+            if self._is_echo(msg, data):
+                continue
             classic = not (msg.is_error_frame or msg.is_extended_id or msg.is_fd)
             if classic:
                 self.sender.guard.observe(msg.arbitration_id, data)
             if msg.arbitration_id in self._ego_ids and classic:
                 self.newest_ego_stamp = max(self.newest_ego_stamp or msg.timestamp, msg.timestamp)
             self.controller.on_can(now, msg.arbitration_id, data, msg.is_error_frame, msg.is_extended_id, msg.is_fd)
+            self.rx_in_tick += 1
             if self.recorder:
-                self.recorder.frame(now, msg.arbitration_id, data, True, msg.is_error_frame)
+                stamp = msg.timestamp - wall_offset if self.wall_clock else now
+                self.recorder.frame(min(stamp, now), msg.arbitration_id, data, True, msg.is_error_frame)
         else:
             event(log, "rx backlog: more frames than one tick drains", logging.WARNING)
         self.error_since["rx"] = None
@@ -93,14 +114,17 @@ class ControllerHost:
         errors_before = self.sender.stats["send_error"]
         for name, values in out.frames:
             msg = self.sender.send(name, values, now)
-            if msg is not None and self.recorder:
-                self.recorder.frame(now, msg.arbitration_id, bytes(msg.data), False)
+            if msg is not None:
+                self._sent.append((msg.arbitration_id, bytes(msg.data)))
+                if self.recorder:
+                    self.recorder.frame(now, msg.arbitration_id, bytes(msg.data), False)
         failed = self.sender.stats["send_error"] > errors_before
         self.error_since["tx"] = (self.error_since["tx"] or now) if failed else None
         if self.recorder:
             if out.frames:
                 extra = {"ego_frame_age_ms": round(ego_age * 1000.0, 3)} if ego_age is not None else {}
-                self.recorder.event(kind, now, lag=lag, **extra)
+                self.recorder.event(kind, now, lag=lag, rx=self.rx_in_tick, **extra)
+                self.rx_in_tick = 0
             if out.decision is not None:
                 self.recorder.event("decision", now, **out.decision)
         if out.transition is not None:
@@ -112,4 +136,5 @@ class ControllerHost:
     def stop_record(self, now: float, **extra) -> None:
         if self.recorder:
             self.recorder.event("stop", now, counts=self.controller.counts, slot_misses=self.slot_misses, tx=dict(self.sender.stats),
+                                rx=dict(self.counts),
                                 rx_errors=dict(self.controller.reader.parser.errors), **extra)

@@ -2,15 +2,20 @@
 
 A drive folder holds `can.log` (python-can's SizedRotatingLogger: candump -L
 format with R/T direction, read by can.LogReader and can-utils; rotated
-files are `can_<time>_#NNN.log`) and `events-NNNN.jsonl` (one record per
-line: meta, tick, traffic, decision, transition, stop). Every timestamp is
-the controller's monotonic clock. Writing happens on a separate thread fed
-by a queue, so the control loop never waits on the disk; the writer
-flushes every `flush_interval`, so a crash loses at most that much.
+files are `can_<time>_#NNN.log`) and `events-NNNN.jsonl` (one strict JSON
+record per line, a number that is not finite as null: meta, tick, traffic,
+decision, transition, stop). Every timestamp is the controller's monotonic
+clock; the meta record keeps the wall-clock time of the start. A received
+frame is stamped with its receive time where the bus gives one (a real
+bus); each tick record counts the frames the controller took for it.
+Writing happens on a separate thread fed by a queue, so the control loop
+never waits on the disk; the writer flushes every `flush_interval`, so a
+crash loses at most that much.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import re
@@ -24,6 +29,25 @@ import can
 _STOP = object()
 
 
+def _finite(obj):
+    """The record with every NaN or infinity made null: JSON has no such numbers, and every reader must take the file."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def to_json(record: dict) -> str:
+    """One strict JSON line (non-finite numbers as null)."""
+    try:
+        return json.dumps(record, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        return json.dumps(_finite(record), separators=(",", ":"), allow_nan=False)
+
+
 class _JsonlRotator:
     def __init__(self, folder: Path, max_bytes: int) -> None:
         self.folder, self.max_bytes, self.index = folder, max_bytes, 0
@@ -33,7 +57,7 @@ class _JsonlRotator:
         return open(self.folder / f"events-{self.index:04d}.jsonl", "w", encoding="utf-8")
 
     def write(self, record: dict) -> None:
-        self.file.write(json.dumps(record, separators=(",", ":"), allow_nan=True) + "\n")
+        self.file.write(to_json(record) + "\n")
         if self.file.tell() >= self.max_bytes:
             self.file.close()
             self.index += 1

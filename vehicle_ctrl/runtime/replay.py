@@ -21,7 +21,7 @@ from ..tomlconfig import from_dict
 from ..twin_link import schema
 from .controller import Controller
 from .policy import LoadedPolicy, load_policy
-from .recorder import find_recording, read_can, read_events
+from .recorder import find_recording, read_can, read_events, to_json
 
 IGNORED = {"compute_ms", "elapsed_ms", "ego_age_ms", "traffic_age_ms"}  # timing (the CAN log keeps microseconds): not compared
 TOLERANCE = 1e-7  # relative, with the same absolute floor (openpilot's NUMPY_TOLERANCE)
@@ -89,6 +89,32 @@ def _load(folder: Path):
     return path, events, frames
 
 
+def _input_stream(events: list[dict], frames: list) -> list[tuple[float, int, float, tuple[str, object]]]:
+    """(time, order, index, (kind, item)) of every input and tick, in the order the controller took them.
+
+    A tick record says how many received frames the controller took since
+    the one before (`rx`): those frames go to it at that tick's time, as they
+    did on the car, whatever their receive stamps. A recording without the
+    counts (older ones) is ordered by stamps, which were the tick's time then:
+    a frame is put 2 us early so that it lands before the tick that took it
+    (the CAN log keeps rounded microseconds, the events full precision).
+    Traffic comes before the tick at an equal time. A "can" item is
+    (the time the controller took it, the frame).
+    """
+    ticks = [(i, e) for i, e in enumerate(events) if e["k"] == "tick"]
+    stream = [(e["t"], 0 if e["k"] == "traffic" else 1, float(i), (e["k"], e)) for i, e in enumerate(events)
+              if e["k"] in ("traffic", "tick")]
+    if ticks and all("rx" in e for _, e in ticks):
+        taken = iter(frames)
+        for i, e in ticks:
+            batch = [m for m in (next(taken, None) for _ in range(e["rx"])) if m is not None]
+            stream += [(e["t"], 0, i - 1 + (k + 1) / (len(batch) + 1), ("can", (e["t"], m))) for k, m in enumerate(batch)]
+    else:
+        stream += [(m.timestamp - 2e-6, 0, float(i - len(frames)), ("can", (m.timestamp, m))) for i, m in enumerate(frames)]
+    stream.sort(key=lambda x: (x[0], x[1], x[2]))
+    return stream
+
+
 def replay(recording: str | Path, policy_path: str | Path | None = None) -> ReplayReport:
     path, events, frames = _load(Path(recording))
     meta = events[0]
@@ -99,13 +125,7 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
     policy: LoadedPolicy = load_policy(policy_path or meta["policy"])
     controller = Controller(config, policy, CanCodec())
     report = ReplayReport(policy=policy.metadata.name, recorded_policy=meta.get("policy_metadata", {}).get("name", "?"))
-    # Inputs before ticks at equal times, in recorded order otherwise. The CAN log keeps
-    # microseconds (rounded), the events full precision: a frame is put 2 us early so it
-    # always lands before the tick that took it (ticks are 20 ms apart).
-    stream = [(m.timestamp - 2e-6, 0, i, ("can", m)) for i, m in enumerate(frames)]
-    stream += [(e["t"], 0 if e["k"] == "traffic" else 1, len(frames) + i, (e["k"], e)) for i, e in enumerate(events)
-               if e["k"] in ("traffic", "tick")]
-    stream.sort(key=lambda x: (x[0], x[1], x[2]))
+    stream = _input_stream(events, frames)
     recorded_decisions = [e for e in events if e["k"] == "decision"]
     truncated = events[-1]["k"] != "stop"  # a crash (SIGKILL) may cut the recording between a tick and its decision
     recorded_transitions = [(round(e["t"], 6), e["to"], e["reason"]) for e in events if e["k"] == "transition"]
@@ -113,8 +133,8 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
     di = 0
     for t, _, _, (kind, item) in stream:
         if kind == "can":
-            controller.on_can(item.timestamp, item.arbitration_id, bytes(item.data), item.is_error_frame, item.is_extended_id,
-                              item.is_fd)
+            at, m = item
+            controller.on_can(at, m.arbitration_id, bytes(m.data), m.is_error_frame, m.is_extended_id, m.is_fd)
         elif kind == "traffic":
             try:
                 controller.on_traffic(schema.decode_traffic(msgpack.packb(item["msg"])), t)
@@ -135,7 +155,7 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
                 if rec_body is None:
                     diffs.append(("decision", None, "extra"))
                 else:
-                    _diff(rec_body, json.loads(json.dumps(out.decision)), "decision", diffs)
+                    _diff(rec_body, json.loads(to_json(out.decision)), "decision", diffs)
                 if diffs:
                     report.mismatched_decisions += 1
                     for p, _, _ in diffs:

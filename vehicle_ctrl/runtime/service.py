@@ -5,15 +5,18 @@ the newest twin message, `Controller.tick`, send frames through the tx
 guard, publish the ego pose, ping the watchdog only when healthy. Logging
 and recording go through queues to their own threads.
 
-Exit codes: 0 after SIGTERM (inactive frames sent, recording flushed);
-1 on FAULT (bus gone, policy unusable: inactive frames first when the bus
-is up) so systemd restarts the service; 2 on a bad configuration.
+Exit codes: 0 after SIGTERM, SIGINT or SIGABRT (inactive frames sent,
+recording flushed); 1 on FAULT or an OS error at start-up (bus gone, policy
+unusable, recording folder not writable: inactive frames first when the bus
+is up) so systemd restarts the service; 2 on a bad configuration. Every
+exit logs its reason.
 """
 from __future__ import annotations
 
 import dataclasses
 import gc
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -48,6 +51,13 @@ def resolve(path: str) -> Path:
     return p if p.is_absolute() or p.exists() or p.with_suffix(".pt").exists() else PROJECT_ROOT / p
 
 
+def recording_folder(folder: str) -> Path:
+    """A relative folder under systemd's StateDirectory= when it is set (the unit makes the rest read-only), else the working directory."""
+    p = Path(folder)
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    return p if p.is_absolute() or not state else Path(state) / p
+
+
 def open_bus(cfg: ControllerConfig) -> can.BusABC:
     kwargs = {"receive_own_messages": False} if cfg.can.interface == "virtual" else {}
     return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kwargs)
@@ -77,7 +87,7 @@ class Service:
         self.sub = TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx)
         self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx)
         now = time.monotonic()
-        self.recorder = Recorder(resolve(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
+        self.recorder = Recorder(recording_folder(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
         self.host = ControllerHost(self.controller, bus, self.sender, self.recorder, wall_clock=True)
         self.ready = False
         self.last_watchdog = 0.0
@@ -180,12 +190,14 @@ def run(config_path: str | None) -> int:
             return 1
         try:
             service = Service(cfg, policy, codec, bus)
-        except ConfigError as exc:  # the config does not fit this policy
-            event(log, f"configuration error: {exc}", logging.ERROR)
-            print(f"vehicle-ctrl run: {exc}", flush=True)
+        except (ConfigError, OSError, zmq.ZMQError) as exc:  # the config does not fit this policy; a folder or port refused
+            config_error = isinstance(exc, ConfigError)
+            what = "configuration error" if config_error else "cannot start"
+            event(log, f"{what}: {exc}", logging.ERROR)
+            print(f"vehicle-ctrl run: {what}: {exc}", flush=True)
             sender = GuardedSender(bus, codec)
             send_inactive(lambda f, now: sender.send(*f, now))
-            return 2
+            return 2 if config_error else 1
         problems = configure_process(cfg.loop.sched_fifo_priority, cfg.loop.cpu_affinity, cfg.loop.gc_freeze)
         for p in problems:
             event(log, f"real-time set-up not applied: {p}", logging.WARNING)
@@ -194,12 +206,13 @@ def run(config_path: str | None) -> int:
               recording=str(service.recorder.path) if service.recorder else None,
               policy_backend=service.controller.policy_backend, monitor_backend=monitor.backend if monitor else "off")
         stop = StopFlag()
-        code = 1
+        code, why = 1, "exception"
         try:
             code = service.loop(stop)
+            why = stop.signal_name or f"FAULT ({service.controller.sm.reason.name})"
         finally:
             service.close()
-            event(log, "stopped", code=code, counts=service.controller.counts)
+            event(log, "stopped", code=code, reason=why, counts=service.controller.counts)
         return code
     finally:
         bus.shutdown()

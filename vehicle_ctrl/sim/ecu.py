@@ -12,7 +12,10 @@ The gateway drops to manual when valid command frames stop for more than
 `command_timeout`, and on a brake press or steering override; scripted
 driver actions and fault injection come from the configuration.
 In manual the car coasts (or brakes at `manual_brake` while the pedal is
-pressed) and the wheel returns to straight.
+pressed) and the wheel returns to straight. What a gateway does when the
+commands stop differs between cars: `on_command_timeout = "coast"` hands
+the car to the driver rolling, `"brake"` also brakes at `timeout_brake`
+to a standstill (until the driver switches autonomy on again or brakes).
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ from ..can.parser import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, GEAR_DRIVE, MessageS
 from ..core import dynamics
 from ..core.paths import get_path
 
+COMMAND_TIMEOUT_ACTIONS = ("coast", "brake")
 DRIVER_ACTIONS = ("mode_on", "mode_off", "brake_on", "brake_off", "steer_on", "steer_off", "gear_neutral", "gear_drive")
 FAULT_KINDS = ("drop", "freeze_counter", "corrupt_checksum", "silence", "error_frames")
 ECU_MESSAGES = ("EGO_MOTION", "EGO_POSE", "VEHICLE_STATUS")
@@ -84,6 +88,8 @@ class EcuConfig:
     transport_delay: float = 0.04  # s
     command_timeout: float = 0.1  # s without a valid command frame -> manual
     manual_brake: float = -3.0  # m/s^2 while the brake pedal is pressed in manual
+    on_command_timeout: str = "coast"  # coast | brake: what the gateway does when valid commands stop
+    timeout_brake: float = -3.0  # m/s^2 with on_command_timeout = "brake"
     noise_position: float = 0.0  # m, std
     noise_speed: float = 0.0  # m/s
     noise_heading: float = 0.0  # rad
@@ -97,6 +103,10 @@ class EcuConfig:
             raise ValueError(f"params must be one of {', '.join(dynamics.PARAMETER_SETS)}")
         if min(self.steer_rate_max, self.steer_tau, self.accel_tau, self.command_timeout) <= 0 or self.transport_delay < 0:
             raise ValueError("actuator constants and command_timeout must be positive")
+        if self.on_command_timeout not in COMMAND_TIMEOUT_ACTIONS:
+            raise ValueError(f"on_command_timeout must be coast or brake, got {self.on_command_timeout!r}")
+        if not -6.0 <= self.timeout_brake < 0.0:
+            raise ValueError(f"timeout_brake must be in [-6, 0) m/s^2, got {self.timeout_brake}")
 
 
 @dataclass
@@ -133,6 +143,7 @@ class SimulatedVehicle:
         self.cmd_applied = (0.0, 0.0, False)
         self.last_valid_cmd_t: float | None = None
         self.mode_switch = config.auto_mode_at_start
+        self.timeout_braking = False  # braking after a command timeout (on_command_timeout = "brake")
         self.brake = False
         self.steer_override = False
         self.gear = GEAR_DRIVE
@@ -196,6 +207,9 @@ class SimulatedVehicle:
         if self.mode_switch and not fresh and self.auto_mode:
             self.stats.counts["command_timeout"] += 1
             self.mode_switch = False  # drops to manual; the driver must switch on again
+            self.timeout_braking = self.config.on_command_timeout == "brake"
+        if self.mode_switch or self.brake:
+            self.timeout_braking = False  # the driver has taken over
         self.auto_mode = self.mode_switch and fresh and not self.brake and not self.steer_override
         while self.cmd_queue and self.cmd_queue[0][0] <= t:
             _, s, a, e = self.cmd_queue.popleft()
@@ -207,7 +221,7 @@ class SimulatedVehicle:
         if active:
             steer_target, accel_target = self.cmd_applied[0], self.cmd_applied[1]
         else:
-            steer_target, accel_target = 0.0, (c.manual_brake if self.brake else 0.0)
+            steer_target, accel_target = 0.0, (c.manual_brake if self.brake else c.timeout_brake if self.timeout_braking else 0.0)
         lagged = self.act.steer + (steer_target - self.act.steer) * min(dt / c.steer_tau, 1.0)
         max_step = c.steer_rate_max * dt
         self.act.steer = min(max(lagged, self.act.steer - max_step), self.act.steer + max_step)
