@@ -20,7 +20,8 @@ import zmq
 from vehicle_ctrl.signals import StopFlag
 from vehicle_ctrl.tomlconfig import ConfigError, load
 from vehicle_ctrl.twin_link import schema
-from vehicle_ctrl.twin_link.endpoint import check_endpoint
+from vehicle_ctrl.twin_link.curve import CurveKeyError, ServerKeys
+from vehicle_ctrl.twin_link.endpoint import check_endpoint, is_loopback
 
 from .cases import CaseError, load_case
 from .session import SessionConfig, TwinSession
@@ -45,6 +46,7 @@ class TwinSection:
     light: str = "green"
     queue_keep_m: float = 50.0  # held green: stopped vehicles on the red approaches beyond this are removed (0: never)
     max_steps: int = 0  # 0: run until stopped
+    curve_keys: str = ""  # folder from `vehicle-ctrl keys`: CURVE on the link (required off loopback); empty: off
 
     def __post_init__(self) -> None:
         if self.mode not in ("realtime", "lockstep"):
@@ -55,6 +57,9 @@ class TwinSection:
             raise ValueError(f"light must be 'green' or 'cycle', got {self.light!r}")
         for key in ("traffic_endpoint", "ego_endpoint", "lockstep_endpoint"):
             check_endpoint(getattr(self, key), key)
+        endpoints = (self.lockstep_endpoint,) if self.mode == "lockstep" else (self.traffic_endpoint, self.ego_endpoint)
+        if not self.curve_keys and not all(is_loopback(e) for e in endpoints):
+            raise ValueError("an endpoint bound off loopback needs curve_keys (a folder made by `vehicle-ctrl keys`)")
         self.world_config()  # the world's own checks (queue_keep_m) at load time, with the file named
 
     def world_config(self) -> WorldConfig:
@@ -72,14 +77,23 @@ def make_session(cfg: TwinSection) -> TwinSession:
     return TwinSession(SessionConfig(ego_timeout=cfg.ego_timeout, seed=cfg.seed, world=cfg.world_config()), case)
 
 
-def run_realtime(cfg: TwinSection, session: TwinSession, stop: StopFlag) -> None:
+def _socket(ctx: zmq.Context, kind: int, keys: ServerKeys | None) -> zmq.Socket:
+    sock = ctx.socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)
+    if keys is not None:
+        keys.apply(sock)
+    return sock
+
+
+def run_realtime(cfg: TwinSection, session: TwinSession, stop: StopFlag, keys: ServerKeys | None = None) -> None:
     ctx = zmq.Context.instance()
-    pub = ctx.socket(zmq.PUB)
+    pub = _socket(ctx, zmq.PUB, keys)
     pub.setsockopt(zmq.SNDHWM, 10)
     pub.bind(cfg.traffic_endpoint)
-    sub = ctx.socket(zmq.SUB)
+    sub = _socket(ctx, zmq.SUB, keys)
     sub.setsockopt(zmq.SUBSCRIBE, b"")
     sub.setsockopt(zmq.RCVHWM, 100)
+    sub.setsockopt(zmq.MAXMSGSIZE, schema.MAX_EGO_BYTES)
     sub.bind(cfg.ego_endpoint)
     poller = zmq.Poller()
     poller.register(sub, zmq.POLLIN)
@@ -107,9 +121,10 @@ def run_realtime(cfg: TwinSection, session: TwinSession, stop: StopFlag) -> None
     sub.close(0)
 
 
-def run_lockstep(cfg: TwinSection, session: TwinSession, stop: StopFlag) -> None:
+def run_lockstep(cfg: TwinSection, session: TwinSession, stop: StopFlag, keys: ServerKeys | None = None) -> None:
     ctx = zmq.Context.instance()
-    rep = ctx.socket(zmq.REP)
+    rep = _socket(ctx, zmq.REP, keys)
+    rep.setsockopt(zmq.MAXMSGSIZE, schema.MAX_EGO_BYTES)
     rep.bind(cfg.lockstep_endpoint)
     log.info("lockstep: serving steps on %s", cfg.lockstep_endpoint)
     steps = 0
@@ -142,16 +157,18 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load(TwinConfig, args.config).twin
         overrides = {k: v for k, v in (("case", args.case), ("mode", args.mode), ("seed", args.seed), ("max_steps", args.max_steps)) if v is not None}
         cfg = replace(cfg, **overrides)
+        keys = ServerKeys.load(cfg.curve_keys) if cfg.curve_keys else None
         session = make_session(cfg)
-    except (ConfigError, CaseError, ValueError) as exc:
+    except (ConfigError, CaseError, CurveKeyError, ValueError) as exc:
         print(f"vehicle-twin: {exc}", file=sys.stderr)
         return 2
     except SumoError as exc:
         print(f"vehicle-twin: {exc}", file=sys.stderr)
         return 3
     stop = StopFlag()
+    auth = keys.start_authenticator(zmq.Context.instance()) if keys else None
     try:
-        (run_lockstep if cfg.mode == "lockstep" else run_realtime)(cfg, session, stop)
+        (run_lockstep if cfg.mode == "lockstep" else run_realtime)(cfg, session, stop, keys)
     except SumoError as exc:
         print(f"vehicle-twin: {exc}", file=sys.stderr)
         return 3
@@ -161,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         log.info("stopping: %s", dict(session.counts))
         session.close()
+        if auth is not None:
+            auth.stop()
     return 0
 
 

@@ -58,6 +58,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         listener.stop()
 
 
+def _cmd_keys(args: argparse.Namespace) -> int:
+    from .twin_link.curve import make_keys
+
+    folder = make_keys(args.out)
+    print(f"CURVE keys in {folder}: the twin needs twin.key_secret and clients/; the car controller.key_secret and twin.key")
+    return 0
+
+
 def _cmd_ecu_sim(args: argparse.Namespace) -> int:
     from .sim.ecu_service import run
 
@@ -256,6 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--prepare", action="store_true",
                      help="build what this config caches (the compiled monitor and policy step) and exit, without the bus: run once after an install")
     run.set_defaults(func=_cmd_run)
+    keys = sub.add_parser("keys", help="make the CURVE key pairs of the twin link ([twin] curve_keys of both configs)")
+    keys.add_argument("out", help="folder to write the keys into (created)")
+    keys.set_defaults(func=_cmd_keys)
     ecu = sub.add_parser("ecu-sim", help="simulated vehicle ECU on a CAN bus (HIL)")
     ecu.add_argument("--config", help="TOML config (see systemd/ecu-sim.toml)")
     ecu.add_argument("--fault", action="append", default=[], metavar="KIND:MESSAGE:START:END",

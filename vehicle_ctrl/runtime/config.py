@@ -7,7 +7,7 @@ from ..core.geometry import MOVEMENTS
 from ..safety import MONITOR_BACKENDS
 from ..safety.limiter import LimiterConfig
 from ..tomlconfig import load
-from ..twin_link.endpoint import check_endpoint
+from ..twin_link.endpoint import check_endpoint, is_loopback
 
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
 POLICY_BACKENDS = ("torchscript", "compile")
@@ -32,12 +32,15 @@ class TwinSection:
     traffic_endpoint: str = "tcp://127.0.0.1:5555"
     ego_endpoint: str = "tcp://127.0.0.1:5556"
     traffic_timeout: float = 0.3  # s: 3 twin steps without a message -> stale
+    curve_keys: str = ""  # folder from `vehicle-ctrl keys`: CURVE on the link (required off loopback); empty: off
 
     def __post_init__(self) -> None:
         if not 0.05 <= self.traffic_timeout <= 5.0:
             raise ValueError(f"traffic_timeout must be in [0.05, 5] s, got {self.traffic_timeout}")
         for key in ("traffic_endpoint", "ego_endpoint"):
             check_endpoint(getattr(self, key), key)
+        if not self.curve_keys and not all(is_loopback(e) for e in (self.traffic_endpoint, self.ego_endpoint)):
+            raise ValueError("an endpoint off this host needs curve_keys (a folder made by `vehicle-ctrl keys`)")
 
 
 @dataclass(frozen=True)

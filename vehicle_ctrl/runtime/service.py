@@ -2,8 +2,9 @@
 
 One thread runs the loop on an absolute 50 Hz schedule: drain CAN rx, take
 the newest twin message, `Controller.tick`, send frames through the tx
-guard, publish the ego pose, ping the watchdog only when healthy. Logging
-and recording go through queues to their own threads.
+guard, publish the ego pose, ping the watchdog only when healthy. Twin
+messages are received and decoded on their own thread (`TrafficReceiver`);
+logging and recording go through queues to their own threads.
 
 Exit codes: 0 after SIGTERM, SIGINT or SIGABRT (inactive frames sent,
 recording flushed); 1 on FAULT or an OS error at start-up (bus gone, policy
@@ -21,7 +22,6 @@ import time
 from pathlib import Path
 
 import can
-import msgpack
 import torch
 import zmq
 
@@ -31,7 +31,8 @@ from ..can.tx import GuardedSender
 from ..logs import event
 from ..signals import StopFlag
 from ..tomlconfig import ConfigError
-from ..twin_link.client import EgoPublisher, TrafficSubscriber
+from ..twin_link.client import EgoPublisher, TrafficReceiver, TrafficSubscriber
+from ..twin_link.curve import ClientKeys, CurveKeyError
 from .config import ControllerConfig, load_config
 from .controller import Controller, TickOutput
 from .host import ControllerHost
@@ -84,8 +85,9 @@ class Service:
         self.controller = Controller(cfg, policy, codec, on_build=lambda: self.notifier.extend_timeout(BUILD_TIMEOUT_S, build_status))
         self.sender = GuardedSender(bus, codec)
         self.ctx = zmq.Context()
-        self.sub = TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx)
-        self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx)
+        curve = ClientKeys.load(resolve(cfg.twin.curve_keys)) if cfg.twin.curve_keys else None
+        self.rx = TrafficReceiver(TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx, curve=curve))
+        self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx, curve=curve)
         now = time.monotonic()
         self.recorder = Recorder(recording_folder(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
         self.host = ControllerHost(self.controller, bus, self.sender, self.recorder, wall_clock=True)
@@ -106,9 +108,9 @@ class Service:
             lag = rk.keep_time()
             now = time.monotonic()
             self.host.drain_can(now)
-            traffic = self.sub.poll()
-            if traffic is not None:
-                self.host.take_traffic(traffic, msgpack.unpackb(self.sub.last_raw, raw=False), now)
+            taken = self.rx.take()
+            if taken is not None:
+                self.host.take_traffic(*taken, now)
             slot = now + self.cfg.loop.send_offset if self.cfg.loop.send_offset > 0 else None
             out = self.host.step(now, lag, slot)
             if out.ego_pose is not None:
@@ -138,10 +140,10 @@ class Service:
     def close(self) -> None:
         self.notifier.stopping()
         send_inactive(lambda f, now: self.host.emit(now, 0.0, TickOutput(frames=[f]), kind="close"), self.controller.inactive_frame)
-        self.host.stop_record(time.monotonic(), twin=dict(self.sub.counts))
+        self.host.stop_record(time.monotonic(), twin=dict(self.rx.counts))
         if self.recorder:
             self.recorder.close()
-        self.sub.close()
+        self.rx.close()
         self.pub.close()
         self.ctx.term()
 
@@ -190,8 +192,8 @@ def run(config_path: str | None) -> int:
             return 1
         try:
             service = Service(cfg, policy, codec, bus)
-        except (ConfigError, OSError, zmq.ZMQError) as exc:  # the config does not fit this policy; a folder or port refused
-            config_error = isinstance(exc, ConfigError)
+        except (ConfigError, CurveKeyError, OSError, zmq.ZMQError) as exc:  # config or keys unfit; a folder or port refused
+            config_error = isinstance(exc, (ConfigError, CurveKeyError))
             what = "configuration error" if config_error else "cannot start"
             event(log, f"{what}: {exc}", logging.ERROR)
             print(f"vehicle-ctrl run: {what}: {exc}", flush=True)

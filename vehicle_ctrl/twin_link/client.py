@@ -1,12 +1,15 @@
-"""Car-side ZeroMQ endpoints: the traffic subscriber (latest message only) and the ego publisher."""
+"""Car-side ZeroMQ endpoints: the traffic subscriber (latest message only), its receiver thread, the ego publisher."""
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 
+import msgpack
 import zmq
 
 from . import schema
+from .curve import ClientKeys
 from .schema import EgoPose, SchemaError, Traffic
 from .sequence import OUT_OF_ORDER, SequenceGate
 
@@ -18,19 +21,36 @@ class TrafficSubscriber:
     else None. Ages are measured with the receiver's clock, since the twin's
     monotonic stamp is only meaningful on the twin's host. A restarted twin's
     stream is taken once the old one has been silent for `resync_after`
-    (`sequence.SequenceGate`).
+    (`sequence.SequenceGate`). A message over `schema.MAX_TRAFFIC_BYTES` is
+    dropped by ZeroMQ before it is read; with `curve`, only the twin holding
+    the matching secret key is listened to.
     """
 
-    def __init__(self, endpoint: str, ctx: zmq.Context | None = None, resync_after: float = 0.5) -> None:
-        self.sock = (ctx or zmq.Context.instance()).socket(zmq.SUB)
-        self.sock.setsockopt(zmq.CONFLATE, 1)
-        self.sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
-        self.sock.setsockopt(zmq.SUBSCRIBE, b"")
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.connect(endpoint)
+    def __init__(self, endpoint: str, ctx: zmq.Context | None = None, resync_after: float = 0.5,
+                 curve: ClientKeys | None = None) -> None:
+        self.endpoint, self.ctx, self.curve = endpoint, ctx or zmq.Context.instance(), curve
+        self.sock = self._open()
         self.counts: Counter[str] = Counter()
         self.gate = SequenceGate(resync_after)
         self.last_raw: bytes = b""  # the bytes of the last accepted message (for the recording)
+
+    def _open(self) -> zmq.Socket:
+        sock = self.ctx.socket(zmq.SUB)
+        sock.setsockopt(zmq.CONFLATE, 1)
+        sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
+        sock.setsockopt(zmq.MAXMSGSIZE, schema.MAX_TRAFFIC_BYTES)
+        sock.setsockopt(zmq.SUBSCRIBE, b"")
+        sock.setsockopt(zmq.LINGER, 0)
+        if self.curve is not None:
+            self.curve.apply(sock)
+        sock.connect(self.endpoint)
+        return sock
+
+    def reopen(self) -> None:
+        """A new socket: a CURVE client that once met a server without CURVE on its port stays silent for good."""
+        self.sock.close(0)
+        self.sock = self._open()
+        self.counts["reopened"] += 1
 
     def accept(self, data: bytes, now: float | None = None) -> Traffic | None:
         try:
@@ -56,11 +76,63 @@ class TrafficSubscriber:
         self.sock.close(0)
 
 
+class TrafficReceiver:
+    """A `TrafficSubscriber` on its own thread: receiving, decoding and checking never run on the control thread.
+
+    `take()` hands over the newest accepted message once (traffic, its
+    record for the recording), else None; older unread ones are superseded.
+    After `REOPEN_AFTER_S` without a message the socket is made anew, so
+    that no state a hostile or broken peer left in it outlasts an outage.
+    """
+
+    POLL_MS = 50
+    REOPEN_AFTER_S = 2.0  # of silence: the socket is made anew
+
+    def __init__(self, subscriber: TrafficSubscriber) -> None:
+        self.subscriber = subscriber
+        self._lock = threading.Lock()
+        self._newest: tuple[Traffic, dict] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="twin-rx", daemon=True)
+        self._thread.start()
+
+    @property
+    def counts(self) -> Counter[str]:
+        return self.subscriber.counts
+
+    def _run(self) -> None:
+        last_heard = time.monotonic()
+        while not self._stop.is_set():
+            if not self.subscriber.sock.poll(self.POLL_MS):
+                if time.monotonic() - last_heard > self.REOPEN_AFTER_S:
+                    self.subscriber.reopen()
+                    last_heard = time.monotonic()
+                continue
+            last_heard = time.monotonic()
+            traffic = self.subscriber.poll()
+            if traffic is not None:
+                record = msgpack.unpackb(self.subscriber.last_raw, raw=False)
+                with self._lock:
+                    self._newest = (traffic, record)
+
+    def take(self) -> tuple[Traffic, dict] | None:
+        with self._lock:
+            newest, self._newest = self._newest, None
+        return newest
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2 * self.POLL_MS / 1000 + 1.0)
+        self.subscriber.close()
+
+
 class EgoPublisher:
-    def __init__(self, endpoint: str, ctx: zmq.Context | None = None) -> None:
+    def __init__(self, endpoint: str, ctx: zmq.Context | None = None, curve: ClientKeys | None = None) -> None:
         self.sock = (ctx or zmq.Context.instance()).socket(zmq.PUB)
         self.sock.setsockopt(zmq.SNDHWM, 10)
         self.sock.setsockopt(zmq.LINGER, 0)
+        if curve is not None:
+            curve.apply(self.sock)
         self.sock.connect(endpoint)
 
     def publish(self, pose: EgoPose) -> None:

@@ -37,6 +37,11 @@ STEP = "twin.step"
 VEHICLE_FLOAT_COLUMNS = ("x", "y", "v", "phi", "length", "width")
 VEHICLE_INT_COLUMNS = ("approach", "movement")
 MAX_VEHICLES = 512
+MAX_TEXT = 64  # characters of a vehicle id or a reason
+# The largest traffic message a twin sends (512 vehicles, 64-character ids: about 110 kB), with room to spare;
+# a longer one is dropped by ZeroMQ (MAXMSGSIZE) before any code of ours reads it.
+MAX_TRAFFIC_BYTES = 256 * 1024
+MAX_EGO_BYTES = 1024
 # Physically plausible ranges of a vehicle's columns (closed intervals; lengths and widths must be > 0).
 PLAUSIBLE = {"x": (-2000.0, 2000.0), "y": (-2000.0, 2000.0), "v": (0.0, 60.0), "phi": (-4 * math.pi, 4 * math.pi),
              "length": (0.5, 30.0), "width": (0.5, 5.0)}
@@ -120,15 +125,15 @@ def decode_traffic(data: bytes) -> Traffic:
         valid, reason, light, cols = msg["valid"], msg["reason"], msg["light"], msg["vehicles"]
     except KeyError as exc:
         raise SchemaError(f"{TRAFFIC}: missing field {exc}") from None
-    if not isinstance(valid, bool) or not isinstance(reason, str):
-        raise SchemaError("valid must be bool and reason a string")
+    if not isinstance(valid, bool) or not isinstance(reason, str) or len(reason) > MAX_TEXT:
+        raise SchemaError(f"valid must be bool and reason a string of at most {MAX_TEXT} characters")
     if not isinstance(light, dict) or any(k not in APPROACHES or v not in ("green", "yellow", "red") for k, v in light.items()):
         raise SchemaError(f"light must map approaches to green/yellow/red, got {light!r}")
     if not isinstance(cols, dict):
         raise SchemaError("vehicles must be a map of columns")
     ids = cols.get("id")
-    if not isinstance(ids, list) or len(ids) > MAX_VEHICLES or not all(isinstance(i, str) for i in ids):
-        raise SchemaError("vehicles.id must be a list of strings")
+    if not isinstance(ids, list) or len(ids) > MAX_VEHICLES or not all(isinstance(i, str) and len(i) <= MAX_TEXT for i in ids):
+        raise SchemaError(f"vehicles.id must be a list of at most {MAX_VEHICLES} strings of at most {MAX_TEXT} characters")
     n = len(ids)
     arrays = {}
     for c in VEHICLE_FLOAT_COLUMNS + VEHICLE_INT_COLUMNS:
