@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vehicle_ctrl.can.codec import CanCodec, DbcError, FrameError, crc8
-from vehicle_ctrl.can.parser import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, MAX_BAD_COUNTER, CanParser, EgoStateReader
+from vehicle_ctrl.can.parser import BAD_FRAME_BUDGET, CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, CanParser, EgoStateReader
 from vehicle_ctrl.can.tools import check_log, encode_frame
 from vehicle_ctrl.can.tx import GuardedSender, Packer, TxGuard, TxRefused
 
@@ -133,15 +133,15 @@ def test_counter_skips_leak_then_fail(codec):
         counter += 1
         t += 0.01
     assert parser.invalid_reason("EGO_MOTION", t) is None
-    # Skip the counter every frame: each wrong counter leaks +1, fails at MAX_BAD_COUNTER.
-    for k in range(MAX_BAD_COUNTER):
-        counter += 2
+    # Skip two counts every frame: no frame is good, the message fails (its timeout comes first at 100 Hz).
+    for k in range(BAD_FRAME_BUDGET):
+        counter += 3
         fid, data = codec.pack("EGO_MOTION", {"VX": 9.0}, counter)
         parser.update(t, fid, data)
         t += 0.01
-    assert parser.invalid_reason("EGO_MOTION", t - 0.01) in ("bad_counter", "timeout")
+    assert parser.invalid_reason("EGO_MOTION", t - 0.01) in ("bad_frames", "timeout")
     assert parser.values("EGO_MOTION")["VX"] == pytest.approx(1.0)  # bad frames never updated values
-    assert parser.errors["bad_counter"] == MAX_BAD_COUNTER
+    assert parser.errors["bad_counter"] == BAD_FRAME_BUDGET
     # One skip among good frames leaks back to valid.
     parser2 = CanParser(codec, ["EGO_MOTION"])
     for k, c in enumerate([0, 1, 2, 4, 5, 6, 7]):
@@ -149,6 +149,49 @@ def test_counter_skips_leak_then_fail(codec):
         parser2.update(k * 0.01, fid, data)
     assert parser2.invalid_reason("EGO_MOTION", 0.06) is None
     assert parser2.errors["bad_counter"] == 1
+
+
+def _stream(parser, codec, t0: float, n: int, counter0: int = 0, vx: float = 1.0) -> float:
+    """n good EGO_MOTION frames at 100 Hz from t0; returns the time after the last."""
+    for k in range(n):
+        fid, data = codec.pack("EGO_MOTION", {"VX": vx}, (counter0 + k) % 16)
+        parser.update(t0 + 0.01 * k, fid, data)
+    return t0 + 0.01 * n
+
+
+@pytest.mark.parametrize("kind", ["bad_checksum", "foreign_counter"])
+def test_a_burst_of_bad_frames_between_two_good_ones_is_counted_and_survived(codec, kind):
+    parser = CanParser(codec, ["EGO_MOTION"])
+    t = _stream(parser, codec, 0.0, 5)
+    for k in range(5):  # another node on the same id, within one period
+        fid, data = codec.pack("EGO_MOTION", {"VX": 9.0}, (11 + 3 * k) % 16)
+        if kind == "bad_checksum":
+            data = data[:7] + bytes([data[7] ^ 0xFF])
+        parser.update(t - 0.005 + 0.0005 * k, fid, data)
+        assert parser.invalid_reason("EGO_MOTION", t) is None
+    t = _stream(parser, codec, t, 20, counter0=5, vx=2.0)
+    assert parser.invalid_reason("EGO_MOTION", t - 0.01) is None and parser.values("EGO_MOTION")["VX"] == 2.0
+    assert parser.errors[kind if kind == "bad_checksum" else "bad_counter"] == 5
+    assert parser.states[fid][1].owed == 0  # paid back
+
+
+def test_sustained_bad_frames_spend_the_budget_and_a_real_loss_still_times_out(codec):
+    parser = CanParser(codec, ["EGO_MOTION"])
+    t = _stream(parser, codec, 0.0, 3)
+    fid, data = codec.pack("EGO_MOTION", {"VX": 9.0}, 0)
+    bad = data[:7] + bytes([data[7] ^ 0xFF])
+    for k in range(BAD_FRAME_BUDGET):  # two bad frames per good one: the budget runs out
+        t = _stream(parser, codec, t, 1, counter0=3 + k)
+        parser.update(t - 0.006, fid, bad)
+        parser.update(t - 0.003, fid, bad)
+    assert parser.invalid_reason("EGO_MOTION", t - 0.001) == "bad_frames"
+    # Only bad frames, no good one: a real loss fails within 5 periods whatever the budget says.
+    parser2 = CanParser(codec, ["EGO_MOTION"])
+    last_good = _stream(parser2, codec, 0.0, 3) - 0.01
+    for k in range(1, 6):
+        parser2.update(last_good + 0.01 * k, fid, bad)
+    assert parser2.invalid_reason("EGO_MOTION", last_good + 0.049) is None
+    assert parser2.invalid_reason("EGO_MOTION", last_good + 0.051) == "timeout"
 
 
 def test_bad_checksum_never_updates(codec):

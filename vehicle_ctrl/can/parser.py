@@ -1,10 +1,16 @@
 """Rx validation in the style of opendbc's CANParser, and the validated ego state.
 
 A message is valid only while its last good frame is younger than
-`TIMEOUT_PERIODS` cycle times, its rolling counter keeps advancing by one
-(a leaky bad-counter count that fails at `MAX_BAD_COUNTER`), and its
-checksum holds. A bad frame never updates values. Time is always passed in,
-never read from a clock here, so replay is deterministic.
+`TIMEOUT_PERIODS` cycle times and its error budget is not spent: every bad
+frame (checksum, length, counter) costs one, every good frame pays one back,
+and the message is invalid while `BAD_FRAME_BUDGET` are owed (opendbc's
+leaky counter, with room for a burst). A real loss does not hide behind the
+budget: without good frames the timeout fails the message within 5 periods.
+A frame whose counter does not follow is taken as a restart of the sender's
+sequence only if the next frame follows it; a frame from another node on
+the same id is counted without throwing the real stream out of step. A bad
+frame never updates values. Time is always passed in, never read from a
+clock here, so replay is deterministic.
 """
 from __future__ import annotations
 
@@ -14,7 +20,7 @@ from dataclasses import dataclass, field
 from .codec import COUNTER, CanCodec, FrameError
 
 TIMEOUT_PERIODS = 5
-MAX_BAD_COUNTER = 5
+BAD_FRAME_BUDGET = 10
 GEAR_DRIVE = 3  # VEHICLE_STATUS.GEAR: VAL_ 272 GEAR 0 "P" 1 "R" 2 "N" 3 "D"
 
 # linux/can/error.h: the error class lives in the id of an error frame.
@@ -31,32 +37,37 @@ class MessageState:
     counter_modulo: int
     values: dict[str, float] = field(default_factory=dict)
     last_good_t: float | None = None
-    last_counter: int | None = None
-    bad_counter: int = 0
+    last_counter: int | None = None  # of the last good frame
+    unconfirmed_counter: int | None = None  # of a frame out of step, until the next one says which sequence is real
+    owed: int = 0  # bad frames not yet paid back by good ones
+
+    def _follows(self, previous: int | None, counter: int) -> bool:
+        return previous is not None and counter == (previous + 1) % self.counter_modulo
 
     def accept(self, t: float, values: dict[str, float]) -> str | None:
         """Take a frame whose checksum held; returns an error kind or None."""
         counter = int(values[COUNTER])
-        expected = None if self.last_counter is None else (self.last_counter + 1) % self.counter_modulo
-        self.last_counter = counter
-        if expected is not None and counter != expected:
-            self.bad_counter = min(self.bad_counter + 1, MAX_BAD_COUNTER)
+        in_step = self.last_counter is None or self._follows(self.last_counter, counter) or self._follows(self.unconfirmed_counter, counter)
+        if not in_step:
+            self.unconfirmed_counter = counter
+            self.reject()
             return "bad_counter"
-        self.bad_counter = max(self.bad_counter - 1, 0)
+        self.last_counter, self.unconfirmed_counter = counter, None
+        self.owed = max(self.owed - 1, 0)
         self.values = values
         self.last_good_t = t
         return None
 
     def reject(self) -> None:
-        self.bad_counter = min(self.bad_counter + 1, MAX_BAD_COUNTER)
+        self.owed = min(self.owed + 1, BAD_FRAME_BUDGET)
 
     def invalid_reason(self, now: float, timeout_periods: int = TIMEOUT_PERIODS) -> str | None:
         if self.last_good_t is None:
             return "never_received"
         if now - self.last_good_t > timeout_periods * self.period_s:
             return "timeout"
-        if self.bad_counter >= MAX_BAD_COUNTER:
-            return "bad_counter"
+        if self.owed >= BAD_FRAME_BUDGET:
+            return "bad_frames"
         return None
 
 
