@@ -162,6 +162,11 @@ def soak(d: dict) -> list[str]:
              f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / {d['controller_rss_kib']['end']} / "
              f"{d['controller_rss_kib']['growth']} KiB | |",
              f"| controller RSS growth over the second half | {d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
+             *([f"| cyclictest ({d['cyclictest_ms']['priority']}, {d['cyclictest_ms']['interval_ms']} ms, in the same run) p50 / p99 / max "
+                f"| {_ms(d['cyclictest_ms']['p50'])} / {_ms(d['cyclictest_ms']['p99'])} / {_ms(d['cyclictest_ms']['max'])} | |",
+                f"| p99 \\|period - 20 ms\\| / cyclictest p99 | {d['period_p99_error_to_cyclictest_p99']:.2f} "
+                f"| <= 1.5: {_met(d['period_p99_error_to_cyclictest_p99'] <= 1.5)} |"]
+               if d.get("period_p99_error_to_cyclictest_p99") is not None else []),
              f"| baseline: 10 ms sleep ({s.get('priority', 'normal priority, first minute')}), p50 / p99 / max wake-up"
              f"{', sleeps over 20 ms' if 'stalls_over_20ms' in s else ''} | {_ms(s['p50'])} / {_ms(s['p99'])} / {_ms(s['max'])}"
              f"{' / ' + str(s['stalls_over_20ms']) if 'stalls_over_20ms' in s else ''} | |"]

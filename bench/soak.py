@@ -16,13 +16,21 @@ not run for over 20 ms; `gaps_during_or_just_after_machine_stalls` also
 counts the gaps that begin within 100 ms after such a stall, while the
 loop catches up on what queued during it). With --keep, the probe's
 sleeps are saved as probe.csv beside the bus log and the recording.
+Where `cyclictest` (rt-tests) is installed, it runs for the whole soak at
+the loop's priority and period, and the command period's p99 error is
+reported as a ratio to cyclictest's p99 wake-up latency
+(`period_p99_error_to_cyclictest_p99`): the loop's own jitter against what
+this machine gives any real-time thread. The target is <= 1.5.
 
     .venv/bin/python bench/soak.py --minutes 1
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import shutil
+import subprocess
 import sys
 import tempfile
 import threading
@@ -84,6 +92,35 @@ def sleep_latency(seconds: float, out: list[tuple[float, float]], cpu: int | Non
         t, wall = n, time.time()
 
 
+LOOP_PRIORITY = 50  # the HIL config's [loop] sched_fifo_priority
+
+
+def start_cyclictest(seconds: float, folder: Path, cpu: int | None) -> subprocess.Popen | None:
+    """cyclictest at the loop's priority and 20 ms period for `seconds`, writing its JSON into `folder`; None if not installed."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return None
+    cmd = [exe, "-q", "-D", f"{int(seconds)}", "-p", str(LOOP_PRIORITY), "-i", "20000", "-t", "1", "-h", "1000000",
+           "--histfile", str(folder / "cyclictest_hist.txt"), "--json", str(folder / "cyclictest.json")]
+    if cpu is not None:
+        cmd += ["-a", str(cpu)]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def cyclictest_summary(proc: subprocess.Popen | None, folder: Path) -> dict | None:
+    """p50, p99 and max wake-up latency (ms) from cyclictest's histogram, or None."""
+    if proc is None:
+        return None
+    _, err = proc.communicate(timeout=60)
+    path = folder / "cyclictest.json"
+    if proc.returncode != 0 or not path.exists():
+        return {"error": err.strip()[-300:] or f"exit {proc.returncode}"}
+    thread = json.loads(path.read_text())["thread"]["0"]
+    lat_us = np.repeat([int(k) for k in thread["histogram"]], list(thread["histogram"].values()))
+    return {"p50": float(np.median(lat_us) / 1e3), "p99": float(np.percentile(lat_us, 99) / 1e3), "max": thread["max"] / 1e3,
+            "cycles": thread["cycles"], "priority": f"SCHED_FIFO {LOOP_PRIORITY}", "interval_ms": 20}
+
+
 AFTERMATH_S = 0.1  # after a stall the loop first drains the frames and messages that queued up during it
 
 
@@ -132,6 +169,7 @@ def main() -> None:
                 base: list[tuple[float, float]] = []
                 probe = threading.Thread(target=sleep_latency, args=(seconds, base, args.loop_cpu), daemon=True)
                 probe.start()
+                cyclic = start_cyclictest(seconds, folder, args.loop_cpu)
                 rss = []  # (s since start, KiB), every 5 s: warm-up growth and a later slope tell apart
                 t_start = time.monotonic()
                 while (elapsed := time.monotonic() - t_start) < seconds:
@@ -141,6 +179,7 @@ def main() -> None:
                 drive = hil.stop()
             finally:
                 hil.kill_all()
+            machine = cyclictest_summary(cyclic, folder)
             frames = [m for m in can.LogReader(str(drive.bus_log)) if m.arbitration_id == 0x200]
             stamps = np.array([m.timestamp for m in frames])
             periods = np.diff(stamps)
@@ -158,11 +197,14 @@ def main() -> None:
             after_stalls = gaps_in_stalls(stamps, base, aftermath_s=AFTERMATH_S)[1]
             if args.keep:  # for lining each gap up with the probe and the controller's tick records
                 np.savetxt(folder / "probe.csv", np.array(base), delimiter=",", header="wall_s,sleep_s", fmt="%.6f")
+            p99_error_ms = float(np.percentile(np.abs(periods - 0.02), 99) * 1e3)
             emit({
                 "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
+                "cyclictest_ms": machine,
+                "period_p99_error_to_cyclictest_p99": p99_error_ms / machine["p99"] if machine and "p99" in machine else None,
                 "command_frames": len(frames),
                 "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
-                              "p99_abs_dev": float(np.percentile(np.abs(periods - 0.02), 99) * 1e3), "max": float(periods.max() * 1e3)},
+                              "p99_abs_dev": p99_error_ms, "max": float(periods.max() * 1e3)},
                 "gaps_over_2_periods": n_gaps, "gap_share": float((periods > 0.04).mean()),
                 "gaps_during_machine_stalls": in_stalls, "gaps_during_or_just_after_machine_stalls": after_stalls,
                 "loop_cpu": args.loop_cpu, "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"), "monitor_backend": args.monitor_backend or "trace",

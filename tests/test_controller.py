@@ -216,6 +216,24 @@ def test_ecu_drops_to_manual_when_commands_stop_and_coasts_or_brakes_as_configur
         loop.close()
 
 
+def test_a_command_the_tx_guard_refuses_never_leaves_and_ends_in_a_stop_or_fault():
+    from vehicle_ctrl.can.tx import TxBounds
+
+    loop = run_until(make_loop(), 1.0)
+    try:
+        assert loop.controller.sm.state == State.ENGAGED
+        loop.sender.guard.bounds = TxBounds(accel_max=0.1)  # the tracker asks for more on its way to 8 m/s
+        loop.run(1.0)
+        # Engaged: a controlled stop. Its first command ramps down from the measured acceleration, over the
+        # bound too: refused again, and a refused stop is a FAULT, with nothing but inactive frames after it.
+        assert [s[1:] for s in states(loop)][-2:] == [("FALLBACK", "TX_REFUSED"), ("FAULT", "TX_REFUSED")], states(loop)
+        assert loop.sender.stats["refused"] == 2
+        assert not any(k.startswith("cmd_bad") for k in loop.ecu.stats.counts)
+        assert loop.ecu.cmd_applied[2] == 0  # the last command the car took: ENABLE=0
+    finally:
+        loop.close()
+
+
 def _broken_policy(tmp_path, bad: float):
     """Drives straight at +0.8 m/s^2, then outputs `bad` once y > -30 m."""
     class Broken(torch.nn.Module):

@@ -35,15 +35,26 @@ class TxBounds:
 
 
 class Packer:
-    """Packs messages by name with an automatic rolling counter per message (opendbc style)."""
+    """Packs messages by name with an automatic rolling counter per message (opendbc style).
+
+    `pack` advances the counter; `pack_next` does not, and `advance` does it
+    once the frame is really on the bus, so that a refused or unsent frame
+    leaves no gap in the sequence the receiver checks.
+    """
 
     def __init__(self, codec: CanCodec) -> None:
         self.codec = codec
         self.counters: Counter[str] = Counter()
 
-    def pack(self, name: str, values: dict[str, float]) -> tuple[int, bytes]:
-        frame = self.codec.pack(name, values, self.counters[name])
+    def pack_next(self, name: str, values: dict[str, float]) -> tuple[int, bytes]:
+        return self.codec.pack(name, values, self.counters[name])
+
+    def advance(self, name: str) -> None:
         self.counters[name] += 1
+
+    def pack(self, name: str, values: dict[str, float]) -> tuple[int, bytes]:
+        frame = self.pack_next(name, values)
+        self.advance(name)
         return frame
 
 
@@ -101,20 +112,29 @@ class GuardedSender:
         self.stats: Counter[str] = Counter()
         self.last_error: str = ""
 
-    def send(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message | None:
+    def prepare(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message | None:
+        """The packed frame, if the guard lets it out; None (counted, `last_error` says why) if not."""
         try:
-            frame_id, data = self.packer.pack(name, values)
+            frame_id, data = self.packer.pack_next(name, values)
             self.guard.check(frame_id, data)
         except (TxRefused, FrameError) as exc:
             self.stats["refused"] += 1
             self.last_error = str(exc)
             return None
-        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp)
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp)
+
+    def transmit(self, msg: can.Message) -> bool:
+        """Put a prepared frame on the bus now; False (counted) when the bus refuses it."""
         try:
             self.bus.send(msg, timeout=0.005)
         except can.CanError as exc:  # ENOBUFS, bus-off: surfaced as state, never queued for later
             self.stats["send_error"] += 1
             self.last_error = f"send failed: {exc}"
-            return None
+            return False
+        self.packer.advance(self.packer.codec.by_id[msg.arbitration_id].name)
         self.stats["sent"] += 1
-        return msg
+        return True
+
+    def send(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message | None:
+        msg = self.prepare(name, values, timestamp)
+        return msg if msg is not None and self.transmit(msg) else None

@@ -197,6 +197,15 @@ class Controller:
     def fault(self, t: float, reason: Reason) -> Transition | None:
         return self.sm.fault(t, reason)
 
+    def command_refused(self, t: float) -> Transition | None:
+        """The tx guard refused this tick's enabled command: none of it left (an inactive frame went instead).
+
+        Engaged, the car stops under control (FALLBACK, from its measured
+        state: the refused values are forgotten); a refused stop is a FAULT.
+        """
+        self.sent = Command()
+        return self.sm.stop(t, Reason.TX_REFUSED) if self.sm.state == State.ENGAGED else self.sm.fault(t, Reason.TX_REFUSED)
+
     def inactive_frame(self) -> tuple[str, dict[str, float]]:
         ego = self.reader.parser.values("VEHICLE_STATUS")
         return "CONTROL_CMD", {"STEER_ANGLE_CMD": ego.get("STEER_ANGLE_MEAS", 0.0), "ACCEL_CMD": 0.0, "ENABLE": 0}

@@ -5,6 +5,7 @@ runner (injected clock), so a case run records exactly what the car would.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import deque
@@ -15,8 +16,9 @@ from ..can.tx import GuardedSender
 from ..logs import event
 from ..twin_link.schema import Traffic
 from .controller import Controller, TickOutput
+from .realtime import sleep_until
 from .recorder import Recorder
-from .state_machine import Reason
+from .state_machine import Reason, Transition
 
 log = logging.getLogger("vehicle_ctrl.run")
 BUS_GONE_AFTER = 0.5  # s of continuous bus errors before FAULT
@@ -97,24 +99,41 @@ class ControllerHost:
         """
         ego_age = time.time() - self.newest_ego_stamp if self.wall_clock and self.newest_ego_stamp is not None else None
         out = self.controller.tick(now, lag)
+        frames, refusal = self._prepare(now, out)  # packed and checked before the slot: only the send itself is at it
         if send_slot is not None:
-            wait = send_slot - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
+            if send_slot > time.monotonic():
+                sleep_until(send_slot)
             else:
                 self.slot_misses += 1
-        self.emit(now, lag, out, ego_age)
+        self.emit(now, lag, out, ego_age, frames=frames)
+        if refusal is not None:
+            self.emit(now, lag, TickOutput(transition=refusal))
+            out = dataclasses.replace(out, transition=refusal)  # the newest transition is what the caller acts on
         if any(since is not None and now - since > BUS_GONE_AFTER for since in self.error_since.values()):
             self.emit(now, lag, TickOutput(transition=self.controller.fault(now, Reason.BUS_GONE)))
         return out
 
-    def emit(self, now: float, lag: float, out: TickOutput, ego_age: float | None = None, kind: str = "tick") -> None:
-        """Send and record one tick's output. `kind`: the event that records the frames; "tick" only
-        for `Controller.tick` outputs (a replay ticks a fresh controller on exactly those)."""
-        errors_before = self.sender.stats["send_error"]
+    def _prepare(self, now: float, out: TickOutput) -> tuple[list[can.Message], Transition | None]:
+        """The tick's frames as the guard lets them out, and the stop a refusal caused. An enabled command
+        it refuses is replaced by an inactive frame, and the controller stops (`Controller.command_refused`)."""
+        frames, refusal = [], None
         for name, values in out.frames:
-            msg = self.sender.send(name, values, now)
+            msg = self.sender.prepare(name, values, now)
+            if msg is None and name == "CONTROL_CMD" and values.get("ENABLE"):
+                event(log, "command refused by the tx guard", logging.ERROR, error=self.sender.last_error)
+                refusal = self.controller.command_refused(now)
+                msg = self.sender.prepare(*self.controller.inactive_frame(), now)
             if msg is not None:
+                frames.append(msg)
+        return frames, refusal
+
+    def emit(self, now: float, lag: float, out: TickOutput, ego_age: float | None = None, kind: str = "tick",
+             frames: list[can.Message] | None = None) -> None:
+        """Send and record one tick's output (`frames`: already prepared). `kind`: the event that records the
+        frames; "tick" only for `Controller.tick` outputs (a replay ticks a fresh controller on exactly those)."""
+        errors_before = self.sender.stats["send_error"]
+        for msg in self._prepare(now, out)[0] if frames is None else frames:
+            if self.sender.transmit(msg):
                 self._sent.append((msg.arbitration_id, bytes(msg.data)))
                 if self.recorder:
                     self.recorder.frame(now, msg.arbitration_id, bytes(msg.data), False)

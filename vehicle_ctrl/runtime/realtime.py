@@ -7,6 +7,16 @@ import os
 import time
 
 log = logging.getLogger("vehicle_ctrl")
+SPIN_S = 0.0003  # the last part of a wait is spent spinning: a sleep wakes 50-100 us late, then Python takes a little more
+
+
+def sleep_until(deadline: float, clock=time.monotonic, sleep=time.sleep, spin: float = SPIN_S) -> None:
+    """Sleep to just before `deadline` (monotonic), then spin to it: a frame leaves within microseconds of its slot."""
+    remaining = deadline - clock()
+    if remaining > spin:
+        sleep(remaining - spin)
+    while clock() < deadline:
+        pass
 
 
 class Ratekeeper:
@@ -24,9 +34,7 @@ class Ratekeeper:
         self.frame = 0
 
     def keep_time(self) -> float:
-        remaining = self.next_deadline - self.clock()
-        if remaining > 0:
-            self.sleep(remaining)
+        sleep_until(self.next_deadline, self.clock, self.sleep)
         lag = self.clock() - self.next_deadline
         self.next_deadline += self.period
         if lag > 10 * self.period:

@@ -59,6 +59,7 @@ class Reason(IntEnum):
     MONITOR_CLEAR = 17
     NOT_IN_DRIVE = 18
     POLICY_OUT_OF_RANGE = 19
+    TX_REFUSED = 20
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,10 @@ class StateMachine:
 
     def fault(self, t: float, reason: Reason) -> Transition | None:
         return None if self.state == State.FAULT else self._go(t, State.FAULT, reason)
+
+    def stop(self, t: float, reason: Reason) -> Transition | None:
+        """A latched controlled stop from ENGAGED for a cause found outside `update` (the tx guard's)."""
+        return self._go(t, State.FALLBACK, reason) if self.state == State.ENGAGED else None
 
     def update(self, t: float, h: Health) -> Transition | None:
         """Advance one tick; returns the transition if the state changed."""
