@@ -216,6 +216,18 @@ def test_ecu_drops_to_manual_when_commands_stop_and_coasts_or_brakes_as_configur
         loop.close()
 
 
+def test_a_gateway_that_stops_actuating_while_engaged_disengages_the_controller():
+    loop = run_until(make_loop(faults=(Fault("no_actuation", 2.0, 9.0),)), 4.0)
+    try:
+        engaged = [s for s in states(loop) if s[1] == "ENGAGED"]
+        lost = [s for s in states(loop) if s[2] == "GATEWAY_INACTIVE"]
+        assert engaged and engaged[0][0] < 1.0  # the gateway's reply within the grace time is no loss
+        assert lost and lost[0][1] == "STANDBY" and 2.0 <= lost[0][0] <= 2.05, states(loop)  # one status frame
+        assert loop.controller.sm.state == State.STANDBY
+    finally:
+        loop.close()
+
+
 def test_a_command_the_tx_guard_refuses_never_leaves_and_ends_in_a_stop_or_fault():
     from vehicle_ctrl.can.tx import TxBounds
 

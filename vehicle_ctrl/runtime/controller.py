@@ -37,6 +37,9 @@ from .policy_step import build_policy_step
 from .state_machine import Health, Reason, State, StateMachine, Transition
 
 STOPPED_SPEED = 0.1  # m/s: below this the car counts as stopped (hold braking; a monitor stop may end)
+# Engaged, the gateway must report actuating (VEHICLE_STATUS.AUTO_ACTIVE) within this: its transport delay and
+# one status cycle, with room. Past it the driver, not the controller, has the car: disengage (GATEWAY_INACTIVE).
+GATEWAY_GRACE_S = 0.3
 MONITOR_CODES = {PASSED: 0, REPLACED: 1, YIELDED: 1, FALLBACK: 2}  # a yield replaces the action too (the DBC's 2-bit field)
 
 
@@ -114,6 +117,7 @@ class Controller:
         self._flags = {"policy_nan": False, "policy_out_of_range": False, "monitor_fallback": False, "deadline_missed": False, "route_complete": False,
                        "monitor_clear": False}
         self.passes_in_stop = 0  # decisions in a row, during a monitor stop, at which the policy's own action passed
+        self.engaged_since = math.inf  # when the controller last became ENGAGED
 
     # -- inputs ---------------------------------------------------------------
     def on_can(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
@@ -147,11 +151,15 @@ class Controller:
             if ego.valid:
                 self.pose_seq += 1
                 out.ego_pose = EgoPose(self.pose_seq, t, ego.x, ego.y, ego.phi, max(ego.v_x, 0.0), *self.route)
+        gateway_lost = self.sm.state == State.ENGAGED and t - self.engaged_since > GATEWAY_GRACE_S and not ego.auto_active
         health = Health(
             ego_valid=ego.valid, traffic_valid=traffic_ok, traffic_stale=traffic_stale, auto_mode=ego.auto_mode,
-            brake=ego.brake_pressed, steer_override=ego.steer_override, in_drive=ego.in_drive, **self._flags,
+            brake=ego.brake_pressed, steer_override=ego.steer_override, in_drive=ego.in_drive, gateway_lost=gateway_lost,
+            **self._flags,
         )
         out.transition = self.sm.update(t, health)
+        if out.transition and out.transition.new == State.ENGAGED:
+            self.engaged_since = t
         if out.transition and out.transition.new == State.FALLBACK:
             self.counts["fallbacks"] += 1
         cmd = self._command(ego)

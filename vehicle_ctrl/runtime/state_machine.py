@@ -60,6 +60,7 @@ class Reason(IntEnum):
     NOT_IN_DRIVE = 18
     POLICY_OUT_OF_RANGE = 19
     TX_REFUSED = 20
+    GATEWAY_INACTIVE = 21
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,7 @@ class Health:
     route_complete: bool = False
     monitor_clear: bool = False  # a monitor stop may end (stopped, the policy's own action passing again; Controller._stop_may_end)
     in_drive: bool = True  # the gear is D: the controller engages and stays engaged only in drive
+    gateway_lost: bool = False  # engaged, but the gateway has not been actuating the commands (AUTO_ACTIVE) for a grace time
 
     @property
     def inputs_valid(self) -> bool:
@@ -100,6 +102,8 @@ class Health:
             return Reason.DRIVER_STEER
         if not self.in_drive:
             return Reason.NOT_IN_DRIVE
+        if self.gateway_lost:
+            return Reason.GATEWAY_INACTIVE
         if not self.auto_mode:
             return Reason.MODE_OFF
         return None

@@ -33,7 +33,7 @@ from ..core.paths import get_path
 
 COMMAND_TIMEOUT_ACTIONS = ("coast", "brake")
 DRIVER_ACTIONS = ("mode_on", "mode_off", "brake_on", "brake_off", "steer_on", "steer_off", "gear_neutral", "gear_drive")
-FAULT_KINDS = ("drop", "freeze_counter", "corrupt_checksum", "silence", "error_frames")
+FAULT_KINDS = ("drop", "freeze_counter", "corrupt_checksum", "silence", "error_frames", "no_actuation")  # no_actuation: the gateway ignores commands
 ECU_MESSAGES = ("EGO_MOTION", "EGO_POSE", "VEHICLE_STATUS")
 GEAR_NEUTRAL = 2
 
@@ -214,7 +214,8 @@ class SimulatedVehicle:
         while self.cmd_queue and self.cmd_queue[0][0] <= t:
             _, s, a, e = self.cmd_queue.popleft()
             self.cmd_applied = (s, a, e)
-        return self.auto_mode and self.cmd_applied[2]
+        blocked = any(f.kind == "no_actuation" and f.active(t - self.t0) for f in self.config.faults)
+        return self.auto_mode and self.cmd_applied[2] and not blocked
 
     def _physics(self, t: float, active: bool) -> None:
         c, dt = self.config, self.PHYSICS_DT
