@@ -4,9 +4,13 @@ The transport is printed in the test header (see conftest.py) and in each
 test's output. On this machine (no SocketCAN) that is python-can
 udp_multicast inside a private network namespace made and removed here.
 """
+import json
 import math
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,8 +22,8 @@ from vehicle_ctrl.core import constraints
 from vehicle_ctrl.runtime.recorder import read_can, read_events
 from vehicle_ctrl.runtime.replay import format_report, replay
 
-from vehicle_ctrl.sim.mcap_export import convert, frame_count
 from vehicle_ctrl.sim.hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
+from vehicle_ctrl.viewer.mcap_export import convert, frame_count
 
 pytestmark = pytest.mark.hil
 
@@ -66,12 +70,18 @@ def machine_stalls(seconds: float = 2.0) -> dict:
     return {"p99_ms": float(np.percentile(g, 99) * 1e3), "max_ms": float(g.max() * 1e3)}
 
 
-def _hil(transport, tmp_path, case_text, route, lane, driver, faults=(), port=0):
+def _hil(transport, tmp_path, case_text, route, lane, driver, faults=(), port=0, foxglove_port=None):
     case = tmp_path / "case.toml"
     case.write_text(case_text)
     hil = Hil(transport, tmp_path, 40000 + (os.getpid() * 7 + port) % 20000)
-    hil.write_configs(case, route, lane, driver, list(faults))
+    hil.write_configs(case, route, lane, driver, list(faults), foxglove_port=foxglove_port)
     return hil
+
+
+def _foxglove_client(transport, port: int, seconds: float) -> subprocess.Popen:
+    """A Foxglove client in the transport's namespace (where the controller's loopback is), subscribed to everything."""
+    cmd = [sys.executable, str(Path(__file__).parent / "foxglove_client.py"), f"ws://127.0.0.1:{port}", str(seconds)]
+    return subprocess.Popen(transport.wrap(cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _transitions(rec):
@@ -89,12 +99,15 @@ def _min_distance(rec):
     return best
 
 
-def test_typical_case_end_to_end_then_controller_killed(transport, tmp_path):
+def test_typical_case_end_to_end_with_a_live_viewer_then_controller_killed(transport, tmp_path):
     print(f"transport: {transport.name}")
-    hil = _hil(transport, tmp_path, HIL_CASE, "left", 0, [(1.0, "mode_on")])
+    viewer_port = 18765 + os.getpid() % 1000
+    hil = _hil(transport, tmp_path, HIL_CASE, "left", 0, [(1.0, "mode_on")], foxglove_port=viewer_port)
     try:
         hil.start()
+        viewer = _foxglove_client(transport, viewer_port, 12.0)  # connected for most of the drive
         hil.sleep_until(16.0)
+        seen = json.loads(viewer.communicate(timeout=60)[0] or "{}")
         kill_time = time.monotonic()
         drive = hil.stop(kill_controller=True, after_kill=COMMAND_TIMEOUT + 0.5)
     finally:
@@ -115,6 +128,8 @@ def test_typical_case_end_to_end_then_controller_killed(transport, tmp_path):
     print(f"CONTROL_CMD: {len(stamps)} frames, mean {periods.mean() * 1e3:.2f} ms, p99 |dev| "
           f"{np.percentile(np.abs(periods - 0.02), 99) * 1e3:.2f} ms, max {periods.max() * 1e3:.2f} ms, "
           f"gaps over 2 periods {late:.1%}; this machine's idle sleep latency: {machine_stalls()}")
+    # A Foxglove client was connected for most of the drive: it saw the drive, and the bounds below hold with it.
+    assert seen.get("/can/CONTROL_CMD", 0) > 300 and seen.get("/decision", 0) > 50 and seen.get("/scene", 0) > 50, seen
     assert abs(periods.mean() - 0.02) < 0.001  # the absolute schedule does not drift
     # On the car PC no gap may exceed 2 periods; this VM stalls idle processes for 100+ ms,
     # so here the share of such gaps is bounded instead (and printed above).
@@ -130,6 +145,9 @@ def test_typical_case_end_to_end_then_controller_killed(transport, tmp_path):
     assert np.all(np.diff(ticks) > 0) and len(ticks) > 15 * 50 * 0.9
     tx = [m for m in read_can(rec) if not m.is_rx and m.arbitration_id == 0x200]
     assert abs(len(tx) - len(ticks)) <= 2
+    # The controller's own recording checks clean: its frames once each (udp_multicast hands them back), in order.
+    rec_log = check_log(CanCodec(), next(rec.glob("can*.log")))
+    assert rec_log["ok"], rec_log
     # The real-time drive replays to a match in lock-step.
     report = replay(rec)
     assert report.match and report.decisions > 100, format_report(report)

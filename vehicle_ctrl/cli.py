@@ -53,7 +53,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     listener = logs.setup()
     try:
-        return prepare(args.config) if args.prepare else run(args.config)
+        return prepare(args.config) if args.prepare else run(args.config, args.foxglove)
     finally:
         listener.stop()
 
@@ -73,6 +73,7 @@ def _cmd_ecu_sim(args: argparse.Namespace) -> int:
 
 
 DEFAULT_POLICY = "models/gcbf_mbpo"
+FOXGLOVE_PORT = 8765  # Foxglove's own default
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -199,7 +200,17 @@ def _cmd_case_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
-    summary = run_case(case, policy, monitor=not args.no_monitor, out=out)
+    live = None
+    if args.foxglove is not None:
+        from .viewer.live import LiveView
+
+        live = LiveView(args.foxglove)
+        print(f"Foxglove live view on ws://127.0.0.1:{live.port} (the run is paced at real time)", file=sys.stderr)
+    try:
+        summary = run_case(case, policy, monitor=not args.no_monitor, out=out, live=live)
+    finally:
+        if live:
+            live.close()
     if args.json:
         print(json.dumps(summary))
     else:
@@ -208,7 +219,7 @@ def _cmd_case_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_mcap(args: argparse.Namespace) -> int:
-    from .sim.mcap_export import convert, frame_count
+    from .viewer.mcap_export import convert, frame_count
 
     try:
         out = convert(args.recording, args.out)
@@ -263,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", help="TOML config (see systemd/vehicle-ctrl.toml); embedded defaults without it")
     run.add_argument("--prepare", action="store_true",
                      help="build what this config caches (the compiled monitor and policy step) and exit, without the bus: run once after an install")
+    run.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT, metavar="PORT",
+                     help=f"serve the drive live on a Foxglove WebSocket (the config's [foxglove] host, loopback by default; port {FOXGLOVE_PORT})")
     run.set_defaults(func=_cmd_run)
     keys = sub.add_parser("keys", help="make the CURVE key pairs of the twin link ([twin] curve_keys of both configs)")
     keys.add_argument("out", help="folder to write the keys into (created)")
@@ -282,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     crun.add_argument("--no-monitor", action="store_true", help="run without the GCBF monitor (limiters stay)")
     crun.add_argument("--out", help="folder for summary.json, birdseye.png and the recording")
     crun.add_argument("--json", action="store_true", help="print the summary as JSON")
+    crun.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT, metavar="PORT",
+                      help=f"serve the drive live on a Foxglove WebSocket on loopback (default port {FOXGLOVE_PORT}), paced at real time")
     crun.set_defaults(func=_cmd_case_run)
     rep = sub.add_parser("replay", help="replay a recorded drive through the controller and compare decisions")
     rep.add_argument("recording", help="a recording folder, or a case run's --out folder")

@@ -124,6 +124,17 @@ class RecordingSection:
 
 
 @dataclass(frozen=True)
+class FoxgloveSection:
+    enabled: bool = False  # a Foxglove WebSocket live view of the drive (off on the car unless a test engineer wants it)
+    host: str = "127.0.0.1"  # loopback unless the viewer is on another machine
+    port: int = 8765
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be in 0..65535 (0: any free port), got {self.port}")
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     can: CanSection = field(default_factory=CanSection)
     twin: TwinSection = field(default_factory=TwinSection)
@@ -134,6 +145,7 @@ class ControllerConfig:
     fallback: FallbackSection = field(default_factory=FallbackSection)
     loop: LoopSection = field(default_factory=LoopSection)
     recording: RecordingSection = field(default_factory=RecordingSection)
+    foxglove: FoxgloveSection = field(default_factory=FoxgloveSection)
 
 
 def load_config(path: str | None) -> ControllerConfig:

@@ -17,7 +17,7 @@ from ..logs import event
 from ..twin_link.schema import Traffic
 from .controller import Controller, TickOutput
 from .realtime import sleep_until
-from .recorder import Recorder
+from .recorder import RecordSink
 from .state_machine import Reason, Transition
 
 log = logging.getLogger("vehicle_ctrl.run")
@@ -27,7 +27,7 @@ ECHO_WINDOW = 16  # sent frames remembered to recognise their echo (a bus that l
 
 
 class ControllerHost:
-    def __init__(self, controller: Controller, bus: can.BusABC, sender: GuardedSender, recorder: Recorder | None,
+    def __init__(self, controller: Controller, bus: can.BusABC, sender: GuardedSender, recorder: RecordSink | None,
                  wall_clock: bool = False) -> None:
         """`wall_clock`: the bus stamps frames on the wall clock (a real bus), so the age of the newest
         ego frame (its receive stamp to the decision) can be measured and recorded with each tick, and

@@ -22,7 +22,7 @@ import re
 import threading
 import time
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Protocol
 
 import can
 
@@ -69,6 +69,29 @@ class _JsonlRotator:
 
     def close(self) -> None:
         self.file.close()
+
+
+class RecordSink(Protocol):
+    """What the controller's host writes a drive to: the recorder, the live view, or both (`viewer.live.Fanout`)."""
+
+    def frame(self, t: float, frame_id: int, data: bytes, is_rx: bool, is_error_frame: bool = False) -> None: ...
+
+    def event(self, kind: str, t: float, **body) -> None: ...
+
+
+class Fanout:
+    """Several sinks behind the two calls: the recording and the live view get the same items."""
+
+    def __init__(self, *sinks: RecordSink | None) -> None:
+        self.sinks = [s for s in sinks if s is not None]
+
+    def frame(self, *args, **kwargs) -> None:
+        for s in self.sinks:
+            s.frame(*args, **kwargs)
+
+    def event(self, *args, **kwargs) -> None:
+        for s in self.sinks:
+            s.event(*args, **kwargs)
 
 
 class Recorder:

@@ -38,7 +38,7 @@ from .controller import Controller, TickOutput
 from .host import ControllerHost
 from .policy import LoadedPolicy, PolicyError, load_policy
 from .realtime import Ratekeeper, configure_process
-from .recorder import Recorder
+from .recorder import Fanout, Recorder
 from .sdnotify import Notifier
 from .state_machine import Reason, State
 
@@ -76,6 +76,17 @@ def send_inactive(send, frame=lambda: INACTIVE, periods: int = 5, period: float 
         time.sleep(period)
 
 
+def _live_view(cfg: ControllerConfig, codec: CanCodec):
+    """The Foxglove live view when `[foxglove] enabled` (imported only then: the car need not load it)."""
+    if not cfg.foxglove.enabled:
+        return None
+    from ..viewer.live import LiveView
+
+    view = LiveView(cfg.foxglove.port, cfg.foxglove.host, codec)
+    event(log, "foxglove live view", url=f"ws://{cfg.foxglove.host}:{view.port}")
+    return view
+
+
 class Service:
     def __init__(self, cfg: ControllerConfig, policy: LoadedPolicy, codec: CanCodec, bus: can.BusABC) -> None:
         self.cfg = cfg
@@ -90,12 +101,14 @@ class Service:
         self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx, curve=curve)
         now = time.monotonic()
         self.recorder = Recorder(recording_folder(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
-        self.host = ControllerHost(self.controller, bus, self.sender, self.recorder, wall_clock=True)
+        self.live = _live_view(cfg, codec)
+        sinks = Fanout(self.recorder, self.live) if self.live else self.recorder
+        self.host = ControllerHost(self.controller, bus, self.sender, sinks, wall_clock=True)
         self.ready = False
         self.last_watchdog = 0.0
-        if self.recorder:
-            self.recorder.event("meta", now, config=dataclasses.asdict(cfg), policy=str(policy.path), policy_metadata=policy.metadata.raw,
-                                dbc=str(codec.path), wall_clock=time.time())
+        if sinks:
+            sinks.event("meta", now, config=dataclasses.asdict(cfg), policy=str(policy.path), policy_metadata=policy.metadata.raw,
+                        dbc=str(codec.path), wall_clock=time.time())
 
     def _healthy(self, now: float) -> bool:
         """Fresh ego input and deadlines met. Twin outages are handled states, not reasons to restart."""
@@ -143,6 +156,8 @@ class Service:
         self.host.stop_record(time.monotonic(), twin=dict(self.rx.counts))
         if self.recorder:
             self.recorder.close()
+        if self.live:
+            self.live.close()
         self.rx.close()
         self.pub.close()
         self.ctx.term()
@@ -168,9 +183,12 @@ def prepare(config_path: str | None) -> int:
     return 1 if fell_back else 0
 
 
-def run(config_path: str | None) -> int:
+def run(config_path: str | None, foxglove_port: int | None = None) -> int:
+    """`foxglove_port`: serve the live view on it whatever the config says (`vehicle-ctrl run --foxglove`)."""
     try:
         cfg = load_config(config_path)
+        if foxglove_port is not None:
+            cfg = dataclasses.replace(cfg, foxglove=dataclasses.replace(cfg.foxglove, enabled=True, port=foxglove_port))
         codec = CanCodec(resolve(cfg.can.dbc) if cfg.can.dbc else DEFAULT_DBC)
     except (ConfigError, DbcError) as exc:
         event(log, f"configuration error: {exc}", logging.ERROR)

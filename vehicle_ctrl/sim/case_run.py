@@ -32,10 +32,11 @@ from ..core import constraints, geometry
 from ..core.paths import STRAIGHT_LENGTH, TARGET_SPEED, PathTracker, get_path, path_index
 from ..runtime.config import ControllerConfig, MonitorSection, RouteSection
 from ..runtime.policy import LoadedPolicy
-from ..runtime.recorder import Recorder
+from ..runtime.recorder import Fanout, Recorder
 from ..runtime.state_machine import Reason, State
-from . import mcap_export
-from .closed_loop import ClosedLoop, LoopResult
+from ..viewer import mcap_export
+from ..viewer.live import LiveView
+from .closed_loop import T0, ClosedLoop, LoopResult
 from .ecu import DriverAction, EcuConfig
 
 OUTCOMES = ("reached", "collision", "left_road", "timeout", "fallback_stop")
@@ -98,10 +99,11 @@ def behaviors(result: LoopResult, case: Case) -> list[str]:
 
 
 def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = True, out: Path | None = None,
-             figure: bool = True) -> dict:
+             figure: bool = True, live: LiveView | None = None) -> dict:
     """Run one case; returns the summary (and writes summary.json, birdseye.png, recording/ and drive.mcap to `out`).
 
-    `monitor`: on or off with the controller's defaults, or a [monitor] section of its own.
+    `monitor`: on or off with the controller's defaults, or a [monitor] section of its own. `live`: a
+    Foxglove live view that gets the drive as it happens; the run is then paced at real time.
     """
     torch.set_num_threads(1)
     monitor_cfg = monitor if isinstance(monitor, MonitorSection) else MonitorSection(enabled=monitor)
@@ -110,9 +112,11 @@ def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = 
                     driver=(DriverAction(ENGAGE_AT, "mode_on"),), seed=case.seed)
     recorder = Recorder(out / "recording", new_drive_folder=False) if out else None
     session = TwinSession(case=case)
+    if live:
+        live.align(T0)
     wall = time.perf_counter()
     try:
-        loop = ClosedLoop(cfg, policy, ecu, session, recorder=recorder)
+        loop = ClosedLoop(cfg, policy, ecu, session, recorder=Fanout(recorder, live) if live else recorder)
         tracker = PathTracker(torch.float64)
         path = get_path(case.route, case.exit_lane)
         reached_s = path.length - STRAIGHT_LENGTH + REACHED_PAST_JUNCTION  # the exit straight starts at the junction
@@ -122,7 +126,7 @@ def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = 
             state["outcome"] = _outcome(lp, case, tracker, reached_s)
             return state["outcome"] is not None
 
-        result = loop.run(case.duration, until=done)
+        result = loop.run(case.duration, until=done, paced=live is not None)
         loop.close()
     finally:
         session.close()

@@ -28,7 +28,7 @@ from ..runtime.config import ControllerConfig
 from ..runtime.controller import Controller
 from ..runtime.host import ControllerHost
 from ..runtime.policy import LoadedPolicy
-from ..runtime.recorder import Recorder
+from ..runtime.recorder import RecordSink
 from ..twin_link import schema
 from .ecu import EcuConfig, SimulatedVehicle
 
@@ -60,7 +60,7 @@ TrafficFilter = Callable[[float, bytes], "bytes | None"]
 
 class ClosedLoop:
     def __init__(self, ctrl_config: ControllerConfig, policy: LoadedPolicy, ecu_config: EcuConfig, session,
-                 recorder: Recorder | None = None, traffic_filter: TrafficFilter | None = None, twin_phase: int = 0) -> None:
+                 recorder: RecordSink | None = None, traffic_filter: TrafficFilter | None = None, twin_phase: int = 0) -> None:
         """`twin_phase`: the 10 ms step (0-9) within each 0.1 s at which the twin steps and publishes;
         on the car the twin's phase against the controller's ticks is arbitrary."""
         self.codec = CanCodec()
@@ -152,8 +152,12 @@ class ClosedLoop:
             self.k += 1
         self._stall_lag = seconds
 
-    def run(self, duration: float, until: Callable[["ClosedLoop"], bool] | None = None) -> LoopResult:
-        for _ in range(int(round(duration / STEP))):
+    def run(self, duration: float, until: Callable[["ClosedLoop"], bool] | None = None, paced: bool = False) -> LoopResult:
+        """Step for `duration` s of simulated time (until `until` says done); `paced`: no faster than real time (a live view)."""
+        start = time.monotonic()
+        for n in range(int(round(duration / STEP))):
+            if paced and (ahead := start + n * STEP - time.monotonic()) > 0:
+                time.sleep(ahead)
             self.step()
             if until is not None and self.k % 10 == 0 and until(self):
                 break

@@ -105,11 +105,12 @@ class Hil:
 
     def write_configs(self, case_file: Path | None, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = (),
                       send_offset: float | None = None, monitor_backend: str | None = None,
-                      policy_backend: str | None = None) -> None:
+                      policy_backend: str | None = None, foxglove_port: int | None = None) -> None:
         """Configs for the three processes; without a case file the twin runs random traffic.
 
         `send_offset`: the controller's `[loop] send_offset`; `monitor_backend`,
-        `policy_backend`: its `[monitor]` and `[policy] backend` (None: their defaults).
+        `policy_backend`: its `[monitor]` and `[policy] backend` (None: their defaults);
+        `foxglove_port`: its live view on that port (in the transport's namespace).
         """
         f = self.folder
         can_section = f'[can]\ninterface = "{self.t.interface}"\nchannel = "{self.t.channel}"\n'
@@ -128,7 +129,8 @@ class Hil:
             + (f"cpu_affinity = {list(self.loop_cpus)}\n" if self.loop_cpus else "")
             + (f"send_offset = {send_offset}\n" if send_offset is not None else "")
             + (f'[monitor]\nbackend = "{monitor_backend}"\n' if monitor_backend is not None else "")
-            + f'[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n')
+            + f'[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n'
+            + (f"[foxglove]\nenabled = true\nport = {foxglove_port}\n" if foxglove_port is not None else ""))
         ecu = can_section + f'[vehicle]\nroute = "{route}"\nexit_lane = {lane}\nstart_s = 10.0\nstart_v = 0.0\ncommand_timeout = {COMMAND_TIMEOUT}\n'
         for t, action in driver:
             ecu += f'[[vehicle.driver]]\nt = {t}\naction = "{action}"\n'

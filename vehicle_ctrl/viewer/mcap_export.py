@@ -143,6 +143,65 @@ def _monitor_m_dt(meta: dict) -> tuple[int, float]:
     return int(m), float(policy.get("model_step", 0.1))
 
 
+class DriveLogger:
+    """Logs a drive's records and frames to the Foxglove channels of one context: an MCAP file or a live server.
+
+    The first record must be the recording's `meta` (it says the route and
+    the monitor's m and step). `ns(t)`: the log time in nanoseconds of a
+    record time t.
+    """
+
+    def __init__(self, ctx: foxglove.Context, codec: CanCodec | None = None) -> None:
+        self.ctx, self.codec = ctx, codec or CanCodec()
+        self.scene = SceneUpdateChannel("/scene", context=ctx)
+        self.tf = FrameTransformChannel("/tf", context=ctx)
+        self.json = {topic: foxglove.Channel(topic, schema=schema, message_encoding="json", context=ctx)
+                     for topic, schema in JSON_SCHEMAS.items()}
+        self.decoded: dict[str, foxglove.Channel] = {}
+        self.meta: dict | None = None
+        self.m, self.dt = 3, 0.1
+
+    def statics(self, t_ns: int) -> None:
+        """The road and the ego's route (once in a file; now and then live, for a client that joins later)."""
+        entities = [road_entity(t_ns)]
+        route = _route(self.meta or {})
+        if route:
+            entities.append(SceneEntity(timestamp=_stamp(t_ns), frame_id=MAP, id="route", lines=[_line(get_path(*route).points, PATH_BLUE, 0.15)]))
+        self.scene.log(SceneUpdate(entities=entities), log_time=t_ns)
+
+    def record(self, record: dict, t_ns: int) -> None:
+        kind = record["k"]
+        if kind == "meta":
+            self.meta = record
+            self.m, self.dt = _monitor_m_dt(record)
+            self.statics(t_ns)
+        elif kind == "traffic":
+            msg = record["msg"]
+            self.json["/traffic"].log({"seq": msg["seq"], "valid": msg["valid"], "reason": msg["reason"],
+                                       "vehicles": len(msg["vehicles"].get("id", []))}, log_time=t_ns)
+            self.scene.log(SceneUpdate(entities=[traffic_entity(t_ns, msg["vehicles"])]), log_time=t_ns)
+        elif kind == "decision":
+            self.json["/decision"].log({k: v for k, v in record.items() if k not in ("k", "t", "obs")}, log_time=t_ns)
+            v_x, v_y, r, x, y, phi = record["ego"]
+            self.tf.log(FrameTransform(timestamp=_stamp(t_ns), parent_frame_id=MAP, child_frame_id=EGO,
+                                       translation=Vector3(x=x, y=y, z=0.0), rotation=_quat(phi)), log_time=t_ns)
+            self.scene.log(SceneUpdate(entities=ego_entities(t_ns, record, self.m, self.dt)), log_time=t_ns)
+        elif kind == "transition":
+            self.json["/transition"].log({"from": record["from"], "to": record["to"], "reason": record["reason"]}, log_time=t_ns)
+
+    def frame(self, frame_id: int, data: bytes, is_rx: bool, t_ns: int) -> None:
+        self.json["/can/raw"].log({"id": frame_id, "data": data.hex(), "rx": is_rx}, log_time=t_ns)
+        try:
+            spec, values = self.codec.unpack(frame_id, data)
+        except FrameError:
+            return
+        if spec.name not in self.decoded:
+            properties = {name: {"type": "number"} for name in values}
+            self.decoded[spec.name] = foxglove.Channel(f"/can/{spec.name}", schema={"type": "object", "properties": properties},
+                                                       message_encoding="json", context=self.ctx)
+        self.decoded[spec.name].log({k: float(v) for k, v in values.items()}, log_time=t_ns)
+
+
 def convert(recording: str | Path, out: str | Path | None = None, codec: CanCodec | None = None) -> Path:
     """Write RECORDING as MCAP (default: drive.mcap beside the recording folder); returns its path."""
     folder = find_recording(recording)
@@ -150,64 +209,24 @@ def convert(recording: str | Path, out: str | Path | None = None, codec: CanCode
     if not events or events[0].get("k") != "meta":
         raise ValueError(f"{folder}: a recording starts with its meta record")
     out = Path(out) if out else folder.parent / "drive.mcap"
-    codec = codec or CanCodec()
     offset, clock = _wall_offset(events, folder)
     ns = lambda t: int(round((t + offset) * 1e9))
     meta = events[0]
-    m, dt = _monitor_m_dt(meta)
     ctx = foxglove.Context()
     writer = foxglove.open_mcap(out, allow_overwrite=True, context=ctx)
     try:
         writer.write_metadata("drive", {"recording": str(folder), "policy": str(meta.get("policy", "")), "wall_clock": clock})
-        scene = SceneUpdateChannel("/scene", context=ctx)
-        tf = FrameTransformChannel("/tf", context=ctx)
-        json_channels = {topic: foxglove.Channel(topic, schema=schema, message_encoding="json", context=ctx)
-                         for topic, schema in JSON_SCHEMAS.items()}
-        t0 = ns(meta["t"])
-        statics = [road_entity(t0)]
-        route = _route(meta)
-        if route:
-            statics.append(SceneEntity(timestamp=_stamp(t0), frame_id=MAP, id="route", lines=[_line(get_path(*route).points, PATH_BLUE, 0.15)]))
-        scene.log(SceneUpdate(entities=statics), log_time=t0)
+        drive = DriveLogger(ctx, codec)
         for record in events:
-            kind, t = record["k"], ns(record["t"])
-            if kind == "traffic":
-                msg = record["msg"]
-                json_channels["/traffic"].log({"seq": msg["seq"], "valid": msg["valid"], "reason": msg["reason"],
-                                               "vehicles": len(msg["vehicles"].get("id", []))}, log_time=t)
-                scene.log(SceneUpdate(entities=[traffic_entity(t, msg["vehicles"])]), log_time=t)
-            elif kind == "decision":
-                json_channels["/decision"].log({k: v for k, v in record.items() if k not in ("k", "t", "obs")}, log_time=t)
-                v_x, v_y, r, x, y, phi = record["ego"]
-                tf.log(FrameTransform(timestamp=_stamp(t), parent_frame_id=MAP, child_frame_id=EGO,
-                                      translation=Vector3(x=x, y=y, z=0.0), rotation=_quat(phi)), log_time=t)
-                scene.log(SceneUpdate(entities=ego_entities(t, record, m, dt)), log_time=t)
-            elif kind == "transition":
-                json_channels["/transition"].log({"from": record["from"], "to": record["to"], "reason": record["reason"]}, log_time=t)
-        _write_can(folder, codec, ctx, json_channels["/can/raw"], ns)
+            drive.record(record, ns(record["t"]))
+        logs = sorted(folder.glob("can*.log"), key=lambda p: (p.name == "can.log", p.name))  # rotated files first, the live one last
+        for path in logs:
+            for msg in can.LogReader(str(path)):
+                if not msg.is_error_frame:
+                    drive.frame(msg.arbitration_id, bytes(msg.data), bool(msg.is_rx), ns(msg.timestamp))
     finally:
         writer.close()
     return out
-
-
-def _write_can(folder: Path, codec: CanCodec, ctx: foxglove.Context, raw: foxglove.Channel, ns) -> None:
-    decoded: dict[str, foxglove.Channel] = {}
-    logs = sorted(folder.glob("can*.log"), key=lambda p: (p.name == "can.log", p.name))  # rotated files first, the live one last
-    for path in logs:
-        for msg in can.LogReader(str(path)):
-            if msg.is_error_frame:
-                continue
-            t, data = ns(msg.timestamp), bytes(msg.data)
-            raw.log({"id": msg.arbitration_id, "data": data.hex(), "rx": bool(msg.is_rx)}, log_time=t)
-            try:
-                spec, values = codec.unpack(msg.arbitration_id, data)
-            except FrameError:
-                continue
-            if spec.name not in decoded:
-                properties = {name: {"type": "number"} for name in values}
-                decoded[spec.name] = foxglove.Channel(f"/can/{spec.name}", schema={"type": "object", "properties": properties},
-                                                      message_encoding="json", context=ctx)
-            decoded[spec.name].log({k: float(v) for k, v in values.items()}, log_time=t)
 
 
 def frame_count(path: str | Path) -> dict[str, int]:
