@@ -551,6 +551,20 @@ def test_non_finite_numbers_are_recorded_as_null_in_strict_json(tmp_path):
     assert record == {"k": "decision", "t": 1.0, "traffic_age_ms": None, "policy_action": [None, 0.5], "nested": {"x": None}}
 
 
+def test_old_drives_are_removed_oldest_first_to_keep_the_folder_within_its_budget(tmp_path):
+    from vehicle_ctrl.runtime.recorder import prune_drives
+
+    for k, size in enumerate((300, 200, 100)):  # names sort by start time, as the recorder names them
+        drive = tmp_path / f"20261218-0{k}0000-1"
+        drive.mkdir()
+        (drive / "events-0000.jsonl").write_bytes(b"x" * size)
+    (tmp_path / "notes").mkdir()  # not a drive: never touched
+    removed = prune_drives(tmp_path, 250)
+    assert [p.name for p in removed] == ["20261218-000000-1", "20261218-010000-1"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["20261218-020000-1", "notes"]
+    assert prune_drives(tmp_path, 250) == []
+
+
 def test_sd_notify_over_a_real_unix_datagram_socket(tmp_path):
     path = str(tmp_path / "notify.sock")
     server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)

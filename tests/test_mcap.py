@@ -13,7 +13,7 @@ from twin.cases import load_case
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
 from vehicle_ctrl.runtime.policy import load_policy
-from vehicle_ctrl.runtime.recorder import read_events
+from vehicle_ctrl.runtime.recorder import read_can, read_events
 from vehicle_ctrl.sim.case_run import run_case
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,3 +83,20 @@ def test_mcap_cli_converts_a_recording_and_refuses_a_folder_without_one(drive, t
     res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "mcap", str(tmp_path / "nothing")], capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 2 and "no such recording" in res.stderr
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_can_export_stamps_the_frames_on_the_drives_wall_clock(drive, tmp_path, suffix):
+    drive, _ = drive
+    out = tmp_path / f"drive{suffix}"
+    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "export", str(drive / "recording"), str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    meta = next(read_events(drive / "recording"))
+    frames = list(can.LogReader(str(out), **({"relative_timestamp": False} if suffix == ".asc" else {})))
+    recorded = list(read_can(drive / "recording"))
+    assert len(frames) == len(recorded) > 1000
+    start = frames[0].timestamp
+    assert abs(start - (meta["wall_clock"] + recorded[0].timestamp - meta["t"])) < 1e-3
+    assert time.gmtime(start).tm_year == time.gmtime(meta["wall_clock"]).tm_year >= 2026  # not 1970
+    assert check_log(CanCodec(), out)["ok"]

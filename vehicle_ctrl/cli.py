@@ -47,6 +47,18 @@ def _cmd_can_check(args: argparse.Namespace) -> int:
     return 0 if report["ok"] else 1
 
 
+def _cmd_can_export(args: argparse.Namespace) -> int:
+    from .runtime.recorder import export_can
+
+    try:
+        n = export_can(args.recording, args.out)
+    except (FileNotFoundError, ValueError, StopIteration) as exc:
+        print(f"vehicle-ctrl can export: {args.recording}: {exc or 'an empty recording'}", file=sys.stderr)
+        return 2
+    print(f"{args.out}: {n} frames on the drive's wall clock")
+    return 0
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from . import logs
     from .runtime.service import prepare, run
@@ -264,6 +276,10 @@ def _add_can(sub: argparse._SubParsersAction) -> None:
     chk.add_argument("logfile")
     chk.add_argument("--json", action="store_true")
     chk.set_defaults(func=_cmd_can_check)
+    exp = can_sub.add_parser("export", help="a recording's CAN frames as .asc, .blf, .log or .csv, stamped on the drive's wall clock")
+    exp.add_argument("recording", help="a recording folder (or a case run's --out)")
+    exp.add_argument("out", help="the file to write; its suffix picks the format")
+    exp.set_defaults(func=_cmd_can_export)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -117,10 +117,13 @@ class RecordingSection:
     folder: str = "recordings"  # relative: under $STATE_DIRECTORY when systemd sets it (StateDirectory=), else the working directory
     max_bytes: int = 50_000_000  # per file before rotation
     flush_interval: float = 0.2  # s: a crash loses at most this much
+    keep_bytes: int = 20_000_000_000  # older drives are removed at start-up until the folder holds at most this
 
     def __post_init__(self) -> None:
         if self.max_bytes < 10_000 or not 0.01 <= self.flush_interval <= 1.0:
             raise ValueError("max_bytes >= 10000 and flush_interval in [0.01, 1] s")
+        if self.keep_bytes < 10 * self.max_bytes:
+            raise ValueError(f"keep_bytes must be at least 10 x max_bytes ({10 * self.max_bytes}), got {self.keep_bytes}")
 
 
 @dataclass(frozen=True)

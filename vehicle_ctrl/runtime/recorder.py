@@ -19,6 +19,7 @@ import math
 import os
 import queue
 import re
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -154,6 +155,26 @@ class Recorder:
         self._events.close()
 
 
+def prune_drives(base: str | Path, keep_bytes: int) -> list[Path]:
+    """Remove the oldest drive folders under `base` until the rest take at most `keep_bytes`; returns those removed.
+
+    Drive folders are named by their start time, so their names sort oldest first.
+    """
+    root = Path(base)
+    if not root.is_dir():
+        return []
+    drives = sorted(p for p in root.iterdir() if p.is_dir() and (p / "events-0000.jsonl").exists())
+    sizes = {d: sum(f.stat().st_size for f in d.rglob("*") if f.is_file()) for d in drives}
+    total, removed = sum(sizes.values()), []
+    for d in drives:
+        if total <= keep_bytes:
+            break
+        shutil.rmtree(d)
+        total -= sizes[d]
+        removed.append(d)
+    return removed
+
+
 # -- reading back -------------------------------------------------------------
 
 def _rollover_index(p: Path) -> int:
@@ -195,3 +216,33 @@ def read_can(folder: str | Path) -> Iterator[can.Message]:
     path = find_recording(folder)
     for f in sorted(path.glob("can*.log"), key=_rollover_index):
         yield from can.LogReader(str(f))
+
+
+def wall_clock_offset(folder: str | Path) -> tuple[float, str]:
+    """Seconds to add to a record's monotonic time for the wall clock, and how it was found.
+
+    The meta record pairs the two clocks; an older recording without them is
+    placed by its events file's modification time (the end of the drive).
+    """
+    path = find_recording(folder)
+    events = read_events(path)
+    meta = next(events)
+    if "wall_clock" in meta:
+        return meta["wall_clock"] - meta["t"], "recorded"
+    last = meta
+    for last in events:
+        pass
+    newest = max(p.stat().st_mtime for p in path.glob("events-*.jsonl"))
+    return newest - last["t"], "estimated from the events file's modification time"
+
+
+def export_can(folder: str | Path, out: str | Path) -> int:
+    """The recording's CAN frames on the wall clock, in the format `out`'s suffix names (.asc, .blf, .log, .csv...)."""
+    offset, _ = wall_clock_offset(folder)
+    n = 0
+    with can.Logger(str(out)) as writer:
+        for msg in read_can(folder):
+            msg.timestamp += offset
+            writer.on_message_received(msg)
+            n += 1
+    return n

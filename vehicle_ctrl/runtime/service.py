@@ -38,7 +38,7 @@ from .controller import Controller, TickOutput
 from .host import ControllerHost
 from .policy import LoadedPolicy, PolicyError, load_policy
 from .realtime import Ratekeeper, configure_process
-from .recorder import Fanout, Recorder
+from .recorder import Fanout, Recorder, prune_drives
 from .sdnotify import Notifier
 from .state_machine import Reason, State
 
@@ -100,7 +100,12 @@ class Service:
         self.rx = TrafficReceiver(TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx, curve=curve))
         self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx, curve=curve)
         now = time.monotonic()
-        self.recorder = Recorder(recording_folder(cfg.recording.folder), cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel) if cfg.recording.enabled else None
+        self.recorder = None
+        if cfg.recording.enabled:
+            folder = recording_folder(cfg.recording.folder)
+            for old in prune_drives(folder, cfg.recording.keep_bytes):
+                event(log, "removed an old recording to keep the folder within keep_bytes", path=str(old))
+            self.recorder = Recorder(folder, cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel)
         self.live = _live_view(cfg, codec)
         sinks = Fanout(self.recorder, self.live) if self.live else self.recorder
         self.host = ControllerHost(self.controller, bus, self.sender, sinks, wall_clock=True)

@@ -34,7 +34,7 @@ from foxglove.messages import (
 from ..can.codec import CanCodec, FrameError
 from ..core import backup, dynamics, geometry
 from ..core.paths import get_path
-from ..runtime.recorder import find_recording, read_events
+from ..runtime.recorder import find_recording, read_events, wall_clock_offset
 
 MAP, EGO = "map", "ego"
 CAR_HEIGHT = 1.5
@@ -123,15 +123,6 @@ def ego_entities(ns: int, decision: dict, m: int, dt: float) -> list[SceneEntity
     return out
 
 
-def _wall_offset(events: list[dict], folder: Path) -> tuple[float, str]:
-    """Seconds to add to a monotonic record time to get the wall clock, and how it was found."""
-    meta = events[0]
-    if "wall_clock" in meta:
-        return meta["wall_clock"] - meta["t"], "recorded"
-    newest = max(p.stat().st_mtime for p in folder.glob("events-*.jsonl"))
-    return newest - events[-1]["t"], "estimated from the events file's modification time"
-
-
 def _route(meta: dict) -> tuple[str, int] | None:
     route = meta.get("config", {}).get("route", {})
     return (route["movement"], int(route["exit_lane"])) if "movement" in route else None
@@ -209,7 +200,7 @@ def convert(recording: str | Path, out: str | Path | None = None, codec: CanCode
     if not events or events[0].get("k") != "meta":
         raise ValueError(f"{folder}: a recording starts with its meta record")
     out = Path(out) if out else folder.parent / "drive.mcap"
-    offset, clock = _wall_offset(events, folder)
+    offset, clock = wall_clock_offset(folder)
     ns = lambda t: int(round((t + offset) * 1e9))
     meta = events[0]
     ctx = foxglove.Context()
