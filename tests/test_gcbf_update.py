@@ -148,3 +148,33 @@ def test_step_targets_ask_a_violated_constraint_for_its_share_of_a_recovery_step
     targets = step_targets(c, s, delta=0.01, share=0.5)
     assert targets[0] == pytest.approx(0.5 * math.sqrt(2 * 0.01 * 0.5)) and targets[1] == 0.001 and targets[2] == -0.5
     assert np.array_equal(step_targets(c, s, 0.01, 1.0), c)
+
+
+def test_with_the_feasibility_floor_only_the_violation_some_action_avoids_counts(scene_batch):
+    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, feasibility_floor=True), TrustRegionConfig(), seed=0)
+    ms = scene_batch.flat("model_states")
+    floor = learner.feasibility_floor(ms)
+    vehicles = floor[:, 0]
+    assert vehicles[0] > 0.0  # 9 m behind a standing car at 8 m/s: no action keeps the condition over 0.3 s
+    assert bool((vehicles[1:] <= vehicles[:-1] + 1e-9).all())  # a longer gap never needs more
+    with torch.no_grad():  # full braking, straight: a candidate (swerving while braking does a little better at some gaps)
+        learner.policy.net[-1].weight.zero_()
+        learner.policy.net[-1].bias.copy_(torch.tensor([0.0, -20.0]))
+    with torch.no_grad():
+        r = learner._rollout(ms)
+        raw, floored = learner._constraints(r), learner._constraints(r, floor)
+    assert float(raw[0]) > 0.5 and 0.0 <= float(floored[0]) < 0.02 * float(raw[0])
+
+
+def test_a_gcbf_update_with_the_floor_still_lowers_the_avoidable_violation(scene_batch):
+    torch.manual_seed(0)
+    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, feasibility_floor=True), TrustRegionConfig(), seed=0)
+    with torch.no_grad():
+        learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 2.0]))
+    ms = scene_batch.flat("model_states")
+    floor = learner.feasibility_floor(ms)
+    before = float(learner._constraints(learner._rollout(ms), floor)[0])
+    assert before > 0.0
+    log = learner.update(scene_batch, progress=0.0)
+    assert log["accepted"] and log["unavoidable_vehicles"] > 0.0
+    assert float(learner._constraints(learner._rollout(ms), floor)[0]) < before

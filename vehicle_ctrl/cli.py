@@ -102,7 +102,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
         if args.violation_share is not None:
             tolerance["violation_share"] = args.violation_share
-        for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line)):
+        for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line),
+                         ("--feasibility-floor", args.feasibility_floor)):
             if on and args.algo == "cpo":
                 raise ValueError(f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts")
         if args.shield and args.algo == "cpo":
@@ -110,7 +111,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                              "would be of actions the monitor did not let through")
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
                           init_policy=args.init_policy, critic_warmup=args.critic_warmup, snapshot_every=args.snapshot_every,
-                          model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line, **tolerance))
+                          model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line,
+                                                       feasibility_floor=args.feasibility_floor, **tolerance))
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
@@ -353,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--centre-line", action="store_true",
                     help="also constrain the policy to keep to its side of the centre line outside the junction, "
                          "as the runtime monitor does (ours, not the paper's; model-based algorithms)")
+    tr.add_argument("--feasibility-floor", action="store_true",
+                    help="count a sampled state's constraint violation only beyond the least that one of nine constant actions "
+                         "held over the m steps gets, so violation no action can avoid does not push every update (ours)")
     tr.add_argument("--shield", action="store_true",
                     help="sample behind the runtime guard: every action goes through the GCBF monitor and the limiter chain "
                          "before the env applies it, and a monitor fallback ends the episode as a failure (ours, not the "

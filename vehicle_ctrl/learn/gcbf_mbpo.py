@@ -23,6 +23,12 @@ clearance to the J_i: from s_{t+m} a straight-line stop must stay clear of
 every vehicle, as the monitor asks of every action it passes.
 `centre_line` (ours, `--centre-line`) adds the monitor's centre-line term:
 outside the junction the car keeps to its side of the road.
+`feasibility_floor` (ours, `--feasibility-floor`): a state counts only with
+the violation some action could avoid. Per state and group, the floor is the
+least [max_{i in k} J_i]^+ of nine constant actions held over the m steps
+(steering -0.2/0/0.2 rad x -4/0/+2 m/s^2, the monitor's kind of grid), and
+c_k = mean_t [[max_{i in k} J_i]^+ - floor_k]^+: a violation out of every
+action's reach no longer asks every update for more braking everywhere.
 The objective is the same m-step return for all three, so the comparison
 isolates the constraint. Where and why this departs from the paper:
 docs/decisions/gcbf-update.md.
@@ -58,6 +64,7 @@ class ModelBasedConfig:
     critic_batch: int = 256
     backup_check: bool = False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
     centre_line: bool = False  # ours: also J = the monitor's centre-line path term over the m steps (model.centre_line_constraints)
+    feasibility_floor: bool = False  # ours: count only the violation beyond the least that a constant candidate action gets
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -106,6 +113,9 @@ def returns_to_go(rewards: torch.Tensor, dones: torch.Tensor, terminated: torch.
     return out
 
 
+# Constant candidate actions for the feasibility floor, normalised: steering +-0.2 rad and 0, acceleration -4, 0, +2 m/s^2.
+FLOOR_CANDIDATES = torch.tensor([[s, a] for s in (-0.5, 0.0, 0.5) for a in (-1.0, 1.0 / 3.0, 1.0)])
+
 # The update log of an iteration that held the policy (critic warm-up): case -1, no step taken.
 HELD_POLICY_LOG = {"case": -1, "accepted": False, "step_fraction": 0.0, "kl": 0.0}
 
@@ -148,9 +158,24 @@ class ModelBasedLearner:
             terms.append(model.centre_line_constraints(r, self.cfg.m))
         return terms
 
-    def _constraints(self, r: model.Rollout) -> torch.Tensor:
-        """c_k = mean over states of [max_{i in k} J_i]^+ - d: [K]."""
-        return torch.stack([torch.relu(t.amax(dim=-1)).mean() for t in self._constraint_terms(r)]) - self.cfg.constraint_tolerance
+    def _worst(self, r: model.Rollout) -> torch.Tensor:
+        """[max_{i in k} J_i]^+ per state and group: [B, K]."""
+        return torch.stack([torch.relu(t.amax(dim=-1)) for t in self._constraint_terms(r)], dim=-1)
+
+    @torch.no_grad()
+    def feasibility_floor(self, ms: torch.Tensor) -> torch.Tensor:
+        """The least [max_{i in k} J_i]^+ any constant candidate action reaches, per state and group: [B, K]."""
+        floors = []
+        for action in FLOOR_CANDIDATES:
+            hold = lambda obs, a=action: a.to(obs.dtype).expand(obs.shape[0], 2)
+            floors.append(self._worst(model.rollout(hold, ms, self.horizon)))
+        return torch.stack(floors).amin(dim=0)
+
+    def _constraints(self, r: model.Rollout, floor: torch.Tensor | None = None) -> torch.Tensor:
+        """c_k = mean over states of [max_{i in k} J_i]^+ (less the floor, with one) - d: [K]."""
+        worst = self._worst(r)
+        excess = worst if floor is None else torch.relu(worst - floor)
+        return excess.mean(dim=0) - self.cfg.constraint_tolerance
 
     def _objective(self, r: model.Rollout) -> torch.Tensor:
         """m-step model return plus the discounted critic value at s_m (mbpo's longer rollout is cut at m)."""
@@ -165,13 +190,14 @@ class ModelBasedLearner:
         ms = batch.flat("model_states")
         obs = batch.flat("obs")
         log = HELD_POLICY_LOG
+        floor = self.feasibility_floor(ms) if cfg.feasibility_floor else None
         if actor:
             for p in self.critic.parameters():
                 p.requires_grad_(False)
 
             def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
                 r = self._rollout(ms)
-                return -self._objective(r).mean(), self._constraints(r)
+                return -self._objective(r).mean(), self._constraints(r, floor)
 
             log = constrained_update(self.policy, obs, evaluate, self.tr_cfg, cfg.violation_share)
             for p in self.critic.parameters():
@@ -182,6 +208,8 @@ class ModelBasedLearner:
             worst = torch.stack([t.amax(-1) for t in terms], dim=-1)  # [B, K]
             xi = float(torch.relu(torch.cat(terms, dim=-1)).sum(-1).mean())
             violating = {f"violating_{name}": float((worst[:, k] > 0).float().mean()) for k, name in enumerate(self.constraint_groups)}
+            if floor is not None:  # the share of states no candidate action keeps within the condition
+                violating |= {f"unavoidable_{name}": float((floor[:, k] > 0).float().mean()) for k, name in enumerate(self.constraint_groups)}
             targets = self._objective(r) if cfg.critic_target == "model" else self._sampled_returns(batch)
         if cfg.variant == "ada-gcbf":
             self.alpha = adapt_alpha(self.alpha, xi, cfg.xi_tolerance, cfg.alpha_lr)
