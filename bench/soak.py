@@ -48,7 +48,6 @@ from vehicle_ctrl.runtime.service import prepare  # noqa: E402
 from vehicle_ctrl.sim.hil import DEADLINE_TOLERANCE, Hil, close_transport, open_transport  # noqa: E402
 
 
-
 def rss_kib(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):

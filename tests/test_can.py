@@ -134,7 +134,7 @@ def test_counter_skips_leak_then_fail(codec):
         t += 0.01
     assert parser.invalid_reason("EGO_MOTION", t) is None
     # Skip two counts every frame: no frame is good, the message fails (its timeout comes first at 100 Hz).
-    for k in range(BAD_FRAME_BUDGET):
+    for _ in range(BAD_FRAME_BUDGET):
         counter += 3
         fid, data = codec.pack("EGO_MOTION", {"VX": 9.0}, counter)
         parser.update(t, fid, data)

@@ -13,6 +13,7 @@ from collections import Counter
 from pathlib import Path
 
 from foxglove_client import collect
+
 from twin.cases import load_case
 from vehicle_ctrl.runtime.policy import load_policy
 from vehicle_ctrl.sim.case_run import run_case

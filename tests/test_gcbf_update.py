@@ -119,7 +119,7 @@ def test_the_model_reward_is_the_envs_reward_of_the_same_step():
         for a in ([0.3, 0.5], [-0.2, -0.4], [0.0, 1.0]):
             ms = torch.tensor(info["model_state"], dtype=torch.float64)[None]
             action = torch.tensor([a], dtype=torch.float64)
-            r = model.rollout(lambda obs: action, ms, 1).rewards[0, 0]
+            r = model.rollout(lambda obs, action=action: action, ms, 1).rewards[0, 0]
             _, env_reward, _, _, info = env.step(np.array(a, dtype=np.float32))
             rewards.append((float(r), env_reward))
     finally:

@@ -15,10 +15,10 @@ from gymnasium.utils.env_checker import check_env
 import vehicle_ctrl.learn  # noqa: F401  (registers the environment)
 from twin.cases import CaseVehicle
 from twin.world import traffic_arrays
-from vehicle_ctrl.core import dynamics
-from vehicle_ctrl.core.predictor import predict_step as predictor_step
-from vehicle_ctrl.core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from vehicle_ctrl.cli import main
+from vehicle_ctrl.core import dynamics
+from vehicle_ctrl.core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
+from vehicle_ctrl.core.predictor import predict_step as predictor_step
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
 from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
@@ -26,10 +26,10 @@ from vehicle_ctrl.learn.export import export
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, adapt_alpha
 from vehicle_ctrl.learn.networks import GaussianPolicy
 from vehicle_ctrl.learn.sampler import Batch
+from vehicle_ctrl.learn.shield import TrainingShield
 from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.runtime.policy import load_policy
-from vehicle_ctrl.learn.shield import TrainingShield
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
@@ -213,7 +213,7 @@ def test_leaving_the_road_ends_the_episode(env):
 def test_step_kernels_agree_with_the_eager_core_functions(backend):
     """The env's graphs must compute what the core functions compute, for any route and vehicle count
     (compiled: up to VEHICLES_COMPILED padded, more through the traced graph)."""
-    from vehicle_ctrl.learn.env import VEHICLES_COMPILED, _Assess, _advance, step_kernels
+    from vehicle_ctrl.learn.env import VEHICLES_COMPILED, _advance, _Assess, step_kernels
 
     kernels = step_kernels(backend)
     assert kernels.backend == backend  # this machine has a compiler: no silent fallback

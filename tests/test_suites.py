@@ -11,8 +11,8 @@ from vehicle_ctrl.cli import main
 from vehicle_ctrl.learn import evaluate as evaluation
 from vehicle_ctrl.learn import select, suites
 from vehicle_ctrl.learn.env import ROUTES, SCENARIOS, EnvConfig, IntersectionEnv
-from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
 from vehicle_ctrl.learn.export import export, suite_summaries
+from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
 from vehicle_ctrl.learn.train import TrainConfig, save_snapshot
 from vehicle_ctrl.learn.update import TrustRegionConfig
 

@@ -1,7 +1,7 @@
 """The SUMO twin for real: network, world, cases, the ZeroMQ service in both modes."""
 import math
-import re
 import os
+import re
 import subprocess
 import sys
 import time
@@ -15,6 +15,7 @@ import zmq
 
 from twin import cases as case_mod
 from twin.network import build_network
+from twin.session import SessionConfig, TwinSession
 from twin.world import SumoWorld, WorldConfig, frame_to_sumo, sumo_to_frame
 from vehicle_ctrl.core import constraints
 from vehicle_ctrl.core.geometry import APPROACHES
@@ -22,7 +23,6 @@ from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.twin_link import schema
 from vehicle_ctrl.twin_link.client import TrafficSubscriber
 from vehicle_ctrl.twin_link.sequence import ACCEPTED, OUT_OF_ORDER, RESYNC, SequenceGate
-from twin.session import SessionConfig, TwinSession
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -100,7 +100,7 @@ def test_a_process_that_binds_the_twins_port_without_its_secret_is_not_heard(tmp
                 impostor_keys.apply(impostor)
             impostor.bind(endpoint)
             try:
-                assert _received(sub, lambda seq: impostor.send(_traffic(seq)), 1.5) == 0
+                assert _received(sub, lambda seq, impostor=impostor: impostor.send(_traffic(seq)), 1.5) == 0
             finally:
                 impostor.close(0)
                 time.sleep(0.1)

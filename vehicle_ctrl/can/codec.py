@@ -8,7 +8,6 @@ writes `CHECKSUM` = CRC-8/SAE-J1850 over every payload byte except its own.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from pathlib import Path
 

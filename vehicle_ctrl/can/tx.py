@@ -7,10 +7,9 @@ it got wrong. Only whitelisted ids are ever sent.
 """
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
-
-import math
 
 import can
 

@@ -14,12 +14,12 @@ import json
 import math
 import warnings
 from dataclasses import asdict, dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
 
-from .geometry import APPROACH_HEADING, APPROACHES, MOVEMENTS, MOVEMENT_LANE, lane_point
+from .geometry import APPROACH_HEADING, APPROACHES, MOVEMENT_LANE, MOVEMENTS, lane_point
 from .paths import TARGET_SPEED, PathTracker
 from .predictor import route_descriptor
 
@@ -146,7 +146,7 @@ class TrafficArrays:
     movement: np.ndarray  # int codes into MOVEMENTS
 
     @classmethod
-    def empty(cls) -> "TrafficArrays":
+    def empty(cls) -> TrafficArrays:
         z = np.zeros(0)
         return cls(z, z, z, z, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
 
@@ -167,7 +167,7 @@ class _Selection:
 ROUTE_TABLE = np.array([[route_descriptor(a, m) for m in MOVEMENTS] for a in APPROACHES])
 
 
-@lru_cache(maxsize=None)
+@cache
 def _selection(ego_movement: str) -> _Selection:
     group_of = np.full((len(APPROACHES), len(MOVEMENTS)), -1, dtype=np.int64)
     pad_vehicles = np.zeros((N_RELEVANT, 4))

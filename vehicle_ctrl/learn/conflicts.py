@@ -20,7 +20,7 @@ back in beside it (the cases' fallback stops). With `EnvConfig.slow_leaders`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
@@ -66,7 +66,7 @@ def _other_path(approach: str, movement: str, step: float = 0.25, length: float 
     return predict_closed_form(start, route, taus)[:, 0, :2].numpy()
 
 
-@lru_cache(maxsize=None)
+@cache
 def meeting(ego_movement: str, exit_lane: int, approach: str, movement: str, step: float = 0.25) -> Meeting | None:
     """The first point of the ego's path within `MEET_DISTANCE` of the other stream's path, or None."""
     ego = get_path(ego_movement, exit_lane)

@@ -41,7 +41,7 @@ def run_episode(env: IntersectionEnv, act, seed: int | None, options: dict) -> d
     obs, _ = env.reset(seed=seed, options=options)
     ret = cost = viol = changed = 0.0
     closest = float("inf")
-    for n in range(1, env.config.max_steps + 1):
+    for n in range(1, env.config.max_steps + 1):  # noqa: B007 (n is the episode's length after the loop)
         a = act(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
         obs, r, term, trunc, info = env.step(a)
         ret, cost, viol = ret + r, cost + info["cost"], viol + info["violation"]

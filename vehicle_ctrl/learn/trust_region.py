@@ -9,8 +9,8 @@ Sign convention: parameters move as theta <- theta - x.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import scipy.optimize

@@ -14,6 +14,7 @@ crash loses at most that much.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -22,8 +23,10 @@ import re
 import shutil
 import threading
 import time
+from collections import deque
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator, Protocol
+from typing import Protocol
 
 import can
 
@@ -229,9 +232,7 @@ def wall_clock_offset(folder: str | Path) -> tuple[float, str]:
     meta = next(events)
     if "wall_clock" in meta:
         return meta["wall_clock"] - meta["t"], "recorded"
-    last = meta
-    for last in events:
-        pass
+    (last,) = deque(itertools.chain([meta], events), maxlen=1)
     newest = max(p.stat().st_mtime for p in path.glob("events-*.jsonl"))
     return newest - last["t"], "estimated from the events file's modification time"
 

@@ -95,8 +95,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ..core import backup, constraints, dynamics, predictor
 from .. import compiled
+from ..core import backup, constraints, dynamics, predictor
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
 from . import MONITOR_BACKENDS
 

@@ -13,8 +13,8 @@ import dataclasses
 import itertools
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import can
 import msgpack
@@ -152,7 +152,7 @@ class ClosedLoop:
             self.k += 1
         self._stall_lag = seconds
 
-    def run(self, duration: float, until: Callable[["ClosedLoop"], bool] | None = None, paced: bool = False) -> LoopResult:
+    def run(self, duration: float, until: Callable[[ClosedLoop], bool] | None = None, paced: bool = False) -> LoopResult:
         """Step for `duration` s of simulated time (until `until` says done); `paced`: no faster than real time (a live view)."""
         start = time.monotonic()
         for n in range(int(round(duration / STEP))):

@@ -67,7 +67,7 @@ class Fault:
         return self.start <= t < self.end and (message is None or not self.message or self.message == message)
 
     @classmethod
-    def parse(cls, spec: str) -> "Fault":
+    def parse(cls, spec: str) -> Fault:
         """KIND:MESSAGE:START:END, e.g. `drop:EGO_POSE:5:6` or `silence::8:9`."""
         parts = spec.split(":")
         if len(parts) != 4:

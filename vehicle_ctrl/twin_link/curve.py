@@ -62,7 +62,7 @@ class ClientKeys:
     server_public: bytes
 
     @classmethod
-    def load(cls, folder: str | Path) -> "ClientKeys":
+    def load(cls, folder: str | Path) -> ClientKeys:
         base = Path(folder)
         return cls(_load(base / f"{CONTROLLER}.key_secret", True), _load(base / f"{TWIN}.key", False).public)
 
@@ -79,7 +79,7 @@ class ServerKeys:
     clients: Path
 
     @classmethod
-    def load(cls, folder: str | Path) -> "ServerKeys":
+    def load(cls, folder: str | Path) -> ServerKeys:
         base = Path(folder)
         clients = base / CLIENTS
         if not sorted(clients.glob("*.key")):

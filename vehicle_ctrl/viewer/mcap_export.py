@@ -27,8 +27,19 @@ import foxglove
 import torch
 from foxglove.channels import FrameTransformChannel, SceneUpdateChannel
 from foxglove.messages import (
-    Color, CubePrimitive, FrameTransform, LinePrimitive, LinePrimitiveLineType, Point3, Pose, Quaternion, SceneEntity,
-    SceneUpdate, TextPrimitive, Timestamp, Vector3,
+    Color,
+    CubePrimitive,
+    FrameTransform,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Point3,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    TextPrimitive,
+    Timestamp,
+    Vector3,
 )
 
 from ..can.codec import CanCodec, FrameError
