@@ -181,6 +181,11 @@ class EgoStateReader:
     def __init__(self, codec: CanCodec, timeout_periods: int = TIMEOUT_PERIODS) -> None:
         self.parser = CanParser(codec, list(EGO_MESSAGES), timeout_periods)
 
+    @property
+    def frame_ids(self) -> frozenset[int]:
+        """The ids of the ego messages."""
+        return frozenset(self.parser.states)
+
     def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
                is_fd: bool = False) -> None:
         self.parser.update(t, frame_id, data, is_error_frame, is_extended_id, is_fd)

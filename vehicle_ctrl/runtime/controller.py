@@ -202,6 +202,11 @@ class Controller:
         out_of_phase = self.traffic is not None and 1.5 * self.tick_period < age < 1.5 * self.model_step
         return self.decision_every - 1 if out_of_phase else self.decision_every
 
+    @property
+    def deadline_missed(self) -> bool:
+        """Whether the last decision started too late (the service pings the watchdog only while it did not)."""
+        return self._flags["deadline_missed"]
+
     def fault(self, t: float, reason: Reason) -> Transition | None:
         return self.sm.fault(t, reason)
 
@@ -277,12 +282,9 @@ class Controller:
     def _stop_may_end(self, ego: EgoState, verdict: str) -> bool:
         """Whether a monitor stop may end: stopped, and the policy's own action passed at `release_after` decisions in a row.
 
-        The stop completes first. Released while still braking, the
-        rule-based tracker accelerated from 3.8 m/s into the junction and
-        stopped again in an oncoming lane, where it was hit (left_2 from 8
-        m/s, 3 m on; over its 81 perturbed starts 2 collisions and 1 drive
-        off the road, none once the car must stand still; docs/design-notes.md).
-        A driver sees stop, then go, never a brake pulse.
+        The stop completes first: a car released while still braking can roll
+        on into the junction and stop again in an oncoming lane (the evidence:
+        docs/design-notes.md). A driver sees stop, then go, never a brake pulse.
         """
         release = self.config.monitor.release_after
         ok = release > 0 and ego.v_x < STOPPED_SPEED and verdict == PASSED
@@ -312,13 +314,11 @@ class Controller:
         it chooses again among its braking candidates (`GcbfMonitor.brake`:
         of those that stay clear, the one nearest the steering now, else the
         least violating), starting from the candidate of the decision that
-        latched it. Holding that decision's steering, as this did until
-        2026-12-17, turned the car into a slow leader it was level with, and
-        keeping that decision's candidate steered it off the road once the
-        scene had changed; steering back into the lane undoes the choice
-        altogether (right_0 with the 2026-12-12 policy: a collision at 1.78
-        m). Every other fallback (stale or invalid traffic, missed deadline,
-        NaN, route complete) comes without a checked scene, and there the stop
+        latched it: a held steering or a held candidate goes stale as the scene
+        changes, and steering back into the lane undoes the choice
+        (docs/design-notes.md). Every other fallback (stale or invalid traffic,
+        missed deadline, an unusable policy output, route complete, a refused
+        command) comes without a checked scene, and there the stop
         follows the route (`LaneKeepingSteer`) while the pose is valid and the
         car moves, through the same limiter chain as any command. Without a
         pose, or once stopped, the steering is held.

@@ -40,7 +40,7 @@ class ControllerHost:
         self.error_since: dict[str, float | None] = {"rx": None, "tx": None}  # first of a run of bus errors
         self.slot_misses = 0  # ticks whose frames were ready only after their send slot
         self.newest_ego_stamp: float | None = None  # the bus's receive stamp of the newest ego frame
-        self._ego_ids = set(controller.reader.parser.states)
+        self._ego_ids = controller.reader.frame_ids
         self._sent: deque[tuple[int, bytes]] = deque(maxlen=ECHO_WINDOW)
         self.rx_in_tick = 0  # frames handed to the controller since the last tick record (a replay feeds the same)
         self.counts = {"own_echo": 0, "foreign_on_tx_id": 0}

@@ -117,7 +117,7 @@ class Service:
 
     def _healthy(self, now: float) -> bool:
         """Fresh ego input and deadlines met. Twin outages are handled states, not reasons to restart."""
-        return self.controller.reader.ego_state(now).valid and not self.controller._flags["deadline_missed"]
+        return self.controller.reader.ego_state(now).valid and not self.controller.deadline_missed
 
     def loop(self, stop: StopFlag) -> int:
         rk = Ratekeeper(self.cfg.loop.command_rate_hz)
