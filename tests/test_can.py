@@ -341,3 +341,14 @@ def test_cli_encode_and_check(tmp_path, codec):
         f.write("(1.000000) vcan0 100#0000000000000000\n")
     res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(log)], capture_output=True, text=True)
     assert res.returncode == 1 and "ERRORS" in res.stdout
+
+
+def test_the_controllers_frames_are_built_from_the_matrixs_own_names(codec):
+    from vehicle_ctrl.can import vehicle
+
+    status = vehicle.controller_status(2, True, 1, 19, 99.0)
+    for name, values in (vehicle.control_cmd(0.1, -1.5, True), vehicle.inactive(0.05), status):
+        _, decoded = codec.unpack(*codec.pack(name, values, 0))  # every signal name exists in the DBC
+        assert set(values) <= set(decoded)
+    assert vehicle.command_values(codec.unpack(*codec.pack(*vehicle.inactive(0.05), 0))[1]) == (pytest.approx(0.05, abs=1e-3), 0.0, False)
+    assert status[1]["LOOP_LAG"] == 25.5 and vehicle.is_enabled_command(vehicle.control_cmd(0.0, 0.0, True))

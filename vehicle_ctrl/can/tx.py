@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 import can
 
+from . import vehicle
 from .codec import CanCodec, FrameError
 
-TX_WHITELIST = ("CONTROL_CMD", "CONTROLLER_STATUS")
+TX_WHITELIST = vehicle.TX_MESSAGES
 
 
 class TxRefused(Exception):
@@ -85,10 +86,10 @@ class TxGuard:
             spec, v = self.codec.unpack(frame_id, data)
         except FrameError as exc:
             raise TxRefused(f"frame does not decode: {exc}") from exc
-        if spec.name != "CONTROL_CMD":
+        if spec.name != vehicle.CONTROL_CMD:
             return
         b = self.bounds
-        steer, accel, enable = v["STEER_ANGLE_CMD"], v["ACCEL_CMD"], v["ENABLE"]
+        steer, accel, enable = vehicle.command_values(v)
         if abs(steer) > b.max_steer:
             raise TxRefused(f"steer {steer:.4f} rad outside +-{b.max_steer}")
         if not b.accel_min <= accel <= b.accel_max:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..can import vehicle
 from ..can.codec import CanCodec
 from ..can.parser import EgoState, EgoStateReader
 from ..core.observation import all_vehicles, select_relevant
@@ -163,13 +164,11 @@ class Controller:
         if out.transition and out.transition.new == State.FALLBACK:
             self.counts["fallbacks"] += 1
         cmd = self._command(ego)
-        out.frames.append(("CONTROL_CMD", {"STEER_ANGLE_CMD": cmd.steer, "ACCEL_CMD": cmd.accel, "ENABLE": int(cmd.enable)}))
+        out.frames.append(vehicle.control_cmd(cmd.steer, cmd.accel, cmd.enable))
         if self.ticks % self.status_every == 0:
-            out.frames.append(("CONTROLLER_STATUS", {
-                "CTRL_STATE": int(self.sm.state), "MONITOR_ACTIVE": int(self.monitor is not None),
-                "MONITOR_VERDICT": MONITOR_CODES.get(self.last_verdict, 3), "FAULT_CODE": int(self.sm.reason),
-                "LOOP_LAG": min(max(self.last_lag * 1000.0, 0.0), 25.5),
-            }))
+            out.frames.append(vehicle.controller_status(int(self.sm.state), self.monitor is not None,
+                                                        MONITOR_CODES.get(self.last_verdict, 3), int(self.sm.reason),
+                                                        self.last_lag * 1000.0))
         self.ticks += 1
         self.sent = cmd
         return out
@@ -219,9 +218,9 @@ class Controller:
         self.sent = Command()
         return self.sm.stop(t, Reason.TX_REFUSED) if self.sm.state == State.ENGAGED else self.sm.fault(t, Reason.TX_REFUSED)
 
-    def inactive_frame(self) -> tuple[str, dict[str, float]]:
+    def inactive_frame(self) -> vehicle.Frame:
         ego = self.reader.parser.values("VEHICLE_STATUS")
-        return "CONTROL_CMD", {"STEER_ANGLE_CMD": ego.get("STEER_ANGLE_MEAS", 0.0), "ACCEL_CMD": 0.0, "ENABLE": 0}
+        return vehicle.inactive(ego.get("STEER_ANGLE_MEAS", 0.0))
 
     # -- decision -------------------------------------------------------------
     def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:

@@ -12,6 +12,7 @@ from collections import deque
 
 import can
 
+from ..can import vehicle
 from ..can.tx import GuardedSender
 from ..logs import event
 from ..twin_link.schema import Traffic
@@ -117,9 +118,9 @@ class ControllerHost:
         """The tick's frames as the guard lets them out, and the stop a refusal caused. An enabled command
         it refuses is replaced by an inactive frame, and the controller stops (`Controller.command_refused`)."""
         frames, refusal = [], None
-        for name, values in out.frames:
-            msg = self.sender.prepare(name, values, now)
-            if msg is None and name == "CONTROL_CMD" and values.get("ENABLE"):
+        for frame in out.frames:
+            msg = self.sender.prepare(*frame, now)
+            if msg is None and vehicle.is_enabled_command(frame):
                 event(log, "command refused by the tx guard", logging.ERROR, error=self.sender.last_error)
                 refusal = self.controller.command_refused(now)
                 msg = self.sender.prepare(*self.controller.inactive_frame(), now)

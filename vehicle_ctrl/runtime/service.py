@@ -26,6 +26,7 @@ import torch
 import zmq
 
 from ..cache import cache_dir
+from ..can import vehicle
 from ..can.codec import DEFAULT_DBC, CanCodec, DbcError
 from ..can.tx import GuardedSender
 from ..logs import event
@@ -64,12 +65,11 @@ def open_bus(cfg: ControllerConfig) -> can.BusABC:
     return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kwargs)
 
 
-INACTIVE = ("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.0, "ACCEL_CMD": 0.0, "ENABLE": 0})
 FULL_GC_INTERVAL = 10.0  # s between full collections of what was made after start-up
 BUILD_TIMEOUT_S = 300.0  # start-up time asked of systemd per compiled graph built (monitor 30-50 s, policy step 15 s on 2 cores)
 
 
-def send_inactive(send, frame=lambda: INACTIVE, periods: int = 5, period: float = 0.02) -> None:
+def send_inactive(send, frame=vehicle.inactive, periods: int = 5, period: float = 0.02) -> None:
     """A few explicit inactive frames (ENABLE=0, no acceleration) at the command rate before going away."""
     for _ in range(periods):
         send(frame(), time.monotonic())
