@@ -284,10 +284,8 @@ def _add_can(sub: argparse._SubParsersAction) -> None:
     exp.set_defaults(func=_cmd_can_export)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vehicle-ctrl", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    _add_can(sub)
+def _add_runtime(sub: argparse._SubParsersAction) -> None:
+    """The programs on the car and the bench: the service, its keys, the simulated ECU."""
     run = sub.add_parser("run", help="the real-time controller service (what runs on the car PC)")
     run.add_argument("--config", help="TOML config (see systemd/vehicle-ctrl.toml); embedded defaults without it")
     run.add_argument("--prepare", action="store_true",
@@ -304,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="inject a fault, e.g. drop:EGO_POSE:5:6, corrupt_checksum:EGO_MOTION:3:4, silence::8:9, freeze_counter:VEHICLE_STATUS:2:3, error_frames::1:2")
     ecu.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until SIGTERM)")
     ecu.set_defaults(func=_cmd_ecu_sim)
+
+
+def _add_drives(sub: argparse._SubParsersAction) -> None:
+    """Closed-loop case runs, replay, MCAP export, the demo."""
     case = sub.add_parser("case", help="closed-loop runs of scripted cases (twin case format)")
     case_sub = case.add_subparsers(dest="case_command", required=True)
     case_sub.add_parser("list", help="the shipped cases").set_defaults(func=_cmd_case_list)
@@ -330,6 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out/demo", help="folder for the figures, summaries and table (default out/demo)")
     demo.add_argument("--no-monitor", action="store_true", help="the same cases without the GCBF monitor (to see what the policy does alone)")
     demo.set_defaults(func=_cmd_demo)
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    """Training, with every option of the paper's set-up and ours."""
     tr = sub.add_parser("train", help="train a policy (GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO)")
     tr.add_argument("--algo", choices=("gcbf", "ada-gcbf", "mbpo", "cpo"), default="gcbf")
     tr.add_argument("--steps", type=int, default=100_000, help="environment interactions (the paper: 2000000)")
@@ -383,6 +389,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)
+
+
+def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
+    """Evaluating, selecting, exporting and comparing policies."""
     ev = sub.add_parser("evaluate", help="evaluate an exported policy or a checkpoint on the environment (JSON)")
     ev.add_argument("policy", metavar="POLICY_OR_CHECKPOINT")
     ev.add_argument("--episodes", type=int, default=18)
@@ -417,6 +427,16 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--report", default="docs/results.md")
     cmp_.add_argument("--report-only", action="store_true", help="rewrite the report from existing runs")
     cmp_.set_defaults(func=_cmd_compare)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vehicle-ctrl", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_can(sub)
+    _add_runtime(sub)
+    _add_drives(sub)
+    _add_train(sub)
+    _add_learning_tools(sub)
     return parser
 
 
