@@ -91,6 +91,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -339,18 +340,16 @@ class GcbfMonitor:
         if otherwise is not None:
             return replace(otherwise, proposed=(float(proposed[0]), float(proposed[1])), proposed_margin=proposed_margin,
                                        elapsed_ms=(time.perf_counter() - t0) * 1000.0)
-        (n_pass, *replaced, n_hard, s_k, s_m, s_w, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(
-            ego, torch.tensor([target], dtype=torch.float64), veh, rts).tolist()
-        n_pass = int(n_pass)
-        if n_pass:
-            verdict, (k, margin, worst) = REPLACED, replaced
-        elif n_hard:
-            verdict, (k, margin, worst) = REPLACED, (s_k, s_m, s_w)
-        elif y_m <= 0.0:
-            verdict, (k, margin, worst) = YIELDED, (y_k, y_m, y_w)
+        g = GridChoice.of(self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts))
+        if g.n_pass:
+            verdict, (k, margin, worst) = REPLACED, g.replacement
+        elif g.n_hard:
+            verdict, (k, margin, worst) = REPLACED, g.soft
+        elif g.yield_margin <= 0.0:
+            verdict, (k, margin, worst) = YIELDED, g.yielding
         else:
-            verdict, (k, margin, worst) = FALLBACK, (fb_k, fb_m, fb_w)
-        return self._verdict(verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), n_pass, t0)
+            verdict, (k, margin, worst) = FALLBACK, g.fallback
+        return self._verdict(verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), int(g.n_pass), t0)
 
     def brake(self, ego_state, steer: float, vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
         """The steering of a stop the monitor's fallback latched, chosen again at each decision.
@@ -358,20 +357,17 @@ class GcbfMonitor:
         Among the braking candidates: of those that stay clear, the one
         steering closest to `steer` (the steering now; YIELDED), else the one
         with the least hard violation (FALLBACK), from the same grid pass as
-        `check`. Holding the steering of the decision that latched the stop
-        turned the car into a slow leader it was level with (right_2 started
-        at 4 m/s, 3 m further on: a collision); steering to that decision's
-        choice and keeping it drove the car off the road once the scene had
-        changed (bench/case_variants.py, docs/design-notes.md).
+        `check`: the scene moves on during a stop, so a steering chosen once
+        goes stale (the drives that showed it: docs/design-notes.md).
         """
         t0 = time.perf_counter()
         lo = self.scaling.accel_range[0]
         with torch.inference_mode():
             ego, veh, rts = self._inputs(ego_state, vehicles, routes)
             target = torch.tensor([[self._clamped_steer(float(steer)), lo]], dtype=torch.float64)
-            (n_pass, *_, fb_k, fb_m, fb_w, y_k, y_m, y_w) = self._evaluate(ego, target, veh, rts).tolist()
-        verdict, (k, margin, worst) = (YIELDED, (y_k, y_m, y_w)) if y_m <= 0.0 else (FALLBACK, (fb_k, fb_m, fb_w))
-        return self._verdict(verdict, self._grid_list[int(k)], (steer, lo), margin, math.nan, int(worst), int(n_pass), t0)
+            g = GridChoice.of(self._evaluate(ego, target, veh, rts))
+        verdict, (k, margin, worst) = (YIELDED, g.yielding) if g.yield_margin <= 0.0 else (FALLBACK, g.fallback)
+        return self._verdict(verdict, self._grid_list[int(k)], (steer, lo), margin, math.nan, int(worst), int(g.n_pass), t0)
 
     def _verdict(self, verdict: str, chosen, proposed, margin: float, proposed_margin: float,
                  worst: int, n_pass: int | None, t0: float) -> Verdict:
@@ -401,6 +397,45 @@ class _ActionCheck(torch.nn.Module):
     def forward(self, ego: torch.Tensor, action: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
         worst, which = self.monitor.evaluate(ego, action, vehicles, routes)[0].max(dim=-1)
         return torch.stack([worst, which.to(worst.dtype)])
+
+
+class GridChoice(NamedTuple):
+    """The fourteen numbers `_Evaluation` returns, by name (a compiled graph returns a flat tensor)."""
+
+    n_pass: float
+    rep_k: float
+    rep_margin: float
+    rep_worst: float
+    n_hard: float
+    soft_k: float
+    soft_margin: float
+    soft_worst: float
+    fallback_k: float
+    fallback_margin: float
+    fallback_worst: float
+    yield_k: float
+    yield_margin: float
+    yield_worst: float
+
+    @classmethod
+    def of(cls, out: torch.Tensor) -> GridChoice:
+        return cls._make(out.tolist())
+
+    @property
+    def replacement(self) -> tuple[float, float, float]:
+        return self.rep_k, self.rep_margin, self.rep_worst
+
+    @property
+    def soft(self) -> tuple[float, float, float]:
+        return self.soft_k, self.soft_margin, self.soft_worst
+
+    @property
+    def fallback(self) -> tuple[float, float, float]:
+        return self.fallback_k, self.fallback_margin, self.fallback_worst
+
+    @property
+    def yielding(self) -> tuple[float, float, float]:
+        return self.yield_k, self.yield_margin, self.yield_worst
 
 
 class _Evaluation(torch.nn.Module):
