@@ -20,4 +20,6 @@ echo "bench: soak_send_at_once" >&2  # the baseline: frames sent as soon as each
 "$PY" bench/soak.py --minutes 2 --send-offset 0 --monitor-backend compile --policy-backend compile > "$OUT/soak_send_at_once.json.tmp" && mv "$OUT/soak_send_at_once.json.tmp" "$OUT/soak_send_at_once.json"
 echo "bench: soak_pinned" >&2  # where the gaps come from: the loop and the probe on one CPU, the rest on the other
 "$PY" bench/soak.py --minutes "${SOAK_MINUTES:-10}" --loop-cpu 1 --monitor-backend compile --policy-backend compile > "$OUT/soak_pinned.json.tmp" && mv "$OUT/soak_pinned.json.tmp" "$OUT/soak_pinned.json"
+echo "bench: soak_cyclictest" >&2  # the loop against cyclictest in the same run (needs rt-tests: apt-get install rt-tests)
+"$PY" bench/soak.py --minutes 2 > "$OUT/soak_cyclictest.json.tmp" && mv "$OUT/soak_cyclictest.json.tmp" "$OUT/soak_cyclictest.json"
 "$PY" bench/report.py

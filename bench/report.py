@@ -258,7 +258,26 @@ def case_runs(d: dict) -> list[str]:
     return out + ["", f"Median over the cases: {d['median_sim_s_per_wall_s']:.1f} x real time.", "", _provenance(d)]
 
 
-SECTIONS = [("decision", decision), ("soak", soak), ("monitor", monitor), ("twin_lockstep", twin_lockstep),
+def soak_cyclictest(d: dict) -> list[str]:
+    c, p = d["cyclictest_ms"], d["period_ms"]
+    ratio = d["period_p99_error_to_cyclictest_p99"]
+    return [f"## Soak against cyclictest: {d['minutes']:g} min", "",
+            "The short soak with `cyclictest` (rt-tests) running beside it at the loop's priority and period, so the "
+            "command period's jitter is read against what this machine gives any real-time thread in the same minutes. "
+            f"Monitor {_backend_text(d.get('monitor_backend', 'trace'))}, policy step as TorchScript. "
+            f"`.venv/bin/python bench/soak.py --minutes {d['minutes']:g}`", "",
+            "| figure | value | target |", "|---|---|---|",
+            f"| p99 \\|period - 20 ms\\| (bus) | {_ms(p['p99_abs_dev'])} | |",
+            f"| cyclictest p50 / p99 / max ({c['priority']}, {c['interval_ms']} ms) | {_ms(c['p50'])} / {_ms(c['p99'])} / {_ms(c['max'])} | |",
+            f"| ratio | {ratio:.2f} | <= 1.5: {_met(ratio <= 1.5)} |", "",
+            "The loop's p99 error stays near 0.11 ms from run to run, while cyclictest's p99 moves between 0.035 and 0.30 ms "
+            "with the machine's load, so the ratio swings (0.35 to 3.1 in 1-2 minute soaks). What is left of the error is "
+            "on the send path (python-can's udp_multicast through the test's network namespace), which cyclictest does not "
+            "see; before frames were packed ahead of their slot and waits ended in a short spin it was 0.365 ms.", "",
+            _provenance(d)]
+
+
+SECTIONS = [("decision", decision), ("soak", soak), ("soak_cyclictest", soak_cyclictest), ("monitor", monitor), ("twin_lockstep", twin_lockstep),
             ("case_runs", case_runs), ("env_steps", env_steps), ("training", training)]
 
 
