@@ -34,6 +34,10 @@ class KeyPair:
     public: bytes
     secret: bytes
 
+    def apply(self, sock: zmq.Socket) -> None:
+        sock.curve_secretkey = self.secret
+        sock.curve_publickey = self.public
+
 
 def make_keys(folder: str | Path) -> Path:
     """Write both key pairs into `folder` (created; secrets readable by their owner only)."""
@@ -68,8 +72,7 @@ class ClientKeys:
 
     def apply(self, sock: zmq.Socket) -> None:
         """Before connect: this socket talks only to the twin that holds the matching secret."""
-        sock.curve_secretkey = self.own.secret
-        sock.curve_publickey = self.own.public
+        self.own.apply(sock)
         sock.curve_serverkey = self.server_public
 
 
@@ -95,6 +98,5 @@ class ServerKeys:
 
     def apply(self, sock: zmq.Socket) -> None:
         """Before bind."""
-        sock.curve_secretkey = self.own.secret
-        sock.curve_publickey = self.own.public
+        self.own.apply(sock)
         sock.curve_server = True
