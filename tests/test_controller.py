@@ -753,7 +753,8 @@ def test_a_malformed_endpoint_stops_start_up_naming_the_key(tmp_path):
     assert "Traceback" not in res.stderr
 
 
-def test_the_watchdogs_sigabrt_ends_in_inactive_frames_in_the_state_directory(tmp_path):
+@pytest.mark.parametrize("signame", ["SIGABRT", "SIGXCPU"])
+def test_the_watchdogs_and_the_rt_limits_signals_end_in_inactive_frames_in_the_state_directory(tmp_path, signame):
     cfg = _service_config(tmp_path)
     cfg.write_text(cfg.read_text().replace(f'folder = "{tmp_path / "rec"}"', 'folder = "recordings"'))
     state = tmp_path / "state"
@@ -764,14 +765,14 @@ def test_the_watchdogs_sigabrt_ends_in_inactive_frames_in_the_state_directory(tm
         while time.monotonic() < deadline and not list(state.glob("recordings/*/events-0000.jsonl")):
             time.sleep(0.2)
         time.sleep(1.0)
-        proc.send_signal(signal.SIGABRT)
+        proc.send_signal(getattr(signal, signame))
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
     stopped = [json.loads(line) for line in err.splitlines() if line.startswith("{") and '"stopped"' in line]
-    assert stopped and stopped[0]["reason"] == "SIGABRT"
+    assert stopped and stopped[0]["reason"] == signame
     (drive,) = state.glob("recordings/*")
     tx = [f for f in read_can(drive) if not f.is_rx and f.arbitration_id == 0x200]
     assert CanCodec().unpack(0x200, bytes(tx[-1].data))[1]["ENABLE"] == 0

@@ -1,9 +1,11 @@
-"""SIGTERM/SIGINT (and a watchdog's SIGABRT) as a flag the main loop polls, so shutdown runs its own clean-up path."""
+"""Stop signals as a flag the main loop polls, so shutdown runs its own clean-up path (inactive frames first)."""
 from __future__ import annotations
 
 import signal
 
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGABRT)  # SIGABRT: systemd's default WatchdogSignal
+# SIGABRT: systemd's default WatchdogSignal; SIGXCPU: the unit's LimitRTTIME soft limit (a real-time thread that ran
+# 200 ms without blocking), before the hard limit's SIGKILL.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGABRT, signal.SIGXCPU)
 
 
 class StopFlag:
