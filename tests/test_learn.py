@@ -29,7 +29,7 @@ from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.shield import TrainingShield
 from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
-from vehicle_ctrl.runtime.policy import load_policy
+from vehicle_ctrl.runtime.policy import load_policy, weights_digest
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
@@ -502,6 +502,7 @@ def test_a_fresh_run_starts_from_an_exported_policy_and_holds_it_while_the_criti
         assert not torch.allclose(policy.mean(obs), shipped.module(obs))
     # A file that is no policy stops the command with a message that names it.
     (tmp_path / "bad.pt").write_bytes(b"not torchscript")
-    (tmp_path / "bad.json").write_text(json.dumps(json.loads((REPO / "models" / "gcbf_mbpo.json").read_text())))
+    meta = json.loads((REPO / "models" / "gcbf_mbpo.json").read_text()) | {"weights_sha256": weights_digest(tmp_path / "bad.pt")}
+    (tmp_path / "bad.json").write_text(json.dumps(meta))
     code = main(["train", "--steps", "200", "--init-policy", str(tmp_path / "bad"), "--out", str(tmp_path / "run2")])
     assert code == 2 and "bad.pt: not a loadable TorchScript file" in capsys.readouterr().err
