@@ -17,7 +17,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
-import msgpack
 import numpy as np
 import torch
 
@@ -107,10 +106,10 @@ class ClosedLoop:
             if raw is None:
                 return
         try:
-            traffic = schema.decode_traffic(raw)
+            traffic, body = schema.decode_traffic_message(raw)
         except schema.SchemaError:
             return
-        self.host.take_traffic(traffic, msgpack.unpackb(raw, raw=False), t)
+        self.host.take_traffic(traffic, body, t)
         self._snapshot(t)
 
     def _snapshot(self, t: float) -> None:

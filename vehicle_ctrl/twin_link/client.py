@@ -5,7 +5,6 @@ import threading
 import time
 from collections import Counter
 
-import msgpack
 import zmq
 
 from . import schema
@@ -32,7 +31,7 @@ class TrafficSubscriber:
         self.sock = self._open()
         self.counts: Counter[str] = Counter()
         self.gate = SequenceGate(resync_after)
-        self.last_raw: bytes = b""  # the bytes of the last accepted message (for the recording)
+        self.last_body: dict = {}  # the last accepted message as unpacked (for the recording)
 
     def _open(self) -> zmq.Socket:
         sock = self.ctx.socket(zmq.SUB)
@@ -54,7 +53,7 @@ class TrafficSubscriber:
 
     def accept(self, data: bytes, now: float | None = None) -> Traffic | None:
         try:
-            traffic = schema.decode_traffic(data)
+            traffic, body = schema.decode_traffic_message(data)
         except SchemaError:
             self.counts["malformed"] += 1
             return None
@@ -62,7 +61,7 @@ class TrafficSubscriber:
         self.counts[verdict] += 1
         if verdict == OUT_OF_ORDER:
             return None
-        self.last_raw = data
+        self.last_body = body
         return traffic
 
     def poll(self) -> Traffic | None:
@@ -111,9 +110,8 @@ class TrafficReceiver:
             last_heard = time.monotonic()
             traffic = self.subscriber.poll()
             if traffic is not None:
-                record = msgpack.unpackb(self.subscriber.last_raw, raw=False)
                 with self._lock:
-                    self._newest = (traffic, record)
+                    self._newest = (traffic, self.subscriber.last_body)
 
     def take(self) -> tuple[Traffic, dict] | None:
         with self._lock:

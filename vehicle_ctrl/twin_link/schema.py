@@ -117,6 +117,11 @@ def encode_traffic(seq: int, sim_time: float, stamp: float, valid: bool, reason:
 
 
 def decode_traffic(data: bytes) -> Traffic:
+    return decode_traffic_message(data)[0]
+
+
+def decode_traffic_message(data: bytes) -> tuple[Traffic, dict]:
+    """The checked traffic and the message body it came from (what a recording keeps), from one unpacking."""
     msg = _unpack(data, TRAFFIC)
     try:
         seq = _int(msg["seq"], "seq")
@@ -154,7 +159,7 @@ def decode_traffic(data: bytes) -> Traffic:
     if n and (arrays["approach"].min() < 0 or arrays["approach"].max() >= len(APPROACHES) or arrays["movement"].min() < 0 or arrays["movement"].max() >= len(MOVEMENTS)):
         raise SchemaError("vehicles.approach/movement code out of range")
     traffic = TrafficArrays(arrays["x"], arrays["y"], arrays["v"], arrays["phi"], arrays["approach"], arrays["movement"])
-    return Traffic(seq, sim_time, stamp, valid, reason, dict(light), tuple(ids), traffic, arrays["length"], arrays["width"])
+    return Traffic(seq, sim_time, stamp, valid, reason, dict(light), tuple(ids), traffic, arrays["length"], arrays["width"]), msg
 
 
 def _ego_body(pose: EgoPose) -> dict:
