@@ -9,7 +9,6 @@ compile or reproduce falls back to `torchscript` with a warning.
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import warnings
@@ -89,8 +88,7 @@ def _compiled_step(policy: LoadedPolicy, on_build: Callable[[], None] | None) ->
         exporter_log.setLevel(level)
     module = PolicyStep(network)  # no .eval(): the converted network refuses train(); nothing here depends on the mode
     example = _example()
-    digest = hashlib.sha256(policy.path.read_bytes()).hexdigest()
-    key = compiled.package_key(_STEP_MODULES, {"policy": digest}, example)
+    key = compiled.package_key(_STEP_MODULES, {"policy": policy.metadata.raw["weights_sha256"]}, example)  # checked at load
     run = compiled.load_or_build("policy_step", module, example, key, on_build)
 
     def step(state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[np.ndarray, float, float, float]:
