@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -26,7 +25,6 @@ def _service_section(unit: str) -> dict[str, list[str]]:
     return values
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed on this machine")
 @pytest.mark.parametrize("unit, target", EXPOSURE_TARGETS.items())
 def test_exposure_is_within_target(unit, target):
     out = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(UNITS / unit)],

@@ -85,7 +85,7 @@ class ServerKeys:
     def load(cls, folder: str | Path) -> ServerKeys:
         base = Path(folder)
         clients = base / CLIENTS
-        if not sorted(clients.glob("*.key")):
+        if not any(clients.glob("*.key")):
             raise CurveKeyError(f"{clients}: no client public keys (*.key): no controller could connect")
         return cls(_load(base / f"{TWIN}.key_secret", True), clients)
 
