@@ -273,7 +273,8 @@ def soak_cyclictest(d: dict) -> list[str]:
             "The loop's p99 error stays near 0.11 ms from run to run, while cyclictest's p99 moves between 0.035 and 0.30 ms "
             "with the machine's load, so the ratio swings (0.35 to 3.1 in 1-2 minute soaks). What is left of the error is "
             "on the send path (python-can's udp_multicast through the test's network namespace), which cyclictest does not "
-            "see; before frames were packed ahead of their slot and waits ended in a short spin it was 0.365 ms.", "",
+            "see. Without packing the frames ahead of their slot and the 0.3 ms spin at the end of each wait "
+            "(`runtime/realtime.sleep_until`), the same soak measured 0.365 ms.", "",
             _provenance(d)]
 
 
