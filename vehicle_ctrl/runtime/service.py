@@ -92,17 +92,20 @@ class Service:
         self.cfg = cfg
         self.bus = bus
         self.notifier = Notifier()
+        # What can fail fast is tried before the graphs are built (up to minutes on a first start).
+        curve = ClientKeys.load(resolve(cfg.twin.curve_keys)) if cfg.twin.curve_keys else None
+        folder = recording_folder(cfg.recording.folder)
+        if cfg.recording.enabled:
+            folder.mkdir(parents=True, exist_ok=True)
         build_status = "building a compiled graph: GCBF monitor or policy step (once per code and configuration)"
         self.controller = Controller(cfg, policy, codec, on_build=lambda: self.notifier.extend_timeout(BUILD_TIMEOUT_S, build_status))
         self.sender = GuardedSender(bus, codec)
         self.ctx = zmq.Context()
-        curve = ClientKeys.load(resolve(cfg.twin.curve_keys)) if cfg.twin.curve_keys else None
         self.rx = TrafficReceiver(TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx, curve=curve))
         self.pub = EgoPublisher(cfg.twin.ego_endpoint, self.ctx, curve=curve)
         now = time.monotonic()
         self.recorder = None
         if cfg.recording.enabled:
-            folder = recording_folder(cfg.recording.folder)
             for old in prune_drives(folder, cfg.recording.keep_bytes):
                 event(log, "removed an old recording to keep the folder within keep_bytes", path=str(old))
             self.recorder = Recorder(folder, cfg.recording.max_bytes, cfg.recording.flush_interval, cfg.can.channel)
