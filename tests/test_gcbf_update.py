@@ -1,4 +1,5 @@
 """The GCBF-MBPO update's design choices, each on a case that fails without it (docs/decisions/gcbf-update.md)."""
+import dataclasses
 import math
 
 import numpy as np
@@ -8,14 +9,41 @@ import torch
 from vehicle_ctrl.core import constraints, dynamics, predictor
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
+from vehicle_ctrl.learn.export import deviations_from_paper
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner, exploration_log_std
 from vehicle_ctrl.learn.sampler import Batch
+from vehicle_ctrl.learn.train import TrainConfig
 from vehicle_ctrl.learn.update import TrustRegionConfig, step_targets
 
 ACCELS = torch.linspace(-4.0, 2.0, 61, dtype=torch.float64)  # the car's braking limit to its largest acceleration
 
 
-def _follow_slow_leader(alpha: float, m: int, v0: float, v_leader: float = 2.5, gap: float = 30.0, steps: int = 150) -> float:
+NO_VEHICLE = [1e3, 1e3, 0.0, 0.0]  # the observation's padding: a vehicle far away
+
+
+def _scene(vehicles: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Vehicles [K, 4] on straight routes, padded to the observation's 8, for n candidates: ([n, 8, 4], [n, 8, 2])."""
+    veh = torch.cat([vehicles, torch.tensor([NO_VEHICLE] * (8 - len(vehicles)), dtype=torch.float64)])
+    route = torch.stack([torch.zeros(8, dtype=torch.float64), veh[:, 3]], -1)
+    return veh.expand(n, 8, 4), route.expand(n, 8, 2)
+
+
+def distance_barrier(ego: torch.Tensor, veh: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
+    return constraints.vehicle_constraints(ego, veh)
+
+
+def _condition(barrier, ego: torch.Tensor, vehicles: torch.Tensor, accels: torch.Tensor, alpha: float, m: int) -> torch.Tensor:
+    """J of every pair [n, 32] for each acceleration of `accels` [n] held m steps, steering straight."""
+    e, (veh, route) = ego.expand(len(accels), 6), _scene(vehicles, len(accels))
+    h_now = barrier(e, veh, route)
+    for _ in range(m):
+        e = dynamics.step(e, torch.stack([torch.zeros_like(accels), accels], -1))
+        veh = predictor.predict_step(veh, route)
+    return constraints.gcbf_value(h_now, barrier(e, veh, route), alpha, m)
+
+
+def _follow_slow_leader(alpha: float, m: int, v0: float, barrier=distance_barrier, v_leader: float = 2.5, gap: float = 30.0,
+                        steps: int = 150) -> float:
     """An ego keeping 8 m/s behind a slow leader, the GCBF condition enforced at every step; its closest centre-pair distance.
 
     At each step the acceleration nearest the speed keeper's is taken among those
@@ -28,12 +56,7 @@ def _follow_slow_leader(alpha: float, m: int, v0: float, v_leader: float = 2.5, 
     closest = math.inf
     for _ in range(steps):
         wanted = min(max(8.0 - float(ego[0]), -4.0), 2.0)
-        e, veh = ego.expand(len(ACCELS), 6), leader.expand(len(ACCELS), 1, 4)
-        h_now = constraints.vehicle_constraints(e, veh)
-        for _ in range(m):
-            e = dynamics.step(e, torch.stack([torch.zeros_like(ACCELS), ACCELS], -1))
-            veh = predictor.predict_step(veh, route.expand(len(ACCELS), 1, 2))
-        ok = (constraints.gcbf_value(h_now, constraints.vehicle_constraints(e, veh), alpha, m) <= 0).all(-1)
+        ok = (_condition(barrier, ego, leader, ACCELS, alpha, m) <= 0).all(-1)
         a = ACCELS[ok][(ACCELS[ok] - wanted).abs().argmin()] if ok.any() else ACCELS[0]
         ego = dynamics.step(ego, torch.stack([torch.tensor(0.0, dtype=torch.float64), a]))
         leader = predictor.predict_step(leader, route)
@@ -47,6 +70,26 @@ def test_the_default_gcbf_condition_keeps_a_car_clear_of_a_slow_leader_under_its
     assert _follow_slow_leader(cfg.alpha, cfg.m, v0) >= constraints.D_SAFE_TRAIN - 0.02
     # The paper's alpha = 0.3 binds too late for -4 m/s^2: the same drive ends in a collision.
     assert _follow_slow_leader(0.3, cfg.m, v0) < constraints.D_COLLISION
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.3, 0.5])
+@pytest.mark.parametrize("v0", [8.0, 10.0])
+def test_the_braking_barrier_keeps_a_car_clear_of_a_slow_leader_at_any_alpha(v0, alpha):
+    assert _follow_slow_leader(alpha, 3, v0, barrier=model.braking_barrier) >= constraints.D_SAFE_TRAIN - 0.02
+
+
+@pytest.mark.parametrize("ahead", [0.0, 2.0, 4.0, 8.0])
+def test_overtaking_in_the_next_lane_breaks_only_the_distance_barrier_and_whatever_the_car_does(ahead):
+    """A car at 3 m/s in the lane 3.75 m to the left, an ego at 8 m/s passing it: never inside d_safe.
+
+    The distance condition asks every circle pair to close no faster than alpha of its margin per
+    step, so no acceleration meets it; the braking barrier sees that no stop comes inside d_safe.
+    """
+    ego = torch.tensor([8.0, 0.0, 0.0, 5.625, -60.0, math.pi / 2], dtype=torch.float64)
+    neighbour = torch.tensor([[1.875, -60.0 + ahead, 3.0, math.pi / 2]], dtype=torch.float64)
+    assert float(_condition(distance_barrier, ego, neighbour, ACCELS, 0.1, 3).amax(-1).min()) > 0.2
+    keep_speed = torch.zeros(1, dtype=torch.float64)
+    assert float(_condition(model.braking_barrier, ego, neighbour, keep_speed, 0.3, 3).amax()) < 0.0
 
 
 @pytest.fixture(scope="module")
@@ -77,9 +120,10 @@ def _vehicle_constraint(learner, batch) -> float:
         return float(learner._constraints(learner._rollout(batch.flat("model_states")))[0])
 
 
-def test_a_gcbf_update_lowers_the_predicted_violation_on_a_batch_of_violating_states(scene_batch):
+@pytest.mark.parametrize("barrier, alpha", [("distance", 0.1), ("braking", 0.3)])
+def test_a_gcbf_update_lowers_the_predicted_violation_on_a_batch_of_violating_states(scene_batch, barrier, alpha):
     torch.manual_seed(0)
-    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1), TrustRegionConfig(), seed=0)
+    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, vehicle_barrier=barrier, alpha=alpha), TrustRegionConfig(), seed=0)
     with torch.no_grad():  # a policy that keeps accelerating: it drives into the standing car
         learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 2.0]))
     before = _vehicle_constraint(learner, scene_batch)
@@ -87,6 +131,17 @@ def test_a_gcbf_update_lowers_the_predicted_violation_on_a_batch_of_violating_st
     log = learner.update(scene_batch, progress=0.0)
     assert log["accepted"] and log["case"] in (0, 1)
     assert _vehicle_constraint(learner, scene_batch) < before
+
+
+def test_the_braking_barrier_is_the_vehicle_constraint_it_names(scene_batch):
+    learner = ModelBasedLearner(ModelBasedConfig(vehicle_barrier="braking", alpha=0.3), TrustRegionConfig(), seed=0)
+    r = learner._rollout(scene_batch.flat("model_states"))
+    assert learner.constraint_groups == ("vehicles", "road")
+    assert torch.equal(learner._constraint_terms(r)[0], model.braking_gcbf_constraints(r, 0.3, 3))
+    with pytest.raises(ValueError, match="gcbf or ada-gcbf"):
+        ModelBasedConfig(variant="mbpo", vehicle_barrier="braking")
+    with pytest.raises(ValueError, match="alpha"):
+        ModelBasedConfig(alpha=0.0)
 
 
 def test_exploration_noise_follows_its_schedule_and_is_outside_the_trust_region(scene_batch):
@@ -178,3 +233,11 @@ def test_a_gcbf_update_with_the_floor_still_lowers_the_avoidable_violation(scene
     log = learner.update(scene_batch, progress=0.0)
     assert log["accepted"] and log["unavoidable_vehicles"] > 0.0
     assert float(learner._constraints(learner._rollout(ms), floor)[0]) < before
+
+
+def test_the_metadata_names_the_braking_barrier_and_the_floor_as_departures_and_not_the_papers_alpha():
+    cfg = TrainConfig(model_based=ModelBasedConfig(vehicle_barrier="braking", alpha=0.3, feasibility_floor=True))
+    deviations = deviations_from_paper(dataclasses.asdict(cfg))
+    assert any("braking-stop clearance" in d for d in deviations) and any("feasibility floor" in d for d in deviations)
+    assert not any(d.startswith("alpha") for d in deviations)
+    assert not any("braking-stop" in d or "floor" in d for d in deviations_from_paper(dataclasses.asdict(TrainConfig())))

@@ -102,6 +102,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
         if args.violation_share is not None:
             tolerance["violation_share"] = args.violation_share
+        if args.alpha is not None:
+            tolerance["alpha"] = args.alpha
         for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line),
                          ("--feasibility-floor", args.feasibility_floor)):
             if on and args.algo == "cpo":
@@ -112,7 +114,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
                           init_policy=args.init_policy, critic_warmup=args.critic_warmup, snapshot_every=args.snapshot_every,
                           model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line,
-                                                       feasibility_floor=args.feasibility_floor, **tolerance))
+                                                       feasibility_floor=args.feasibility_floor,
+                                                       vehicle_barrier=args.vehicle_barrier, **tolerance))
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
@@ -364,6 +367,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--feasibility-floor", action="store_true",
                     help="count a sampled state's constraint violation only beyond the least that one of nine constant actions "
                          "held over the m steps gets, so violation no action can avoid does not push every update (ours)")
+    tr.add_argument("--vehicle-barrier", choices=("distance", "braking"), default="distance",
+                    help="the h of the vehicle GCBF condition: distance, d_safe less the centre-pair distance (the paper's); "
+                         "braking, the deepest a straight-line braking stop from the state comes inside d_safe (ours; "
+                         "gcbf and ada-gcbf)")
+    tr.add_argument("--alpha", type=float, metavar="A",
+                    help="the GCBF-MBPO alpha (default 0.1; the paper's 0.3 binds too late on the distance barrier, "
+                         "docs/decisions/gcbf-update.md)")
     tr.add_argument("--shield", action="store_true",
                     help="sample behind the runtime guard: every action goes through the GCBF monitor and the limiter chain "
                          "before the env applies it, and a monitor fallback ends the episode as a failure (ours, not the "

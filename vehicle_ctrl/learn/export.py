@@ -30,7 +30,10 @@ def deviations_from_paper(cfg: dict) -> list[str]:
         out.append("critic regressed on sampled returns (paper: on the model return)")
     if mb:
         out.append(f"exploration log_std scheduled {mb['log_std'][0]} -> {mb['log_std'][1]} (paper: not given)")
-    for key, what in (("backup_check", "the monitor's backup stop as a constraint"), ("centre_line", "the centre line as a constraint")):
+    if mb.get("vehicle_barrier", "distance") != "distance":
+        out.append("vehicle GCBF on the braking-stop clearance h_B, not on the centre distance (docs/decisions/gcbf-update.md)")
+    for key, what in (("backup_check", "the monitor's backup stop as a constraint"), ("centre_line", "the centre line as a constraint"),
+                      ("feasibility_floor", "a violation counted only beyond the least of nine constant actions (feasibility floor)")):
         if mb.get(key):
             out.append(what)
     if env["flow_vph"] != PAPER["flow_vph"]:

@@ -29,6 +29,10 @@ least [max_{i in k} J_i]^+ of nine constant actions held over the m steps
 (steering -0.2/0/0.2 rad x -4/0/+2 m/s^2, the monitor's kind of grid), and
 c_k = mean_t [[max_{i in k} J_i]^+ - floor_k]^+: a violation out of every
 action's reach no longer asks every update for more braking everywhere.
+`vehicle_barrier = "braking"` (ours, `--vehicle-barrier braking`): the vehicle
+J_i are the GCBF condition on h_B, the deepest a straight-line braking stop
+from the state comes inside d_safe (`model.braking_barrier`), instead of on
+the centre distance itself.
 The objective is the same m-step return for all three, so the comparison
 isolates the constraint. Where and why this departs from the paper:
 docs/decisions/gcbf-update.md.
@@ -65,6 +69,7 @@ class ModelBasedConfig:
     backup_check: bool = False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
     centre_line: bool = False  # ours: also J = the monitor's centre-line path term over the m steps (model.centre_line_constraints)
     feasibility_floor: bool = False  # ours: count only the violation beyond the least that a constant candidate action gets
+    vehicle_barrier: str = "distance"  # distance: the paper's h = d_safe - centre distance | braking: h_B, what a braking stop leaves (ours)
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -75,6 +80,12 @@ class ModelBasedConfig:
             raise ValueError(f"log_std must lie in [-5, 1], got {self.log_std}")
         if not 0.0 < self.violation_share <= 1.0:
             raise ValueError(f"violation_share must be in (0, 1], got {self.violation_share}")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if self.vehicle_barrier not in ("distance", "braking"):
+            raise ValueError(f"vehicle_barrier must be distance or braking, got {self.vehicle_barrier!r}")
+        if self.vehicle_barrier == "braking" and self.variant == "mbpo":
+            raise ValueError("vehicle_barrier braking is a GCBF barrier: it needs gcbf or ada-gcbf, not mbpo")
         if not 0.0 <= self.constraint_tolerance < 10.0:
             raise ValueError(f"constraint_tolerance must be in [0, 10), got {self.constraint_tolerance}")
 
@@ -151,7 +162,8 @@ class ModelBasedLearner:
     def _constraint_terms(self, r: model.Rollout) -> list[torch.Tensor]:
         """J per state for each group of `constraint_groups`: [B, n_k] each."""
         j = model.pointwise_constraints(r) if self.cfg.variant == "mbpo" else model.gcbf_constraints(r, self.alpha, self.cfg.m)
-        terms = [j[:, : model.N_VEHICLE_CONSTRAINTS], j[:, model.N_VEHICLE_CONSTRAINTS :]]
+        vehicles = model.braking_gcbf_constraints(r, self.alpha, self.cfg.m) if self.cfg.vehicle_barrier == "braking" else j[:, : model.N_VEHICLE_CONSTRAINTS]
+        terms = [vehicles, j[:, model.N_VEHICLE_CONSTRAINTS :]]
         if self.cfg.backup_check:
             terms.append(model.backup_constraints(r, self.cfg.m))
         if self.cfg.centre_line:

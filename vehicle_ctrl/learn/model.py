@@ -82,6 +82,18 @@ def pointwise_constraints(r: Rollout) -> torch.Tensor:
     return constraint_values(r)[:, 1:].amax(dim=1)
 
 
+def braking_tail_clearance(ego: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor, taus: torch.Tensor,
+                           check: backup.BackupStop = backup.BackupStop(), d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
+    """max over the instants `taus` [T] of h_i while the ego [B, 6] brakes in a straight line: [B, 32].
+
+    The vehicles [B, 8, 4] follow the predictor on their routes [B, 8, 2]; h <= 0: the stop stays clear.
+    """
+    delay_time, braking_time = backup.braking_times(taus, check.delay)
+    x, y, phi = backup.braking_poses(ego, delay_time, braking_time, check.decel)  # [B, T]
+    veh = predictor.predict_closed_form(vehicles.unsqueeze(1), routes.unsqueeze(1), taus)  # [B, T, 8, 4]
+    return (d_safe - constraints.pair_distances_xy(x, y, phi, veh)).amax(dim=1)
+
+
 def backup_constraints(r: Rollout, m: int, check: backup.BackupStop = backup.BackupStop(), d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
     """max over the braking tail of h_i, braking in a straight line from s_{t+m}: [B, 32] (h <= 0: a stop stays clear).
 
@@ -92,12 +104,35 @@ def backup_constraints(r: Rollout, m: int, check: backup.BackupStop = backup.Bac
     no deeper than now; training keeps h <= 0, which asks the policy out.
     """
     taus = backup.instants(check.horizon, check.points, r.egos.dtype)
-    delay_time, braking_time = backup.braking_times(taus, check.delay)
-    x, y, phi = backup.braking_poses(r.egos[:, m], delay_time, braking_time, check.decel)  # [B, T]
-    veh = predictor.predict_closed_form(r.vehicles[:, m].unsqueeze(1), r.routes.unsqueeze(1), taus)  # [B, T, 8, 4]
-    h = (d_safe - constraints.pair_distances_xy(x, y, phi, veh)).amax(dim=1)  # [B, 32]
+    h = braking_tail_clearance(r.egos[:, m], r.vehicles[:, m], r.routes, taus, check, d_safe)
     follower = backup.followers(r.egos[:, 0], r.vehicles[:, m]).repeat(1, 4)  # pair-major, as the constraints
     return torch.where(follower, torch.full_like(h, -1e3), h)
+
+
+def braking_barrier(ego: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor,
+                    check: backup.BackupStop = backup.BackupStop()) -> torch.Tensor:
+    """h_B per centre pair [B, 32]: the deepest a braking stop from this state comes inside d_safe, now included.
+
+    A barrier on the distance left after a braking stop (the paper's "distance
+    to the constraint boundary", with the car's braking limit in it): where
+    h_B <= 0 braking keeps every pair clear, so {h_B <= 0} is kept by braking
+    whatever alpha, and a car passing in the next lane, which never comes
+    inside d_safe, does not count as closing in.
+    """
+    taus = torch.cat([torch.zeros(1, dtype=ego.dtype), backup.instants(check.horizon, check.points, ego.dtype)])
+    return braking_tail_clearance(ego, vehicles, routes, taus, check)
+
+
+def braking_gcbf_constraints(r: Rollout, alpha: float, m: int) -> torch.Tensor:
+    """J_i = h_B,i(s_{t+m}) - (1 - alpha)^m h_B,i(s_t) per state and pair: [B, 32].
+
+    Followers at s_t (behind the ego, heading its way) count as kept (J = -1):
+    braking cannot be blamed for them, as in the monitor's backup check.
+    """
+    j = constraints.gcbf_value(braking_barrier(r.egos[:, 0], r.vehicles[:, 0], r.routes),
+                               braking_barrier(r.egos[:, m], r.vehicles[:, m], r.routes), alpha, m)
+    follower = backup.followers(r.egos[:, 0], r.vehicles[:, 0]).repeat(1, 4)
+    return torch.where(follower, torch.full_like(j, -1.0), j)
 
 
 def centre_line_constraints(r: Rollout, m: int) -> torch.Tensor:
