@@ -187,8 +187,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _policy(path: str | None):
+    from .resources import resolve
     from .runtime.policy import load_policy
-    from .runtime.service import resolve
 
     return load_policy(resolve(path or DEFAULT_POLICY))
 

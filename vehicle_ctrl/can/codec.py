@@ -15,7 +15,9 @@ import cantools
 from cantools.database.can import Message
 from crccheck.crc import Crc8SaeJ1850
 
-DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "vehicle.dbc"
+from ..resources import shipped
+
+DEFAULT_DBC = shipped("dbc/vehicle.dbc")
 COUNTER = "COUNTER"
 CHECKSUM = "CHECKSUM"
 

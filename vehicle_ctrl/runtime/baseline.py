@@ -16,9 +16,10 @@ from ..core.action import SIM_ACTION_SCALING
 from ..core.dynamics import SIM_PARAMS
 from ..core.observation import OBS_LAYOUT
 from ..core.paths import TARGET_SPEED
+from ..resources import CHECKOUT
 from .policy import save_policy
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+MODELS_DIR = CHECKOUT / "models"  # rewritten in the source checkout, from which wheels ship it
 
 
 class TrackerBaseline(torch.nn.Module):

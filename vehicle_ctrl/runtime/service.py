@@ -30,6 +30,7 @@ from ..can import vehicle
 from ..can.codec import DEFAULT_DBC, CanCodec, DbcError
 from ..can.tx import GuardedSender
 from ..logs import event
+from ..resources import resolve
 from ..signals import StopFlag
 from ..tomlconfig import ConfigError
 from ..twin_link.client import EgoPublisher, TrafficReceiver, TrafficSubscriber
@@ -44,13 +45,6 @@ from .sdnotify import Notifier
 from .state_machine import Reason, State
 
 log = logging.getLogger("vehicle_ctrl.run")
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
-
-
-def resolve(path: str) -> Path:
-    """A path as given, else relative to the project root (where dbc/ and models/ live)."""
-    p = Path(path)
-    return p if p.is_absolute() or p.exists() or p.with_suffix(".pt").exists() else PROJECT_ROOT / p
 
 
 def recording_folder(folder: str) -> Path:

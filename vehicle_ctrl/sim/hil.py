@@ -19,6 +19,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..resources import shipped
+
 REPO = Path(__file__).resolve().parents[2]
 MULTICAST_GROUP = "239.74.163.2"
 ROBUST_TIMEOUT_PERIODS = 25  # 250 ms at 100 Hz
@@ -124,7 +126,7 @@ class Hil:
             + (f'case = "{case_file}"\n' if case_file else "flow_vph = 200.0\nwarmup_s = 30.0\n"))
         (f / "ctrl.toml").write_text(
             ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
-            f'[policy]\npath = "{REPO / HIL_POLICY}"\n' + (f'backend = "{policy_backend}"\n' if policy_backend is not None else "")
+            f'[policy]\npath = "{shipped(HIL_POLICY)}"\n' + (f'backend = "{policy_backend}"\n' if policy_backend is not None else "")
             + f'[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n'
             + (f"cpu_affinity = {list(self.loop_cpus)}\n" if self.loop_cpus else "")
             + (f"send_offset = {send_offset}\n" if send_offset is not None else "")
