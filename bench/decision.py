@@ -38,9 +38,9 @@ from vehicle_ctrl.can.codec import CanCodec  # noqa: E402
 from vehicle_ctrl.can.tx import Packer  # noqa: E402
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING  # noqa: E402
 from vehicle_ctrl.learn.networks import DeployedPolicy, GaussianPolicy  # noqa: E402
+from vehicle_ctrl.policy.format import LoadedPolicy, load_policy, save_policy  # noqa: E402
 from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, PolicySection, RouteSection  # noqa: E402
 from vehicle_ctrl.runtime.controller import Controller  # noqa: E402
-from vehicle_ctrl.runtime.policy import LoadedPolicy, load_policy, save_policy  # noqa: E402
 from vehicle_ctrl.twin_link import schema  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

@@ -9,8 +9,8 @@ import torch
 
 from twin.cases import load_case
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+from vehicle_ctrl.policy.format import load_policy, save_policy
 from vehicle_ctrl.runtime.config import MonitorSection
-from vehicle_ctrl.runtime.policy import load_policy, save_policy
 from vehicle_ctrl.runtime.recorder import read_events
 from vehicle_ctrl.runtime.replay import RecordingError, replay
 from vehicle_ctrl.sim.case_run import OUTCOMES, deterministic_part, run_case

@@ -22,10 +22,10 @@ from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
 from vehicle_ctrl.can.tx import GuardedSender, Packer
 from vehicle_ctrl.core.paths import PathTracker, path_index
+from vehicle_ctrl.policy.format import PolicyError, load_policy, save_policy, weights_digest
 from vehicle_ctrl.runtime.config import ControllerConfig, FallbackSection, LoopSection, MonitorSection, RouteSection, load_config
 from vehicle_ctrl.runtime.controller import Controller
 from vehicle_ctrl.runtime.host import ControllerHost
-from vehicle_ctrl.runtime.policy import PolicyError, load_policy, save_policy, weights_digest
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
 from vehicle_ctrl.runtime.replay import format_report, replay
 from vehicle_ctrl.runtime.sdnotify import Notifier

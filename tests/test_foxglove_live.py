@@ -15,7 +15,7 @@ from pathlib import Path
 from foxglove_client import collect
 
 from twin.cases import load_case
-from vehicle_ctrl.runtime.policy import load_policy
+from vehicle_ctrl.policy.format import load_policy
 from vehicle_ctrl.sim.case_run import run_case
 from vehicle_ctrl.viewer import mcap_export
 from vehicle_ctrl.viewer.live import LiveView

@@ -29,7 +29,7 @@ from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.shield import TrainingShield
 from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
-from vehicle_ctrl.runtime.policy import load_policy, weights_digest
+from vehicle_ctrl.policy.format import load_policy, weights_digest
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled

@@ -9,8 +9,8 @@ import torch
 
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
 from vehicle_ctrl.core.observation import N_RELEVANT
-from vehicle_ctrl.runtime.policy import load_policy, save_policy
-from vehicle_ctrl.runtime.policy_step import build_policy_step
+from vehicle_ctrl.policy.format import load_policy, save_policy
+from vehicle_ctrl.policy.step import build_policy_step
 
 REPO = Path(__file__).resolve().parents[1]
 

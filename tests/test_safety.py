@@ -17,9 +17,9 @@ from vehicle_ctrl import compiled as compiled_module
 from vehicle_ctrl.core import constraints, dynamics, predictor
 from vehicle_ctrl.core.action import STEER_ENVELOPE
 from vehicle_ctrl.core.paths import get_path
+from vehicle_ctrl.policy.format import load_policy
 from vehicle_ctrl.runtime.config import load_config
 from vehicle_ctrl.runtime.controller import build_monitor
-from vehicle_ctrl.runtime.policy import load_policy
 from vehicle_ctrl.safety.lane_keep import LaneKeepingSteer
 from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
 from vehicle_ctrl.safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, MonitorConfig

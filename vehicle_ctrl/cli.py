@@ -92,7 +92,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .learn.env import EnvConfig
     from .learn.gcbf_mbpo import ModelBasedConfig
     from .learn.train import TrainConfig, train
-    from .runtime.policy import PolicyError
+    from .policy.format import PolicyError
 
     try:
         env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, slow_leaders=args.slow_leaders,
@@ -187,8 +187,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _policy(path: str | None):
+    from .policy.format import load_policy
     from .resources import resolve
-    from .runtime.policy import load_policy
 
     return load_policy(resolve(path or DEFAULT_POLICY))
 
@@ -205,7 +205,7 @@ def _cmd_case_list(_args: argparse.Namespace) -> int:
 def _cmd_case_run(args: argparse.Namespace) -> int:
     from twin.cases import CaseError, load_case
 
-    from .runtime.policy import PolicyError
+    from .policy.format import PolicyError
     from .sim.case_run import run_case
 
     try:
@@ -248,7 +248,7 @@ def _cmd_mcap(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from .runtime.policy import PolicyError
+    from .policy.format import PolicyError
     from .runtime.replay import RecordingError, format_report, replay
 
     try:

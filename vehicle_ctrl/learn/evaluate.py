@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..runtime.policy import load_policy
+from ..policy.format import load_policy
 from .env import ROUTES, EnvConfig, IntersectionEnv
 from .networks import GaussianPolicy
 from .shield import INTERVENTIONS

@@ -6,7 +6,7 @@ from pathlib import Path
 import torch
 
 from ..core.action import SIM_ACTION_SCALING
-from ..runtime.policy import PolicyError, load_policy, save_policy
+from ..policy.format import PolicyError, load_policy, save_policy
 from .networks import DeployedPolicy, GaussianPolicy
 
 ALGORITHM_NAMES = {"gcbf": "GCBF-MBPO", "ada-gcbf": "Adaptive-alpha GCBF-MBPO", "mbpo": "MBPO (10-step pointwise constraints)", "cpo": "CPO"}

@@ -27,14 +27,14 @@ from ..can.codec import CanCodec
 from ..can.parser import EgoState, EgoStateReader
 from ..core.observation import all_vehicles, select_relevant
 from ..core.paths import get_path, path_index
+from ..policy.format import LoadedPolicy, output_usable
+from ..policy.step import build_policy_step
 from ..safety.lane_keep import LaneKeepingSteer
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 from ..tomlconfig import ConfigError
 from ..twin_link.schema import EgoPose, Traffic
 from .config import ControllerConfig
-from .policy import LoadedPolicy, output_usable
-from .policy_step import build_policy_step
 from .state_machine import Health, Reason, State, StateMachine, Transition
 
 STOPPED_SPEED = 0.1  # m/s: below this the car counts as stopped (hold braking; a monitor stop may end)

@@ -16,11 +16,11 @@ from pathlib import Path
 import msgpack
 
 from ..can.codec import CanCodec
+from ..policy.format import LoadedPolicy, load_policy
 from ..runtime.config import ControllerConfig
 from ..tomlconfig import from_dict
 from ..twin_link import schema
 from .controller import Controller
-from .policy import LoadedPolicy, load_policy
 from .recorder import find_recording, read_can, read_events, to_json
 
 IGNORED = {"compute_ms", "elapsed_ms", "ego_age_ms", "traffic_age_ms"}  # timing (the CAN log keeps microseconds): not compared

@@ -30,6 +30,7 @@ from ..can import vehicle
 from ..can.codec import DEFAULT_DBC, CanCodec, DbcError
 from ..can.tx import GuardedSender
 from ..logs import event
+from ..policy.format import LoadedPolicy, PolicyError, load_policy
 from ..resources import resolve
 from ..signals import StopFlag
 from ..tomlconfig import ConfigError
@@ -38,7 +39,6 @@ from ..twin_link.curve import ClientKeys, CurveKeyError
 from .config import ControllerConfig, load_config
 from .controller import Controller, TickOutput
 from .host import ControllerHost
-from .policy import LoadedPolicy, PolicyError, load_policy
 from .realtime import Ratekeeper, configure_process
 from .recorder import Fanout, Recorder, prune_drives
 from .sdnotify import Notifier

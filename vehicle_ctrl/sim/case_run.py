@@ -30,8 +30,8 @@ from twin.session import TwinSession
 
 from ..core import constraints, geometry
 from ..core.paths import STRAIGHT_LENGTH, TARGET_SPEED, PathTracker, get_path, path_index
+from ..policy.format import LoadedPolicy
 from ..runtime.config import ControllerConfig, MonitorSection, RouteSection
-from ..runtime.policy import LoadedPolicy
 from ..runtime.recorder import Fanout, Recorder
 from ..runtime.state_machine import Reason, State
 from ..viewer import mcap_export

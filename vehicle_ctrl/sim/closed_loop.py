@@ -23,10 +23,10 @@ import torch
 from ..can.codec import CanCodec
 from ..can.tx import GuardedSender
 from ..core import constraints
+from ..policy.format import LoadedPolicy
 from ..runtime.config import ControllerConfig
 from ..runtime.controller import Controller
 from ..runtime.host import ControllerHost
-from ..runtime.policy import LoadedPolicy
 from ..runtime.recorder import RecordSink
 from ..twin_link import schema
 from .ecu import EcuConfig, SimulatedVehicle

@@ -8,7 +8,7 @@ from tqdm import tqdm
 
 from twin.cases import case_names, load_case
 
-from ..runtime.policy import LoadedPolicy
+from ..policy.format import LoadedPolicy
 from .case_run import run_case
 
 COLUMNS = ("case", "outcome", "min_distance_m", "violation", "monitor_interventions", "fallbacks", "behaviors")

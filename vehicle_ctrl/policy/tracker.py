@@ -3,7 +3,7 @@
 A TorchScript module over the same 41-number observation as the learned
 policies, so the runtime treats both alike. It is a labelled baseline, not a
 learned policy: it ignores other vehicles and relies on the GCBF monitor for
-every avoidance. `python -m vehicle_ctrl.runtime.baseline` rewrites
+every avoidance. `python -m vehicle_ctrl.policy.tracker` rewrites
 models/tracker_baseline.pt and its metadata.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from ..core.dynamics import SIM_PARAMS
 from ..core.observation import OBS_LAYOUT
 from ..core.paths import TARGET_SPEED
 from ..resources import CHECKOUT
-from .policy import save_policy
+from .format import save_policy
 
 MODELS_DIR = CHECKOUT / "models"  # rewritten in the source checkout, from which wheels ship it
 

@@ -19,7 +19,7 @@ import torch
 
 from .. import compiled
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, traced_observer
-from .policy import LoadedPolicy
+from .format import LoadedPolicy
 
 log = logging.getLogger(__name__)
 # The modules whose code the compiled step contains (with the policy file's digest: the package's cache key).

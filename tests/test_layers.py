@@ -1,0 +1,50 @@
+"""The dependency rules of docs/architecture.md, read from the imports themselves: no arrow runs back up."""
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "vehicle_ctrl"
+
+# package -> the vehicle_ctrl packages it must not import (docs/architecture.md, "Packages")
+FORBIDDEN = {
+    "core": {"can", "twin_link", "policy", "safety", "runtime", "viewer", "sim", "learn"},
+    "can": {"core", "twin_link", "policy", "safety", "runtime", "viewer", "sim", "learn"},
+    "policy": {"can", "twin_link", "safety", "runtime", "viewer", "sim", "learn"},
+    "safety": {"can", "twin_link", "policy", "runtime", "viewer", "sim", "learn"},
+    "learn": {"runtime", "viewer", "sim"},
+    "runtime": {"viewer", "sim", "learn"},
+}
+
+# The service is where the program is put together: it wires in the live view, which reads the recording format.
+ALLOWED = {"runtime/service.py": {"viewer"}}
+
+
+def imported_packages(path: Path) -> set[str]:
+    """The vehicle_ctrl subpackages a module imports, absolute or relative."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level == 0 and node.module and node.module.startswith("vehicle_ctrl."):
+                out.add(node.module.split(".")[1])
+            elif node.level == 2 and node.module:  # from ..pkg.mod import x, inside a subpackage
+                out.add(node.module.split(".")[0])
+            elif node.level == 2:  # from .. import pkg
+                out.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.Import):
+            out.update(a.name.split(".")[1] for a in node.names if a.name.startswith("vehicle_ctrl."))
+    return out
+
+
+@pytest.mark.parametrize("package", sorted(FORBIDDEN))
+def test_a_package_imports_nothing_above_it(package):
+    wrong = {}
+    for path in (PACKAGE / package).glob("*.py"):
+        name = str(path.relative_to(PACKAGE))
+        if bad := imported_packages(path) & FORBIDDEN[package] - ALLOWED.get(name, set()):
+            wrong[name] = sorted(bad)
+    assert not wrong
+
+
+def test_the_reader_sees_relative_imports():
+    assert {"policy", "core"} <= imported_packages(PACKAGE / "learn" / "export.py")
