@@ -13,9 +13,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median_spread  # noqa: E402
 
-from twin.cases import case_names, load_case  # noqa: E402
 from vehicle_ctrl.policy.format import load_policy  # noqa: E402
 from vehicle_ctrl.sim.case_run import run_case  # noqa: E402
+from vehicle_ctrl.world.cases import case_names, load_case  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -4,12 +4,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from twin.cases import CaseVehicle
-from twin.world import SumoWorld, WorldConfig
 from vehicle_ctrl.core.geometry import JUNCTION_HALF, LANE_OFFSETS, lane_point
 from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.learn import conflicts
 from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
+from vehicle_ctrl.world.cases import CaseVehicle
+from vehicle_ctrl.world.sumo_world import SumoWorld, WorldConfig
 
 
 def test_meeting_points_lie_where_the_lanes_cross():

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import torch
 
-from twin.cases import parse_case
 from twin.session import TwinSession
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
@@ -33,6 +32,7 @@ from vehicle_ctrl.runtime.state_machine import Health, Reason, State, StateMachi
 from vehicle_ctrl.sim.closed_loop import ClosedLoop
 from vehicle_ctrl.sim.ecu import DriverAction, EcuConfig, Fault
 from vehicle_ctrl.tomlconfig import ConfigError
+from vehicle_ctrl.world.cases import parse_case
 
 REPO = Path(__file__).resolve().parents[1]
 BASELINE = REPO / "models" / "tracker_baseline"

@@ -14,11 +14,11 @@ from pathlib import Path
 
 from foxglove_client import collect
 
-from twin.cases import load_case
 from vehicle_ctrl.policy.format import load_policy
 from vehicle_ctrl.sim.case_run import run_case
 from vehicle_ctrl.viewer import mcap_export
 from vehicle_ctrl.viewer.live import LiveView
+from vehicle_ctrl.world.cases import load_case
 
 REPO = Path(__file__).resolve().parents[1]
 

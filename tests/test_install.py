@@ -26,7 +26,8 @@ def wheel(tmp_path_factory) -> Path:
 def test_the_wheel_carries_the_shipped_data(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     for shipped in ("vehicle_ctrl/data/dbc/vehicle.dbc", "vehicle_ctrl/data/models/gcbf_mbpo.pt", "vehicle_ctrl/data/models/gcbf_mbpo.json",
-                    "vehicle_ctrl/data/models/tracker_baseline.pt", "twin/net/intersection.edg.xml", "twin/cases/left_0.toml"):
+                    "vehicle_ctrl/data/models/tracker_baseline.pt", "vehicle_ctrl/world/net/intersection.edg.xml",
+                    "vehicle_ctrl/world/cases/left_0.toml"):
         assert shipped in names, shipped
 
 

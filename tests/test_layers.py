@@ -6,14 +6,16 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "vehicle_ctrl"
 
-# package -> the vehicle_ctrl packages it must not import (docs/architecture.md, "Packages")
+ABOVE_CORE = {"can", "twin_link", "policy", "safety", "world", "runtime", "viewer", "sim", "learn", "twin"}
+# package -> the packages it must not import (docs/architecture.md, "Packages"); "twin" is the top-level twin service
 FORBIDDEN = {
-    "core": {"can", "twin_link", "policy", "safety", "runtime", "viewer", "sim", "learn"},
-    "can": {"core", "twin_link", "policy", "safety", "runtime", "viewer", "sim", "learn"},
-    "policy": {"can", "twin_link", "safety", "runtime", "viewer", "sim", "learn"},
-    "safety": {"can", "twin_link", "policy", "runtime", "viewer", "sim", "learn"},
-    "learn": {"runtime", "viewer", "sim"},
-    "runtime": {"viewer", "sim", "learn"},
+    "core": ABOVE_CORE,
+    "can": ABOVE_CORE | {"core"},
+    "policy": ABOVE_CORE - {"policy"},
+    "safety": ABOVE_CORE - {"safety"},
+    "world": ABOVE_CORE - {"world"},
+    "learn": {"runtime", "viewer", "sim", "twin"},
+    "runtime": {"viewer", "sim", "learn", "twin", "world"},
 }
 
 # The service is where the program is put together: it wires in the live view, which reads the recording format.
@@ -27,12 +29,15 @@ def imported_packages(path: Path) -> set[str]:
         if isinstance(node, ast.ImportFrom):
             if node.level == 0 and node.module and node.module.startswith("vehicle_ctrl."):
                 out.add(node.module.split(".")[1])
+            elif node.level == 0 and node.module and node.module.split(".")[0] == "twin":
+                out.add("twin")
             elif node.level == 2 and node.module:  # from ..pkg.mod import x, inside a subpackage
                 out.add(node.module.split(".")[0])
             elif node.level == 2:  # from .. import pkg
                 out.update(alias.name for alias in node.names)
         elif isinstance(node, ast.Import):
             out.update(a.name.split(".")[1] for a in node.names if a.name.startswith("vehicle_ctrl."))
+            out.update("twin" for a in node.names if a.name.split(".")[0] == "twin")
     return out
 
 
@@ -46,5 +51,6 @@ def test_a_package_imports_nothing_above_it(package):
     assert not wrong
 
 
-def test_the_reader_sees_relative_imports():
+def test_the_reader_sees_relative_absolute_and_twin_imports():
     assert {"policy", "core"} <= imported_packages(PACKAGE / "learn" / "export.py")
+    assert {"world", "twin"} <= imported_packages(PACKAGE / "sim" / "case_run.py")

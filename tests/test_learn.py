@@ -13,8 +13,6 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 import vehicle_ctrl.learn  # noqa: F401  (registers the environment)
-from twin.cases import CaseVehicle
-from twin.world import traffic_arrays
 from vehicle_ctrl.cli import main
 from vehicle_ctrl.core import dynamics
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
@@ -31,6 +29,8 @@ from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.policy.format import load_policy, weights_digest
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
+from vehicle_ctrl.world.cases import CaseVehicle
+from vehicle_ctrl.world.sumo_world import traffic_arrays
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
 # ones (the default) are checked against eager mode and, in rollout workers, against the traced ones below.

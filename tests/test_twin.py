@@ -13,16 +13,16 @@ import pytest
 import torch
 import zmq
 
-from twin import cases as case_mod
-from twin.network import build_network
 from twin.session import SessionConfig, TwinSession
-from twin.world import SumoWorld, WorldConfig, frame_to_sumo, sumo_to_frame
 from vehicle_ctrl.core import constraints
 from vehicle_ctrl.core.geometry import APPROACHES
 from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.twin_link import schema
 from vehicle_ctrl.twin_link.client import TrafficSubscriber
 from vehicle_ctrl.twin_link.sequence import ACCEPTED, OUT_OF_ORDER, RESYNC, SequenceGate
+from vehicle_ctrl.world import cases as case_mod
+from vehicle_ctrl.world.network import build_network
+from vehicle_ctrl.world.sumo_world import SumoWorld, WorldConfig, frame_to_sumo, sumo_to_frame
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -22,10 +22,10 @@ from vehicle_ctrl.tomlconfig import ConfigError, load
 from vehicle_ctrl.twin_link import schema
 from vehicle_ctrl.twin_link.curve import CurveKeyError, ServerKeys
 from vehicle_ctrl.twin_link.endpoint import check_endpoint, is_loopback
+from vehicle_ctrl.world.cases import CaseError, load_case
+from vehicle_ctrl.world.sumo_world import SumoError, WorldConfig
 
-from .cases import CaseError, load_case
 from .session import SessionConfig, TwinSession
-from .world import SumoError, WorldConfig
 
 log = logging.getLogger("vehicle_twin")
 

@@ -15,9 +15,8 @@ from dataclasses import dataclass
 from vehicle_ctrl.twin_link import schema
 from vehicle_ctrl.twin_link.schema import EgoPose, SchemaError
 from vehicle_ctrl.twin_link.sequence import OUT_OF_ORDER, SequenceGate
-
-from .cases import Case
-from .world import SumoWorld, WorldConfig
+from vehicle_ctrl.world.cases import Case
+from vehicle_ctrl.world.sumo_world import SumoWorld, WorldConfig
 
 
 @dataclass(frozen=True)

@@ -194,7 +194,7 @@ def _policy(path: str | None):
 
 
 def _cmd_case_list(_args: argparse.Namespace) -> int:
-    from twin.cases import case_names, load_case
+    from .world.cases import case_names, load_case
 
     for name in case_names():
         c = load_case(name)
@@ -203,10 +203,9 @@ def _cmd_case_list(_args: argparse.Namespace) -> int:
 
 
 def _cmd_case_run(args: argparse.Namespace) -> int:
-    from twin.cases import CaseError, load_case
-
     from .policy.format import PolicyError
     from .sim.case_run import run_case
+    from .world.cases import CaseError, load_case
 
     try:
         case = load_case(args.case)

@@ -25,13 +25,12 @@ from functools import cache
 import numpy as np
 import torch
 
-from twin.cases import CaseVehicle
-
 from ..core.constraints import VEHICLE_LENGTH
 from ..core.geometry import APPROACH_HEADING, JUNCTION_HALF, MOVEMENT_LANE, lane_point
 from ..core.observation import RELEVANT_GROUPS
 from ..core.paths import TARGET_SPEED, get_path, reference_paths
 from ..core.predictor import predict_closed_form, route_descriptor
+from ..world.cases import CaseVehicle
 
 MEET_DISTANCE = 3.0  # m between path points: the paths cross or merge there (a car is 2 m wide)
 SPEED_RANGE = (6.0, 11.0)  # m/s of the conflicting vehicle (the cases use 8 and 10)

@@ -45,8 +45,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from twin.world import SumoWorld, WorldConfig
-
 from .. import compiled
 from ..core import constraints, dynamics, geometry
 from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
@@ -54,6 +52,7 @@ from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
 from ..safety.monitor import FALLBACK
+from ..world.sumo_world import SumoWorld, WorldConfig
 from .conflicts import draw_conflict, draw_slow_leader, draw_stopped_queue
 from .shield import INTERVENTIONS, TrainingShield
 
@@ -77,7 +76,7 @@ class EnvConfig:
     failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
     shield: bool = False  # ours: every action through the runtime GCBF monitor and limiter chain first (shield.py); a monitor fallback ends the episode
     intervention_penalty: float = 0.0  # ours, with shield: subtracted from the reward of a step whose action the monitor changed
-    queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (twin.world.WorldConfig; 0: never)
+    queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
     max_steps: int = 200

@@ -34,12 +34,11 @@ from collections.abc import Callable
 
 import torch
 
-from twin.world import TrafficArrays
-
 from ..core.action import SIM_ACTION_SCALING
 from ..core.observation import all_vehicles
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
+from ..world.sumo_world import TrafficArrays
 
 DECISION_PERIOD = 0.1  # s: the env's step, the controller's decision period
 INTERVENTIONS = (REPLACED, YIELDED)  # the verdicts that change the policy's action

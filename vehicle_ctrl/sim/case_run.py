@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from twin.cases import Case
 from twin.session import TwinSession
 
 from ..core import constraints, geometry
@@ -36,6 +35,7 @@ from ..runtime.recorder import Fanout, Recorder
 from ..runtime.state_machine import Reason, State
 from ..viewer import mcap_export
 from ..viewer.live import LiveView
+from ..world.cases import Case
 from .closed_loop import T0, ClosedLoop, LoopResult
 from .ecu import DriverAction, EcuConfig
 

@@ -6,9 +6,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from twin.cases import case_names, load_case
-
 from ..policy.format import LoadedPolicy
+from ..world.cases import case_names, load_case
 from .case_run import run_case
 
 COLUMNS = ("case", "outcome", "min_distance_m", "violation", "monitor_interventions", "fallbacks", "behaviors")

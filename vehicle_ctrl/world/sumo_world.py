@@ -16,9 +16,8 @@ from pathlib import Path
 import libsumo as traci
 import numpy as np
 
-from vehicle_ctrl.core.geometry import APPROACH_HEADING, APPROACHES, JUNCTION_HALF, MOVEMENTS, ROAD_HALF_WIDTH, rotate_xy
-from vehicle_ctrl.core.observation import TrafficArrays
-
+from ..core.geometry import APPROACH_HEADING, APPROACHES, JUNCTION_HALF, MOVEMENTS, ROAD_HALF_WIDTH, rotate_xy
+from ..core.observation import TrafficArrays
 from .cases import Case
 from .network import network_file
 
@@ -353,7 +352,7 @@ class SumoWorld:
 
     # -- scripted vehicles ------------------------------------------------
     def add_scripted(self, v) -> None:
-        """Insert a case vehicle (twin.cases.CaseVehicle) now."""
+        """Insert a case vehicle (vehicle_ctrl.world.cases.CaseVehicle) now."""
         lane_length = traci.lane.getLength(f"{v.approach}_in_{SUMO_LANE[v.movement]}")
         held = v.release_at_ego_s > 0.0
         traci.vehicle.add(

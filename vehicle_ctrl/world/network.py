@@ -1,8 +1,8 @@
-"""Build the SUMO network from the sources in twin/net/ with netconvert, reproducibly.
+"""Build the SUMO network from the sources in vehicle_ctrl/world/net/ with netconvert, reproducibly.
 
 The built file is cached under a name derived from the sources' digest, so
 any change to a source file rebuilds it, and the same sources always give
-the same network. `python -m twin.network` builds it by hand.
+the same network. `python -m vehicle_ctrl.world.network` builds it by hand.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from vehicle_ctrl.cache import cache_dir
+from ..cache import cache_dir
 
 NET_DIR = Path(__file__).resolve().parent / "net"
 SOURCES = ("intersection.nod.xml", "intersection.edg.xml", "intersection.con.xml", "intersection.tll.xml")

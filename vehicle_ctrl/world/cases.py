@@ -1,6 +1,6 @@
 """Scripted cases: TOML files describing the ego's route and the vehicles that conflict with it.
 
-Format (see twin/cases/left_0.toml): top-level name, route, exit_lane,
+Format (see vehicle_ctrl/world/cases/left_0.toml): top-level name, route, exit_lane,
 duration, seed, light, background_flow; an [ego] table (s, v); and
 [[vehicles]] tables (id, approach, movement, s, v, release_at_ego_s,
 aggressive). Unknown keys and bad values are errors that name the file and
@@ -12,7 +12,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from vehicle_ctrl.core.geometry import APPROACHES, MOVEMENTS
+from ..core.geometry import APPROACHES, MOVEMENTS
 
 CASES_DIR = Path(__file__).resolve().parent / "cases"
 
