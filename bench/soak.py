@@ -35,6 +35,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
@@ -132,7 +133,7 @@ def gaps_in_stalls(stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: 
     return len(gaps), explained
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=1.0)
     ap.add_argument("--keep", help="keep the run folder here (logs, recording, the probe's sleeps as probe.csv) instead of a temporary one")
@@ -145,81 +146,107 @@ def main() -> None:
                          "(default: no pinning), so that the probe sees the stalls of the loop's CPU")
     ap.add_argument("--policy-backend", choices=("torchscript", "compile"), default=None,
                     help="the controller's [policy] backend (default: the HIL config's, torchscript; the car config uses compile)")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+@dataclass
+class Soak:
+    """What one soak drive left: the HIL drive, the probe's sleeps, the controller's memory, cyclictest's figures."""
+
+    drive: object  # Hil.stop()'s drive
+    probe: list[tuple[float, float]]  # (wall s, sleep s)
+    rss: list[tuple[float, int]]  # (s since start, KiB), every 5 s: warm-up growth and a later slope tell apart
+    machine: dict | None
+
+
+def soak(args: argparse.Namespace, transport, folder: Path) -> Soak:
+    """Random traffic; the ego drives the straight route, then stands still once the route is complete."""
+    seconds = args.minutes * 60.0
+    loop_cpus = (args.loop_cpu,) if args.loop_cpu is not None else ()
+    hil = Hil(transport, folder, 45000 + os.getpid() % 10000, loop_cpus=loop_cpus)
+    hil.write_configs(None, "straight", 1, [(1.0, "mode_on")], send_offset=args.send_offset,
+                      monitor_backend=args.monitor_backend, policy_backend=args.policy_backend)
+    if "compile" in (args.monitor_backend, args.policy_backend) and prepare(str(folder / "ctrl.toml")) != 0:
+        sys.exit("soak: a compiled graph could not be built (see the warning above)")
+    try:
+        hil.start()
+        pid = hil.procs["ctrl"].pid
+        time.sleep(5.0)  # past start-up and engagement
+        probe: list[tuple[float, float]] = []
+        threading.Thread(target=sleep_latency, args=(seconds, probe, args.loop_cpu), daemon=True).start()
+        cyclic = start_cyclictest(seconds, folder, args.loop_cpu)
+        rss = []
+        t_start = time.monotonic()
+        while (elapsed := time.monotonic() - t_start) < seconds:
+            rss.append((elapsed, rss_kib(pid)))
+            time.sleep(min(5.0, seconds - elapsed))
+        rss.append((time.monotonic() - t_start, rss_kib(pid)))
+        drive = hil.stop()
+    finally:
+        hil.kill_all()
+    return Soak(drive, probe, rss, cyclictest_summary(cyclic, folder))
+
+
+def p50_p99(values) -> dict:
+    return {"p50": float(np.median(values)), "p99": float(np.percentile(values, 99))}
+
+
+def summary(args: argparse.Namespace, transport, run: Soak, folder: Path) -> dict:
+    """The JSON of the benchmark from one drive's bus log, recording and probes."""
+    frames = [m for m in can.LogReader(str(run.drive.bus_log)) if m.arbitration_id == 0x200]
+    stamps = np.array([m.timestamp for m in frames])
+    periods = np.diff(stamps)
+    events = list(read_events(run.drive.recording()))
+    decisions = [e for e in events if e["k"] == "decision"]
+    if not decisions:
+        sys.exit(f"soak: the controller made no decision; see {folder}/*.stderr\n{run.drive.twin_stderr[-1500:]}")
+    ticks = [e for e in events if e["k"] == "tick"]
+    lags = np.array([e["lag"] for e in ticks])
+    decision_t = {d["t"] for d in decisions}
+    frame_age = [e["ego_frame_age_ms"] for e in ticks if e["t"] in decision_t and "ego_frame_age_ms" in e]
+    stop = next((e for e in events if e["k"] == "stop"), {})
+    probe = np.array([d for _, d in run.probe])
+    n_gaps, in_stalls = gaps_in_stalls(stamps, run.probe)
+    after_stalls = gaps_in_stalls(stamps, run.probe, aftermath_s=AFTERMATH_S)[1]
+    if args.keep:  # for lining each gap up with the probe and the controller's tick records
+        np.savetxt(folder / "probe.csv", np.array(run.probe), delimiter=",", header="wall_s,sleep_s", fmt="%.6f")
+    p99_error_ms = float(np.percentile(np.abs(periods - 0.02), 99) * 1e3)
+    machine = run.machine
+    return {
+        "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
+        "cyclictest_ms": machine,
+        "period_p99_error_to_cyclictest_p99": p99_error_ms / machine["p99"] if machine and "p99" in machine else None,
+        "command_frames": len(frames),
+        "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
+                      "p99_abs_dev": p99_error_ms, "max": float(periods.max() * 1e3)},
+        "gaps_over_2_periods": n_gaps, "gap_share": float((periods > 0.04).mean()),
+        "gaps_during_machine_stalls": in_stalls, "gaps_during_or_just_after_machine_stalls": after_stalls,
+        "loop_cpu": args.loop_cpu, "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"),
+        "monitor_backend": args.monitor_backend or "trace", "policy_backend": args.policy_backend or "torchscript",
+        "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": p50_p99(lags * 1e3),
+        "decisions": len(decisions),
+        "ego_frame_age_ms": {**p50_p99(frame_age), "n": len(frame_age)} if frame_age else None,
+        "ego_age_ms": p50_p99([d["ego_age_ms"] for d in decisions]),
+        "traffic_age_ms": p50_p99([d["traffic_age_ms"] for d in decisions]),
+        "decision_compute_ms": p50_p99([d["compute_ms"] for d in decisions]),
+        "controller_rss_kib": rss_summary(run.rss),
+        "machine_sleep_10ms_latency_ms": {**p50_p99(probe * 1e3), "max": float(probe.max() * 1e3),
+                                          "stalls_over_20ms": int((probe > STALL_S).sum()),
+                                          "priority": f"SCHED_FIFO {PROBE_PRIORITY}" if os.geteuid() == 0 else "normal"},
+        "ecu": run.drive.ecu_summary.get("ecu", {}),
+    }
+
+
+def main() -> None:
+    args = parse_args()
     transport = open_transport()
     if transport is None:
         sys.exit("soak: no transport (needs vcan0, or root for a network namespace)")
-    seconds = args.minutes * 60.0
     try:
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(args.keep or tmp)
             folder.mkdir(parents=True, exist_ok=True)
-            loop_cpus = (args.loop_cpu,) if args.loop_cpu is not None else ()
-            hil = Hil(transport, folder, 45000 + os.getpid() % 10000, loop_cpus=loop_cpus)
-            # Random traffic; the ego drives the straight route, then stands still once the route is complete.
-            hil.write_configs(None, "straight", 1, [(1.0, "mode_on")], send_offset=args.send_offset,
-                              monitor_backend=args.monitor_backend, policy_backend=args.policy_backend)
-            if "compile" in (args.monitor_backend, args.policy_backend) and prepare(str(folder / "ctrl.toml")) != 0:
-                sys.exit("soak: a compiled graph could not be built (see the warning above)")
-            try:
-                hil.start()
-                pid = hil.procs["ctrl"].pid
-                time.sleep(5.0)  # past start-up and engagement
-                base: list[tuple[float, float]] = []
-                probe = threading.Thread(target=sleep_latency, args=(seconds, base, args.loop_cpu), daemon=True)
-                probe.start()
-                cyclic = start_cyclictest(seconds, folder, args.loop_cpu)
-                rss = []  # (s since start, KiB), every 5 s: warm-up growth and a later slope tell apart
-                t_start = time.monotonic()
-                while (elapsed := time.monotonic() - t_start) < seconds:
-                    rss.append((elapsed, rss_kib(pid)))
-                    time.sleep(min(5.0, seconds - elapsed))
-                rss.append((time.monotonic() - t_start, rss_kib(pid)))
-                drive = hil.stop()
-            finally:
-                hil.kill_all()
-            machine = cyclictest_summary(cyclic, folder)
-            frames = [m for m in can.LogReader(str(drive.bus_log)) if m.arbitration_id == 0x200]
-            stamps = np.array([m.timestamp for m in frames])
-            periods = np.diff(stamps)
-            events = list(read_events(drive.recording()))
-            if not [e for e in events if e["k"] == "decision"]:
-                sys.exit(f"soak: the controller made no decision; see {folder}/*.stderr\n{drive.twin_stderr[-1500:]}")
-            ticks = [e for e in events if e["k"] == "tick"]
-            decisions = [e for e in events if e["k"] == "decision"]
-            lags = np.array([e["lag"] for e in ticks])
-            decision_t = {d["t"] for d in decisions}
-            frame_age = [e["ego_frame_age_ms"] for e in ticks if e["t"] in decision_t and "ego_frame_age_ms" in e]
-            stop = next((e for e in events if e["k"] == "stop"), {})
-            base_a = np.array([d for _, d in base])
-            n_gaps, in_stalls = gaps_in_stalls(stamps, base)
-            after_stalls = gaps_in_stalls(stamps, base, aftermath_s=AFTERMATH_S)[1]
-            if args.keep:  # for lining each gap up with the probe and the controller's tick records
-                np.savetxt(folder / "probe.csv", np.array(base), delimiter=",", header="wall_s,sleep_s", fmt="%.6f")
-            p99_error_ms = float(np.percentile(np.abs(periods - 0.02), 99) * 1e3)
-            emit({
-                "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
-                "cyclictest_ms": machine,
-                "period_p99_error_to_cyclictest_p99": p99_error_ms / machine["p99"] if machine and "p99" in machine else None,
-                "command_frames": len(frames),
-                "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
-                              "p99_abs_dev": p99_error_ms, "max": float(periods.max() * 1e3)},
-                "gaps_over_2_periods": n_gaps, "gap_share": float((periods > 0.04).mean()),
-                "gaps_during_machine_stalls": in_stalls, "gaps_during_or_just_after_machine_stalls": after_stalls,
-                "loop_cpu": args.loop_cpu, "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"), "monitor_backend": args.monitor_backend or "trace",
-                "policy_backend": args.policy_backend or "torchscript",
-                "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": {"p50": float(np.median(lags) * 1e3), "p99": float(np.percentile(lags, 99) * 1e3)},
-                "decisions": len(decisions),
-                "ego_frame_age_ms": {"p50": float(np.median(frame_age)), "p99": float(np.percentile(frame_age, 99)), "n": len(frame_age)} if frame_age else None,
-                "ego_age_ms": {"p50": float(np.median([d["ego_age_ms"] for d in decisions])), "p99": float(np.percentile([d["ego_age_ms"] for d in decisions], 99))},
-                "traffic_age_ms": {"p50": float(np.median([d["traffic_age_ms"] for d in decisions])), "p99": float(np.percentile([d["traffic_age_ms"] for d in decisions], 99))},
-                "decision_compute_ms": {"p50": float(np.median([d["compute_ms"] for d in decisions])), "p99": float(np.percentile([d["compute_ms"] for d in decisions], 99))},
-                "controller_rss_kib": rss_summary(rss),
-                "machine_sleep_10ms_latency_ms": {"p50": float(np.median(base_a) * 1e3), "p99": float(np.percentile(base_a, 99) * 1e3),
-                                                  "max": float(base_a.max() * 1e3), "stalls_over_20ms": int((base_a > STALL_S).sum()),
-                                                  "priority": f"SCHED_FIFO {PROBE_PRIORITY}" if os.geteuid() == 0 else "normal"},
-                "ecu": drive.ecu_summary.get("ecu", {}),
-            })
+            emit(summary(args, transport, soak(args, transport, folder), folder))
     finally:
         close_transport(transport)
 
