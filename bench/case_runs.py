@@ -3,6 +3,7 @@
 Prints JSON per case (outcome, simulated s, wall s, ratio) and the median
 ratio over the cases; --runs repeats the set and reports medians with spread.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,9 +34,19 @@ def main() -> None:
             s = run_case(load_case(name), policy, monitor=True, out=None)
             per_case.setdefault(name, []).append(s["duration_s"] / s["wall_s"])
             outcome[name] = (s["outcome"], s["duration_s"])
-    cases = {n: {"outcome": outcome[n][0], "simulated_s": outcome[n][1], "sim_s_per_wall_s": median_spread(r)} for n, r in per_case.items()}
-    emit({"benchmark": "case_runs", "policy": policy.metadata.name, "monitor": "on", "cases": cases,
-          "median_sim_s_per_wall_s": statistics.median(c["sim_s_per_wall_s"]["median"] for c in cases.values())})
+    cases = {
+        n: {"outcome": outcome[n][0], "simulated_s": outcome[n][1], "sim_s_per_wall_s": median_spread(r)}
+        for n, r in per_case.items()
+    }
+    emit(
+        {
+            "benchmark": "case_runs",
+            "policy": policy.metadata.name,
+            "monitor": "on",
+            "cases": cases,
+            "median_sim_s_per_wall_s": statistics.median(c["sim_s_per_wall_s"]["median"] for c in cases.values()),
+        }
+    )
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ room to brake; they are in the grid as they are, not filtered.
 ends it at standstill once the policy passes again); `--duration` overrides
 each case's own.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,11 +39,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--policy", default=str(REPO / "models" / "gcbf_mbpo"), help="default: the shipped policy")
     ap.add_argument("--speeds", type=float, nargs="+", default=[4.0, 6.0, 8.0], help="ego start speeds, m/s")
-    ap.add_argument("--shifts", type=float, nargs="+", default=[-3.0, 0.0, 3.0], help="ego start shifts, m (+: nearer the junction)")
+    ap.add_argument(
+        "--shifts", type=float, nargs="+", default=[-3.0, 0.0, 3.0], help="ego start shifts, m (+: nearer the junction)"
+    )
     ap.add_argument("--cases", nargs="+", default=None, help="default: all nine")
     ap.add_argument("--no-monitor", action="store_true")
-    ap.add_argument("--release-after", type=int, default=MonitorSection.release_after,
-                    help="decisions of passing policy actions that end a monitor stop; 0: the stop is latched")
+    ap.add_argument(
+        "--release-after",
+        type=int,
+        default=MonitorSection.release_after,
+        help="decisions of passing policy actions that end a monitor stop; 0: the stop is latched",
+    )
     ap.add_argument("--duration", type=float, default=None, help="s per drive; default: each case's own")
     args = ap.parse_args()
     policy = load_policy(args.policy)
@@ -52,9 +59,18 @@ def main() -> None:
     closest, failures = {}, {}
     for name, v, ds in tqdm(drives, unit="drive", desc="case variants"):
         case = load_case(name)
-        case = dataclasses.replace(case, ego_v=v, ego_s=max(case.ego_s + ds, 0.0),  # ego_s: metres along the route
-                                   duration=args.duration or case.duration)
-        s = run_case(case, policy, monitor=MonitorSection(enabled=not args.no_monitor, release_after=args.release_after), out=None)
+        case = dataclasses.replace(
+            case,
+            ego_v=v,
+            ego_s=max(case.ego_s + ds, 0.0),  # ego_s: metres along the route
+            duration=args.duration or case.duration,
+        )
+        s = run_case(
+            case,
+            policy,
+            monitor=MonitorSection(enabled=not args.no_monitor, release_after=args.release_after),
+            out=None,
+        )
         total[s["outcome"]] += 1
         per_case.setdefault(name, collections.Counter())[s["outcome"]] += 1
         drive = f"{name}@{v:g}m/s{ds:+g}m"
@@ -62,10 +78,20 @@ def main() -> None:
         if s["outcome"] in ("collision", "left_road"):
             failures[drive] = s["outcome"]
     worst = sorted(closest.items(), key=lambda kv: kv[1])[:5]
-    emit({"benchmark": "case_variants", "policy": policy.metadata.name, "monitor": "off" if args.no_monitor else "on",
-          "release_after": args.release_after, "duration_s": args.duration or "per case",
-          "drives": len(drives), "outcomes": dict(total), "per_case": {k: dict(c) for k, c in per_case.items()},
-          "failures": failures, "closest_m": dict(worst)})
+    emit(
+        {
+            "benchmark": "case_variants",
+            "policy": policy.metadata.name,
+            "monitor": "off" if args.no_monitor else "on",
+            "release_after": args.release_after,
+            "duration_s": args.duration or "per case",
+            "drives": len(drives),
+            "outcomes": dict(total),
+            "per_case": {k: dict(c) for k, c in per_case.items()},
+            "failures": failures,
+            "closest_m": dict(worst),
+        }
+    )
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ Each figure: median over --runs runs of --n decisions (p50 / p99 / max per
 run), with the spread across runs.
 Targets (issue): p50 <= 0.3 ms, p99 <= 1 ms.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -60,26 +61,49 @@ class _V:
 
 
 def traffic(n: int = 20, blocker: bool = False) -> schema.Traffic:
-    """n seeded vehicles around the junction; `blocker`: one of them stands 15 m ahead of the ego (every decision is replaced)."""
+    """n seeded vehicles around the junction; `blocker`: one of them stands 15 m ahead of the ego (every decision is
+    replaced).
+    """
     rng = np.random.default_rng(0)
-    vehicles = [_V(f"v{i}", float(rng.uniform(-40, 40)), float(rng.uniform(-40, 40)), float(rng.uniform(0, 10)), float(rng.uniform(-3, 3)),
-                   approach=("south", "east", "north", "west")[i % 4], movement=("left", "straight", "right")[i % 3]) for i in range(n)]
+    vehicles = [
+        _V(
+            f"v{i}",
+            float(rng.uniform(-40, 40)),
+            float(rng.uniform(-40, 40)),
+            float(rng.uniform(0, 10)),
+            float(rng.uniform(-3, 3)),
+            approach=("south", "east", "north", "west")[i % 4],
+            movement=("left", "straight", "right")[i % 3],
+        )
+        for i in range(n)
+    ]
     if blocker:
         vehicles[0] = _V("blocker", 1.875, -30.0, 0.0, math.pi / 2, approach="south", movement="left")
     return schema.decode_traffic(schema.encode_traffic(1, 0.0, 0.0, True, "", {"south": "green"}, vehicles))
 
 
-def make_controller(policy: LoadedPolicy, monitor: bool, backend: str = "trace", policy_backend: str = "torchscript",
-                    blocker: bool = False) -> tuple[Controller, float]:
+def make_controller(
+    policy: LoadedPolicy,
+    monitor: bool,
+    backend: str = "trace",
+    policy_backend: str = "torchscript",
+    blocker: bool = False,
+) -> tuple[Controller, float]:
     codec = CanCodec()
-    cfg = ControllerConfig(route=RouteSection("left", 0), monitor=MonitorSection(enabled=monitor, backend=backend),
-                           policy=PolicySection(backend=policy_backend))
+    cfg = ControllerConfig(
+        route=RouteSection("left", 0),
+        monitor=MonitorSection(enabled=monitor, backend=backend),
+        policy=PolicySection(backend=policy_backend),
+    )
     c = Controller(cfg, policy, codec)
     packer = Packer(codec)
     for k in range(5):
         t = k * 0.01
-        for name, values in (("EGO_MOTION", {"VX": 7.0}), ("EGO_POSE", {"POS_X": 1.875, "POS_Y": -45.0, "HEADING": math.pi / 2}),
-                             ("VEHICLE_STATUS", {"AUTO_MODE": 1, "GEAR": 3})):
+        for name, values in (
+            ("EGO_MOTION", {"VX": 7.0}),
+            ("EGO_POSE", {"POS_X": 1.875, "POS_Y": -45.0, "HEADING": math.pi / 2}),
+            ("VEHICLE_STATUS", {"AUTO_MODE": 1, "GEAR": 3}),
+        ):
             c.on_can(t, *packer.pack(name, values))
     c.on_traffic(traffic(blocker=blocker), 0.04)
     return c, 0.045
@@ -104,13 +128,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--no-compile", action="store_true", help="skip the compiled variants (the car config's; a first run builds their packages, about 1 min)")
+    ap.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="skip the compiled variants (the car config's; a first run builds their packages, about 1 min)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
-        mlp_pt = save_policy(DeployedPolicy(GaussianPolicy()), Path(tmp) / "mlp", name="mlp_2x256", algorithm="untrained (timing only)",
-                             alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
+        mlp_pt = save_policy(
+            DeployedPolicy(GaussianPolicy()),
+            Path(tmp) / "mlp",
+            name="mlp_2x256",
+            algorithm="untrained (timing only)",
+            alpha=0.3,
+            m=3,
+            scaling=SIM_ACTION_SCALING,
+        )
         scripted = load_policy(mlp_pt)
         eager = load_policy(mlp_pt)
         eager.module = DeployedPolicy(GaussianPolicy()).eval()
@@ -140,12 +175,22 @@ def main() -> None:
             out[name]["verdicts"] = dict(verdicts)
             out[name]["first_ms"] = first
         out["monitor_share_of_p50"] = 1 - out["shipped_no_monitor"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
-        out["baseline_replacing_first_vs_p50_ratio"] = max(out["baseline_replacing"]["first_ms"]) / out["baseline_replacing"]["p50_ms"]
-        out["torchscript_vs_eager_p50_ratio"] = out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_eager_no_monitor"]["p50_ms"]
+        out["baseline_replacing_first_vs_p50_ratio"] = (
+            max(out["baseline_replacing"]["first_ms"]) / out["baseline_replacing"]["p50_ms"]
+        )
+        out["torchscript_vs_eager_p50_ratio"] = (
+            out["mlp_torchscript_no_monitor"]["p50_ms"] / out["mlp_eager_no_monitor"]["p50_ms"]
+        )
         if not args.no_compile:
-            out["monitor_compile_vs_trace_p50_ratio"] = out["shipped_monitor_compile"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
-            out["policy_step_compile_vs_torchscript_p50_ratio"] = out["shipped_compiled"]["p50_ms"] / out["shipped_monitor_compile"]["p50_ms"]
-            out["replacing_vs_passing_p50_ratio"] = out["shipped_compiled_replacing"]["p50_ms"] / out["shipped_compiled"]["p50_ms"]
+            out["monitor_compile_vs_trace_p50_ratio"] = (
+                out["shipped_monitor_compile"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
+            )
+            out["policy_step_compile_vs_torchscript_p50_ratio"] = (
+                out["shipped_compiled"]["p50_ms"] / out["shipped_monitor_compile"]["p50_ms"]
+            )
+            out["replacing_vs_passing_p50_ratio"] = (
+                out["shipped_compiled_replacing"]["p50_ms"] / out["shipped_compiled"]["p50_ms"]
+            )
     emit(out)
 
 

@@ -12,6 +12,7 @@ whole (`queue_keep_m = 0`), and the 2 rollout workers behind the training
 shield (`shield = True`: the runtime monitor and limiter chain on every step).
 Target: 2,000 steps/s with 2 workers.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -10,6 +10,7 @@ its first run builds the package, 30-50 s; --no-compile skips it).
 Prints JSON with p50_ms / p99_ms per case; each figure is the median over
 `--runs` runs of `--n` decisions, with the spread across runs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,13 +55,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--no-compile", action="store_true", help="skip backend='compile' (the car config's AOTInductor package; its first run builds it, 30-50 s)")
+    ap.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="skip backend='compile' (the car config's AOTInductor package; its first run builds it, 30-50 s)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     traced = GcbfMonitor()
     eager = GcbfMonitor(MonitorConfig(backend="eager"))  # the baseline: the same functions without the trace
     variants = [("traced", traced), ("eager", eager)]
-    out = {"benchmark": "monitor", "grid_candidates": int(traced.grid.shape[0]), "vehicles_checked": traced.config.n_vehicles}
+    out = {
+        "benchmark": "monitor",
+        "grid_candidates": int(traced.grid.shape[0]),
+        "vehicles_checked": traced.config.n_vehicles,
+    }
     if not args.no_compile:
         t0, built = time.perf_counter(), []
         compiled = GcbfMonitor(MonitorConfig(backend="compile"), on_build=lambda: built.append(True))
@@ -78,7 +87,12 @@ def main() -> None:
                 p99.append(stats["p99_ms"])
                 verdicts.add(verdict)
             key = case if label == "traced" else f"{case}_{label}"
-            out[key] = {"p50_ms": median_spread(p50)["median"], "p99_ms": median_spread(p99)["median"], "p50_runs": median_spread(p50), "verdict": sorted(verdicts)}
+            out[key] = {
+                "p50_ms": median_spread(p50)["median"],
+                "p99_ms": median_spread(p99)["median"],
+                "p50_runs": median_spread(p50),
+                "verdict": sorted(verdicts),
+            }
         out[f"{case}_speedup_traced_vs_eager"] = out[f"{case}_eager"]["p50_ms"] / out[case]["p50_ms"]
         if not args.no_compile:
             out[f"{case}_speedup_compile_vs_traced"] = out[case]["p50_ms"] / out[f"{case}_compile"]["p50_ms"]

@@ -6,6 +6,7 @@ it whole; nothing in it is typed in by hand.
 
     .venv/bin/python bench/report.py [--bench docs/bench] [--out docs/performance.md]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,13 +52,23 @@ def _met(ok: bool) -> str:
 
 def _provenance(d: dict) -> str:
     m = d.get("machine", {})
-    return f"_Measured {d.get('date', '?')} on {m.get('platform', '?')}, {m.get('cpus', '?')} CPUs, Python {m.get('python', '?')}._\n"
+    return (
+        f"_Measured {d.get('date', '?')} on {m.get('platform', '?')}, {m.get('cpus', '?')} CPUs, Python "
+        f"{m.get('python', '?')}._\n"
+    )
 
 
 def decision(d: dict) -> list[str]:
     rows = [
-        ("shipped_compiled", "shipped policy + GCBF monitor, both compiled (`[policy]` and `[monitor] backend = \"compile\"`): the hot path as the car config deploys it"),
-        ("shipped_compiled_replacing", "the same, every decision replaced (a vehicle standing 15 m ahead: the grid pass too)"),
+        (
+            "shipped_compiled",
+            'shipped policy + GCBF monitor, both compiled (`[policy]` and `[monitor] backend = "compile"`): the '
+            "hot path as the car config deploys it",
+        ),
+        (
+            "shipped_compiled_replacing",
+            "the same, every decision replaced (a vehicle standing 15 m ahead: the grid pass too)",
+        ),
         ("shipped_monitor_compile", "shipped policy (TorchScript) + GCBF monitor compiled"),
         ("shipped_monitor", "shipped policy + GCBF monitor, traced (the embedded default)"),
         ("shipped_no_monitor", "shipped policy, monitor off"),
@@ -66,193 +77,332 @@ def decision(d: dict) -> list[str]:
         ("baseline_monitor", "rule-based tracker + GCBF monitor"),
         ("baseline_replacing", "the same, every decision replaced, traced monitor"),
     ]
-    out = ["## Decision compute on the hot path", "",
-           "Validated CAN inputs -> observation -> policy -> monitor -> limiter chain -> packed CONTROL_CMD frame, "
-           f"with {d['vehicles_in_traffic']} vehicles in the twin message. `.venv/bin/python bench/decision.py`", "",
-           "| variant | p50 | p99 | max | p50 over runs | monitor verdicts |", "|---|---|---|---|---|---|"]
+    out = [
+        "## Decision compute on the hot path",
+        "",
+        "Validated CAN inputs -> observation -> policy -> monitor -> limiter chain -> packed CONTROL_CMD frame, "
+        f"with {d['vehicles_in_traffic']} vehicles in the twin message. `.venv/bin/python bench/decision.py`",
+        "",
+        "| variant | p50 | p99 | max | p50 over runs | monitor verdicts |",
+        "|---|---|---|---|---|---|",
+    ]
     for key, label in rows:
         if key in d:
             v = d[key]
-            out.append(f"| {label} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | {_ms(v['max_ms'])} | {_spread(v['p50_runs'], '{:.3f}')} | "
-                       f"{', '.join(f'{k} {n}' for k, n in v.get('verdicts', {}).items())} |")
+            out.append(
+                f"| {label} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | {_ms(v['max_ms'])} | "
+                f"{_spread(v['p50_runs'], '{:.3f}')} | "
+                f"{', '.join(f'{k} {n}' for k, n in v.get('verdicts', {}).items())} |"
+            )
     t = d["target"]
     hot_key = next(k for k in ("shipped_compiled", "shipped_monitor_compile", "shipped_monitor") if k in d)
     hot = d[hot_key]
-    hot_label = {"shipped_compiled": "the car config's hot path", "shipped_monitor_compile": "compiled monitor",
-                 "shipped_monitor": "traced monitor"}[hot_key]
-    out += ["", f"Target ({hot_label}) p50 <= {t['p50_ms']} ms: "
-                f"{_met(hot['p50_ms'] <= t['p50_ms'])} ({_ms(hot['p50_ms'])}); "
-                f"p99 <= {t['p99_ms']} ms: {_met(hot['p99_ms'] <= t['p99_ms'])} ({_ms(hot['p99_ms'])}). "
-                f"The traced monitor is {d['monitor_share_of_p50']:.0%} of the traced path's p50; TorchScript / eager p50 ratio for the "
-                f"policy network: {d['torchscript_vs_eager_p50_ratio']:.2f}."]
+    hot_label = {
+        "shipped_compiled": "the car config's hot path",
+        "shipped_monitor_compile": "compiled monitor",
+        "shipped_monitor": "traced monitor",
+    }[hot_key]
+    out += [
+        "",
+        f"Target ({hot_label}) p50 <= {t['p50_ms']} ms: "
+        f"{_met(hot['p50_ms'] <= t['p50_ms'])} ({_ms(hot['p50_ms'])}); "
+        f"p99 <= {t['p99_ms']} ms: {_met(hot['p99_ms'] <= t['p99_ms'])} ({_ms(hot['p99_ms'])}). "
+        f"The traced monitor is {d['monitor_share_of_p50']:.0%} of the traced path's p50; TorchScript / eager p50 "
+        f"ratio for the "
+        f"policy network: {d['torchscript_vs_eager_p50_ratio']:.2f}.",
+    ]
     if "monitor_compile_vs_trace_p50_ratio" in d:
-        out.append(f"The compiled monitor takes the hot path's p50 to {d['monitor_compile_vs_trace_p50_ratio']:.2f} of the traced one.")
+        out.append(
+            f"The compiled monitor takes the hot path's p50 to {d['monitor_compile_vs_trace_p50_ratio']:.2f} of "
+            f"the traced one."
+        )
     if "policy_step_compile_vs_torchscript_p50_ratio" in d:
-        out.append(f"Compiling the policy step too (observation and network in one graph) takes it to a further "
-                   f"{d['policy_step_compile_vs_torchscript_p50_ratio']:.2f}.")
+        out.append(
+            f"Compiling the policy step too (observation and network in one graph) takes it to a further "
+            f"{d['policy_step_compile_vs_torchscript_p50_ratio']:.2f}."
+        )
     if "shipped_compiled_replacing" in d:
         rep = d["shipped_compiled_replacing"]
-        out.append(f"A replaced decision (the policy's action fails, the grid is evaluated) takes "
-                   f"{d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {_ms(rep['p50_ms'])}, p99 {_ms(rep['p99_ms'])} "
-                   f"(p99 <= {t['p99_ms']} ms: {_met(rep['p99_ms'] <= t['p99_ms'])}).")
+        out.append(
+            f"A replaced decision (the policy's action fails, the grid is evaluated) takes "
+            f"{d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {_ms(rep['p50_ms'])}, p99 "
+            f"{_ms(rep['p99_ms'])} "
+            f"(p99 <= {t['p99_ms']} ms: {_met(rep['p99_ms'] <= t['p99_ms'])})."
+        )
     if "baseline_replacing_first_vs_p50_ratio" in d:
         first = d["baseline_replacing"]["first_ms"]
-        out.append(f"The first three decisions after start-up, every one replaced (traced monitor): "
-                   f"{', '.join(_ms(x) for x in first)}, the slowest {d['baseline_replacing_first_vs_p50_ratio']:.1f} x its p50 "
-                   "(the monitor's warm-up runs the JIT's profiling calls of both its graphs; see docs/design-notes.md).")
-    out += ["", "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).", "", _provenance(d)]
+        out.append(
+            f"The first three decisions after start-up, every one replaced (traced monitor): "
+            f"{', '.join(_ms(x) for x in first)}, the slowest {d['baseline_replacing_first_vs_p50_ratio']:.1f} x "
+            f"its p50 "
+            "(the monitor's warm-up runs the JIT's profiling calls of both its graphs; see docs/design-notes.md)."
+        )
+    out += [
+        "",
+        "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).",
+        "",
+        _provenance(d),
+    ]
     return out
 
 
 def monitor(d: dict) -> list[str]:
-    out = ["## GCBF monitor alone", "",
-           f"The policy's action alone; when it fails, {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid candidates in one batched pass; "
-           f"{d['vehicles_checked']} nearest vehicles, m = 3, backup-braking check on. The pass case runs the first graph only, "
-           "the replace case both. `compile` is the AOTInductor package the car config uses, `trace` the embedded "
-           "default, `eager` the uninterpreted baseline. `.venv/bin/python bench/monitor.py`", "",
-           "| case | backend | p50 | p99 | p50 over runs | verdict |", "|---|---|---|---|---|---|"]
+    out = [
+        "## GCBF monitor alone",
+        "",
+        f"The policy's action alone; when it fails, {d.get('grid_candidates', d.get('candidates', 64) - 1)} grid "
+        f"candidates in one batched pass; "
+        f"{d['vehicles_checked']} nearest vehicles, m = 3, backup-braking check on. The pass case runs the first "
+        f"graph only, "
+        "the replace case both. `compile` is the AOTInductor package the car config uses, `trace` the embedded "
+        "default, `eager` the uninterpreted baseline. `.venv/bin/python bench/monitor.py`",
+        "",
+        "| case | backend | p50 | p99 | p50 over runs | verdict |",
+        "|---|---|---|---|---|---|",
+    ]
     for case in ("pass", "replace"):
-        for backend, key in (("compile (car)", f"{case}_compile"), ("trace (default)", case), ("eager", f"{case}_eager")):
+        for backend, key in (
+            ("compile (car)", f"{case}_compile"),
+            ("trace (default)", case),
+            ("eager", f"{case}_eager"),
+        ):
             if key in d:
                 v = d[key]
-                out.append(f"| {case} | {backend} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | {_spread(v['p50_runs'], '{:.3f}')} | {', '.join(v['verdict'])} |")
+                out.append(
+                    f"| {case} | {backend} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | "
+                    f"{_spread(v['p50_runs'], '{:.3f}')} | {', '.join(v['verdict'])} |"
+                )
     ratios = [f"{k.replace('_', ' ')}: {v:.2f}" for k, v in d.items() if "speedup" in k]
     out += ["", "Speed-ups (p50 ratios, same run): " + "; ".join(ratios) + "."]
     if "compile_start_up_s" in d:
-        how = "building its package (the first start with this code and configuration)" if d.get("compile_package_built") else "loading its cached package"
-        out.append(f"Compile backend start-up: {d['compile_start_up_s']:.1f} s, {how}; a build takes 30-50 s here, "
-                   "and the service extends systemd's start timeout while it builds.")
+        how = (
+            "building its package (the first start with this code and configuration)"
+            if d.get("compile_package_built")
+            else "loading its cached package"
+        )
+        out.append(
+            f"Compile backend start-up: {d['compile_start_up_s']:.1f} s, {how}; a build takes 30-50 s here, "
+            "and the service extends systemd's start timeout while it builds."
+        )
     return out + ["", _provenance(d)]
 
 
 def _backend_text(backend: str) -> str:
-    return "compiled (`backend = \"compile\"`, as in the car config)" if backend == "compile" else "traced (the embedded default)"
+    return (
+        'compiled (`backend = "compile"`, as in the car config)'
+        if backend == "compile"
+        else "traced (the embedded default)"
+    )
 
 
 def soak(d: dict) -> list[str]:
     p, s = d["period_ms"], d["machine_sleep_10ms_latency_ms"]
     slot = d.get("send_offset_s")
     slot_text = f"{slot * 1000:g} ms" if slot is not None else "the default 10 ms"
-    lines = [f"## Soak: {d['minutes']:g} min, three processes on a real bus", "",
-             f"vehicle-twin (random traffic), ecu-sim and vehicle-ctrl as separate processes, {d['transport']}; "
-             f"the CONTROL_CMD periods come from a `can.logger` process on the bus. Frames leave at the send slot, "
-             f"{slot_text} after each tick; the monitor runs {_backend_text(d.get('monitor_backend', 'trace'))}, "
-             f"the policy step {'compiled' if d.get('policy_backend') == 'compile' else 'as TorchScript'}. "
-             f"`.venv/bin/python bench/soak.py --minutes {d['minutes']:g}"
-             f"{' --monitor-backend compile' if d.get('monitor_backend') == 'compile' else ''}"
-             f"{' --policy-backend compile' if d.get('policy_backend') == 'compile' else ''}`", "",
-             "| figure | value | target |", "|---|---|---|",
-             f"| CONTROL_CMD frames | {d['command_frames']} | |",
-             f"| period p50 / mean | {_ms(p['p50'])} / {_ms(p['mean'])} | 20 ms |",
-             f"| p99 \\|period - 20 ms\\| | {_ms(p['p99_abs_dev'])} | <= 1 ms: {_met(p['p99_abs_dev'] <= 1.0)} |",
-             f"| max period | {_ms(p['max'])} | |",
-             f"| gaps over 2 periods | {d['gaps_over_2_periods']} ({d['gap_share']:.2%}) | none: {_met(d['gaps_over_2_periods'] == 0)} |",
-             *([f"| of which while the machine stalled (the real-time probe, too, slept over 20 ms) | {d['gaps_during_machine_stalls']} | |"]
-               if "gaps_during_machine_stalls" in d else []),
-             *([f"| of which while or within 100 ms after the machine stalled | {d['gaps_during_or_just_after_machine_stalls']} | |"]
-               if "gaps_during_or_just_after_machine_stalls" in d else []),
-             f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
-             f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
-             f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
-             f"| decision compute p50 / p99 (in the loop, beside the twin and the ECU on 2 cores) | {_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
-             f"| age of newest ego state at decision p50 / p99 (loop clock) | {_ms(d['ego_age_ms']['p50'])} / {_ms(d['ego_age_ms']['p99'])} | |",
-             (f"| age of newest ego frame at decision, from its kernel receive stamp, p50 / p99 | {_ms(d['ego_frame_age_ms']['p50'])} / "
-              f"{_ms(d['ego_frame_age_ms']['p99'])} | |" if d.get("ego_frame_age_ms") else "| age of newest ego frame from its receive stamp | not measured | |"),
-             f"| age of newest twin message at decision p50 / p99 | {_ms(d['traffic_age_ms']['p50'])} / {_ms(d['traffic_age_ms']['p99'])} | |",
-             f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / {d['controller_rss_kib']['end']} / "
-             f"{d['controller_rss_kib']['growth']} KiB | |",
-             f"| controller RSS growth over the second half | {d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
-             *([f"| cyclictest ({d['cyclictest_ms']['priority']}, {d['cyclictest_ms']['interval_ms']} ms, in the same run) p50 / p99 / max "
-                f"| {_ms(d['cyclictest_ms']['p50'])} / {_ms(d['cyclictest_ms']['p99'])} / {_ms(d['cyclictest_ms']['max'])} | |",
+    lines = [
+        f"## Soak: {d['minutes']:g} min, three processes on a real bus",
+        "",
+        f"vehicle-twin (random traffic), ecu-sim and vehicle-ctrl as separate processes, {d['transport']}; "
+        f"the CONTROL_CMD periods come from a `can.logger` process on the bus. Frames leave at the send slot, "
+        f"{slot_text} after each tick; the monitor runs {_backend_text(d.get('monitor_backend', 'trace'))}, "
+        f"the policy step {'compiled' if d.get('policy_backend') == 'compile' else 'as TorchScript'}. "
+        f"`.venv/bin/python bench/soak.py --minutes {d['minutes']:g}"
+        f"{' --monitor-backend compile' if d.get('monitor_backend') == 'compile' else ''}"
+        f"{' --policy-backend compile' if d.get('policy_backend') == 'compile' else ''}`",
+        "",
+        "| figure | value | target |",
+        "|---|---|---|",
+        f"| CONTROL_CMD frames | {d['command_frames']} | |",
+        f"| period p50 / mean | {_ms(p['p50'])} / {_ms(p['mean'])} | 20 ms |",
+        f"| p99 \\|period - 20 ms\\| | {_ms(p['p99_abs_dev'])} | <= 1 ms: {_met(p['p99_abs_dev'] <= 1.0)} |",
+        f"| max period | {_ms(p['max'])} | |",
+        f"| gaps over 2 periods | {d['gaps_over_2_periods']} ({d['gap_share']:.2%}) | none: "
+        f"{_met(d['gaps_over_2_periods'] == 0)} |",
+        *(
+            [
+                f"| of which while the machine stalled (the real-time probe, too, slept over 20 ms) | "
+                f"{d['gaps_during_machine_stalls']} | |"
+            ]
+            if "gaps_during_machine_stalls" in d
+            else []
+        ),
+        *(
+            [
+                f"| of which while or within 100 ms after the machine stalled | "
+                f"{d['gaps_during_or_just_after_machine_stalls']} | |"
+            ]
+            if "gaps_during_or_just_after_machine_stalls" in d
+            else []
+        ),
+        f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
+        f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
+        f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
+        f"| decision compute p50 / p99 (in the loop, beside the twin and the ECU on 2 cores) | "
+        f"{_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
+        f"| age of newest ego state at decision p50 / p99 (loop clock) | {_ms(d['ego_age_ms']['p50'])} / "
+        f"{_ms(d['ego_age_ms']['p99'])} | |",
+        (
+            f"| age of newest ego frame at decision, from its kernel receive stamp, p50 / p99 | "
+            f"{_ms(d['ego_frame_age_ms']['p50'])} / "
+            f"{_ms(d['ego_frame_age_ms']['p99'])} | |"
+            if d.get("ego_frame_age_ms")
+            else "| age of newest ego frame from its receive stamp | not measured | |"
+        ),
+        f"| age of newest twin message at decision p50 / p99 | {_ms(d['traffic_age_ms']['p50'])} / "
+        f"{_ms(d['traffic_age_ms']['p99'])} | |",
+        f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / "
+        f"{d['controller_rss_kib']['end']} / "
+        f"{d['controller_rss_kib']['growth']} KiB | |",
+        f"| controller RSS growth over the second half | "
+        f"{d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
+        *(
+            [
+                f"| cyclictest ({d['cyclictest_ms']['priority']}, {d['cyclictest_ms']['interval_ms']} ms, in the "
+                f"same run) p50 / p99 / max "
+                f"| {_ms(d['cyclictest_ms']['p50'])} / {_ms(d['cyclictest_ms']['p99'])} / "
+                f"{_ms(d['cyclictest_ms']['max'])} | |",
                 f"| p99 \\|period - 20 ms\\| / cyclictest p99 | {d['period_p99_error_to_cyclictest_p99']:.2f} "
-                f"| <= 1.5: {_met(d['period_p99_error_to_cyclictest_p99'] <= 1.5)} |"]
-               if d.get("period_p99_error_to_cyclictest_p99") is not None else []),
-             f"| baseline: 10 ms sleep ({s.get('priority', 'normal priority, first minute')}), p50 / p99 / max wake-up"
-             f"{', sleeps over 20 ms' if 'stalls_over_20ms' in s else ''} | {_ms(s['p50'])} / {_ms(s['p99'])} / {_ms(s['max'])}"
-             f"{' / ' + str(s['stalls_over_20ms']) if 'stalls_over_20ms' in s else ''} | |"]
+                f"| <= 1.5: {_met(d['period_p99_error_to_cyclictest_p99'] <= 1.5)} |",
+            ]
+            if d.get("period_p99_error_to_cyclictest_p99") is not None
+            else []
+        ),
+        f"| baseline: 10 ms sleep ({s.get('priority', 'normal priority, first minute')}), p50 / p99 / max wake-up"
+        f"{', sleeps over 20 ms' if 'stalls_over_20ms' in s else ''} | {_ms(s['p50'])} / {_ms(s['p99'])} / "
+        f"{_ms(s['max'])}"
+        f"{' / ' + str(s['stalls_over_20ms']) if 'stalls_over_20ms' in s else ''} | |",
+    ]
     base = d.get("baseline")
     if base:
         bp = base["period_ms"]
-        lines += ["", f"Baseline in the same session, frames sent as soon as each tick is computed (`--send-offset 0`, "
-                      f"{base['minutes']:g} min): p99 |period - 20 ms| {_ms(bp['p99_abs_dev'])} (send slot: {_ms(p['p99_abs_dev'])}, "
-                      f"x{bp['p99_abs_dev'] / max(p['p99_abs_dev'], 1e-9):.1f}), max {_ms(bp['max'])}, "
-                      f"{base['gaps_over_2_periods']} gaps over 2 periods."]
+        lines += [
+            "",
+            f"Baseline in the same session, frames sent as soon as each tick is computed (`--send-offset 0`, "
+            f"{base['minutes']:g} min): p99 |period - 20 ms| {_ms(bp['p99_abs_dev'])} (send slot: "
+            f"{_ms(p['p99_abs_dev'])}, "
+            f"x{bp['p99_abs_dev'] / max(p['p99_abs_dev'], 1e-9):.1f}), max {_ms(bp['max'])}, "
+            f"{base['gaps_over_2_periods']} gaps over 2 periods.",
+        ]
     pinned = d.get("pinned")
     if pinned:
         pp, ps = pinned["period_ms"], pinned["machine_sleep_10ms_latency_ms"]
-        lines += ["", f"Where the gaps come from: the same soak with the controller and the probe pinned to CPU {pinned['loop_cpu']} "
-                      f"and the twin, the ECU and the logger to the other (`--loop-cpu {pinned['loop_cpu']}`, {pinned['minutes']:g} min, "
-                      f"{pinned['date']}): {pinned['gaps_over_2_periods']} gaps over 2 periods, "
-                      f"{pinned['gaps_during_machine_stalls']} of them while the probe on the loop's own CPU slept over 20 ms "
-                      f"(its longest sleep {_ms(ps['max'])}, {ps['stalls_over_20ms']} over 20 ms); p99 |period - 20 ms| "
-                      f"{_ms(pp['p99_abs_dev'])}, max {_ms(pp['max'])}, {pinned['send_slot_misses']} send-slot misses, decision compute p99 "
-                      f"{_ms(pinned['decision_compute_ms']['p99'])}. Unpinned, the probe sees only the CPU it happens to run on, "
-                      "so a gap it does not explain may be the other CPU's stall. Pinned, the whole controller (the loop, the "
-                      "recorder and the ZeroMQ threads) shares one of this VM's two vCPUs, which costs it jitter; on the car "
-                      "PC the loop gets an isolated core of its own (`[loop] cpu_affinity`, systemd/vehicle-ctrl.toml)."]
-    lines += ["", "The frame schedule is absolute (no drift), so the mean period is 20 ms whatever the stalls. python-can's "
-                  "udp_multicast stamps each frame with the kernel's receive time (SO_TIMESTAMPNS), so the periods are the "
-                  "sender's, not the logger's scheduling. Without the send slot, every fifth tick (the one with the decision) "
-                  "left late by its compute time and the next one early; with it, what is left is the VM stalling the "
-                  "SCHED_FIFO loop (see the sleep baseline: this VM has no real-time kernel). The ego-state age on the loop clock "
-                  "counts from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), so it "
-                  "cannot see the wait in the socket; the ego frame's age from its kernel receive stamp (python-can's timestamp, "
-                  "wall clock) does. The twin-message age is measured from its receipt.",
-              "", _provenance(d)]
+        lines += [
+            "",
+            f"Where the gaps come from: the same soak with the controller and the probe pinned to CPU "
+            f"{pinned['loop_cpu']} "
+            f"and the twin, the ECU and the logger to the other (`--loop-cpu {pinned['loop_cpu']}`, "
+            f"{pinned['minutes']:g} min, "
+            f"{pinned['date']}): {pinned['gaps_over_2_periods']} gaps over 2 periods, "
+            f"{pinned['gaps_during_machine_stalls']} of them while the probe on the loop's own CPU slept over 20 ms "
+            f"(its longest sleep {_ms(ps['max'])}, {ps['stalls_over_20ms']} over 20 ms); p99 |period - 20 ms| "
+            f"{_ms(pp['p99_abs_dev'])}, max {_ms(pp['max'])}, {pinned['send_slot_misses']} send-slot misses, "
+            f"decision compute p99 "
+            f"{_ms(pinned['decision_compute_ms']['p99'])}. Unpinned, the probe sees only the CPU it happens to run on, "
+            "so a gap it does not explain may be the other CPU's stall. Pinned, the whole controller (the loop, the "
+            "recorder and the ZeroMQ threads) shares one of this VM's two vCPUs, which costs it jitter; on the car "
+            "PC the loop gets an isolated core of its own (`[loop] cpu_affinity`, systemd/vehicle-ctrl.toml).",
+        ]
+    lines += [
+        "",
+        "The frame schedule is absolute (no drift), so the mean period is 20 ms whatever the stalls. python-can's "
+        "udp_multicast stamps each frame with the kernel's receive time (SO_TIMESTAMPNS), so the periods are the "
+        "sender's, not the logger's scheduling. Without the send slot, every fifth tick (the one with the decision) "
+        "left late by its compute time and the next one early; with it, what is left is the VM stalling the "
+        "SCHED_FIFO loop (see the sleep baseline: this VM has no real-time kernel). The ego-state age on the loop "
+        "clock "
+        "counts from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), "
+        "so it "
+        "cannot see the wait in the socket; the ego frame's age from its kernel receive stamp (python-can's timestamp, "
+        "wall clock) does. The twin-message age is measured from its receipt.",
+        "",
+        _provenance(d),
+    ]
     return lines
 
 
 def twin_lockstep(d: dict) -> list[str]:
     rt = d["round_trip"]
-    return ["## Twin lock-step and ZeroMQ round trip", "",
-            f"The twin service in lock-step with {d['vehicles']} vehicles; the client sends the ego pose and waits for the "
-            "traffic message (real sockets on loopback). `.venv/bin/python bench/twin_lockstep.py --flow 220`", "",
-            f"- steps/s: {_spread(d['steps_per_s_runs'], '{:.0f}')}; target {d['target_steps_per_s']}: {_met(d['steps_per_s'] >= d['target_steps_per_s'])}",
-            f"- round trip over {rt['n']} steps: p50 {_ms(rt['p50_ms'])}, p99 {_ms(rt['p99_ms'])}, max {_ms(rt['max_ms'])}", "", _provenance(d)]
+    return [
+        "## Twin lock-step and ZeroMQ round trip",
+        "",
+        f"The twin service in lock-step with {d['vehicles']} vehicles; the client sends the ego pose and waits for the "
+        "traffic message (real sockets on loopback). `.venv/bin/python bench/twin_lockstep.py --flow 220`",
+        "",
+        f"- steps/s: {_spread(d['steps_per_s_runs'], '{:.0f}')}; target {d['target_steps_per_s']}: "
+        f"{_met(d['steps_per_s'] >= d['target_steps_per_s'])}",
+        f"- round trip over {rt['n']} steps: p50 {_ms(rt['p50_ms'])}, p99 {_ms(rt['p99_ms'])}, max {_ms(rt['max_ms'])}",
+        "",
+        _provenance(d),
+    ]
 
 
 def env_steps(d: dict) -> list[str]:
     best = max(d["steps_per_s"]["2"], d["rollout_steps_per_s"]["2"])
-    lines = ["## Training environment steps", "",
-            f"The Gymnasium environment on SUMO (libsumo) at {d['flow_vph']:g} veh/h per O-D pair, "
-            "vectorised over worker processes. `.venv/bin/python bench/env_steps.py`", "",
-            "| workers | Gymnasium AsyncVectorEnv, random actions | rollout workers (the training sampler), policy in each worker |",
-            "|---|---|---|",
-            f"| 1 | {_spread(d['runs_1'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_1'], '{:.0f}')} steps/s |",
-            f"| 2 | {_spread(d['runs_2'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_2'], '{:.0f}')} steps/s |", "",
-            f"2 vs 1 AsyncVectorEnv workers: x{d['speedup_2_vs_1']:.2f}; rollout workers vs AsyncVectorEnv with 2 workers: "
-            f"x{d['rollout_vs_vector_2_workers']:.2f}. Target {d['target_2_workers']} steps/s with 2 workers: "
-            f"{_met(best >= d['target_2_workers'])} ({best:.0f}).",
-            f"SUMO alone in one process (its step and reading every vehicle, no env work), the ceiling of one worker: "
-            f"{_spread(d['runs_sumo_alone'], '{:.0f}')} steps/s; one AsyncVectorEnv worker reaches "
-            f"{d['env_1_worker_share_of_sumo_alone']:.0%} of it."]
+    lines = [
+        "## Training environment steps",
+        "",
+        f"The Gymnasium environment on SUMO (libsumo) at {d['flow_vph']:g} veh/h per O-D pair, "
+        "vectorised over worker processes. `.venv/bin/python bench/env_steps.py`",
+        "",
+        "| workers | Gymnasium AsyncVectorEnv, random actions | rollout workers (the training sampler), policy in "
+        "each worker |",
+        "|---|---|---|",
+        f"| 1 | {_spread(d['runs_1'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_1'], '{:.0f}')} steps/s |",
+        f"| 2 | {_spread(d['runs_2'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_2'], '{:.0f}')} steps/s |",
+        "",
+        f"2 vs 1 AsyncVectorEnv workers: x{d['speedup_2_vs_1']:.2f}; rollout workers vs AsyncVectorEnv with 2 workers: "
+        f"x{d['rollout_vs_vector_2_workers']:.2f}. Target {d['target_2_workers']} steps/s with 2 workers: "
+        f"{_met(best >= d['target_2_workers'])} ({best:.0f}).",
+        f"SUMO alone in one process (its step and reading every vehicle, no env work), the ceiling of one worker: "
+        f"{_spread(d['runs_sumo_alone'], '{:.0f}')} steps/s; one AsyncVectorEnv worker reaches "
+        f"{d['env_1_worker_share_of_sumo_alone']:.0%} of it.",
+    ]
     if "rollout_traced_kernels_2" in d:
-        lines.append(f"The env's per-step graphs compiled (AOTInductor, the default) against traced, rollout workers, 2 workers, "
-                     f"same run: {d['rollout_steps_per_s']['2']:.0f} vs {_spread(d['rollout_traced_kernels_2'], '{:.0f}')} steps/s, "
-                     f"x{d['rollout_compiled_vs_traced_kernels_2_workers']:.2f}.")
+        lines.append(
+            f"The env's per-step graphs compiled (AOTInductor, the default) against traced, rollout workers, 2 "
+            f"workers, "
+            f"same run: {d['rollout_steps_per_s']['2']:.0f} vs {_spread(d['rollout_traced_kernels_2'], '{:.0f}')} "
+            f"steps/s, "
+            f"x{d['rollout_compiled_vs_traced_kernels_2_workers']:.2f}."
+        )
     if "rollout_queues_whole_2" in d:
-        lines.append(f"The held-red queues cut behind their heads (`queue_keep_m` 50 m, the default) against kept whole "
-                     f"(`queue_keep_m = 0`), same run: SUMO alone {d['sumo_alone_steps_per_s']:.0f} vs "
-                     f"{_spread(d['runs_sumo_alone_queues_whole'], '{:.0f}')} steps/s, x{d['sumo_alone_trimmed_vs_whole_queues']:.2f}; "
-                     f"rollout workers, 2 workers, {d['rollout_steps_per_s']['2']:.0f} vs "
-                     f"{_spread(d['rollout_queues_whole_2'], '{:.0f}')} steps/s, x{d['rollout_trimmed_vs_whole_queues_2_workers']:.2f}.")
+        lines.append(
+            f"The held-red queues cut behind their heads (`queue_keep_m` 50 m, the default) against kept whole "
+            f"(`queue_keep_m = 0`), same run: SUMO alone {d['sumo_alone_steps_per_s']:.0f} vs "
+            f"{_spread(d['runs_sumo_alone_queues_whole'], '{:.0f}')} steps/s, "
+            f"x{d['sumo_alone_trimmed_vs_whole_queues']:.2f}; "
+            f"rollout workers, 2 workers, {d['rollout_steps_per_s']['2']:.0f} vs "
+            f"{_spread(d['rollout_queues_whole_2'], '{:.0f}')} steps/s, "
+            f"x{d['rollout_trimmed_vs_whole_queues_2_workers']:.2f}."
+        )
     return lines + ["", _provenance(d)]
 
 
 def training(d: dict) -> list[str]:
-    out = ["## Training: sampling and update cost per algorithm", "",
-           f"{d['steps_per_iter']} environment steps per iteration over {d['workers']} workers. `.venv/bin/python bench/training.py --iters 4`", "",
-           "| algorithm | sampling steps/s | seconds per update |", "|---|---|---|"]
+    out = [
+        "## Training: sampling and update cost per algorithm",
+        "",
+        f"{d['steps_per_iter']} environment steps per iteration over {d['workers']} workers. `.venv/bin/python "
+        f"bench/training.py --iters 4`",
+        "",
+        "| algorithm | sampling steps/s | seconds per update |",
+        "|---|---|---|",
+    ]
     for algo, v in d["algorithms"].items():
         out.append(f"| {algo} | {v['sampling_steps_per_s']:.0f} | {_spread(v['update_s'])} |")
     return out + ["", _provenance(d)]
 
 
 def case_runs(d: dict) -> list[str]:
-    out = ["## Case runs", "",
-           f"The nine typical cases in-process lock-step (twin world, simulated ECU, controller), policy {d['policy']}, "
-           f"monitor {d['monitor']}. `.venv/bin/python bench/case_runs.py`", "",
-           "| case | outcome | simulated s | simulated s per wall s |", "|---|---|---|---|"]
+    out = [
+        "## Case runs",
+        "",
+        f"The nine typical cases in-process lock-step (twin world, simulated ECU, controller), policy {d['policy']}, "
+        f"monitor {d['monitor']}. `.venv/bin/python bench/case_runs.py`",
+        "",
+        "| case | outcome | simulated s | simulated s per wall s |",
+        "|---|---|---|---|",
+    ]
     for name, c in d["cases"].items():
         out.append(f"| {name} | {c['outcome']} | {c['simulated_s']:.1f} | {_spread(c['sim_s_per_wall_s'], '{:.1f}')} |")
     return out + ["", f"Median over the cases: {d['median_sim_s_per_wall_s']:.1f} x real time.", "", _provenance(d)]
@@ -261,25 +411,42 @@ def case_runs(d: dict) -> list[str]:
 def soak_cyclictest(d: dict) -> list[str]:
     c, p = d["cyclictest_ms"], d["period_ms"]
     ratio = d["period_p99_error_to_cyclictest_p99"]
-    return [f"## Soak against cyclictest: {d['minutes']:g} min", "",
-            "The short soak with `cyclictest` (rt-tests) running beside it at the loop's priority and period, so the "
-            "command period's jitter is read against what this machine gives any real-time thread in the same minutes. "
-            f"Monitor {_backend_text(d.get('monitor_backend', 'trace'))}, policy step as TorchScript. "
-            f"`.venv/bin/python bench/soak.py --minutes {d['minutes']:g}`", "",
-            "| figure | value | target |", "|---|---|---|",
-            f"| p99 \\|period - 20 ms\\| (bus) | {_ms(p['p99_abs_dev'])} | |",
-            f"| cyclictest p50 / p99 / max ({c['priority']}, {c['interval_ms']} ms) | {_ms(c['p50'])} / {_ms(c['p99'])} / {_ms(c['max'])} | |",
-            f"| ratio | {ratio:.2f} | <= 1.5: {_met(ratio <= 1.5)} |", "",
-            "The loop's p99 error stays near 0.11 ms from run to run, while cyclictest's p99 moves between 0.035 and 0.30 ms "
-            "with the machine's load, so the ratio swings (0.35 to 3.1 in 1-2 minute soaks). What is left of the error is "
-            "on the send path (python-can's udp_multicast through the test's network namespace), which cyclictest does not "
-            "see. Without packing the frames ahead of their slot and the 0.3 ms spin at the end of each wait "
-            "(`runtime/realtime.sleep_until`), the same soak measured 0.365 ms.", "",
-            _provenance(d)]
+    return [
+        f"## Soak against cyclictest: {d['minutes']:g} min",
+        "",
+        "The short soak with `cyclictest` (rt-tests) running beside it at the loop's priority and period, so the "
+        "command period's jitter is read against what this machine gives any real-time thread in the same minutes. "
+        f"Monitor {_backend_text(d.get('monitor_backend', 'trace'))}, policy step as TorchScript. "
+        f"`.venv/bin/python bench/soak.py --minutes {d['minutes']:g}`",
+        "",
+        "| figure | value | target |",
+        "|---|---|---|",
+        f"| p99 \\|period - 20 ms\\| (bus) | {_ms(p['p99_abs_dev'])} | |",
+        f"| cyclictest p50 / p99 / max ({c['priority']}, {c['interval_ms']} ms) | {_ms(c['p50'])} / "
+        f"{_ms(c['p99'])} / {_ms(c['max'])} | |",
+        f"| ratio | {ratio:.2f} | <= 1.5: {_met(ratio <= 1.5)} |",
+        "",
+        "The loop's p99 error stays near 0.11 ms from run to run, while cyclictest's p99 moves between 0.035 and "
+        "0.30 ms "
+        "with the machine's load, so the ratio swings (0.35 to 3.1 in 1-2 minute soaks). What is left of the error is "
+        "on the send path (python-can's udp_multicast through the test's network namespace), which cyclictest does not "
+        "see. Without packing the frames ahead of their slot and the 0.3 ms spin at the end of each wait "
+        "(`runtime/realtime.sleep_until`), the same soak measured 0.365 ms.",
+        "",
+        _provenance(d),
+    ]
 
 
-SECTIONS = [("decision", decision), ("soak", soak), ("soak_cyclictest", soak_cyclictest), ("monitor", monitor), ("twin_lockstep", twin_lockstep),
-            ("case_runs", case_runs), ("env_steps", env_steps), ("training", training)]
+SECTIONS = [
+    ("decision", decision),
+    ("soak", soak),
+    ("soak_cyclictest", soak_cyclictest),
+    ("monitor", monitor),
+    ("twin_lockstep", twin_lockstep),
+    ("case_runs", case_runs),
+    ("env_steps", env_steps),
+    ("training", training),
+]
 
 
 def main() -> None:
@@ -293,7 +460,11 @@ def main() -> None:
         if name == "soak" and data:
             data["baseline"] = _load(Path(args.bench), "soak_send_at_once")
             data["pinned"] = _load(Path(args.bench), "soak_pinned")
-        lines += render(data) if data else [f"## {name}", "", f"Not measured yet: run `bench/{name}.py` (see bench/all.sh).", ""]
+        lines += (
+            render(data)
+            if data
+            else [f"## {name}", "", f"Not measured yet: run `bench/{name}.py` (see bench/all.sh).", ""]
+        )
     Path(args.out).write_text("\n".join(lines))
     print(f"wrote {args.out}")
 

@@ -24,6 +24,7 @@ this machine gives any real-time thread. The target is <= 1.5.
 
     .venv/bin/python bench/soak.py --minutes 1
 """
+
 from __future__ import annotations
 
 import argparse
@@ -60,11 +61,18 @@ def rss_summary(rss: list[tuple[float, int]]) -> dict:
     """Start, end and growth of the RSS, and the growth over the second half of the run (after warm-up)."""
     half = rss[-1][0] / 2
     second = [kib for t, kib in rss if t >= half]
-    return {"start": rss[0][1], "end": rss[-1][1], "growth": rss[-1][1] - rss[0][1],
-            "growth_second_half": second[-1] - second[0], "samples": len(rss)}
+    return {
+        "start": rss[0][1],
+        "end": rss[-1][1],
+        "growth": rss[-1][1] - rss[0][1],
+        "growth_second_half": second[-1] - second[0],
+        "samples": len(rss),
+    }
 
 
-PROBE_PRIORITY = 60  # above the controller's SCHED_FIFO 50: the probe waits for nothing on this machine but the kernel and the VM
+PROBE_PRIORITY = (
+    60  # above the controller's SCHED_FIFO 50: the probe waits for nothing on this machine but the kernel and the VM
+)
 STALL_S = 0.02  # a 10 ms sleep that took over 20 ms: the machine did not run a real-time thread for 10 ms or more
 
 
@@ -96,12 +104,30 @@ LOOP_PRIORITY = 50  # the HIL config's [loop] sched_fifo_priority
 
 
 def start_cyclictest(seconds: float, folder: Path, cpu: int | None) -> subprocess.Popen | None:
-    """cyclictest at the loop's priority and 20 ms period for `seconds`, writing its JSON into `folder`; None if not installed."""
+    """cyclictest at the loop's priority and 20 ms period for `seconds`, writing its JSON into `folder`; None if not
+    installed.
+    """
     exe = shutil.which("cyclictest")
     if exe is None:
         return None
-    cmd = [exe, "-q", "-D", f"{int(seconds)}", "-p", str(LOOP_PRIORITY), "-i", "20000", "-t", "1", "-h", "1000000",
-           "--histfile", str(folder / "cyclictest_hist.txt"), "--json", str(folder / "cyclictest.json")]
+    cmd = [
+        exe,
+        "-q",
+        "-D",
+        f"{int(seconds)}",
+        "-p",
+        str(LOOP_PRIORITY),
+        "-i",
+        "20000",
+        "-t",
+        "1",
+        "-h",
+        "1000000",
+        "--histfile",
+        str(folder / "cyclictest_hist.txt"),
+        "--json",
+        str(folder / "cyclictest.json"),
+    ]
     if cpu is not None:
         cmd += ["-a", str(cpu)]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -117,16 +143,24 @@ def cyclictest_summary(proc: subprocess.Popen | None, folder: Path) -> dict | No
         return {"error": err.strip()[-300:] or f"exit {proc.returncode}"}
     thread = json.loads(path.read_text())["thread"]["0"]
     lat_us = np.repeat([int(k) for k in thread["histogram"]], list(thread["histogram"].values()))
-    return {"p50": float(np.median(lat_us) / 1e3), "p99": float(np.percentile(lat_us, 99) / 1e3), "max": thread["max"] / 1e3,
-            "cycles": thread["cycles"], "priority": f"SCHED_FIFO {LOOP_PRIORITY}", "interval_ms": 20}
+    return {
+        "p50": float(np.median(lat_us) / 1e3),
+        "p99": float(np.percentile(lat_us, 99) / 1e3),
+        "max": thread["max"] / 1e3,
+        "cycles": thread["cycles"],
+        "priority": f"SCHED_FIFO {LOOP_PRIORITY}",
+        "interval_ms": 20,
+    }
 
 
 AFTERMATH_S = 0.1  # after a stall the loop first drains the frames and messages that queued up during it
 
 
-def gaps_in_stalls(stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: float = 0.04,
-                   aftermath_s: float = 0.0) -> tuple[int, int]:
-    """(bus gaps over `gap_s`, those that overlap a probe sleep longer than STALL_S, or follow one within `aftermath_s`)."""
+def gaps_in_stalls(
+    stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: float = 0.04, aftermath_s: float = 0.0
+) -> tuple[int, int]:
+    """(bus gaps over `gap_s`, those that overlap a probe sleep longer than STALL_S, or follow one within
+    `aftermath_s`)."""
     stalls = [(w, w + d + aftermath_s) for w, d in probe if d > STALL_S]
     gaps = [(a, b) for a, b in zip(stamps[:-1], stamps[1:]) if b - a > gap_s]
     explained = sum(any(lo < b and hi > a for lo, hi in stalls) for a, b in gaps)
@@ -136,16 +170,35 @@ def gaps_in_stalls(stamps: np.ndarray, probe: list[tuple[float, float]], gap_s: 
 def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=1.0)
-    ap.add_argument("--keep", help="keep the run folder here (logs, recording, the probe's sleeps as probe.csv) instead of a temporary one")
-    ap.add_argument("--send-offset", type=float, default=None,
-                    help="the controller's [loop] send_offset in s (default: its own; 0 sends each tick as soon as it is computed)")
-    ap.add_argument("--monitor-backend", choices=("trace", "compile"), default=None,
-                    help="the controller's [monitor] backend (default: the HIL config's, trace; the car config uses compile)")
-    ap.add_argument("--loop-cpu", type=int, default=None,
-                    help="pin the controller ([loop] cpu_affinity) and the probe to this CPU, the other processes to the rest "
-                         "(default: no pinning), so that the probe sees the stalls of the loop's CPU")
-    ap.add_argument("--policy-backend", choices=("torchscript", "compile"), default=None,
-                    help="the controller's [policy] backend (default: the HIL config's, torchscript; the car config uses compile)")
+    ap.add_argument(
+        "--keep",
+        help="keep the run folder here (logs, recording, the probe's sleeps as probe.csv) instead of a temporary one",
+    )
+    ap.add_argument(
+        "--send-offset",
+        type=float,
+        default=None,
+        help="the controller's [loop] send_offset in s (default: its own; 0 sends each tick as soon as it is computed)",
+    )
+    ap.add_argument(
+        "--monitor-backend",
+        choices=("trace", "compile"),
+        default=None,
+        help="the controller's [monitor] backend (default: the HIL config's, trace; the car config uses compile)",
+    )
+    ap.add_argument(
+        "--loop-cpu",
+        type=int,
+        default=None,
+        help="pin the controller ([loop] cpu_affinity) and the probe to this CPU, the other processes to the rest "
+        "(default: no pinning), so that the probe sees the stalls of the loop's CPU",
+    )
+    ap.add_argument(
+        "--policy-backend",
+        choices=("torchscript", "compile"),
+        default=None,
+        help="the controller's [policy] backend (default: the HIL config's, torchscript; the car config uses compile)",
+    )
     return ap.parse_args()
 
 
@@ -164,8 +217,15 @@ def soak(args: argparse.Namespace, transport, folder: Path) -> Soak:
     seconds = args.minutes * 60.0
     loop_cpus = (args.loop_cpu,) if args.loop_cpu is not None else ()
     hil = Hil(transport, folder, 45000 + os.getpid() % 10000, loop_cpus=loop_cpus)
-    hil.write_configs(None, "straight", 1, [(1.0, "mode_on")], send_offset=args.send_offset,
-                      monitor_backend=args.monitor_backend, policy_backend=args.policy_backend)
+    hil.write_configs(
+        None,
+        "straight",
+        1,
+        [(1.0, "mode_on")],
+        send_offset=args.send_offset,
+        monitor_backend=args.monitor_backend,
+        policy_backend=args.policy_backend,
+    )
     if "compile" in (args.monitor_backend, args.policy_backend) and prepare(str(folder / "ctrl.toml")) != 0:
         sys.exit("soak: a compiled graph could not be built (see the warning above)")
     try:
@@ -213,26 +273,41 @@ def summary(args: argparse.Namespace, transport, run: Soak, folder: Path) -> dic
     p99_error_ms = float(np.percentile(np.abs(periods - 0.02), 99) * 1e3)
     machine = run.machine
     return {
-        "benchmark": "soak", "minutes": args.minutes, "transport": transport.name,
+        "benchmark": "soak",
+        "minutes": args.minutes,
+        "transport": transport.name,
         "cyclictest_ms": machine,
         "period_p99_error_to_cyclictest_p99": p99_error_ms / machine["p99"] if machine and "p99" in machine else None,
         "command_frames": len(frames),
-        "period_ms": {"p50": float(np.median(periods) * 1e3), "mean": float(periods.mean() * 1e3),
-                      "p99_abs_dev": p99_error_ms, "max": float(periods.max() * 1e3)},
-        "gaps_over_2_periods": n_gaps, "gap_share": float((periods > 0.04).mean()),
-        "gaps_during_machine_stalls": in_stalls, "gaps_during_or_just_after_machine_stalls": after_stalls,
-        "loop_cpu": args.loop_cpu, "send_offset_s": args.send_offset, "send_slot_misses": stop.get("slot_misses"),
-        "monitor_backend": args.monitor_backend or "trace", "policy_backend": args.policy_backend or "torchscript",
-        "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()), "tick_lag_ms": p50_p99(lags * 1e3),
+        "period_ms": {
+            "p50": float(np.median(periods) * 1e3),
+            "mean": float(periods.mean() * 1e3),
+            "p99_abs_dev": p99_error_ms,
+            "max": float(periods.max() * 1e3),
+        },
+        "gaps_over_2_periods": n_gaps,
+        "gap_share": float((periods > 0.04).mean()),
+        "gaps_during_machine_stalls": in_stalls,
+        "gaps_during_or_just_after_machine_stalls": after_stalls,
+        "loop_cpu": args.loop_cpu,
+        "send_offset_s": args.send_offset,
+        "send_slot_misses": stop.get("slot_misses"),
+        "monitor_backend": args.monitor_backend or "trace",
+        "policy_backend": args.policy_backend or "torchscript",
+        "deadline_misses": int((lags > DEADLINE_TOLERANCE).sum()),
+        "tick_lag_ms": p50_p99(lags * 1e3),
         "decisions": len(decisions),
         "ego_frame_age_ms": {**p50_p99(frame_age), "n": len(frame_age)} if frame_age else None,
         "ego_age_ms": p50_p99([d["ego_age_ms"] for d in decisions]),
         "traffic_age_ms": p50_p99([d["traffic_age_ms"] for d in decisions]),
         "decision_compute_ms": p50_p99([d["compute_ms"] for d in decisions]),
         "controller_rss_kib": rss_summary(run.rss),
-        "machine_sleep_10ms_latency_ms": {**p50_p99(probe * 1e3), "max": float(probe.max() * 1e3),
-                                          "stalls_over_20ms": int((probe > STALL_S).sum()),
-                                          "priority": f"SCHED_FIFO {PROBE_PRIORITY}" if os.geteuid() == 0 else "normal"},
+        "machine_sleep_10ms_latency_ms": {
+            **p50_p99(probe * 1e3),
+            "max": float(probe.max() * 1e3),
+            "stalls_over_20ms": int((probe > STALL_S).sum()),
+            "priority": f"SCHED_FIFO {PROBE_PRIORITY}" if os.geteuid() == 0 else "normal",
+        },
         "ecu": run.drive.ecu_summary.get("ecu", {}),
     }
 

@@ -9,6 +9,7 @@ through the environment (SUMO), no policy.
 
     .venv/bin/python bench/suite_reachability.py [--suite validation]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,16 +50,31 @@ def main() -> None:
             leader_s = ego_s + (leaders[0].y - y)  # same lane of the south approach, heading north
             horizon = env.config.max_steps * 0.1
             best = leader_s + info["slow_leader"] * horizon - VEHICLE_LENGTH - FOLLOW_GAP
-            episodes.append({"index": ep.index, "leader": True, "leader_v": info["slow_leader"],
-                             "needs_m": round(env.reached_s - ego_s, 1), "follower_can_m": round(best - ego_s, 1),
-                             "reachable": bool(best >= env.reached_s)})
+            episodes.append(
+                {
+                    "index": ep.index,
+                    "leader": True,
+                    "leader_v": info["slow_leader"],
+                    "needs_m": round(env.reached_s - ego_s, 1),
+                    "follower_can_m": round(best - ego_s, 1),
+                    "reachable": bool(best >= env.reached_s),
+                }
+            )
     finally:
         env.close()
     with_leader = [e for e in episodes if e["leader"]]
-    emit({"benchmark": "suite_reachability", "suite": args.suite, "suite_version": SUITE_VERSION,
-          "slow_leader_episodes": len(episodes), "with_a_leader": len(with_leader),
-          "reachable_by_following": sum(e["reachable"] for e in with_leader),
-          "suite_episodes": len(suite_episodes(args.suite)), "episodes": episodes})
+    emit(
+        {
+            "benchmark": "suite_reachability",
+            "suite": args.suite,
+            "suite_version": SUITE_VERSION,
+            "slow_leader_episodes": len(episodes),
+            "with_a_leader": len(with_leader),
+            "reachable_by_following": sum(e["reachable"] for e in with_leader),
+            "suite_episodes": len(suite_episodes(args.suite)),
+            "episodes": episodes,
+        }
+    )
 
 
 if __name__ == "__main__":

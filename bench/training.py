@@ -3,6 +3,7 @@
 Runs each algorithm for --iters iterations of 1,000 interactions (2 worker
 processes) and reports medians over the iterations with their spread.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -4,6 +4,7 @@ Starts `vehicle-twin` in lock-step mode as its own process with random traffic
 tuned to about 40 vehicles, sends an ego pose with every request, and times
 the round trips. Prints JSON: steps_per_s (median of runs), vehicles, rtt.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,12 +28,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--flow", type=float, default=150.0, help="vehicles/hour per O-D pair (150 gives about 40 vehicles)")
+    ap.add_argument(
+        "--flow", type=float, default=150.0, help="vehicles/hour per O-D pair (150 gives about 40 vehicles)"
+    )
     args = ap.parse_args()
     port = 30000 + os.getpid() % 20000
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "twin.toml"
-        cfg.write_text(f'[twin]\nmode = "lockstep"\nlockstep_endpoint = "tcp://127.0.0.1:{port}"\nflow_vph = {args.flow}\nwarmup_s = 100.0\nlight = "cycle"\n')
+        cfg.write_text(
+            f'[twin]\nmode = "lockstep"\nlockstep_endpoint = "tcp://127.0.0.1:{port}"\nflow_vph = '
+            f'{args.flow}\nwarmup_s = 100.0\nlight = "cycle"\n'
+        )
         proc = subprocess.Popen([sys.executable, "-m", "twin.service", "--config", str(cfg)], stderr=subprocess.DEVNULL)
         ctx = zmq.Context()
         req = ctx.socket(zmq.REQ)
@@ -47,7 +53,9 @@ def main() -> None:
                 t_run = time.perf_counter()
                 for _ in range(args.steps):
                     seq += 1
-                    pose = schema.EgoPose(seq, float(seq), 1.875, -60.0 + (seq % 400) * 0.1, math.pi / 2, 8.0, "left", 0)
+                    pose = schema.EgoPose(
+                        seq, float(seq), 1.875, -60.0 + (seq % 400) * 0.1, math.pi / 2, 8.0, "left", 0
+                    )
                     t0 = time.perf_counter()
                     req.send(schema.encode_step(seq, pose))
                     traffic = schema.decode_traffic(req.recv())
@@ -59,8 +67,16 @@ def main() -> None:
             ctx.term()
             proc.terminate()
             proc.wait(30)
-    emit({"benchmark": "twin_lockstep", "steps_per_s": median_spread(rates)["median"], "steps_per_s_runs": median_spread(rates),
-          "vehicles": sorted(vehicles)[len(vehicles) // 2], "round_trip": percentiles_ms(rtts), "target_steps_per_s": 500})
+    emit(
+        {
+            "benchmark": "twin_lockstep",
+            "steps_per_s": median_spread(rates)["median"],
+            "steps_per_s_runs": median_spread(rates),
+            "vehicles": sorted(vehicles)[len(vehicles) // 2],
+            "round_trip": percentiles_ms(rtts),
+            "target_steps_per_s": 500,
+        }
+    )
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ observation's vehicle groups of each route.
 
     .venv/bin/python bench/unavoidable_violations.py [--states 3000]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,18 +56,31 @@ def per_slot(r: model.Rollout) -> torch.Tensor:
     return torch.relu(j.reshape(j.shape[0], -1, 4).amax(-1))
 
 
-
 with torch.no_grad():
     pol = per_slot(model.rollout(act, ms, cfg.m))
-    floor = torch.stack([per_slot(model.rollout(lambda o, a=a: a.expand(o.shape[0], 2), ms, cfg.m)) for a in FLOOR_CANDIDATES]).amin(0)
+    floor = torch.stack(
+        [per_slot(model.rollout(lambda o, a=a: a.expand(o.shape[0], 2), ms, cfg.m)) for a in FLOOR_CANDIDATES]
+    ).amin(0)
 violating = (pol > 0).any(-1)
 unavoid = floor > 0
-out = {"benchmark": "unavoidable_violations", "policy": policy_name, "alpha": cfg.alpha, "m": cfg.m, "states": len(states), "violating": int(violating.sum()), "unavoidable_any": int(unavoid.any(-1).sum()), "by_group": {}}
+out = {
+    "benchmark": "unavoidable_violations",
+    "policy": policy_name,
+    "alpha": cfg.alpha,
+    "m": cfg.m,
+    "states": len(states),
+    "violating": int(violating.sum()),
+    "unavoidable_any": int(unavoid.any(-1).sum()),
+    "by_group": {},
+}
 for mv in ("left", "straight", "right"):
     sel = torch.tensor([m == mv for m in moves])
     for g, streams in enumerate(RELEVANT_GROUPS[mv]):
         cols = slice(g * SLOTS_PER_GROUP, (g + 1) * SLOTS_PER_GROUP)
         key = f"{mv}: " + " + ".join(f"{a}-{b}" for a, b in streams) + (" (own lane)" if g == 0 else "")
-        out["by_group"][key] = {"states_of_route": int(sel.sum()), "violating": int((pol[sel][:, cols] > 0).any(-1).sum()),
-                                "unavoidable": int(unavoid[sel][:, cols].any(-1).sum())}
+        out["by_group"][key] = {
+            "states_of_route": int(sel.sum()),
+            "violating": int((pol[sel][:, cols] > 0).any(-1).sum()),
+            "unavoidable": int(unavoid[sel][:, cols].any(-1).sum()),
+        }
 emit(out)

@@ -1,4 +1,6 @@
-"""A minimal Foxglove WebSocket client for the tests: subscribe to every channel the server advertises, count messages."""
+"""A minimal Foxglove WebSocket client for the tests: subscribe to every channel the server advertises, count
+messages."""
+
 from __future__ import annotations
 
 import json
@@ -47,7 +49,9 @@ def collect(url: str, seconds: float, connect_timeout: float = 10.0) -> Counter[
     return counts
 
 
-if __name__ == "__main__":  # python tests/foxglove_client.py URL SECONDS: the counts as JSON (run inside a test's network namespace)
+if (
+    __name__ == "__main__"
+):  # python tests/foxglove_client.py URL SECONDS: the counts as JSON (run inside a test's network namespace)
     import sys
 
     print(json.dumps(collect(sys.argv[1], float(sys.argv[2]), connect_timeout=30.0)))

@@ -1,5 +1,6 @@
 """The HIL harness and the soak's helpers (bench/soak.py): gaps attributed to machine stalls on
 constructed stamps; the pinned set-up; the drive timed from the ECU's clock."""
+
 import importlib.util
 import json
 import os

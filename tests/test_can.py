@@ -1,4 +1,5 @@
 """CAN matrix, codec, rx validation, tx guard and the can CLI tools."""
+
 import json
 import subprocess
 import sys
@@ -38,7 +39,13 @@ def test_crc_vectors():
 
 def test_dbc_has_the_required_matrix(codec):
     cycles = {n: round(s.cycle_time_s * 1000) for n, s in codec.by_name.items()}
-    assert cycles == {"EGO_MOTION": 10, "EGO_POSE": 10, "VEHICLE_STATUS": 20, "CONTROL_CMD": 20, "CONTROLLER_STATUS": 100}
+    assert cycles == {
+        "EGO_MOTION": 10,
+        "EGO_POSE": 10,
+        "VEHICLE_STATUS": 20,
+        "CONTROL_CMD": 20,
+        "CONTROLLER_STATUS": 100,
+    }
     pose = codec.spec("EGO_POSE").message
     assert pose.get_signal_by_name("POS_X").scale == 0.01 and pose.get_signal_by_name("HEADING").scale <= 1e-4
     assert codec.spec("CONTROL_CMD").message.get_signal_by_name("STEER_ANGLE_CMD").scale <= 1e-4
@@ -297,13 +304,17 @@ def test_guarded_sender_on_virtual_bus(codec):
 def _write_log(path, frames):
     with can.Logger(str(path)) as log:
         for t, fid, data in frames:
-            log.on_message_received(can.Message(timestamp=t, arbitration_id=fid, data=data, is_extended_id=False, channel="vcan0"))
+            log.on_message_received(
+                can.Message(timestamp=t, arbitration_id=fid, data=data, is_extended_id=False, channel="vcan0")
+            )
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
 def test_check_log_clean_and_with_errors(codec, tmp_path, suffix):
     packer = Packer(codec)
-    frames = [(1000.0 + k * 0.02, *packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.01 * k, "ENABLE": 1})) for k in range(50)]
+    frames = [
+        (1000.0 + k * 0.02, *packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": 0.01 * k, "ENABLE": 1})) for k in range(50)
+    ]
     clean = tmp_path / f"clean{suffix}"
     _write_log(clean, frames)
     report = check_log(codec, clean)
@@ -325,21 +336,43 @@ def test_check_log_clean_and_with_errors(codec, tmp_path, suffix):
 
 def test_cli_encode_and_check(tmp_path, codec):
     out = subprocess.run(
-        [sys.executable, "-m", "vehicle_ctrl.cli", "can", "encode", "CONTROL_CMD", "STEER_ANGLE_CMD=0.1", "ACCEL_CMD=-1", "ENABLE=1", "--counter", "3"],
-        capture_output=True, text=True, check=True,
+        [
+            sys.executable,
+            "-m",
+            "vehicle_ctrl.cli",
+            "can",
+            "encode",
+            "CONTROL_CMD",
+            "STEER_ANGLE_CMD=0.1",
+            "ACCEL_CMD=-1",
+            "ENABLE=1",
+            "--counter",
+            "3",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
     )
     assert out.stdout.strip() == "200#E803381F0000305D"
-    assert encode_frame(codec, "CONTROL_CMD", ["ENABLE=1"]) .startswith("200#")
-    bad = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "encode", "CONTROL_CMD", "NOPE=1"], capture_output=True, text=True)
+    assert encode_frame(codec, "CONTROL_CMD", ["ENABLE=1"]).startswith("200#")
+    bad = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "can", "encode", "CONTROL_CMD", "NOPE=1"],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "NOPE" in bad.stderr
     log = tmp_path / "drive.log"
     packer = Packer(codec)
     _write_log(log, [(k * 0.01, *packer.pack("EGO_MOTION", {"VX": 3.0})) for k in range(20)])
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(log), "--json"], capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(log), "--json"], capture_output=True, text=True
+    )
     assert res.returncode == 0 and json.loads(res.stdout)["messages"]["EGO_MOTION"]["frames"] == 20
     with open(log, "a") as f:
         f.write("(1.000000) vcan0 100#0000000000000000\n")
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(log)], capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(log)], capture_output=True, text=True
+    )
     assert res.returncode == 1 and "ERRORS" in res.stdout
 
 
@@ -350,5 +383,9 @@ def test_the_controllers_frames_are_built_from_the_matrixs_own_names(codec):
     for name, values in (vehicle.control_cmd(0.1, -1.5, True), vehicle.inactive(0.05), status):
         _, decoded = codec.unpack(*codec.pack(name, values, 0))  # every signal name exists in the DBC
         assert set(values) <= set(decoded)
-    assert vehicle.command_values(codec.unpack(*codec.pack(*vehicle.inactive(0.05), 0))[1]) == (pytest.approx(0.05, abs=1e-3), 0.0, False)
+    assert vehicle.command_values(codec.unpack(*codec.pack(*vehicle.inactive(0.05), 0))[1]) == (
+        pytest.approx(0.05, abs=1e-3),
+        0.0,
+        False,
+    )
     assert status[1]["LOOP_LAG"] == 25.5 and vehicle.is_enabled_command(vehicle.control_cmd(0.0, 0.0, True))

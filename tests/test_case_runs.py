@@ -1,4 +1,5 @@
 """Case runs, replay and the demo, as a test engineer uses them (through the CLI where it matters)."""
+
 import json
 import subprocess
 import sys
@@ -17,7 +18,18 @@ from vehicle_ctrl.world.cases import load_case
 
 REPO = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "vehicle_ctrl.cli"]
-SUMMARY_KEYS = {"case", "policy", "monitor", "outcome", "min_distance_m", "violation", "monitor_interventions", "fallbacks", "duration_s", "behaviors"}
+SUMMARY_KEYS = {
+    "case",
+    "policy",
+    "monitor",
+    "outcome",
+    "min_distance_m",
+    "violation",
+    "monitor_interventions",
+    "fallbacks",
+    "duration_s",
+    "behaviors",
+}
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +39,9 @@ def baseline():
 
 def test_case_run_cli_writes_summary_figure_and_recording(tmp_path):
     out = tmp_path / "run"
-    res = subprocess.run([*CLI, "case", "run", "straight_0", "--out", str(out), "--json"], capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [*CLI, "case", "run", "straight_0", "--out", str(out), "--json"], capture_output=True, text=True, timeout=300
+    )
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert SUMMARY_KEYS <= set(summary) and summary["outcome"] in OUTCOMES and summary["monitor"] == "on"
@@ -40,7 +54,9 @@ def test_same_case_same_result_bit_for_bit(tmp_path, baseline):
     a = run_case(load_case("right_1"), baseline, out=tmp_path / "a", figure=False)
     b = run_case(load_case("right_1"), baseline, out=tmp_path / "b", figure=False)
     assert deterministic_part(a) == deterministic_part(b)
-    strip = lambda evs: [{k: v for k, v in e.items() if k not in ("compute_ms", "monitor")} for e in evs if e["k"] == "decision"]
+    strip = lambda evs: [
+        {k: v for k, v in e.items() if k not in ("compute_ms", "monitor")} for e in evs if e["k"] == "decision"
+    ]
     da, db = strip(read_events(tmp_path / "a")), strip(read_events(tmp_path / "b"))
     assert da == db and len(da) > 20
 
@@ -84,8 +100,9 @@ def test_a_monitor_stop_ends_at_standstill_once_the_policy_passes_again(tmp_path
     decisions = [e for e in events if e["k"] == "decision"]
     for end in ends:  # released at standstill, after 5 decisions in the stop at which the policy's own action passed
         before = [d for d in decisions if d["t"] <= end["t"]][-5:]
-        assert len(before) == 5 and all(d["ego"][0] < 0.1 and d["state"] == "FALLBACK" and d["monitor"]["verdict"] == "passed"
-                                        for d in before), before
+        assert len(before) == 5 and all(
+            d["ego"][0] < 0.1 and d["state"] == "FALLBACK" and d["monitor"]["verdict"] == "passed" for d in before
+        ), before
 
 
 def test_a_monitor_stop_released_only_at_standstill_keeps_the_tracker_out_of_the_oncoming_lanes():
@@ -101,7 +118,12 @@ def test_a_monitor_stop_released_only_at_standstill_keeps_the_tracker_out_of_the
 
 def test_any_case_file_runs(tmp_path):
     f = tmp_path / "mine.toml"
-    f.write_text((REPO / "twin" / "cases" / "straight_1.toml").read_text().replace('name = "straight_1"', 'name = "mine"').replace("duration = 45.0", "duration = 3.0"))
+    f.write_text(
+        (REPO / "twin" / "cases" / "straight_1.toml")
+        .read_text()
+        .replace('name = "straight_1"', 'name = "mine"')
+        .replace("duration = 45.0", "duration = 3.0")
+    )
     res = subprocess.run([*CLI, "case", "run", str(f), "--json"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and json.loads(res.stdout)["case"] == "mine"
     assert json.loads(res.stdout)["duration_s"] <= 3.0
@@ -138,7 +160,9 @@ def test_replay_with_another_policy_shows_what_it_would_have_done(tmp_path, base
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
             return torch.cat([torch.zeros(obs.shape[0], 1), torch.full((obs.shape[0], 1), -1.0)], dim=1)
 
-    other = save_policy(Brake(), tmp_path / "brake", name="always_brake", algorithm="test", alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
+    other = save_policy(
+        Brake(), tmp_path / "brake", name="always_brake", algorithm="test", alpha=0.3, m=3, scaling=SIM_ACTION_SCALING
+    )
     run_case(load_case("straight_1"), baseline, out=tmp_path / "run", figure=False)
     report = replay(tmp_path / "run", other)
     assert not report.match and report.policy == "always_brake" and report.recorded_policy == "tracker_baseline"
@@ -168,6 +192,11 @@ def test_demo_runs_the_nine_cases_and_writes_figures(tmp_path):
     assert res.returncode == 0 and not [r for r in rows if r["outcome"] == "collision"], res.stdout + res.stderr
     assert "min dist m" in res.stdout and all((tmp_path / r["case"] / "birdseye.png").exists() for r in rows)
     # Without the monitor the rule-based baseline collides, and the demo says so with its exit code.
-    off = subprocess.run([*CLI, "demo", "--no-monitor", "--policy", "models/tracker_baseline", "--out", str(tmp_path / "off")],
-                         capture_output=True, text=True, timeout=600, cwd=REPO)
+    off = subprocess.run(
+        [*CLI, "demo", "--no-monitor", "--policy", "models/tracker_baseline", "--out", str(tmp_path / "off")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+    )
     assert off.returncode == 1 and "collision" in off.stdout

@@ -1,4 +1,7 @@
-"""Training conflicts: where the ego's path meets the other streams, the timing of the drawn vehicle, its effect on episodes."""
+"""Training conflicts: where the ego's path meets the other streams, the timing of the drawn vehicle, its effect on
+episodes.
+"""
+
 import dataclasses
 
 import numpy as np
@@ -44,15 +47,21 @@ def test_add_conflicting_clears_its_approach_ahead_of_it():
     w = SumoWorld(WorldConfig(flow_vph=400.0, warmup_s=60.0, queue_keep_m=0.0))
     try:
         w.reset(seed=2)
+
         def west_before_line(lo, hi):
             tr = w.traffic_arrays()
             on = (tr.approach == 3) & (tr.x < 0) & (np.abs(tr.y) < 11.25)
             return int(((-tr.x[on] > lo) & (-tr.x[on] < hi)).sum())
+
         assert west_before_line(JUNCTION_HALF, JUNCTION_HALF + 40.0) > 2  # the held-red queue
-        w.add_conflicting(CaseVehicle(id="runner", approach="west", movement="straight", s=40.0, v=10.0, aggressive=True))
+        w.add_conflicting(
+            CaseVehicle(id="runner", approach="west", movement="straight", s=40.0, v=10.0, aggressive=True)
+        )
         w.step()
         runner = [v for v in w.vehicles() if v.id == "runner"]
-        assert runner and runner[0].x == pytest.approx(lane_point("west", 1, JUNCTION_HALF + 40.0)[0] - 2.4, abs=1.5)  # front 40 m out
+        assert runner and runner[0].x == pytest.approx(
+            lane_point("west", 1, JUNCTION_HALF + 40.0)[0] - 2.4, abs=1.5
+        )  # front 40 m out
         assert west_before_line(JUNCTION_HALF, JUNCTION_HALF + 40.0 - 2.5) == 0
         assert west_before_line(JUNCTION_HALF + 50.0, 200.0) > 0  # the queue behind it stays
     finally:
@@ -60,7 +69,10 @@ def test_add_conflicting_clears_its_approach_ahead_of_it():
 
 
 def _outcomes(share: float, accel: float, episodes: int = 12) -> tuple[list[str], list]:
-    e = IntersectionEnv(EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace", conflicts=share, start_v=(6.0, 8.0)), route=("straight", 1))
+    e = IntersectionEnv(
+        EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace", conflicts=share, start_v=(6.0, 8.0)),
+        route=("straight", 1),
+    )
     try:
         outcomes, streams = [], []
         for ep in range(episodes):
@@ -89,8 +101,12 @@ def test_conflicts_hit_a_car_that_drives_on_and_never_a_braking_one():
 
 
 def test_failure_penalty_lands_on_the_failing_step_only():
-    e = IntersectionEnv(EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace", conflicts=1.0, start_v=(6.0, 8.0),
-                                  failure_penalty=5.0), route=("straight", 1))
+    e = IntersectionEnv(
+        EnvConfig(
+            flow_vph=200.0, warmup_s=20.0, kernels="trace", conflicts=1.0, start_v=(6.0, 8.0), failure_penalty=5.0
+        ),
+        route=("straight", 1),
+    )
     try:
         for ep in range(6):
             e.reset(seed=50 + ep)
@@ -113,8 +129,10 @@ def test_failure_penalty_lands_on_the_failing_step_only():
 def test_slow_leader_is_hit_by_a_car_that_drives_on_and_never_by_one_that_follows():
     # A slow vehicle just ahead in the ego's lane (three of the typical cases): cruising at the start
     # speed (6-8 m/s) runs into it, braking to its speed at 3 m/s^2 and following never does.
-    e = IntersectionEnv(EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace", slow_leaders=1.0, start_v=(6.0, 8.0)),
-                        route=("left", 1))
+    e = IntersectionEnv(
+        EnvConfig(flow_vph=200.0, warmup_s=20.0, kernels="trace", slow_leaders=1.0, start_v=(6.0, 8.0)),
+        route=("left", 1),
+    )
     try:
         runs = {}
         for mode in ("cruise", "follow"):
@@ -124,17 +142,20 @@ def test_slow_leader_is_hit_by_a_car_that_drives_on_and_never_by_one_that_follow
                 speeds.append(info["slow_leader"])
                 for _ in range(60):
                     brake = mode == "follow" and float(e.state[0]) > (speeds[-1] or 0.0)
-                    _, _, term, trunc, info = e.step(np.array([0.0, (-3.0 + 1.0) / 3.0 if brake else 1.0 / 3.0], dtype=np.float32))
+                    _, _, term, trunc, info = e.step(
+                        np.array([0.0, (-3.0 + 1.0) / 3.0 if brake else 1.0 / 3.0], dtype=np.float32)
+                    )
                     if term or trunc:
                         break
                 outcomes.append(info["outcome"])
             runs[mode] = outcomes
             drawn = [v for v in speeds if v is not None]
-            assert len(drawn) >= 6 and all(conflicts.LEADER_SPEED_RANGE[0] <= v <= conflicts.LEADER_SPEED_RANGE[1] for v in drawn)
+            assert len(drawn) >= 6 and all(
+                conflicts.LEADER_SPEED_RANGE[0] <= v <= conflicts.LEADER_SPEED_RANGE[1] for v in drawn
+            )
         assert runs["cruise"].count("collision") >= 5, runs
         assert "collision" not in runs["follow"], runs
     finally:
         e.close()
     with pytest.raises(ValueError, match="slow_leaders"):
         EnvConfig(slow_leaders=-0.1)
-

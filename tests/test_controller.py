@@ -1,4 +1,5 @@
 """The controller on a python-can virtual bus with an injected clock, against the simulated ECU and the real twin."""
+
 import dataclasses
 import json
 import math
@@ -22,7 +23,14 @@ from vehicle_ctrl.can.tools import check_log
 from vehicle_ctrl.can.tx import GuardedSender, Packer
 from vehicle_ctrl.core.paths import PathTracker, path_index
 from vehicle_ctrl.policy.format import PolicyError, load_policy, save_policy, weights_digest
-from vehicle_ctrl.runtime.config import ControllerConfig, FallbackSection, LoopSection, MonitorSection, RouteSection, load_config
+from vehicle_ctrl.runtime.config import (
+    ControllerConfig,
+    FallbackSection,
+    LoopSection,
+    MonitorSection,
+    RouteSection,
+    load_config,
+)
 from vehicle_ctrl.runtime.controller import Controller
 from vehicle_ctrl.runtime.host import ControllerHost
 from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
@@ -39,17 +47,43 @@ BASELINE = REPO / "models" / "tracker_baseline"
 
 
 def empty_case(route="straight", lane=1):
-    return parse_case({"name": "empty", "route": route, "exit_lane": lane, "duration": 20.0, "ego": {"s": 10.0, "v": 6.0}}, "test")
+    return parse_case(
+        {"name": "empty", "route": route, "exit_lane": lane, "duration": 20.0, "ego": {"s": 10.0, "v": 6.0}}, "test"
+    )
 
 
-def make_loop(driver=(("mode_on", 0.3),), faults=(), route="straight", lane=1, traffic_filter=None, policy=BASELINE, monitor=True, recorder=None,
-              loop_class=ClosedLoop, twin_phase=0, fallback=FallbackSection()):
+def make_loop(
+    driver=(("mode_on", 0.3),),
+    faults=(),
+    route="straight",
+    lane=1,
+    traffic_filter=None,
+    policy=BASELINE,
+    monitor=True,
+    recorder=None,
+    loop_class=ClosedLoop,
+    twin_phase=0,
+    fallback=FallbackSection(),
+):
     case = empty_case(route, lane)
     cfg = ControllerConfig(route=RouteSection(route, lane), monitor=MonitorSection(enabled=monitor), fallback=fallback)
-    ecu = EcuConfig(route=route, exit_lane=lane, start_s=10.0, start_v=6.0,
-                    driver=tuple(DriverAction(t, a) for a, t in driver), faults=tuple(faults))
-    return loop_class(cfg, load_policy(policy), ecu, TwinSession(case=case), recorder=recorder, traffic_filter=traffic_filter,
-                      twin_phase=twin_phase)
+    ecu = EcuConfig(
+        route=route,
+        exit_lane=lane,
+        start_s=10.0,
+        start_v=6.0,
+        driver=tuple(DriverAction(t, a) for a, t in driver),
+        faults=tuple(faults),
+    )
+    return loop_class(
+        cfg,
+        load_policy(policy),
+        ecu,
+        TwinSession(case=case),
+        recorder=recorder,
+        traffic_filter=traffic_filter,
+        twin_phase=twin_phase,
+    )
 
 
 def run_until(loop, t_end):
@@ -64,14 +98,19 @@ def states(loop):
 def test_engage_and_track_the_path():
     loop = run_until(make_loop(), 8.0)
     try:
-        assert states(loop)[:2] == [(0.1, "STANDBY", "INPUTS_VALID"), (0.32, "ENGAGED", "ENGAGE_REQUEST")]  # the next tick after the switch
+        assert states(loop)[:2] == [
+            (0.1, "STANDBY", "INPUTS_VALID"),
+            (0.32, "ENGAGED", "ENGAGE_REQUEST"),
+        ]  # the next tick after the switch
         assert loop.controller.sm.state == State.ENGAGED
         tracker = PathTracker(torch.float64)
         v_x, _, _, x, y, phi = loop.ecu.state.tolist()
         lat, head, _ = tracker.track(torch.tensor(x), torch.tensor(y), torch.tensor(phi), path_index("straight", 1))
         assert abs(float(lat)) < 0.3 and abs(float(head)) < 0.05
         assert 7.0 < v_x < 9.0  # speed kept near the 8 m/s target
-        assert loop.ecu.stats.counts["cmd_valid"] == 400 and not any(k.startswith("cmd_bad") for k in loop.ecu.stats.counts)
+        assert loop.ecu.stats.counts["cmd_valid"] == 400 and not any(
+            k.startswith("cmd_bad") for k in loop.ecu.stats.counts
+        )
     finally:
         loop.close()
 
@@ -123,7 +162,9 @@ def test_fallback_on_stale_twin_traffic_and_controlled_stop():
 
 def lateral_error(loop, route, lane):
     v_x, _, _, x, y, phi = loop.ecu.state.tolist()
-    lat, _, _ = PathTracker(torch.float64).track(torch.tensor(x), torch.tensor(y), torch.tensor(phi), path_index(route, lane))
+    lat, _, _ = PathTracker(torch.float64).track(
+        torch.tensor(x), torch.tensor(y), torch.tensor(phi), path_index(route, lane)
+    )
     return float(lat)
 
 
@@ -133,7 +174,12 @@ def test_fallback_stop_that_begins_at_a_turn_keeps_to_the_lane(route, lane):
     drop_after_4s = lambda t, raw: None if t >= 4.0 else raw
     ends = {}
     for keep_lane in (True, False):
-        loop = run_until(make_loop(route=route, lane=lane, traffic_filter=drop_after_4s, fallback=FallbackSection(keep_lane=keep_lane)), 9.0)
+        loop = run_until(
+            make_loop(
+                route=route, lane=lane, traffic_filter=drop_after_4s, fallback=FallbackSection(keep_lane=keep_lane)
+            ),
+            9.0,
+        )
         try:
             assert [s[2] for s in states(loop) if s[1] == "FALLBACK"] == ["TRAFFIC_STALE"]
             assert loop.ecu.state[0] < 0.05
@@ -164,7 +210,9 @@ def test_driver_override_goes_inactive_at_once_then_re_engage():
     loop = run_until(make_loop(driver=(("mode_on", 0.3), ("brake_on", 3.0), ("brake_off", 3.5), ("mode_on", 4.0))), 5.0)
     try:
         seq = states(loop)
-        assert (3.02, "STANDBY", "DRIVER_BRAKE") in seq or any(s[1] == "STANDBY" and s[2] == "DRIVER_BRAKE" and s[0] <= 3.04 for s in seq)
+        assert (3.02, "STANDBY", "DRIVER_BRAKE") in seq or any(
+            s[1] == "STANDBY" and s[2] == "DRIVER_BRAKE" and s[0] <= 3.04 for s in seq
+        )
         assert seq[-1][1] == "ENGAGED" and seq[-1][0] >= 4.0
         assert not any(s[1] == "FALLBACK" for s in seq)
     finally:
@@ -172,13 +220,26 @@ def test_driver_override_goes_inactive_at_once_then_re_engage():
 
 
 def test_out_of_drive_the_controller_goes_inactive_and_does_not_engage():
-    loop = run_until(make_loop(driver=(("mode_on", 0.3), ("gear_neutral", 2.0), ("mode_on", 2.5), ("gear_drive", 3.5),
-                                       ("mode_off", 3.6), ("mode_on", 3.8))), 4.5)
+    loop = run_until(
+        make_loop(
+            driver=(
+                ("mode_on", 0.3),
+                ("gear_neutral", 2.0),
+                ("mode_on", 2.5),
+                ("gear_drive", 3.5),
+                ("mode_off", 3.6),
+                ("mode_on", 3.8),
+            )
+        ),
+        4.5,
+    )
     try:
         seq = states(loop)
         out = [s for s in seq if s[2] == "NOT_IN_DRIVE"]
         assert out and out[0][1] == "STANDBY" and 2.0 <= out[0][0] <= 2.06
-        assert not any(s[1] == "ENGAGED" and 2.0 <= s[0] < 3.5 for s in seq)  # switching the mode on in N does not engage
+        assert not any(
+            s[1] == "ENGAGED" and 2.0 <= s[0] < 3.5 for s in seq
+        )  # switching the mode on in N does not engage
         assert seq[-1][1] == "ENGAGED" and seq[-1][0] >= 3.8
         assert not any(s[1] == "FALLBACK" for s in seq)
     finally:
@@ -187,7 +248,9 @@ def test_out_of_drive_the_controller_goes_inactive_and_does_not_engage():
 
 def test_re_engage_after_fallback_needs_valid_inputs_and_mode_cycle():
     drop = lambda t, raw: None if 2.0 <= t < 3.0 else raw
-    loop = run_until(make_loop(driver=(("mode_on", 0.3), ("mode_off", 4.0), ("mode_on", 5.0)), traffic_filter=drop), 6.0)
+    loop = run_until(
+        make_loop(driver=(("mode_on", 0.3), ("mode_off", 4.0), ("mode_on", 5.0)), traffic_filter=drop), 6.0
+    )
     try:
         seq = [s[1:] for s in states(loop)]
         assert ("FALLBACK", "TRAFFIC_STALE") in seq
@@ -248,6 +311,7 @@ def test_a_command_the_tx_guard_refuses_never_leaves_and_ends_in_a_stop_or_fault
 
 def _broken_policy(tmp_path, bad: float):
     """Drives straight at +0.8 m/s^2, then outputs `bad` once y > -30 m."""
+
     class Broken(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
@@ -260,12 +324,22 @@ def _broken_policy(tmp_path, bad: float):
 
     from vehicle_ctrl.core.action import SIM_ACTION_SCALING
 
-    return save_policy(Broken(), tmp_path / "broken_policy", name="broken", algorithm="test", alpha=0.3, m=3, scaling=SIM_ACTION_SCALING)
+    return save_policy(
+        Broken(),
+        tmp_path / "broken_policy",
+        name="broken",
+        algorithm="test",
+        alpha=0.3,
+        m=3,
+        scaling=SIM_ACTION_SCALING,
+    )
 
 
 @pytest.mark.parametrize("monitor", [True, False])
-@pytest.mark.parametrize("bad, reason, count", [(float("nan"), "POLICY_NAN", "policy_nan"),
-                                                (1e6, "POLICY_OUT_OF_RANGE", "policy_out_of_range")])
+@pytest.mark.parametrize(
+    "bad, reason, count",
+    [(float("nan"), "POLICY_NAN", "policy_nan"), (1e6, "POLICY_OUT_OF_RANGE", "policy_out_of_range")],
+)
 def test_unusable_policy_output_leads_to_fallback(tmp_path, monitor, bad, reason, count):
     loop = run_until(make_loop(policy=_broken_policy(tmp_path, bad), monitor=monitor), 6.0)
     try:
@@ -286,7 +360,9 @@ def test_missed_deadline_leads_to_fallback():
             c.tick(t)
             t += 0.02
         out = c.tick(t, lag=0.2)
-        assert out.transition and out.transition.new == State.FALLBACK and out.transition.reason == Reason.DEADLINE_MISSED
+        assert (
+            out.transition and out.transition.new == State.FALLBACK and out.transition.reason == Reason.DEADLINE_MISSED
+        )
     finally:
         loop.close()
 
@@ -297,7 +373,9 @@ def test_after_a_stall_the_first_tick_decides_and_its_lag_is_checked(tolerance):
     # next one, up to a model step later), and the stall's lag meets the deadline check there.
     loop = make_loop()
     loop.controller.config = dataclasses.replace(loop.controller.config, loop=LoopSection(deadline_tolerance=tolerance))
-    loop.ecu.config = dataclasses.replace(loop.ecu.config, command_timeout=0.5)  # the car stays in auto mode over the stall
+    loop.ecu.config = dataclasses.replace(
+        loop.ecu.config, command_timeout=0.5
+    )  # the car stays in auto mode over the stall
     run_until(loop, 2.0)
     try:
         c = loop.controller
@@ -430,14 +508,18 @@ def test_state_machine_table():
     assert sm.update(0, Health(auto_mode=True, **ok)).new == State.ENGAGED
     assert sm.update(0, Health(auto_mode=True, monitor_fallback=True, **ok)).reason == Reason.MONITOR_FALLBACK
     assert sm.update(0, Health(auto_mode=True, **ok)) is None  # latched
-    assert sm.update(0, Health(auto_mode=False, **(ok | {"ego_valid": False}))).reason == Reason.EGO_INVALID  # now latched by it
+    assert (
+        sm.update(0, Health(auto_mode=False, **(ok | {"ego_valid": False}))).reason == Reason.EGO_INVALID
+    )  # now latched by it
     assert sm.update(0, Health(auto_mode=False, **(ok | {"ego_valid": False}))) is None  # inputs still invalid
     assert sm.update(0, Health(auto_mode=False, **ok)).reason == Reason.ACKNOWLEDGED
     assert sm.fault(0, Reason.BUS_GONE).new == State.FAULT
 
 
 def test_only_a_monitor_stop_ends_by_itself_when_the_monitor_clears_it():
-    ok = dict(ego_valid=True, traffic_valid=True, traffic_stale=False, brake=False, steer_override=False, auto_mode=True)
+    ok = dict(
+        ego_valid=True, traffic_valid=True, traffic_stale=False, brake=False, steer_override=False, auto_mode=True
+    )
 
     def stopped_by(**cause):
         sm = StateMachine()
@@ -475,7 +557,11 @@ def test_recording_reads_back_complete(tmp_path):
     assert len(tx) == 150 and len(rx) > 500
     ts = [e["t"] for e in events]
     assert ts == sorted(ts)
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(next((tmp_path / "rec").glob("can*.log")))], capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "can", "check", str(next((tmp_path / "rec").glob("can*.log")))],
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stdout
 
 
@@ -548,7 +634,13 @@ def test_non_finite_numbers_are_recorded_as_null_in_strict_json(tmp_path):
     rec.close()
     (line,) = (tmp_path / "rec" / "events-0000.jsonl").read_text().splitlines()
     record = json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))
-    assert record == {"k": "decision", "t": 1.0, "traffic_age_ms": None, "policy_action": [None, 0.5], "nested": {"x": None}}
+    assert record == {
+        "k": "decision",
+        "t": 1.0,
+        "traffic_age_ms": None,
+        "policy_action": [None, 0.5],
+        "nested": {"x": None},
+    }
 
 
 def test_old_drives_are_removed_oldest_first_to_keep_the_folder_within_its_budget(tmp_path):
@@ -575,7 +667,9 @@ def test_sd_notify_over_a_real_unix_datagram_socket(tmp_path):
         assert n.watchdog_interval == pytest.approx(1.0)
         assert n.ready("up") and server.recv(100) == b"READY=1\nSTATUS=up"
         assert n.watchdog() and server.recv(100) == b"WATCHDOG=1"
-        assert n.extend_timeout(300, "building") and server.recv(100) == b"EXTEND_TIMEOUT_USEC=300000000\nSTATUS=building"
+        assert (
+            n.extend_timeout(300, "building") and server.recv(100) == b"EXTEND_TIMEOUT_USEC=300000000\nSTATUS=building"
+        )
         n.close()
     finally:
         server.close()
@@ -597,10 +691,10 @@ def test_prepare_builds_the_monitor_without_a_bus_and_refuses_bad_configs(tmp_pa
 
 def test_config_errors_name_the_key(tmp_path):
     f = tmp_path / "c.toml"
-    f.write_text('[monitor]\nenabld = true\n')
+    f.write_text("[monitor]\nenabld = true\n")
     with pytest.raises(ConfigError, match=r"c.toml.monitor.enabld: unknown key"):
         load_config(str(f))
-    f.write_text('[limits]\nmax_steer = [0.4]\n')
+    f.write_text("[limits]\nmax_steer = [0.4]\n")
     with pytest.raises(ConfigError, match="max_steer needs 4 values"):
         load_config(str(f))
     f.write_text('[route]\nmovement = "up"\n')
@@ -612,7 +706,7 @@ def test_config_errors_name_the_key(tmp_path):
     f.write_text('[policy]\nbackend = "aot"\n')
     with pytest.raises(ConfigError, match="policy: backend must be torchscript or compile"):
         load_config(str(f))
-    f.write_text('[loop]\nsend_offset = 0.02\n')
+    f.write_text("[loop]\nsend_offset = 0.02\n")
     with pytest.raises(ConfigError, match="send_offset must be in"):
         load_config(str(f))
     f.write_text('[loop]\ncommand_rate_hz = "fast"\n')
@@ -620,7 +714,12 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(str(f))
     car = load_config(str(REPO / "systemd" / "vehicle-ctrl.toml"))
     assert car.can.channel == "can0" and car.policy.backend == car.monitor.backend == "compile"
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(f)], capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(f)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 2 and "command_rate_hz" in res.stdout
 
 
@@ -639,7 +738,9 @@ def test_metadata_mismatch_refused(tmp_path):
     with pytest.raises(PolicyError, match="metadata file not found"):
         load_policy(tmp_path / "tracker_baseline")
     (tmp_path / "junk.pt").write_bytes(b"not torchscript")
-    junk = json.loads(BASELINE.with_suffix(".json").read_text()) | {"weights_sha256": weights_digest(tmp_path / "junk.pt")}
+    junk = json.loads(BASELINE.with_suffix(".json").read_text()) | {
+        "weights_sha256": weights_digest(tmp_path / "junk.pt")
+    }
     (tmp_path / "junk.json").write_text(json.dumps(junk))
     with pytest.raises(PolicyError, match="not a loadable TorchScript"):
         load_policy(tmp_path / "junk")
@@ -658,9 +759,14 @@ def test_swapped_weights_and_a_missing_hash_are_refused(tmp_path):
         load_policy(tmp_path / "p")
 
 
-@pytest.mark.parametrize("scaling, key", [({"steer_scale": 5.0}, "action_scaling.steer_scale"),
-                                          ({"accel_scale": 50.0}, "action_scaling.accel_scale/accel_offset"),
-                                          ({"accel_scale": -3.0}, "action_scaling.accel_scale")])
+@pytest.mark.parametrize(
+    "scaling, key",
+    [
+        ({"steer_scale": 5.0}, "action_scaling.steer_scale"),
+        ({"accel_scale": 50.0}, "action_scaling.accel_scale/accel_offset"),
+        ({"accel_scale": -3.0}, "action_scaling.accel_scale"),
+    ],
+)
 def test_an_action_scaling_beyond_a_car_is_refused_naming_the_key(tmp_path, scaling, key):
     for suffix in (".pt", ".json"):
         (tmp_path / f"p{suffix}").write_bytes(BASELINE.with_suffix(suffix).read_bytes())
@@ -680,21 +786,27 @@ class _Outputs(torch.nn.Module):
         return torch.full((obs.shape[0], self.width), self.value)
 
 
-@pytest.mark.parametrize("width, value, message", [(3, 0.0, r"returns \(1, 3\) .* an action is \[1, 2\]"),
-                                                   (2, 1e6, r"finite and in \[-1, 1\]")])
+@pytest.mark.parametrize(
+    "width, value, message",
+    [(3, 0.0, r"returns \(1, 3\) .* an action is \[1, 2\]"), (2, 1e6, r"finite and in \[-1, 1\]")],
+)
 def test_a_module_with_another_output_is_refused(tmp_path, width, value, message):
     from vehicle_ctrl.core.action import SIM_ACTION_SCALING
 
-    save_policy(_Outputs(width, value), tmp_path / "p", name="p", algorithm="test", alpha=0.1, m=3, scaling=SIM_ACTION_SCALING)
+    save_policy(
+        _Outputs(width, value), tmp_path / "p", name="p", algorithm="test", alpha=0.1, m=3, scaling=SIM_ACTION_SCALING
+    )
     with pytest.raises(PolicyError, match=message):
         load_policy(tmp_path / "p")
 
 
 def _service_config(tmp_path, policy="models/tracker_baseline"):
     cfg = tmp_path / "ctrl.toml"
-    cfg.write_text(f'[can]\ninterface = "virtual"\nchannel = "svc"\n[policy]\npath = "{policy}"\n'
-                   f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:1"\nego_endpoint = "tcp://127.0.0.1:2"\n'
-                   f'[recording]\nfolder = "{tmp_path / "rec"}"\nflush_interval = 0.05\n')
+    cfg.write_text(
+        f'[can]\ninterface = "virtual"\nchannel = "svc"\n[policy]\npath = "{policy}"\n'
+        f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:1"\nego_endpoint = "tcp://127.0.0.1:2"\n'
+        f'[recording]\nfolder = "{tmp_path / "rec"}"\nflush_interval = 0.05\n'
+    )
     return cfg
 
 
@@ -703,8 +815,14 @@ def test_sigterm_sends_inactive_frames_flushes_and_exits_zero(tmp_path):
     server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     server.bind(notify)
     server.settimeout(10)
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(_service_config(tmp_path))],
-                            env=os.environ | {"NOTIFY_SOCKET": notify}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(_service_config(tmp_path))],
+        env=os.environ | {"NOTIFY_SOCKET": notify},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not list((tmp_path / "rec").glob("*/events-0000.jsonl")):
@@ -728,8 +846,13 @@ def test_sigterm_sends_inactive_frames_flushes_and_exits_zero(tmp_path):
 
 
 def test_unusable_policy_is_a_fault_exit(tmp_path):
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(_service_config(tmp_path, "models/missing"))],
-                         capture_output=True, text=True, timeout=60, cwd=REPO)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(_service_config(tmp_path, "models/missing"))],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert res.returncode == 1
     assert "policy unusable" in res.stderr and "missing.pt" in res.stderr
 
@@ -738,18 +861,32 @@ def test_a_recording_folder_that_cannot_be_made_is_a_message_not_a_traceback(tmp
     (tmp_path / "a_file").write_text("")
     cfg = _service_config(tmp_path)
     cfg.write_text(cfg.read_text().replace(str(tmp_path / "rec"), str(tmp_path / "a_file" / "rec")))
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)], capture_output=True, text=True,
-                         timeout=60, cwd=REPO)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert res.returncode == 1
     assert "cannot start" in res.stdout and "a_file" in res.stdout and "Traceback" not in res.stderr
 
 
 def test_a_malformed_endpoint_stops_start_up_naming_the_key(tmp_path):
     cfg = _service_config(tmp_path)
-    cfg.write_text(cfg.read_text().replace('traffic_endpoint = "tcp://127.0.0.1:1"', 'traffic_endpoint = "tcp//127.0.0.1:99999"'))
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)], capture_output=True, text=True,
-                         timeout=60, cwd=REPO)
-    assert res.returncode == 2 and "twin: traffic_endpoint: 'tcp//127.0.0.1:99999' is not a ZeroMQ endpoint" in res.stdout
+    cfg.write_text(
+        cfg.read_text().replace('traffic_endpoint = "tcp://127.0.0.1:1"', 'traffic_endpoint = "tcp//127.0.0.1:99999"')
+    )
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
+    assert (
+        res.returncode == 2 and "twin: traffic_endpoint: 'tcp//127.0.0.1:99999' is not a ZeroMQ endpoint" in res.stdout
+    )
     assert "Traceback" not in res.stderr
 
 
@@ -758,8 +895,14 @@ def test_the_watchdogs_and_the_rt_limits_signals_end_in_inactive_frames_in_the_s
     cfg = _service_config(tmp_path)
     cfg.write_text(cfg.read_text().replace(f'folder = "{tmp_path / "rec"}"', 'folder = "recordings"'))
     state = tmp_path / "state"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=os.environ | {"STATE_DIRECTORY": str(state)})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        env=os.environ | {"STATE_DIRECTORY": str(state)},
+    )
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not list(state.glob("recordings/*/events-0000.jsonl")):
@@ -783,10 +926,19 @@ def test_systemd_units_verify(tmp_path):
     units.mkdir()
     venv_root = Path(sys.executable).parent.parent
     for name in ("vehicle-ctrl.service", "vehicle-twin.service", "can0-setup.service"):
-        text = (REPO / "systemd" / name).read_text().replace("/opt/vehicle-ctrl/.venv", str(venv_root)).replace("/opt/vehicle-ctrl", str(REPO))
+        text = (
+            (REPO / "systemd" / name)
+            .read_text()
+            .replace("/opt/vehicle-ctrl/.venv", str(venv_root))
+            .replace("/opt/vehicle-ctrl", str(REPO))
+        )
         (units / name).write_text(text)
-    res = subprocess.run(["systemd-analyze", "verify", "--man=no", *map(str, sorted(units.iterdir()))], capture_output=True, text=True,
-                         env=os.environ | {"SYSTEMD_LOG_LEVEL": "warning"})
+    res = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", *map(str, sorted(units.iterdir()))],
+        capture_output=True,
+        text=True,
+        env=os.environ | {"SYSTEMD_LOG_LEVEL": "warning"},
+    )
     assert res.returncode == 0, res.stderr
     assert res.stderr.strip() == "", res.stderr
     network = (REPO / "systemd" / "80-can0.network").read_text()

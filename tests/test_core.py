@@ -1,4 +1,5 @@
 """The shared core model: dynamics, geometry, paths, predictor, observation, constraints, reward."""
+
 import math
 
 import numpy as np
@@ -17,8 +18,12 @@ def test_step_matches_hand_computed_values():
     u = torch.tensor([0.1, 1.0], dtype=torch.float64)
     p, t = SIM_PARAMS, 0.1
     k = p.a * p.c_f - p.b * p.c_r
-    v_y = (p.mass * 0.1 * 5 + t * k * 0.05 - t * p.c_f * 0.1 * 5 - t * p.mass * 25 * 0.05) / (p.mass * 5 - t * (p.c_f + p.c_r))
-    r = (-p.i_z * 0.05 * 5 - t * k * 0.1 + t * p.a * p.c_f * 0.1 * 5) / (t * (p.a**2 * p.c_f + p.b**2 * p.c_r) - p.i_z * 5)
+    v_y = (p.mass * 0.1 * 5 + t * k * 0.05 - t * p.c_f * 0.1 * 5 - t * p.mass * 25 * 0.05) / (
+        p.mass * 5 - t * (p.c_f + p.c_r)
+    )
+    r = (-p.i_z * 0.05 * 5 - t * k * 0.1 + t * p.a * p.c_f * 0.1 * 5) / (
+        t * (p.a**2 * p.c_f + p.b**2 * p.c_r) - p.i_z * 5
+    )
     expected = [5 + t * (1 + 0.1 * 0.05), v_y, r, t * 5.0, t * 0.1, t * 0.05]
     assert dynamics.step(s, u).tolist() == pytest.approx(expected, rel=1e-12)
 
@@ -154,7 +159,10 @@ def test_geometry_road_edges():
 
 def test_predictor_straight_and_turning():
     veh = torch.tensor([[0.0, -40.0, 10.0, math.pi / 2], [1.875, -25.0, 8.0, math.pi / 2]], dtype=torch.float64)
-    route = torch.tensor([predictor.route_descriptor("south", "straight"), predictor.route_descriptor("south", "left")], dtype=torch.float64)
+    route = torch.tensor(
+        [predictor.route_descriptor("south", "straight"), predictor.route_descriptor("south", "left")],
+        dtype=torch.float64,
+    )
     out = predictor.predict(veh, route, steps=10)
     assert out.shape == (10, 2, 4)
     assert float(out[-1, 0, 1]) == pytest.approx(-30.0)
@@ -173,10 +181,14 @@ def test_predictor_closed_form_straight_arc_and_exit(dtype):
     Before it moved straight-going vehicles with a 1e-9 curvature arc, which cancels
     to no motion at all in float32.
     """
-    veh = torch.tensor([[5.625, -60.0, 10.0, math.pi / 2],   # straight route
-                        [1.875, -60.0, 8.0, math.pi / 2],    # left-turn route, still outside the junction
-                        [1.875, -25.0, 8.0, math.pi / 2]],   # left-turn route, on the junction border
-                       dtype=dtype)
+    veh = torch.tensor(
+        [
+            [5.625, -60.0, 10.0, math.pi / 2],  # straight route
+            [1.875, -60.0, 8.0, math.pi / 2],  # left-turn route, still outside the junction
+            [1.875, -25.0, 8.0, math.pi / 2],
+        ],  # left-turn route, on the junction border
+        dtype=dtype,
+    )
     route = torch.tensor([predictor.route_descriptor("south", m) for m in ("straight", "left", "left")], dtype=dtype)
     taus = torch.tensor([0.5, 1.0, 2.0, 8.0], dtype=dtype)
     out = predictor.predict_closed_form(veh, route, taus).double()

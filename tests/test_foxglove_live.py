@@ -1,4 +1,5 @@
 """The Foxglove live view: a real WebSocket server, a real client, a case run and the real-time service."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -52,11 +53,19 @@ def test_a_case_run_is_served_live_and_converted_only_on_the_views_thread(tmp_pa
 
 def test_the_service_serves_its_drive_on_loopback_with_foxglove(tmp_path):
     cfg = tmp_path / "ctrl.toml"
-    cfg.write_text('[can]\ninterface = "virtual"\nchannel = "live"\n[policy]\npath = "models/tracker_baseline"\n'
-                   '[twin]\ntraffic_endpoint = "tcp://127.0.0.1:1"\nego_endpoint = "tcp://127.0.0.1:2"\n'
-                   f'[recording]\nfolder = "{tmp_path / "rec"}"\n')
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg), "--foxglove", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=os.environ)
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "live"\n[policy]\npath = "models/tracker_baseline"\n'
+        '[twin]\ntraffic_endpoint = "tcp://127.0.0.1:1"\nego_endpoint = "tcp://127.0.0.1:2"\n'
+        f'[recording]\nfolder = "{tmp_path / "rec"}"\n'
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg), "--foxglove", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env=os.environ,
+    )
     try:
         url, deadline = None, time.monotonic() + 60
         while url is None and time.monotonic() < deadline:

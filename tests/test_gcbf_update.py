@@ -1,4 +1,5 @@
 """The GCBF-MBPO update's design choices, each on a case that fails without it (docs/decisions/gcbf-update.md)."""
+
 import dataclasses
 import math
 
@@ -32,7 +33,9 @@ def distance_barrier(ego: torch.Tensor, veh: torch.Tensor, route: torch.Tensor) 
     return constraints.vehicle_constraints(ego, veh)
 
 
-def _condition(barrier, ego: torch.Tensor, vehicles: torch.Tensor, accels: torch.Tensor, alpha: float, m: int) -> torch.Tensor:
+def _condition(
+    barrier, ego: torch.Tensor, vehicles: torch.Tensor, accels: torch.Tensor, alpha: float, m: int
+) -> torch.Tensor:
     """J of every pair [n, 32] for each acceleration of `accels` [n] held m steps, steering straight."""
     e, (veh, route) = ego.expand(len(accels), 6), _scene(vehicles, len(accels))
     h_now = barrier(e, veh, route)
@@ -42,9 +45,17 @@ def _condition(barrier, ego: torch.Tensor, vehicles: torch.Tensor, accels: torch
     return constraints.gcbf_value(h_now, barrier(e, veh, route), alpha, m)
 
 
-def _follow_slow_leader(alpha: float, m: int, v0: float, barrier=distance_barrier, v_leader: float = 2.5, gap: float = 30.0,
-                        steps: int = 150) -> float:
-    """An ego keeping 8 m/s behind a slow leader, the GCBF condition enforced at every step; its closest centre-pair distance.
+def _follow_slow_leader(
+    alpha: float,
+    m: int,
+    v0: float,
+    barrier=distance_barrier,
+    v_leader: float = 2.5,
+    gap: float = 30.0,
+    steps: int = 150,
+) -> float:
+    """An ego keeping 8 m/s behind a slow leader, the GCBF condition enforced at every step; its closest centre-pair
+    distance.
 
     At each step the acceleration nearest the speed keeper's is taken among those
     that, held for m steps, meet h(s_{t+m}) <= (1 - alpha)^m h(s_t) for every
@@ -94,7 +105,8 @@ def test_overtaking_in_the_next_lane_breaks_only_the_distance_barrier_and_whatev
 
 @pytest.fixture(scope="module")
 def scene_batch():
-    """States of an ego at 8 m/s closing on a car that stands 9-13 m ahead, many of them violating the GCBF condition."""
+    """States of an ego at 8 m/s closing on a car that stands 9-13 m ahead, many of them violating the GCBF
+    condition."""
     env = IntersectionEnv(EnvConfig(flow_vph=0.0, warmup_s=0.0, kernels="trace"))
     try:
         _, info = env.reset(seed=3, options={"route": ("straight", 1)})
@@ -110,9 +122,17 @@ def scene_batch():
     ego, path, veh, _ = model.split_model_state(ms)
     obs = model._observe(ego, path, veh)[0].float()
     T = 1
-    return Batch(obs=obs[None], actions=torch.zeros(T, n, 2), logp=torch.zeros(T, n), rewards=torch.zeros(T, n),
-                 costs=torch.zeros(T, n), dones=torch.zeros(T, n), terminated=torch.zeros(T, n), model_states=ms.float()[None],
-                 next_obs=obs[None])
+    return Batch(
+        obs=obs[None],
+        actions=torch.zeros(T, n, 2),
+        logp=torch.zeros(T, n),
+        rewards=torch.zeros(T, n),
+        costs=torch.zeros(T, n),
+        dones=torch.zeros(T, n),
+        terminated=torch.zeros(T, n),
+        model_states=ms.float()[None],
+        next_obs=obs[None],
+    )
 
 
 def _vehicle_constraint(learner, batch) -> float:
@@ -123,7 +143,9 @@ def _vehicle_constraint(learner, batch) -> float:
 @pytest.mark.parametrize("barrier, alpha", [("distance", 0.1), ("braking", 0.3)])
 def test_a_gcbf_update_lowers_the_predicted_violation_on_a_batch_of_violating_states(scene_batch, barrier, alpha):
     torch.manual_seed(0)
-    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, vehicle_barrier=barrier, alpha=alpha), TrustRegionConfig(), seed=0)
+    learner = ModelBasedLearner(
+        ModelBasedConfig(critic_epochs=1, vehicle_barrier=barrier, alpha=alpha), TrustRegionConfig(), seed=0
+    )
     with torch.no_grad():  # a policy that keeps accelerating: it drives into the standing car
         learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 2.0]))
     before = _vehicle_constraint(learner, scene_batch)
@@ -155,8 +177,12 @@ def test_exploration_noise_follows_its_schedule_and_is_outside_the_trust_region(
 
 
 def test_the_critic_regresses_on_the_model_return_not_on_the_sampled_rewards(scene_batch):
-    batch = Batch(**{**scene_batch.__dict__, "rewards": torch.full_like(scene_batch.rewards, 5.0)})  # sampled rewards far off
-    learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=300, critic_lr_start=3e-3, critic_lr_end=3e-3), TrustRegionConfig(), 0)
+    batch = Batch(
+        **{**scene_batch.__dict__, "rewards": torch.full_like(scene_batch.rewards, 5.0)}
+    )  # sampled rewards far off
+    learner = ModelBasedLearner(
+        ModelBasedConfig(critic_epochs=300, critic_lr_start=3e-3, critic_lr_end=3e-3), TrustRegionConfig(), 0
+    )
     obs = batch.flat("obs")
     with torch.no_grad():
         target = learner._objective(learner._rollout(batch.flat("model_states")))
@@ -187,7 +213,9 @@ def test_asking_violations_for_a_share_of_recovery_trades_return_where_asking_fo
     logs, after = {}, {}
     for share in (1.0, 0.5):
         torch.manual_seed(0)
-        learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, violation_share=share), TrustRegionConfig(), seed=0)
+        learner = ModelBasedLearner(
+            ModelBasedConfig(critic_epochs=1, violation_share=share), TrustRegionConfig(), seed=0
+        )
         with torch.no_grad():
             learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 2.0]))
         before = _vehicle_constraint(learner, scene_batch)
@@ -212,7 +240,9 @@ def test_with_the_feasibility_floor_only_the_violation_some_action_avoids_counts
     vehicles = floor[:, 0]
     assert vehicles[0] > 0.0  # 9 m behind a standing car at 8 m/s: no action keeps the condition over 0.3 s
     assert bool((vehicles[1:] <= vehicles[:-1] + 1e-9).all())  # a longer gap never needs more
-    with torch.no_grad():  # full braking, straight: a candidate (swerving while braking does a little better at some gaps)
+    with (
+        torch.no_grad()
+    ):  # full braking, straight: a candidate (swerving while braking does a little better at some gaps)
         learner.policy.net[-1].weight.zero_()
         learner.policy.net[-1].bias.copy_(torch.tensor([0.0, -20.0]))
     with torch.no_grad():
@@ -240,4 +270,6 @@ def test_the_metadata_names_the_braking_barrier_and_the_floor_as_departures_and_
     deviations = deviations_from_paper(dataclasses.asdict(cfg))
     assert any("braking-stop clearance" in d for d in deviations) and any("feasibility floor" in d for d in deviations)
     assert not any(d.startswith("alpha") for d in deviations)
-    assert not any("braking-stop" in d or "floor" in d for d in deviations_from_paper(dataclasses.asdict(TrainConfig())))
+    assert not any(
+        "braking-stop" in d or "floor" in d for d in deviations_from_paper(dataclasses.asdict(TrainConfig()))
+    )

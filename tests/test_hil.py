@@ -4,6 +4,7 @@ The transport is printed in the test header (see conftest.py) and in each
 test's output. On this machine (no SocketCAN) that is python-can
 udp_multicast inside a private network namespace made and removed here.
 """
+
 import json
 import math
 import os
@@ -124,9 +125,11 @@ def test_typical_case_end_to_end_with_a_live_viewer_then_controller_killed(trans
     stamps = np.array([m.timestamp for m in read_can_log(drive.bus_log) if m.arbitration_id == 0x200])
     periods = np.diff(stamps[stamps < stamps[-1] - 0.1])
     late = float((periods > 0.04).mean())
-    print(f"CONTROL_CMD: {len(stamps)} frames, mean {periods.mean() * 1e3:.2f} ms, p99 |dev| "
-          f"{np.percentile(np.abs(periods - 0.02), 99) * 1e3:.2f} ms, max {periods.max() * 1e3:.2f} ms, "
-          f"gaps over 2 periods {late:.1%}; this machine's idle sleep latency: {machine_stalls()}")
+    print(
+        f"CONTROL_CMD: {len(stamps)} frames, mean {periods.mean() * 1e3:.2f} ms, p99 |dev| "
+        f"{np.percentile(np.abs(periods - 0.02), 99) * 1e3:.2f} ms, max {periods.max() * 1e3:.2f} ms, "
+        f"gaps over 2 periods {late:.1%}; this machine's idle sleep latency: {machine_stalls()}"
+    )
     # A Foxglove client was connected for most of the drive: it saw the drive, and the bounds below hold with it.
     assert seen.get("/can/CONTROL_CMD", 0) > 300 and seen.get("/decision", 0) > 50 and seen.get("/scene", 0) > 50, seen
     assert abs(periods.mean() - 0.02) < 0.001  # the absolute schedule does not drift
@@ -164,10 +167,24 @@ def read_can_log(path):
 
 def test_injected_faults_fall_back_in_time_and_override_disengages(transport, tmp_path):
     print(f"transport: {transport.name}")
-    driver = [(1.0, "mode_on"), (4.0, "mode_off"), (4.5, "mode_on"), (7.0, "mode_off"), (7.5, "mode_on"),
-              (10.0, "mode_off"), (10.5, "mode_on"), (13.0, "mode_off"), (13.5, "mode_on"), (15.5, "brake_on")]
-    faults = [("drop", "EGO_POSE", 3.0, 3.5), ("corrupt_checksum", "EGO_MOTION", 6.0, 6.5),
-              ("freeze_counter", "VEHICLE_STATUS", 9.0, 9.5), ("silence", "", 12.0, 12.3)]
+    driver = [
+        (1.0, "mode_on"),
+        (4.0, "mode_off"),
+        (4.5, "mode_on"),
+        (7.0, "mode_off"),
+        (7.5, "mode_on"),
+        (10.0, "mode_off"),
+        (10.5, "mode_on"),
+        (13.0, "mode_off"),
+        (13.5, "mode_on"),
+        (15.5, "brake_on"),
+    ]
+    faults = [
+        ("drop", "EGO_POSE", 3.0, 3.5),
+        ("corrupt_checksum", "EGO_MOTION", 6.0, 6.5),
+        ("freeze_counter", "VEHICLE_STATUS", 9.0, 9.5),
+        ("silence", "", 12.0, 12.3),
+    ]
     hil = _hil(transport, tmp_path, EMPTY_CASE, "straight", 1, driver, faults, port=3)
     try:
         hil.start()
@@ -183,7 +200,12 @@ def test_injected_faults_fall_back_in_time_and_override_disengages(transport, tm
     print("transitions:", [(round(t, 2), to, why) for t, to, why in trs])
     timeout = ROBUST_TIMEOUT_PERIODS * 0.01  # the rx timeout of the 100 Hz messages in this run
     slack = 0.2  # this machine's scheduling stalls (see the other test's output)
-    budgets = {3.0: timeout, 6.0: 5 * 0.01, 9.0: 5 * 0.02, 12.0: timeout}  # timeout, 5 bad checksums, 5 bad counters, timeout
+    budgets = {
+        3.0: timeout,
+        6.0: 5 * 0.01,
+        9.0: 5 * 0.02,
+        12.0: timeout,
+    }  # timeout, 5 bad checksums, 5 bad counters, timeout
     for fault_start, budget in budgets.items():
         fb = [t for t, to, why in trs if to == "FALLBACK" and fault_start - 0.05 <= t <= fault_start + 1.0]
         assert fb, f"no fallback after the fault at {fault_start}s: {trs}"
@@ -195,8 +217,11 @@ def test_injected_faults_fall_back_in_time_and_override_disengages(transport, tm
     assert not any(k.startswith("cmd_bad") for k in ecu), ecu
     # After the brake press the controller sends explicit inactive frames only.
     codec = CanCodec()
-    after = [codec.unpack(0x200, bytes(m.data))[1]["ENABLE"] for m in read_can(drive.recording())
-             if not m.is_rx and m.arbitration_id == 0x200 and m.timestamp - start > 15.5 + 0.02 + slack]
+    after = [
+        codec.unpack(0x200, bytes(m.data))[1]["ENABLE"]
+        for m in read_can(drive.recording())
+        if not m.is_rx and m.arbitration_id == 0x200 and m.timestamp - start > 15.5 + 0.02 + slack
+    ]
     assert after and set(after) == {0}
     # The drive, faults and re-engagements included, replays to a match in lock-step; the
     # close-out frames after SIGTERM are not ticks of the controller.

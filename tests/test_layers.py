@@ -1,4 +1,5 @@
 """The dependency rules of docs/architecture.md, read from the imports themselves: no arrow runs back up."""
+
 import ast
 from pathlib import Path
 

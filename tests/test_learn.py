@@ -1,4 +1,5 @@
 """Training: environment conformance and safety signals, model rollouts, algorithms end to end, export."""
+
 import dataclasses
 import json
 import math
@@ -108,17 +109,24 @@ def test_constructed_collision_costs_and_ends_the_episode(env):
         blocker_y += [v.y for v in env.world.vehicles() if v.id == "blocker"]
         if term or trunc:
             break
-    assert seen[-1][3] == "collision" and float(env.state[4]) == pytest.approx(blocker_y[-1] - 4.8, abs=2.5)  # into the blocker
+    assert seen[-1][3] == "collision" and float(env.state[4]) == pytest.approx(
+        blocker_y[-1] - 4.8, abs=2.5
+    )  # into the blocker
     close = [s for s in seen if s[0] < 2.5]
     assert close and all(s[1] == 1.0 and s[2] > 0.0 for s in close)
     assert all(s[1] == 0.0 for s in seen if s[0] > 3.0 and max(info["h"][-2:]) <= 0)
 
 
-def _blocker_scene(gap_m: float, intervention_penalty: float = 0.0) -> tuple[list[tuple[str, float, float]], dict, float, bool, float]:
+def _blocker_scene(
+    gap_m: float, intervention_penalty: float = 0.0
+) -> tuple[list[tuple[str, float, float]], dict, float, bool, float]:
     """Full throttle at a stopped car `gap_m` ahead (the scene above), behind the shield:
     (verdict, distance, reward) per step, the last info, reward and `terminated`, the final speed."""
-    env = IntersectionEnv(dataclasses.replace(FAST, shield=True, start_v=(6.0, 6.0), failure_penalty=2.0,
-                                              intervention_penalty=intervention_penalty))
+    env = IntersectionEnv(
+        dataclasses.replace(
+            FAST, shield=True, start_v=(6.0, 6.0), failure_penalty=2.0, intervention_penalty=intervention_penalty
+        )
+    )
     try:
         env.reset(seed=2, options={"route": ("straight", 1)})
         y = float(env.state[4])
@@ -175,7 +183,9 @@ def test_shield_applies_the_limiter_chain_after_the_monitor():
     assert applied == pytest.approx([rate * 0.1, 2 * rate * 0.1])
     shield.reset()
     a, _ = shield.guard(state, torch.tensor([0.0, 1.0], dtype=torch.float64), traffic)
-    assert float(SIM_ACTION_SCALING.to_physical(a)[1]) == pytest.approx(shield.limiter.config.max_jerk_up * 0.1)  # jerk-limited
+    assert float(SIM_ACTION_SCALING.to_physical(a)[1]) == pytest.approx(
+        shield.limiter.config.max_jerk_up * 0.1
+    )  # jerk-limited
 
 
 def test_no_episode_starts_on_top_of_a_vehicle():
@@ -222,14 +232,18 @@ def test_step_kernels_agree_with_the_eager_core_functions(backend):
     with torch.inference_mode():
         for path in (0, 4, 8):
             for n in (1, 7, 60, VEHICLES_COMPILED, VEHICLES_COMPILED + 5):
-                state = torch.tensor([rng.uniform(0, 10), 0.3, 0.1, rng.uniform(-5, 5), rng.uniform(-45, 10), 1.4], dtype=torch.float64)
+                state = torch.tensor(
+                    [rng.uniform(0, 10), 0.3, 0.1, rng.uniform(-5, 5), rng.uniform(-45, 10), 1.4], dtype=torch.float64
+                )
                 action = torch.from_numpy(rng.uniform(-1, 1, 2))
                 assert torch.allclose(kernels.advance(state, action), _advance(state, action), rtol=1e-9, atol=1e-9)
                 veh8 = torch.from_numpy(rng.uniform(-40, 40, (8, 4)))
                 veh_all = torch.from_numpy(rng.uniform(-40, 40, (n, 4)))
                 u = action * 0.5
-                for got, reference in zip(kernels.assess(state, u, torch.tensor(path), veh8, veh_all),
-                                          eager(state, u, torch.tensor(path), veh8, veh_all)):
+                for got, reference in zip(
+                    kernels.assess(state, u, torch.tensor(path), veh8, veh_all),
+                    eager(state, u, torch.tensor(path), veh8, veh_all),
+                ):
                     assert got.shape == reference.shape and torch.allclose(got, reference, rtol=1e-9, atol=1e-9)
 
 
@@ -312,10 +326,14 @@ def test_env_and_model_steer_within_the_cars_envelope(env):
     assert torch.allclose(nxt[:6], dynamics.step(state, torch.tensor([limit, 0.5], dtype=torch.float64)))
     ms = _model_states(env, n=2)
     ms[:, 0] = torch.tensor([9.0, 2.0])  # one fast, one slow enough for full steering
-    full_left = lambda obs: torch.stack([torch.ones(len(obs), dtype=obs.dtype), torch.zeros(len(obs), dtype=obs.dtype)], -1)
+    full_left = lambda obs: torch.stack(
+        [torch.ones(len(obs), dtype=obs.dtype), torch.zeros(len(obs), dtype=obs.dtype)], -1
+    )
     r = model.rollout(full_left, ms, 1)
     ego = ms[:, :6]
-    want = dynamics.step(ego, torch.stack([STEER_ENVELOPE.limit(ego[:, 0]), torch.full((2,), -1.0, dtype=ego.dtype)], -1))
+    want = dynamics.step(
+        ego, torch.stack([STEER_ENVELOPE.limit(ego[:, 0]), torch.full((2,), -1.0, dtype=ego.dtype)], -1)
+    )
     assert torch.allclose(r.egos[:, 1], want)
     assert float(STEER_ENVELOPE.limit(ego[1, 0])) == pytest.approx(0.4)
 
@@ -364,11 +382,19 @@ def test_adaptive_alpha_rule():
 
 
 def test_train_cli_refuses_a_bad_tolerance_or_share_and_model_constraints_for_cpo(tmp_path):
-    for extra, says in ((["--constraint-tolerance", "-1"], "constraint_tolerance"), (["--algo", "cpo", "--backup-check"], "--backup-check"),
-                        (["--slow-leaders", "1.5"], "slow_leaders"), (["--algo", "cpo", "--centre-line"], "--centre-line"),
-                        (["--algo", "cpo", "--shield"], "--shield")):
-        res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "train", *extra, "--out", str(tmp_path / "run")],
-                             capture_output=True, text=True, timeout=120)
+    for extra, says in (
+        (["--constraint-tolerance", "-1"], "constraint_tolerance"),
+        (["--algo", "cpo", "--backup-check"], "--backup-check"),
+        (["--slow-leaders", "1.5"], "slow_leaders"),
+        (["--algo", "cpo", "--centre-line"], "--centre-line"),
+        (["--algo", "cpo", "--shield"], "--shield"),
+    ):
+        res = subprocess.run(
+            [sys.executable, "-m", "vehicle_ctrl.cli", "train", *extra, "--out", str(tmp_path / "run")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert res.returncode == 2 and says in res.stderr, res.stderr
     assert not (tmp_path / "run").exists()
 
@@ -388,19 +414,33 @@ def test_cpo_improves_its_objective_on_a_small_problem():
             errors.append(float((learner.policy.mean(obs[:1])[0] - target).pow(2).sum()))
         rew = -(act - target).pow(2).sum(-1)
         ones = torch.ones(512, 1)
-        batch = Batch(obs=obs[:, None], actions=act[:, None], logp=logp[:, None], rewards=rew[:, None], costs=torch.zeros(512, 1),
-                      dones=ones, terminated=ones, model_states=torch.zeros(512, 1, 55), next_obs=obs[:, None])
+        batch = Batch(
+            obs=obs[:, None],
+            actions=act[:, None],
+            logp=logp[:, None],
+            rewards=rew[:, None],
+            costs=torch.zeros(512, 1),
+            dones=ones,
+            terminated=ones,
+            model_states=torch.zeros(512, 1, 55),
+            next_obs=obs[:, None],
+        )
         log = learner.update(batch, 0.0, ep_cost=0.0)
         assert log["case"] in (3, 4)
     assert errors[-1] < 0.5 * errors[0]
 
 
 def test_backup_constraint_is_the_monitors_backup_check():
-    """Training's backup constraint and the monitor's clearance agree pair by pair, so the policy learns what the monitor asks."""
+    """Training's backup constraint and the monitor's clearance agree pair by pair, so the policy learns what the
+    monitor asks.
+    """
     monitor = GcbfMonitor(MonitorConfig(n_vehicles=8, check_road=False, backend="eager"))
     pad = [80.0, 80.0, 0.0, 0.0]
     scenes = [  # ego (v, 0, 0, x, y, phi) driving north; one crossing vehicle (x, y, v, phi); one follower
-        ([12.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2], [-15.0, -16.0, 6.0, 0.0]),  # too fast to stop short of the crossing car
+        (
+            [12.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2],
+            [-15.0, -16.0, 6.0, 0.0],
+        ),  # too fast to stop short of the crossing car
         ([3.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2], [-15.0, -16.0, 6.0, 0.0]),  # slow enough
         ([8.0, 0.0, 0.1, 1.875, -30.0, math.pi / 2], [30.0, 9.0, 9.0, math.pi]),
     ]
@@ -414,7 +454,9 @@ def test_backup_constraint_is_the_monitors_backup_check():
         for _ in range(monitor.config.m):
             egos.append(dynamics.step(egos[-1], action))
             vehs.append(predictor_step(vehs[-1], routes[None]))
-        r = model.Rollout(torch.zeros(1, 3), torch.stack(egos, 1), torch.stack(vehs, 1), None, torch.zeros(1), routes[None])
+        r = model.Rollout(
+            torch.zeros(1, 3), torch.stack(egos, 1), torch.stack(vehs, 1), None, torch.zeros(1), routes[None]
+        )
         tail = model.backup_constraints(r, monitor.config.m)[0]
         path = model.constraint_values(r)[0, 1:, :32].amax(0)
         _, clear = monitor.margins(ego_t, action, veh, routes)
@@ -425,15 +467,22 @@ def test_backup_constraint_is_the_monitors_backup_check():
 
 
 def test_centre_line_constraint_is_the_monitors_and_asks_to_steer_back():
-    """On the approach, heading for the centre line: training's term equals the monitor's, and its gradient asks for less left steer."""
+    """On the approach, heading for the centre line: training's term equals the monitor's, and its gradient asks for
+    less left steer.
+    """
     monitor = GcbfMonitor(MonitorConfig(n_vehicles=8, backend="eager"))
     ego = torch.tensor([6.0, 0.0, 0.0, 1.4, -60.0, math.pi / 2 + 0.2], dtype=torch.float64)
-    veh, routes = torch.tensor([[80.0, 80.0, 0.0, 0.0]] * 8, dtype=torch.float64), torch.zeros(8, 2, dtype=torch.float64)
+    veh, routes = (
+        torch.tensor([[80.0, 80.0, 0.0, 0.0]] * 8, dtype=torch.float64),
+        torch.zeros(8, 2, dtype=torch.float64),
+    )
     action = torch.tensor([[0.2, 0.0]], dtype=torch.float64, requires_grad=True)
     egos = [ego[None]]
     for _ in range(monitor.config.m):
         egos.append(dynamics.step(egos[-1], action))
-    r = model.Rollout(torch.zeros(1, 3), torch.stack(egos, 1), veh.expand(1, 4, 8, 4), None, torch.zeros(1), routes[None])
+    r = model.Rollout(
+        torch.zeros(1, 3), torch.stack(egos, 1), veh.expand(1, 4, 8, 4), None, torch.zeros(1), routes[None]
+    )
     term = model.centre_line_constraints(r, monitor.config.m)[0]
     _, clear = monitor.margins(ego, action.detach(), veh, routes)
     torch.testing.assert_close(term.detach(), clear[0, -2:])
@@ -445,19 +494,43 @@ def test_centre_line_constraint_is_the_monitors_and_asks_to_steer_back():
 def test_backup_constraint_gradient_asks_to_slow_down():
     ego = torch.tensor([[12.0, 0.0, 0.0, 5.625, -40.0, math.pi / 2]], dtype=torch.float64, requires_grad=True)
     veh = torch.tensor([[[-15.0, -16.0, 6.0, 0.0]] + [[80.0, 80.0, 0.0, 0.0]] * 7], dtype=torch.float64)
-    r = model.Rollout(torch.zeros(1, 0), ego[:, None], veh[:, None], None, torch.zeros(1), torch.zeros(1, 8, 2, dtype=torch.float64))
+    r = model.Rollout(
+        torch.zeros(1, 0), ego[:, None], veh[:, None], None, torch.zeros(1), torch.zeros(1, 8, 2, dtype=torch.float64)
+    )
     model.backup_constraints(r, 0).max().backward()
     assert ego.grad[0, 0] > 0  # more speed, less clearance
 
 
-REQUIRED = {"case", "lam", "nu", "q", "r", "s", "A", "B", "kl", "step_fraction", "ep_return", "ep_violation", "ep_cost", "env_steps"}
+REQUIRED = {
+    "case",
+    "lam",
+    "nu",
+    "q",
+    "r",
+    "s",
+    "A",
+    "B",
+    "kl",
+    "step_fraction",
+    "ep_return",
+    "ep_violation",
+    "ep_cost",
+    "env_steps",
+}
 
 
-@pytest.mark.parametrize("algo,ours", [("gcbf", False), ("gcbf", True), ("ada-gcbf", False), ("mbpo", False), ("cpo", False)])
+@pytest.mark.parametrize(
+    "algo,ours", [("gcbf", False), ("gcbf", True), ("ada-gcbf", False), ("mbpo", False), ("cpo", False)]
+)
 def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo, ours):
     # ours: the monitor's backup check and centre line as training constraints too, and sampling behind it
-    cfg = TrainConfig(algo=algo, steps=400, steps_per_iter=200, env=dataclasses.replace(FAST, shield=ours),
-                      model_based=ModelBasedConfig(backup_check=ours, centre_line=ours))
+    cfg = TrainConfig(
+        algo=algo,
+        steps=400,
+        steps_per_iter=200,
+        env=dataclasses.replace(FAST, shield=ours),
+        model_based=ModelBasedConfig(backup_check=ours, centre_line=ours),
+    )
     last = train(cfg, tmp_path, progress=False)
     rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and REQUIRED <= set(rows[-1]), set(REQUIRED) - set(rows[-1])
@@ -474,7 +547,11 @@ def test_export_then_load_in_the_runtime(tmp_path):
     train(TrainConfig(algo="gcbf", steps=200, steps_per_iter=200, env=FAST), tmp_path / "run", progress=False)
     pt = export(tmp_path / "run" / "checkpoint.pt", tmp_path / "models" / "gcbf_test")
     policy = load_policy(pt)
-    assert policy.metadata.algorithm == "GCBF-MBPO" and policy.metadata.m == 3 and policy.metadata.alpha == pytest.approx(ModelBasedConfig().alpha)
+    assert (
+        policy.metadata.algorithm == "GCBF-MBPO"
+        and policy.metadata.m == 3
+        and policy.metadata.alpha == pytest.approx(ModelBasedConfig().alpha)
+    )
     a = policy.act(np.zeros(41, dtype=np.float32))
     assert all(-1.0 <= v <= 1.0 for v in a)
     meta = json.loads(pt.with_suffix(".json").read_text())
@@ -485,8 +562,15 @@ def test_a_fresh_run_starts_from_an_exported_policy_and_holds_it_while_the_criti
     # Fine-tuning the shipped policy: its mean network goes in, the critic learns alone first, then the policy moves.
     shipped = load_policy(REPO / "models" / "gcbf_mbpo")
     obs = torch.randn(64, 41, generator=torch.Generator().manual_seed(2))
-    cfg = TrainConfig(algo="gcbf", steps=600, steps_per_iter=200, env=FAST, init_policy=str(REPO / "models" / "gcbf_mbpo"),
-                      critic_warmup=2, checkpoint_every=1)
+    cfg = TrainConfig(
+        algo="gcbf",
+        steps=600,
+        steps_per_iter=200,
+        env=FAST,
+        init_policy=str(REPO / "models" / "gcbf_mbpo"),
+        critic_warmup=2,
+        checkpoint_every=1,
+    )
     train(dataclasses.replace(cfg, steps=400), tmp_path, progress=False)  # the two warm-up iterations
     rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [row["case"] for row in rows] == [-1, -1] and all(row["critic_loss"] > 0.0 for row in rows)
@@ -502,7 +586,9 @@ def test_a_fresh_run_starts_from_an_exported_policy_and_holds_it_while_the_criti
         assert not torch.allclose(policy.mean(obs), shipped.module(obs))
     # A file that is no policy stops the command with a message that names it.
     (tmp_path / "bad.pt").write_bytes(b"not torchscript")
-    meta = json.loads((REPO / "models" / "gcbf_mbpo.json").read_text()) | {"weights_sha256": weights_digest(tmp_path / "bad.pt")}
+    meta = json.loads((REPO / "models" / "gcbf_mbpo.json").read_text()) | {
+        "weights_sha256": weights_digest(tmp_path / "bad.pt")
+    }
     (tmp_path / "bad.json").write_text(json.dumps(meta))
     code = main(["train", "--steps", "200", "--init-policy", str(tmp_path / "bad"), "--out", str(tmp_path / "run2")])
     assert code == 2 and "bad.pt: not a loadable TorchScript file" in capsys.readouterr().err

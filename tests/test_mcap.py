@@ -1,4 +1,5 @@
 """MCAP drives: a case run's drive.mcap read back with the mcap reader, against its recording and CAN log."""
+
 import json
 import subprocess
 import sys
@@ -30,8 +31,10 @@ def drive(tmp_path_factory):
 def _messages(path):
     with open(path, "rb") as f:
         reader = make_reader(f)
-        return [(channel.topic, schema.name if schema else "", channel.message_encoding, message.log_time, message.data)
-                for schema, channel, message in reader.iter_messages()]
+        return [
+            (channel.topic, schema.name if schema else "", channel.message_encoding, message.log_time, message.data)
+            for schema, channel, message in reader.iter_messages()
+        ]
 
 
 def test_a_case_run_writes_an_mcap_with_the_scene_can_and_decisions_on_the_wall_clock(drive):
@@ -51,7 +54,9 @@ def test_a_case_run_writes_an_mcap_with_the_scene_can_and_decisions_on_the_wall_
     # Log times: the wall clock of the drive, in the order of the recording's own clock.
     times = sorted(m[3] for m in messages)
     span = events[-1]["t"] - events[0]["t"]
-    assert started - 1.0 <= times[0] / 1e9 <= time.time() and (times[-1] - times[0]) / 1e9 == pytest.approx(span, abs=0.2)
+    assert started - 1.0 <= times[0] / 1e9 <= time.time() and (times[-1] - times[0]) / 1e9 == pytest.approx(
+        span, abs=0.2
+    )
     scene = b"".join(m[4] for m in messages if m[0] == "/scene")
     for entity in (b"road", b"route", b"traffic", b"ego/prediction", b"ego/backup_stop"):
         assert entity in scene
@@ -65,8 +70,11 @@ def test_the_mcap_can_signals_are_the_logs_frames_decoded_with_the_dbc(drive):
     report = check_log(codec, log)
     for name, stats in report["messages"].items():
         assert sum(1 for m in messages if m[0] == f"/can/{name}") == stats["frames"], name
-    expected = [codec.unpack(m.arbitration_id, bytes(m.data))[1] for m in can.LogReader(str(log))
-                if m.arbitration_id == codec.spec("CONTROL_CMD").frame_id]
+    expected = [
+        codec.unpack(m.arbitration_id, bytes(m.data))[1]
+        for m in can.LogReader(str(log))
+        if m.arbitration_id == codec.spec("CONTROL_CMD").frame_id
+    ]
     got = [json.loads(m[4]) for m in messages if m[0] == "/can/CONTROL_CMD"]
     assert [g["STEER_ANGLE_CMD"] for g in got] == pytest.approx([e["STEER_ANGLE_CMD"] for e in expected])
     assert [g["ACCEL_CMD"] for g in got] == pytest.approx([e["ACCEL_CMD"] for e in expected])
@@ -75,13 +83,21 @@ def test_the_mcap_can_signals_are_the_logs_frames_decoded_with_the_dbc(drive):
 def test_mcap_cli_converts_a_recording_and_refuses_a_folder_without_one(drive, tmp_path):
     out, _ = drive
     target = tmp_path / "again.mcap"
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "mcap", str(out), "--out", str(target)],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "mcap", str(out), "--out", str(target)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["mcap"] == str(target) and summary["messages"]["/decision"] > 100
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "mcap", str(tmp_path / "nothing")], capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "mcap", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2 and "no such recording" in res.stderr
 
 
@@ -89,8 +105,12 @@ def test_mcap_cli_converts_a_recording_and_refuses_a_folder_without_one(drive, t
 def test_can_export_stamps_the_frames_on_the_drives_wall_clock(drive, tmp_path, suffix):
     drive, _ = drive
     out = tmp_path / f"drive{suffix}"
-    res = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "can", "export", str(drive / "recording"), str(out)],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "can", "export", str(drive / "recording"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     meta = next(read_events(drive / "recording"))
     frames = list(can.LogReader(str(out), **({"relative_timestamp": False} if suffix == ".asc" else {})))

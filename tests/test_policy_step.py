@@ -1,4 +1,5 @@
 """The policy step (observation + policy network) compiled ahead of time against the TorchScript one."""
+
 import logging
 import math
 from pathlib import Path
@@ -18,10 +19,24 @@ REPO = Path(__file__).resolve().parents[1]
 def _scenes(n):
     rng = np.random.default_rng(5)
     for _ in range(n):
-        state = torch.tensor([rng.uniform(0, 12), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3),
-                              rng.uniform(-10, 10), rng.uniform(-40, 20), rng.uniform(-math.pi, math.pi)], dtype=torch.float64)
-        vehicles = torch.from_numpy(np.c_[rng.uniform(-60, 60, (N_RELEVANT, 2)), rng.uniform(0, 12, N_RELEVANT),
-                                          rng.uniform(-math.pi, math.pi, N_RELEVANT)])
+        state = torch.tensor(
+            [
+                rng.uniform(0, 12),
+                rng.uniform(-0.5, 0.5),
+                rng.uniform(-0.3, 0.3),
+                rng.uniform(-10, 10),
+                rng.uniform(-40, 20),
+                rng.uniform(-math.pi, math.pi),
+            ],
+            dtype=torch.float64,
+        )
+        vehicles = torch.from_numpy(
+            np.c_[
+                rng.uniform(-60, 60, (N_RELEVANT, 2)),
+                rng.uniform(0, 12, N_RELEVANT),
+                rng.uniform(-math.pi, math.pi, N_RELEVANT),
+            ]
+        )
         yield state, torch.tensor(int(rng.integers(0, 9))), vehicles
 
 
@@ -65,8 +80,15 @@ def test_a_network_the_converter_cannot_take_falls_back_to_torchscript(monkeypat
     from vehicle_ctrl.runtime.service import prepare
 
     monkeypatch.setenv("VEHICLE_CTRL_CACHE", str(tmp_path / "cache"))
-    path = save_policy(CountingPolicy(), tmp_path / "counting", name="counting", algorithm="test", alpha=0.3, m=3,
-                       scaling=SIM_ACTION_SCALING)
+    path = save_policy(
+        CountingPolicy(),
+        tmp_path / "counting",
+        name="counting",
+        algorithm="test",
+        alpha=0.3,
+        m=3,
+        scaling=SIM_ACTION_SCALING,
+    )
     policy = load_policy(path)
     with caplog.at_level(logging.WARNING):
         step, backend = build_policy_step(policy, "compile")

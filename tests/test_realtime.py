@@ -1,4 +1,5 @@
 """Real-time set-up: CPU affinity reaches every thread, not only the calling one."""
+
 from __future__ import annotations
 
 import os
@@ -24,5 +25,7 @@ def test_cpu_affinity_pins_threads_started_before_it():
     # The controller's recorder, logging and ZeroMQ threads exist before the loop pins the
     # process; a thread left on every CPU would still hold the GIL from another one.
     cpu = min(os.sched_getaffinity(0))
-    out = subprocess.run([sys.executable, "-c", PROBE.format(cpu=cpu)], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE.format(cpu=cpu)], capture_output=True, text=True, check=True
+    ).stdout
     assert out.strip() == f"[{cpu}] [{cpu}] []"

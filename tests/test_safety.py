@@ -1,4 +1,5 @@
 """GCBF monitor and limiter chain, on scenarios built from the core model."""
+
 import dataclasses
 import math
 import os
@@ -75,8 +76,11 @@ def test_collision_course_is_caught_and_replacement_keeps_margin(monitor):
 
 @settings(max_examples=30, deadline=None)
 @given(
-    speed=st.floats(0.0, 12.0), gap=st.floats(6.0, 60.0), lead_speed=st.floats(0.0, 12.0),
-    steer=st.floats(-0.4, 0.4), accel=st.floats(-4.0, 2.0),
+    speed=st.floats(0.0, 12.0),
+    gap=st.floats(6.0, 60.0),
+    lead_speed=st.floats(0.0, 12.0),
+    steer=st.floats(-0.4, 0.4),
+    accel=st.floats(-4.0, 2.0),
 )
 def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, lead_speed, steer, accel):
     # The policy's action is checked alone (its own graph) before any grid:
@@ -110,7 +114,11 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
             speed, gap, lead_speed = rng.uniform(4.0, 12.0), rng.uniform(6.0, 30.0), rng.uniform(0.0, 6.0)
             other, route = [5.625, -40.0 + gap, lead_speed, NORTH], STRAIGHT_N
         else:  # a slow ego, a vehicle crossing a few metres ahead
-            speed, other, route = rng.uniform(0.0, 1.0), [rng.uniform(-2.0, 1.5), rng.uniform(-35.5, -34.0), rng.uniform(6.0, 12.0), 0.0], west
+            speed, other, route = (
+                rng.uniform(0.0, 1.0),
+                [rng.uniform(-2.0, 1.5), rng.uniform(-35.5, -34.0), rng.uniform(6.0, 12.0), 0.0],
+                west,
+            )
         ego = torch.tensor(_ego(speed), dtype=torch.float64)
         veh = torch.tensor([other] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
         rts = torch.tensor([route] + [[0.0, 0.0]] * 15, dtype=torch.float64)
@@ -124,10 +132,15 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
             continue
         assert verdict.candidates_passing == int(passing.sum())
         if passing.any():
-            cost = np.where(passing, ((grid[:, 0] - steer) / 0.4) ** 2 + ((grid[:, 1] - accel) * 2.0 / (hi - lo)) ** 2, np.inf)
+            cost = np.where(
+                passing, ((grid[:, 0] - steer) / 0.4) ** 2 + ((grid[:, 1] - accel) * 2.0 / (hi - lo)) ** 2, np.inf
+            )
             want, verdict_want = int(cost.argmin()), REPLACED
         elif (clear[brake] <= 0.0).any():  # no candidate meets the GCBF condition, but braking stays clear
-            want, verdict_want = int(brake[np.where(clear[brake] <= 0.0, np.abs(grid[brake, 0] - steer), np.inf).argmin()]), YIELDED
+            want, verdict_want = (
+                int(brake[np.where(clear[brake] <= 0.0, np.abs(grid[brake, 0] - steer), np.inf).argmin()]),
+                YIELDED,
+            )
         else:
             want, verdict_want = int(brake[margins[brake].argmin()]), FALLBACK
         assert verdict.verdict == verdict_want
@@ -146,7 +159,9 @@ def test_a_latched_stop_steers_by_the_braking_candidate_that_stays_clear_nearest
         speed, gap, lateral = rng.uniform(2.0, 10.0), rng.uniform(4.0, 16.0), rng.uniform(-3.0, 3.0)
         steer = rng.uniform(-0.4, 0.4)
         ego = torch.tensor(_ego(speed), dtype=torch.float64)
-        veh = torch.tensor([[5.625 + lateral, -40.0 + gap, 2.5, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
+        veh = torch.tensor(
+            [[5.625 + lateral, -40.0 + gap, 2.5, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64
+        )
         rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
         with torch.inference_mode():
             full, clear = monitor.margins(ego, monitor.grid, veh, rts)
@@ -155,7 +170,10 @@ def test_a_latched_stop_steers_by_the_braking_candidate_that_stays_clear_nearest
         verdict = monitor.brake(ego.tolist(), steer, veh[:1].numpy(), rts[:1].numpy())
         seen[verdict.verdict] += 1
         if (clear[brake] <= 0.0).any():
-            want, kind = int(brake[np.where(clear[brake] <= 0.0, np.abs(grid[brake, 0] - steer), np.inf).argmin()]), YIELDED
+            want, kind = (
+                int(brake[np.where(clear[brake] <= 0.0, np.abs(grid[brake, 0] - steer), np.inf).argmin()]),
+                YIELDED,
+            )
         else:
             want, kind = int(brake[hard[brake].argmin()]), FALLBACK
         assert verdict.verdict == kind and verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
@@ -226,15 +244,22 @@ def test_centre_line_keeps_the_car_on_its_side_outside_the_junction_only(monitor
     # car across the centre line into the oncoming lanes; the monitor turns it back. The same
     # heading inside the junction (a left turn crosses x = 0 there) passes: no centre line there.
     left = 0.15
-    approach = monitor.check([6.0, 0.0, 0.0, 1.875, -60.0, NORTH + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    approach = monitor.check(
+        [6.0, 0.0, 0.0, 1.875, -60.0, NORTH + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2))
+    )
     assert approach.verdict == REPLACED and approach.worst_constraint.startswith("centre_line")
     assert approach.proposed_margin > 0.0 and approach.action[0] < 0.4
-    junction = monitor.check([6.0, 0.0, 0.0, 1.875, -10.0, NORTH + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
+    junction = monitor.check(
+        [6.0, 0.0, 0.0, 1.875, -10.0, NORTH + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2))
+    )
     assert junction.verdict == PASSED
     # On the west exit arm after a left turn, the car's side is north of the centre line (y > 0).
     west = monitor.check([6.0, 0.0, 0.0, -40.0, 1.875, math.pi + left], (0.4, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
     assert west.verdict == REPLACED and west.worst_constraint.startswith("centre_line")
-    assert monitor.check([6.0, 0.0, 0.0, -40.0, 5.625, math.pi], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
+    assert (
+        monitor.check([6.0, 0.0, 0.0, -40.0, 5.625, math.pi], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict
+        == PASSED
+    )
 
 
 def test_a_car_that_will_touch_the_centre_line_margin_whatever_it_does_is_steered_back_not_stopped(monitor):
@@ -266,9 +291,14 @@ def test_the_braking_stop_must_stay_on_the_road_too(monitor):
     gcbf_only = GcbfMonitor(MonitorConfig(backend="eager", backup_horizon=0.0))
     assert gcbf_only.check(ego, (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
     verdict = monitor.check(ego, (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2)))
-    assert verdict.verdict == REPLACED and verdict.worst_constraint == "road/front" and verdict.action[0] > 0.0  # steered back left
+    assert (
+        verdict.verdict == REPLACED and verdict.worst_constraint == "road/front" and verdict.action[0] > 0.0
+    )  # steered back left
     # Heading along the lane there, it passes.
-    assert monitor.check([8.0, 0.0, 0.0, 8.5, -60.0, NORTH], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict == PASSED
+    assert (
+        monitor.check([8.0, 0.0, 0.0, 8.5, -60.0, NORTH], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict
+        == PASSED
+    )
 
 
 def test_road_constraint_replaces_steering_off_the_road(monitor):
@@ -339,8 +369,13 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
     config_file.write_text('[monitor]\nn_vehicles = 4\nbackend = "compile"\n')
     # Two OpenMP threads in the building process: the package must still be single-threaded (checked below).
     env = {**os.environ, "VEHICLE_CTRL_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "2"}
-    done = subprocess.run([sys.executable, "-m", "vehicle_ctrl.cli", "run", "--prepare", "--config", str(config_file)],
-                          env=env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--prepare", "--config", str(config_file)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert '"monitor_backend": "compile"' in done.stdout + done.stderr
     packages = {p.parent.name: p for p in (tmp_path / "cache").rglob("*.pt2")}
@@ -365,7 +400,12 @@ def test_compiled_monitor_prepared_by_the_cli_agrees_with_eager(monkeypatch, tmp
         rts = np.c_[rng.choice([0.0, 1 / 26.875, -1 / 15.625], k), rng.uniform(-math.pi, math.pi, k)]
         action = (rng.uniform(-0.4, 0.4), rng.uniform(-4.0, 2.0))
         a, b = compiled.check(ego, action, veh, rts), eager.check(ego, action, veh, rts)
-        assert (a.verdict, a.action, a.worst_constraint, a.candidates_passing) == (b.verdict, b.action, b.worst_constraint, b.candidates_passing)
+        assert (a.verdict, a.action, a.worst_constraint, a.candidates_passing) == (
+            b.verdict,
+            b.action,
+            b.worst_constraint,
+            b.candidates_passing,
+        )
         assert a.margin == pytest.approx(b.margin, abs=1e-9)
         verdicts.add(a.verdict)
     assert verdicts == {PASSED, REPLACED, YIELDED, FALLBACK}
@@ -394,7 +434,14 @@ finite = st.floats(-10, 10, allow_nan=False)
 
 
 @settings(max_examples=400, deadline=None)
-@given(steer=finite, accel=finite, prev_steer=st.floats(-0.4, 0.4), prev_accel=st.floats(-4, 2), speed=st.floats(0, 30), dt=st.floats(0.01, 0.2))
+@given(
+    steer=finite,
+    accel=finite,
+    prev_steer=st.floats(-0.4, 0.4),
+    prev_accel=st.floats(-4, 2),
+    speed=st.floats(0, 30),
+    dt=st.floats(0.01, 0.2),
+)
 def test_limits_hold_for_any_input(steer, accel, prev_steer, prev_accel, speed, dt):
     chain = LimiterChain()
     c = chain.config
@@ -414,7 +461,11 @@ def test_limits_hold_for_any_input(steer, accel, prev_steer, prev_accel, speed, 
 def test_training_steer_envelope_is_what_the_limiter_chain_lets_through(steer, speed):
     # The policy is trained inside the envelope the car's limiter chain applies (angle by
     # speed, lateral acceleration); held steering (no rate limit acting) passes the chain as the envelope says.
-    envelope = float(STEER_ENVELOPE.apply(torch.tensor([steer, 0.0], dtype=torch.float64), torch.tensor(speed, dtype=torch.float64))[0])
+    envelope = float(
+        STEER_ENVELOPE.apply(torch.tensor([steer, 0.0], dtype=torch.float64), torch.tensor(speed, dtype=torch.float64))[
+            0
+        ]
+    )
     out = LimiterChain().apply(steer, 0.0, envelope, 0.0, speed, 0.1)
     assert out.steer == pytest.approx(envelope, abs=1e-12)
     assert abs(envelope) <= abs(steer) + 1e-15
@@ -454,15 +505,18 @@ def test_limiter_config_validated():
         LimiterChain().apply(math.nan, 0.0, 0.0, 0.0, 1.0, 0.1)
 
 
-@pytest.mark.parametrize("key, value, message", [
-    ("max_steer", (5.0, 0.4, 0.3, 0.15), r"max_steer values must be in \(0, 0.6\]"),
-    ("max_lat_accel", (100.0, 3.0, 3.0, 2.5), r"max_lat_accel values must be in \(0, 5\]"),
-    ("accel_min", -50.0, r"accel_min must be in \[-6, 0\)"),
-    ("accel_max", 50.0, r"accel_max must be in \(0, 3\]"),
-    ("max_jerk_down", 1e9, r"max_jerk_down must be in \(0, 50\]"),
-    ("speed_points", (0.0, 5.0, 10.0, 1e6), r"speed_points must lie in \[0, 50\]"),
-    ("wheelbase", 0.1, r"wheelbase must be in \[1.5, 5\]"),
-])
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("max_steer", (5.0, 0.4, 0.3, 0.15), r"max_steer values must be in \(0, 0.6\]"),
+        ("max_lat_accel", (100.0, 3.0, 3.0, 2.5), r"max_lat_accel values must be in \(0, 5\]"),
+        ("accel_min", -50.0, r"accel_min must be in \[-6, 0\)"),
+        ("accel_max", 50.0, r"accel_max must be in \(0, 3\]"),
+        ("max_jerk_down", 1e9, r"max_jerk_down must be in \(0, 50\]"),
+        ("speed_points", (0.0, 5.0, 10.0, 1e6), r"speed_points must lie in \[0, 50\]"),
+        ("wheelbase", 0.1, r"wheelbase must be in \[1.5, 5\]"),
+    ],
+)
 def test_limits_wider_than_a_car_are_refused(key, value, message):
     with pytest.raises(ValueError, match=message):
         LimiterConfig(**{key: value})
@@ -487,6 +541,7 @@ def test_warm_up_runs_both_graphs_past_the_jits_profiling_calls():
         def call(*inputs):
             calls[name] += 1
             return graph(*inputs)
+
         return call
 
     class Counting(GcbfMonitor):

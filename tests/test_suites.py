@@ -1,4 +1,5 @@
 """The fixed evaluation suites, the stopped-queue scenario, `evaluate --suite` and snapshot selection on validation."""
+
 import json
 from collections import Counter
 from pathlib import Path
@@ -22,7 +23,9 @@ def test_the_suites_are_fixed_disjoint_and_hold_every_scenario_on_every_route():
     assert val == suites.suite_episodes("validation")  # the same list every time
     assert not {e.seed for e in val} & {e.seed for e in test}
     for episodes in (val, test):
-        assert Counter((e.scenario, e.route) for e in episodes) == {(s, r): suites.REPEATS for s in SCENARIOS for r in ROUTES}
+        assert Counter((e.scenario, e.route) for e in episodes) == {
+            (s, r): suites.REPEATS for s in SCENARIOS for r in ROUTES
+        }
     assert suites.SUITE_ENV.flow_vph == 800.0 and suites.SUITE_ENV.start_v == (0.0, 8.0)
     with pytest.raises(ValueError, match="suite must be one of"):
         suites.suite_episodes("train")
@@ -43,7 +46,9 @@ def test_a_suite_episode_starts_the_same_every_time_and_gets_its_scenario():
 
 
 def test_a_stopped_queue_stands_ahead_in_the_ego_lane_until_the_ego_comes_near():
-    env = IntersectionEnv(EnvConfig(flow_vph=100.0, warmup_s=10.0, kernels="trace", start_v=(6.0, 6.0), start_s=(0.0, 0.0)))
+    env = IntersectionEnv(
+        EnvConfig(flow_vph=100.0, warmup_s=10.0, kernels="trace", start_v=(6.0, 6.0), start_s=(0.0, 0.0))
+    )
     try:
         _, info = env.reset(seed=1, options={"route": ("straight", 1), "scenario": "stopped_queue"})
         assert info["queue"] >= 2
@@ -68,7 +73,9 @@ def _small_suite(monkeypatch, n=2):
     full = suites.suite_episodes
     picked = lambda name: tuple(e for s in SCENARIOS for e in [x for x in full(name) if x.scenario == s][:n])
     monkeypatch.setattr(evaluation, "suite_episodes", picked)
-    monkeypatch.setattr(evaluation, "SUITE_ENV", EnvConfig(flow_vph=400.0, warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0)))
+    monkeypatch.setattr(
+        evaluation, "SUITE_ENV", EnvConfig(flow_vph=400.0, warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0))
+    )
 
 
 def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypatch, capsys, tmp_path):
@@ -103,7 +110,9 @@ def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monk
     assert ranked == sorted(ranked) and chosen["chosen"].endswith(chosen["table"][0]["snapshot"])
     select.select_snapshot(run, jobs=1)
     assert len(calls) == 2  # the cached results are used
-    chosen_suites = suite_summaries([json.loads((run / "validation" / f"{Path(chosen['chosen']).stem}.json").read_text())])
+    chosen_suites = suite_summaries(
+        [json.loads((run / "validation" / f"{Path(chosen['chosen']).stem}.json").read_text())]
+    )
     assert set(chosen_suites) == {"validation"} and "failures" not in chosen_suites["validation"]
     pt = export(chosen["chosen"], tmp_path / "models" / "chosen", suites=chosen_suites)
     meta = json.loads(pt.with_suffix(".json").read_text())

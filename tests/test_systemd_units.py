@@ -1,4 +1,7 @@
-"""The shipped systemd units: their exposure as `systemd-analyze security` scores it, and the settings the service relies on."""
+"""The shipped systemd units: their exposure as `systemd-analyze security` scores it, and the settings the service
+relies on.
+"""
+
 from __future__ import annotations
 
 import re
@@ -27,8 +30,9 @@ def _service_section(unit: str) -> dict[str, list[str]]:
 
 @pytest.mark.parametrize("unit, target", EXPOSURE_TARGETS.items())
 def test_exposure_is_within_target(unit, target):
-    out = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(UNITS / unit)],
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes", str(UNITS / unit)], capture_output=True, text=True, timeout=60
+    )
     match = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", out.stdout)
     assert match, out.stdout + out.stderr
     assert float(match.group(1)) <= target

@@ -1,4 +1,5 @@
 """Trust-region functions on problems with known answers."""
+
 import math
 
 import numpy as np
@@ -47,7 +48,9 @@ def test_fisher_vector_product_matches_explicit_kl_hessian():
 def _solve_direct(g, b, c, delta):
     """The linearised problem over the step d = -x with H = I, by SLSQP."""
     cons = [{"type": "ineq", "fun": lambda d: -(c + b @ d)}, {"type": "ineq", "fun": lambda d: delta - 0.5 * d @ d}]
-    res = scipy.optimize.minimize(lambda d: g @ d, np.zeros_like(g), constraints=cons, method="SLSQP", options={"ftol": 1e-12, "maxiter": 500})
+    res = scipy.optimize.minimize(
+        lambda d: g @ d, np.zeros_like(g), constraints=cons, method="SLSQP", options={"ftol": 1e-12, "maxiter": 500}
+    )
     return res.x
 
 
@@ -87,8 +90,9 @@ def _solve_direct_several(g, B, c, H, delta):
     """min g^T d s.t. c + B^T d <= 0, 1/2 d^T H d <= delta, by SLSQP."""
     cons = [{"type": "ineq", "fun": lambda d, i=i: -(c[i] + B[:, i] @ d)} for i in range(B.shape[1])]
     cons.append({"type": "ineq", "fun": lambda d: delta - 0.5 * d @ H @ d})
-    return scipy.optimize.minimize(lambda d: g @ d, np.zeros(len(g)), constraints=cons, method="SLSQP",
-                                   options={"ftol": 1e-14, "maxiter": 1000}).x
+    return scipy.optimize.minimize(
+        lambda d: g @ d, np.zeros(len(g)), constraints=cons, method="SLSQP", options={"ftol": 1e-14, "maxiter": 1000}
+    ).x
 
 
 def _several(g, B, c, H, delta):
@@ -98,8 +102,15 @@ def _several(g, B, c, H, delta):
     return step, tr.multi_direction(torch.tensor(v), torch.tensor(W), step).numpy()
 
 
-@pytest.mark.parametrize("g,b,c", [([1.0, 0.0], [-1.0, 0.2], -0.05), ([1.0, 0.5], [0.3, 1.0], 0.05), ([1.0, 0.0], [0.0, 1.0], 3.0),
-                                   ([1.0, 0.0], [0.0, 1.0], -5.0)])
+@pytest.mark.parametrize(
+    "g,b,c",
+    [
+        ([1.0, 0.0], [-1.0, 0.2], -0.05),
+        ([1.0, 0.5], [0.3, 1.0], 0.05),
+        ([1.0, 0.0], [0.0, 1.0], 3.0),
+        ([1.0, 0.0], [0.0, 1.0], -5.0),
+    ],
+)
 def test_several_constraint_step_with_one_constraint_is_cpos_closed_form(g, b, c):
     g, b, delta = np.array(g), np.array(b), 0.1
     closed = tr.cpo_dual(g @ g, g @ b, b @ b, c, delta, b @ b)
@@ -121,7 +132,9 @@ def test_several_constraint_step_trades_return_for_each_constraint_as_a_direct_s
         step, x = _several(g, B, c, H, delta)
         seen.add(step.case)
         d = -x
-        if step.case == 0:  # no step in the region meets all three: the least-norm constraint step, at the region's edge
+        if (
+            step.case == 0
+        ):  # no step in the region meets all three: the least-norm constraint step, at the region's edge
             assert 0.5 * d @ H @ d == pytest.approx(delta, rel=1e-4)
             assert np.all(B.T @ d <= 1e-9) or np.max(c + B.T @ d) < np.max(c)
             continue

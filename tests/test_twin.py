@@ -1,4 +1,5 @@
 """The SUMO twin for real: network, world, cases, the ZeroMQ service in both modes."""
+
 import math
 import os
 import re
@@ -39,11 +40,19 @@ def test_network_builds_reproducibly(tmp_path):
     b = build_network(tmp_path / "b.net.xml").read_text()
     strip = lambda s: re.sub(r"<!--.*?-->", "", s, flags=re.S)  # the header names the output file
     assert strip(a) == strip(b)
-    assert 'shape="-11.25,25.00 11.25,25.00 25.00,11.25 25.00,-11.25 11.25,-25.00 -11.25,-25.00 -25.00,-11.25 -25.00,11.25"' in a
-    assert '<lane id="south_in_2" index="2" speed="12.00" length="100.00" width="3.75" shape="1.88,-125.00 1.88,-25.00"/>' in a
+    assert (
+        'shape="-11.25,25.00 11.25,25.00 25.00,11.25 25.00,-11.25 11.25,-25.00 -11.25,-25.00 -25.00,-11.25 '
+        '-25.00,11.25"' in a
+    )
+    assert (
+        '<lane id="south_in_2" index="2" speed="12.00" length="100.00" width="3.75" shape="1.88,-125.00 1.88,-25.00"/>'
+        in a
+    )
 
 
-@pytest.mark.parametrize("x,y,phi", [(1.875, -40.0, math.pi / 2), (-30.0, 5.625, math.pi), (10.0, -10.0, -0.3), (0.0, 0.0, -math.pi / 2)])
+@pytest.mark.parametrize(
+    "x,y,phi", [(1.875, -40.0, math.pi / 2), (-30.0, 5.625, math.pi), (10.0, -10.0, -0.3), (0.0, 0.0, -math.pi / 2)]
+)
 def test_sumo_frame_conversion_round_trip(x, y, phi):
     fx, fy, angle = frame_to_sumo(x, y, phi, 4.8)
     assert 0.0 <= angle < 360.0
@@ -92,8 +101,12 @@ def test_clear_start_removes_only_the_vehicles_in_the_egos_way():
         w.reset(seed=1)
         x, y, h = get_path("straight", 1).point_at(10.0)
         stop_line = lambda ahead: abs(y + ahead) - 25.0  # noqa: E731  (case s: metres before the stop line)
-        for vid, movement, ahead in (("in_lane", "straight", 12.0), ("next_lane", "left", 12.0), ("far", "straight", 30.0),
-                                     ("behind", "straight", -3.0)):
+        for vid, movement, ahead in (
+            ("in_lane", "straight", 12.0),
+            ("next_lane", "left", 12.0),
+            ("far", "straight", 30.0),
+            ("behind", "straight", -3.0),
+        ):
             w.add_scripted(case_mod.CaseVehicle(vid, "south", movement, s=stop_line(ahead), v=0.0))
         w.step()
         assert w.clear_start(x, y, h, 6.0) == 2  # about 10 m ahead at 6 m/s (19 m needed) and 5 m behind
@@ -104,7 +117,8 @@ def test_clear_start_removes_only_the_vehicles_in_the_egos_way():
 
 
 def _queues_after(keep_m: float, steps: int = 1500) -> tuple[int, dict[tuple[int, int], list[float]], float]:
-    """(vehicles, the two queue-head distances from the centre per red (approach, movement), farthest stopped red one)."""
+    """(vehicles, the two queue-head distances from the centre per red (approach, movement), farthest stopped red
+    one)."""
     w = SumoWorld(WorldConfig(flow_vph=400.0, warmup_s=0.0, queue_keep_m=keep_m))
     try:
         w.reset(seed=3)
@@ -186,12 +200,22 @@ def test_shipped_cases_load():
 @pytest.mark.parametrize(
     "text,match",
     [
-        ('name = "x"\nroute = "left"\nexit_lane = 0\nduration = 5.0\nbogus = 1\n[ego]\ns = 1.0\nv = 1.0\n', "unknown key 'bogus'"),
+        (
+            'name = "x"\nroute = "left"\nexit_lane = 0\nduration = 5.0\nbogus = 1\n[ego]\ns = 1.0\nv = 1.0\n',
+            "unknown key 'bogus'",
+        ),
         ('name = "x"\nroute = "up"\nexit_lane = 0\nduration = 5.0\n[ego]\ns = 1.0\nv = 1.0\n', "route"),
         ('name = "x"\nroute = "left"\nexit_lane = 4\nduration = 5.0\n[ego]\ns = 1.0\nv = 1.0\n', "exit_lane"),
         ('name = "x"\nroute = "left"\nexit_lane = 0\nduration = 5.0\n[ego]\ns = 1.0\n', "missing key 'v'"),
-        ('name = "x"\nroute = "left"\nexit_lane = 0\nduration = 5.0\n[ego]\ns = 1.0\nv = 1.0\n[[vehicles]]\nid = "a"\napproach = "up"\nmovement = "left"\ns = 1.0\nv = 1.0\n', "approach"),
-        ('name = "x"\nroute = "left"\nexit_lane = 0\nduration = "long"\n[ego]\ns = 1.0\nv = 1.0\n', "duration must be float"),
+        (
+            'name = "x"\nroute = "left"\nexit_lane = 0\nduration = 5.0\n[ego]\ns = 1.0\nv = 1.0\n[[vehicles]]\nid '
+            '= "a"\napproach = "up"\nmovement = "left"\ns = 1.0\nv = 1.0\n',
+            "approach",
+        ),
+        (
+            'name = "x"\nroute = "left"\nexit_lane = 0\nduration = "long"\n[ego]\ns = 1.0\nv = 1.0\n',
+            "duration must be float",
+        ),
         ("name = [", "not valid TOML"),
     ],
 )
@@ -234,10 +258,16 @@ def _start_twin(tmp_path, mode, extra=()):
     cfg = tmp_path / "twin.toml"
     port = 20000 + os.getpid() % 20000
     cfg.write_text(
-        f'[twin]\nmode = "{mode}"\ntraffic_endpoint = "tcp://127.0.0.1:{port}"\nego_endpoint = "tcp://127.0.0.1:{port + 1}"\n'
+        f'[twin]\nmode = "{mode}"\ntraffic_endpoint = "tcp://127.0.0.1:{port}"\nego_endpoint = '
+        f'"tcp://127.0.0.1:{port + 1}"\n'
         f'lockstep_endpoint = "tcp://127.0.0.1:{port + 2}"\nflow_vph = 300.0\nwarmup_s = 10.0\n'
     )
-    proc = subprocess.Popen([sys.executable, "-m", "twin.service", "--config", str(cfg), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "twin.service", "--config", str(cfg), *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     return proc, port
 
 
@@ -256,7 +286,11 @@ def test_service_realtime_publishes_and_survives_bad_ego_messages(tmp_path):
             pub.send(b"\x00garbage")
             pub.send(msgpack.packb({"schema": "twin.ego", "version": 99}))
             seq += 1
-            pub.send(schema.encode_ego(schema.EgoPose(seq, time.monotonic(), 1.875, -50.0 + seq * 0.5, math.pi / 2, 5.0, "left", 0)))
+            pub.send(
+                schema.encode_ego(
+                    schema.EgoPose(seq, time.monotonic(), 1.875, -50.0 + seq * 0.5, math.pi / 2, 5.0, "left", 0)
+                )
+            )
             t = sub.poll()
             if t is not None:
                 got.append(t)
@@ -308,12 +342,18 @@ def test_service_lockstep_advances_one_step_per_request(tmp_path):
 def test_service_bad_config_and_case_exit_with_message(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[twin]\nmode = "fast"\n')
-    res = subprocess.run([sys.executable, "-m", "twin.service", "--config", str(bad)], capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "twin.service", "--config", str(bad)], capture_output=True, text=True, timeout=60
+    )
     assert res.returncode == 2 and "mode must be" in res.stderr and "bad.toml" in res.stderr
-    bad.write_text('[twin]\nnon_yielding = 2.0\n')
-    res = subprocess.run([sys.executable, "-m", "twin.service", "--config", str(bad)], capture_output=True, text=True, timeout=60)
+    bad.write_text("[twin]\nnon_yielding = 2.0\n")
+    res = subprocess.run(
+        [sys.executable, "-m", "twin.service", "--config", str(bad)], capture_output=True, text=True, timeout=60
+    )
     assert res.returncode == 2 and "non_yielding must be a share" in res.stderr and "bad.toml" in res.stderr
-    res = subprocess.run([sys.executable, "-m", "twin.service", "--case", "nope_9"], capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "twin.service", "--case", "nope_9"], capture_output=True, text=True, timeout=60
+    )
     assert res.returncode == 2 and "no case file" in res.stderr
 
 
@@ -323,8 +363,52 @@ def test_service_bad_config_and_case_exit_with_message(tmp_path):
         msgpack.packb({"schema": "twin.traffic", "version": 1, "seq": 1}),
         msgpack.packb([1, 2, 3]),
         b"\xc1",
-        msgpack.packb({"schema": "twin.traffic", "version": 1, "seq": 1, "sim_time": 0.0, "stamp": 0.0, "valid": True, "reason": "", "light": {}, "vehicles": {"id": ["a"], "x": [float("nan")], "y": [0.0], "v": [0.0], "phi": [0.0], "length": [4.8], "width": [2.0], "approach": [0], "movement": [0]}}),
-        msgpack.packb({"schema": "twin.traffic", "version": 1, "seq": 1, "sim_time": 0.0, "stamp": 0.0, "valid": True, "reason": "", "light": {}, "vehicles": {"id": ["a", "b"], "x": [0.0], "y": [0.0], "v": [0.0], "phi": [0.0], "length": [4.8], "width": [2.0], "approach": [0], "movement": [0]}}),
+        msgpack.packb(
+            {
+                "schema": "twin.traffic",
+                "version": 1,
+                "seq": 1,
+                "sim_time": 0.0,
+                "stamp": 0.0,
+                "valid": True,
+                "reason": "",
+                "light": {},
+                "vehicles": {
+                    "id": ["a"],
+                    "x": [float("nan")],
+                    "y": [0.0],
+                    "v": [0.0],
+                    "phi": [0.0],
+                    "length": [4.8],
+                    "width": [2.0],
+                    "approach": [0],
+                    "movement": [0],
+                },
+            }
+        ),
+        msgpack.packb(
+            {
+                "schema": "twin.traffic",
+                "version": 1,
+                "seq": 1,
+                "sim_time": 0.0,
+                "stamp": 0.0,
+                "valid": True,
+                "reason": "",
+                "light": {},
+                "vehicles": {
+                    "id": ["a", "b"],
+                    "x": [0.0],
+                    "y": [0.0],
+                    "v": [0.0],
+                    "phi": [0.0],
+                    "length": [4.8],
+                    "width": [2.0],
+                    "approach": [0],
+                    "movement": [0],
+                },
+            }
+        ),
     ],
 )
 def test_traffic_decoder_rejects_malformed(payload):
@@ -333,19 +417,64 @@ def test_traffic_decoder_rejects_malformed(payload):
 
 
 def _traffic(version=1, **vehicle):
-    cols = {"id": ["a"], "x": [0.0], "y": [0.0], "v": [5.0], "phi": [0.0], "length": [4.8], "width": [2.0], "approach": [0], "movement": [0]}
+    cols = {
+        "id": ["a"],
+        "x": [0.0],
+        "y": [0.0],
+        "v": [5.0],
+        "phi": [0.0],
+        "length": [4.8],
+        "width": [2.0],
+        "approach": [0],
+        "movement": [0],
+    }
     cols.update(vehicle)
-    return msgpack.packb({"schema": "twin.traffic", "version": version, "seq": 1, "sim_time": 0.0, "stamp": 0.0, "valid": True,
-                          "reason": "", "light": {}, "vehicles": cols})
+    return msgpack.packb(
+        {
+            "schema": "twin.traffic",
+            "version": version,
+            "seq": 1,
+            "sim_time": 0.0,
+            "stamp": 0.0,
+            "valid": True,
+            "reason": "",
+            "light": {},
+            "vehicles": cols,
+        }
+    )
 
 
-@pytest.mark.parametrize("version,vehicle,match", [
-    (1, {"x": [1e308]}, "x outside"), (1, {"v": [-50.0]}, "v outside"), (1, {"v": [1e300]}, "v outside"),
-    (1, {"length": [0.0]}, "length outside"), (1, {"width": [-1.0]}, "width outside"),
-    (1, {"id": ["a", "a"], **{c: [v[0]] * 2 for c, v in {"x": [0.0], "y": [0.0], "v": [5.0], "phi": [0.0], "length": [4.8],
-                                                       "width": [2.0], "approach": [0], "movement": [0]}.items()}}, "duplicates"),
-    (True, {}, "unsupported version"),
-])
+@pytest.mark.parametrize(
+    "version,vehicle,match",
+    [
+        (1, {"x": [1e308]}, "x outside"),
+        (1, {"v": [-50.0]}, "v outside"),
+        (1, {"v": [1e300]}, "v outside"),
+        (1, {"length": [0.0]}, "length outside"),
+        (1, {"width": [-1.0]}, "width outside"),
+        (
+            1,
+            {
+                "id": ["a", "a"],
+                **{
+                    c: [v[0]] * 2
+                    for c, v in {
+                        "x": [0.0],
+                        "y": [0.0],
+                        "v": [5.0],
+                        "phi": [0.0],
+                        "length": [4.8],
+                        "width": [2.0],
+                        "approach": [0],
+                        "movement": [0],
+                    }.items()
+                },
+            },
+            "duplicates",
+        ),
+        (True, {}, "unsupported version"),
+    ],
+)
 def test_traffic_decoder_refuses_implausible_values_a_test_engineer_injected(version, vehicle, match):
     schema.decode_traffic(_traffic())  # the message they were made from is fine
     with pytest.raises(schema.SchemaError, match=match):
@@ -354,7 +483,12 @@ def test_traffic_decoder_refuses_implausible_values_a_test_engineer_injected(ver
 
 def test_sequence_gate_takes_a_new_stream_after_a_silence_and_survives_a_huge_jump():
     gate = SequenceGate(resync_after=0.5)
-    assert [gate.check(s, t) for s, t in ((1, 0.0), (2, 0.1), (2, 0.2), (1, 0.3))] == [ACCEPTED, ACCEPTED, OUT_OF_ORDER, OUT_OF_ORDER]
+    assert [gate.check(s, t) for s, t in ((1, 0.0), (2, 0.1), (2, 0.2), (1, 0.3))] == [
+        ACCEPTED,
+        ACCEPTED,
+        OUT_OF_ORDER,
+        OUT_OF_ORDER,
+    ]
     assert gate.check(2**64 - 1, 0.4) == ACCEPTED  # a stray message with a huge number
     assert gate.check(3, 0.5) == OUT_OF_ORDER and gate.check(4, 0.9) == OUT_OF_ORDER
     assert gate.check(5, 0.95) == RESYNC and gate.check(6, 1.0) == ACCEPTED  # blocked for at most resync_after

@@ -1,4 +1,6 @@
-"""The twin link against a hostile local process: CURVE, the size cap, the off-thread receiver (real sockets, a real twin)."""
+"""The twin link against a hostile local process: CURVE, the size cap, the off-thread receiver (real sockets, a real
+twin)."""
+
 from __future__ import annotations
 
 import math
@@ -22,8 +24,17 @@ def _port(offset: int) -> int:
 
 
 def _traffic(seq: int) -> bytes:
-    car = SimpleNamespace(id="ghost", x=1.875, y=-20.0, v=0.0, phi=math.pi / 2, length=4.8, width=1.9, approach="south",
-                          movement="straight")
+    car = SimpleNamespace(
+        id="ghost",
+        x=1.875,
+        y=-20.0,
+        v=0.0,
+        phi=math.pi / 2,
+        length=4.8,
+        width=1.9,
+        approach="south",
+        movement="straight",
+    )
     return schema.encode_traffic(seq, 0.1 * seq, time.monotonic(), True, "", {}, [car])
 
 
@@ -40,10 +51,16 @@ def _received(receiver: TrafficReceiver, send, seconds: float) -> int:
 
 def _start_twin(tmp_path, port: int, keys) -> subprocess.Popen:
     cfg = tmp_path / "twin.toml"
-    cfg.write_text(f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{port}"\nego_endpoint = "tcp://127.0.0.1:{port + 1}"\n'
-                   f'flow_vph = 300.0\nwarmup_s = 5.0\ncurve_keys = "{keys}"\n')
-    return subprocess.Popen([sys.executable, "-m", "twin.service", "--config", str(cfg)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    cfg.write_text(
+        f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{port}"\nego_endpoint = "tcp://127.0.0.1:{port + 1}"\n'
+        f'flow_vph = 300.0\nwarmup_s = 5.0\ncurve_keys = "{keys}"\n'
+    )
+    return subprocess.Popen(
+        [sys.executable, "-m", "twin.service", "--config", str(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_with_curve_only_the_keyed_twin_is_heard_and_only_the_keyed_controller_sends_poses(tmp_path):
@@ -72,7 +89,9 @@ def test_with_curve_only_the_keyed_twin_is_heard_and_only_the_keyed_controller_s
         # Ghost poses from processes without the controller's key, then none: the twin takes none of them.
         for seq in range(1, 30):
             for name in ("plain", "stranger"):
-                poses[name].send(schema.encode_ego(schema.EgoPose(seq, time.monotonic(), 1.875, 150.0, math.pi / 2, 5.0, "left", 0)))
+                poses[name].send(
+                    schema.encode_ego(schema.EgoPose(seq, time.monotonic(), 1.875, 150.0, math.pi / 2, 5.0, "left", 0))
+                )
             time.sleep(0.02)
     finally:
         twin.terminate()
@@ -109,7 +128,10 @@ def test_a_process_that_binds_the_twins_port_without_its_secret_is_not_heard(tmp
         ServerKeys.load(keys).apply(genuine)
         genuine.bind(endpoint)
         try:
-            assert _received(sub, lambda seq: genuine.send(_traffic(1000 + seq)), 2 * TrafficReceiver.REOPEN_AFTER_S + 2.0) > 0
+            assert (
+                _received(sub, lambda seq: genuine.send(_traffic(1000 + seq)), 2 * TrafficReceiver.REOPEN_AFTER_S + 2.0)
+                > 0
+            )
         finally:
             genuine.close(0)
     finally:

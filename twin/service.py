@@ -7,6 +7,7 @@ advances one step and is answered with the traffic after it, so closed-loop
 runs go faster than real time and deterministically. Endpoints and settings
 come from a TOML config (see twin/twin.toml); defaults are loopback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,8 +64,13 @@ class TwinSection:
         self.world_config()  # the world's own checks (queue_keep_m) at load time, with the file named
 
     def world_config(self) -> WorldConfig:
-        return WorldConfig(flow_vph=self.flow_vph, warmup_s=self.warmup_s, light=self.light, non_yielding=self.non_yielding,
-                           queue_keep_m=self.queue_keep_m)
+        return WorldConfig(
+            flow_vph=self.flow_vph,
+            warmup_s=self.warmup_s,
+            light=self.light,
+            non_yielding=self.non_yielding,
+            queue_keep_m=self.queue_keep_m,
+        )
 
 
 @dataclass(frozen=True)
@@ -145,7 +151,9 @@ def run_lockstep(cfg: TwinSection, session: TwinSession, stop: StopFlag, keys: S
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="vehicle-twin", description="SUMO digital twin publishing virtual vehicles over ZeroMQ")
+    parser = argparse.ArgumentParser(
+        prog="vehicle-twin", description="SUMO digital twin publishing virtual vehicles over ZeroMQ"
+    )
     parser.add_argument("--config", help="TOML config (see twin/twin.toml); defaults are embedded")
     parser.add_argument("--case", help="start with a scripted case (name or file) instead of random traffic")
     parser.add_argument("--mode", choices=("realtime", "lockstep"))
@@ -155,7 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s vehicle-twin %(levelname)s %(message)s")
     try:
         cfg = load(TwinConfig, args.config).twin
-        overrides = {k: v for k, v in (("case", args.case), ("mode", args.mode), ("seed", args.seed), ("max_steps", args.max_steps)) if v is not None}
+        overrides = {
+            k: v
+            for k, v in (("case", args.case), ("mode", args.mode), ("seed", args.seed), ("max_steps", args.max_steps))
+            if v is not None
+        }
         cfg = replace(cfg, **overrides)
         keys = ServerKeys.load(cfg.curve_keys) if cfg.curve_keys else None
         session = make_session(cfg)

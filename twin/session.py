@@ -7,6 +7,7 @@ for `resync_after`: `twin_link.sequence`); when no fresh ego pose has
 arrived for `ego_timeout`, the ego is held where it was and the published
 traffic says `valid: false, reason: "no_ego_pose"`.
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -78,4 +79,6 @@ class TwinSession:
         self.world.step()
         self.seq += 1
         reason = "" if fresh else ("no_ego_pose" if self._ego is None else "ego_pose_stale")
-        return schema.encode_traffic(self.seq, self.world.time, stamp, fresh, reason, self.world.light(), self.world.vehicles())
+        return schema.encode_traffic(
+            self.seq, self.world.time, stamp, fresh, reason, self.world.light(), self.world.vehicles()
+        )

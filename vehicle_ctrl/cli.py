@@ -3,6 +3,7 @@
 Heavy imports (torch, libsumo) happen inside the subcommands, so `vehicle-ctrl
 can ...` starts fast on a test bench.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,7 +75,10 @@ def _cmd_keys(args: argparse.Namespace) -> int:
     from .twin_link.curve import make_keys
 
     folder = make_keys(args.out)
-    print(f"CURVE keys in {folder}: the twin needs twin.key_secret and clients/; the car controller.key_secret and twin.key")
+    print(
+        f"CURVE keys in {folder}: the twin needs twin.key_secret and clients/; the car controller.key_secret and "
+        f"twin.key"
+    )
     return 0
 
 
@@ -95,27 +99,52 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .policy.format import PolicyError
 
     try:
-        env = EnvConfig(non_yielding=args.non_yielding, conflicts=args.conflicts, slow_leaders=args.slow_leaders,
-                        failure_penalty=args.failure_penalty, shield=args.shield,
-                        intervention_penalty=args.intervention_penalty,
-                        start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v)
+        env = EnvConfig(
+            non_yielding=args.non_yielding,
+            conflicts=args.conflicts,
+            slow_leaders=args.slow_leaders,
+            failure_penalty=args.failure_penalty,
+            shield=args.shield,
+            intervention_penalty=args.intervention_penalty,
+            start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v,
+        )
         tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
         if args.violation_share is not None:
             tolerance["violation_share"] = args.violation_share
         if args.alpha is not None:
             tolerance["alpha"] = args.alpha
-        for flag, on in (("--backup-check", args.backup_check), ("--centre-line", args.centre_line),
-                         ("--feasibility-floor", args.feasibility_floor)):
+        for flag, on in (
+            ("--backup-check", args.backup_check),
+            ("--centre-line", args.centre_line),
+            ("--feasibility-floor", args.feasibility_floor),
+        ):
             if on and args.algo == "cpo":
-                raise ValueError(f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts")
+                raise ValueError(
+                    f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts"
+                )
         if args.shield and args.algo == "cpo":
-            raise ValueError("--shield needs a model-based algorithm (gcbf, ada-gcbf, mbpo): CPO's likelihood ratios "
-                             "would be of actions the monitor did not let through")
-        cfg = TrainConfig(algo=args.algo, steps=args.steps, seed=args.seed, envs=args.envs, steps_per_iter=args.steps_per_iter, env=env,
-                          init_policy=args.init_policy, critic_warmup=args.critic_warmup, snapshot_every=args.snapshot_every,
-                          model_based=ModelBasedConfig(backup_check=args.backup_check, centre_line=args.centre_line,
-                                                       feasibility_floor=args.feasibility_floor,
-                                                       vehicle_barrier=args.vehicle_barrier, **tolerance))
+            raise ValueError(
+                "--shield needs a model-based algorithm (gcbf, ada-gcbf, mbpo): CPO's likelihood ratios "
+                "would be of actions the monitor did not let through"
+            )
+        cfg = TrainConfig(
+            algo=args.algo,
+            steps=args.steps,
+            seed=args.seed,
+            envs=args.envs,
+            steps_per_iter=args.steps_per_iter,
+            env=env,
+            init_policy=args.init_policy,
+            critic_warmup=args.critic_warmup,
+            snapshot_every=args.snapshot_every,
+            model_based=ModelBasedConfig(
+                backup_check=args.backup_check,
+                centre_line=args.centre_line,
+                feasibility_floor=args.feasibility_floor,
+                vehicle_barrier=args.vehicle_barrier,
+                **tolerance,
+            ),
+        )
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
@@ -124,7 +153,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except PolicyError as exc:
         print(f"vehicle-ctrl train: --init-policy: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({k: last.get(k) for k in ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")}))
+    print(
+        json.dumps(
+            {
+                k: last.get(k)
+                for k in (
+                    "env_steps",
+                    "ep_return",
+                    "ep_violation",
+                    "ep_cost",
+                    "collision_rate",
+                    "success_rate",
+                    "wall_s",
+                )
+            }
+        )
+    )
     return 0
 
 
@@ -134,8 +178,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     if args.suite:
         if args.conflicts or args.slow_leaders or args.shield:
-            print("vehicle-ctrl evaluate: a --suite fixes its own episodes; use --monitor, not --conflicts, --slow-leaders "
-                  "or --shield", file=sys.stderr)
+            print(
+                "vehicle-ctrl evaluate: a --suite fixes its own episodes; use --monitor, not --conflicts, "
+                "--slow-leaders "
+                "or --shield",
+                file=sys.stderr,
+            )
             return 2
         result = evaluate_suite(args.policy, args.suite, monitor=args.monitor)
     else:
@@ -163,8 +211,13 @@ def _cmd_select(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"vehicle-ctrl select: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({k: result[k] for k in ("chosen", "rule", "suite", "suite_version")} | {"chosen_figures": result["table"][0]},
-                     indent=2))
+    print(
+        json.dumps(
+            {k: result[k] for k in ("chosen", "rule", "suite", "suite_version")}
+            | {"chosen_figures": result["table"][0]},
+            indent=2,
+        )
+    )
     return 0
 
 
@@ -175,7 +228,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     ckpt = Path(args.checkpoint)
     ckpt = ckpt / "checkpoint.pt" if ckpt.is_dir() else ckpt
     evaluation = evaluate(ckpt, args.evaluate) if args.evaluate else None
-    suites = suite_summaries([json.loads(Path(f).read_text()) for f in args.suite_results]) if args.suite_results else None
+    suites = (
+        suite_summaries([json.loads(Path(f).read_text()) for f in args.suite_results]) if args.suite_results else None
+    )
     print(export(ckpt, args.out, evaluation, suites))
     return 0
 
@@ -198,7 +253,10 @@ def _cmd_case_list(_args: argparse.Namespace) -> int:
 
     for name in case_names():
         c = load_case(name)
-        print(f"{name:<12} {c.route:<9} exit {c.exit_lane}  {len(c.vehicles)} vehicles  {Path(c.source).read_text().splitlines()[0].lstrip('# ')}")
+        print(
+            f"{name:<12} {c.route:<9} exit {c.exit_lane}  {len(c.vehicles)} vehicles  "
+            f"{Path(c.source).read_text().splitlines()[0].lstrip('# ')}"
+        )
     return 0
 
 
@@ -280,7 +338,9 @@ def _add_can(sub: argparse._SubParsersAction) -> None:
     chk.add_argument("logfile")
     chk.add_argument("--json", action="store_true")
     chk.set_defaults(func=_cmd_can_check)
-    exp = can_sub.add_parser("export", help="a recording's CAN frames as .asc, .blf, .log or .csv, stamped on the drive's wall clock")
+    exp = can_sub.add_parser(
+        "export", help="a recording's CAN frames as .asc, .blf, .log or .csv, stamped on the drive's wall clock"
+    )
     exp.add_argument("recording", help="a recording folder (or a case run's --out)")
     exp.add_argument("out", help="the file to write; its suffix picks the format")
     exp.set_defaults(func=_cmd_can_export)
@@ -290,18 +350,35 @@ def _add_runtime(sub: argparse._SubParsersAction) -> None:
     """The programs on the car and the bench: the service, its keys, the simulated ECU."""
     run = sub.add_parser("run", help="the real-time controller service (what runs on the car PC)")
     run.add_argument("--config", help="TOML config (see systemd/vehicle-ctrl.toml); embedded defaults without it")
-    run.add_argument("--prepare", action="store_true",
-                     help="build what this config caches (the compiled monitor and policy step) and exit, without the bus: run once after an install")
-    run.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT, metavar="PORT",
-                     help=f"serve the drive live on a Foxglove WebSocket (the config's [foxglove] host, loopback by default; port {FOXGLOVE_PORT})")
+    run.add_argument(
+        "--prepare",
+        action="store_true",
+        help="build what this config caches (the compiled monitor and policy step) and exit, without the bus: run "
+        "once after an install",
+    )
+    run.add_argument(
+        "--foxglove",
+        type=int,
+        nargs="?",
+        const=FOXGLOVE_PORT,
+        metavar="PORT",
+        help=f"serve the drive live on a Foxglove WebSocket (the config's [foxglove] host, loopback by default; "
+        f"port {FOXGLOVE_PORT})",
+    )
     run.set_defaults(func=_cmd_run)
     keys = sub.add_parser("keys", help="make the CURVE key pairs of the twin link ([twin] curve_keys of both configs)")
     keys.add_argument("out", help="folder to write the keys into (created)")
     keys.set_defaults(func=_cmd_keys)
     ecu = sub.add_parser("ecu-sim", help="simulated vehicle ECU on a CAN bus (HIL)")
     ecu.add_argument("--config", help="TOML config (see systemd/ecu-sim.toml)")
-    ecu.add_argument("--fault", action="append", default=[], metavar="KIND:MESSAGE:START:END",
-                     help="inject a fault, e.g. drop:EGO_POSE:5:6, corrupt_checksum:EGO_MOTION:3:4, silence::8:9, freeze_counter:VEHICLE_STATUS:2:3, error_frames::1:2")
+    ecu.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND:MESSAGE:START:END",
+        help="inject a fault, e.g. drop:EGO_POSE:5:6, corrupt_checksum:EGO_MOTION:3:4, silence::8:9, "
+        "freeze_counter:VEHICLE_STATUS:2:3, error_frames::1:2",
+    )
     ecu.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until SIGTERM)")
     ecu.set_defaults(func=_cmd_ecu_sim)
 
@@ -317,8 +394,15 @@ def _add_drives(sub: argparse._SubParsersAction) -> None:
     crun.add_argument("--no-monitor", action="store_true", help="run without the GCBF monitor (limiters stay)")
     crun.add_argument("--out", help="folder for summary.json, birdseye.png and the recording")
     crun.add_argument("--json", action="store_true", help="print the summary as JSON")
-    crun.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT, metavar="PORT",
-                      help=f"serve the drive live on a Foxglove WebSocket on loopback (default port {FOXGLOVE_PORT}), paced at real time")
+    crun.add_argument(
+        "--foxglove",
+        type=int,
+        nargs="?",
+        const=FOXGLOVE_PORT,
+        metavar="PORT",
+        help=f"serve the drive live on a Foxglove WebSocket on loopback (default port {FOXGLOVE_PORT}), paced at "
+        f"real time",
+    )
     crun.set_defaults(func=_cmd_case_run)
     rep = sub.add_parser("replay", help="replay a recorded drive through the controller and compare decisions")
     rep.add_argument("recording", help="a recording folder, or a case run's --out folder")
@@ -331,8 +415,14 @@ def _add_drives(sub: argparse._SubParsersAction) -> None:
     mc.set_defaults(func=_cmd_mcap)
     demo = sub.add_parser("demo", help="the nine typical cases with the default policy and the monitor")
     demo.add_argument("--policy", help=f"policy file (default: {DEFAULT_POLICY})")
-    demo.add_argument("--out", default="out/demo", help="folder for the figures, summaries and table (default out/demo)")
-    demo.add_argument("--no-monitor", action="store_true", help="the same cases without the GCBF monitor (to see what the policy does alone)")
+    demo.add_argument(
+        "--out", default="out/demo", help="folder for the figures, summaries and table (default out/demo)"
+    )
+    demo.add_argument(
+        "--no-monitor",
+        action="store_true",
+        help="the same cases without the GCBF monitor (to see what the policy does alone)",
+    )
     demo.set_defaults(func=_cmd_demo)
 
 
@@ -344,57 +434,129 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--envs", type=int, default=2, help="environment worker processes")
     tr.add_argument("--steps-per-iter", type=int, default=1000)
-    tr.add_argument("--start-v", type=float, nargs=2, metavar=("LO", "HI"),
-                    help="ego start speed range m/s (default 2 8; 0 8 teaches starting from standstill)")
-    tr.add_argument("--non-yielding", type=float, default=0.0, metavar="SHARE",
-                    help="share of random traffic that ignores right of way at the junction (default 0; the typical cases have such vehicles)")
-    tr.add_argument("--conflicts", type=float, default=0.0, metavar="SHARE",
-                    help="share of episodes with one vehicle timed to cut across the ego's path without yielding, "
-                         "as in the typical cases (default 0)")
-    tr.add_argument("--slow-leaders", type=float, default=0.0, metavar="SHARE",
-                    help="share of episodes with a slow vehicle (2-4 m/s) just ahead in the ego's lane, as in three "
-                         "of the typical cases (default 0)")
-    tr.add_argument("--failure-penalty", type=float, default=0.0, metavar="P",
-                    help="subtract P from the reward of a step that ends in a collision, off the road or at a red light "
-                         "(default 0, the paper's reward: every step costs, so an early end, a crash too, costs less)")
-    tr.add_argument("--backup-check", action="store_true",
-                    help="also constrain the policy so that a straight-line braking stop from each predicted state stays clear, "
-                         "the runtime monitor's backup check (ours, not the paper's; model-based algorithms)")
-    tr.add_argument("--centre-line", action="store_true",
-                    help="also constrain the policy to keep to its side of the centre line outside the junction, "
-                         "as the runtime monitor does (ours, not the paper's; model-based algorithms)")
-    tr.add_argument("--feasibility-floor", action="store_true",
-                    help="count a sampled state's constraint violation only beyond the least that one of nine constant actions "
-                         "held over the m steps gets, so violation no action can avoid does not push every update (ours)")
-    tr.add_argument("--vehicle-barrier", choices=("distance", "braking"), default="distance",
-                    help="the h of the vehicle GCBF condition: distance, d_safe less the centre-pair distance (the paper's); "
-                         "braking, the deepest a straight-line braking stop from the state comes inside d_safe (ours; "
-                         "gcbf and ada-gcbf)")
-    tr.add_argument("--alpha", type=float, metavar="A",
-                    help="the GCBF-MBPO alpha (default 0.1; the paper's 0.3 binds too late on the distance barrier, "
-                         "docs/decisions/gcbf-update.md)")
-    tr.add_argument("--shield", action="store_true",
-                    help="sample behind the runtime guard: every action goes through the GCBF monitor and the limiter chain "
-                         "before the env applies it, and a monitor fallback ends the episode as a failure (ours, not the "
-                         "paper's; model-based algorithms)")
-    tr.add_argument("--intervention-penalty", type=float, default=0.0, metavar="P",
-                    help="with --shield: subtract P from the reward of each step whose action the monitor changed (default 0)")
-    tr.add_argument("--constraint-tolerance", type=float, metavar="D",
-                    help="d in each constraint c_k = mean [max_{i in k} J_i]^+ - d of the model-based algorithms: the mean "
-                         "predicted violation the step accepts (default 0, as the paper)")
-    tr.add_argument("--violation-share", type=float, metavar="K",
-                    help="model-based algorithms: a violated constraint must fall by the share K of what a recovery step "
-                         "would take off it, the rest of the step goes to the return (default 0.5; 1: to zero at once, "
-                         "the paper's, which leaves only recovery steps while part of a violation is out of reach)")
-    tr.add_argument("--init-policy", metavar="POLICY",
-                    help="start a fresh run from an exported policy (a models/ NAME, e.g. models/gcbf_mbpo): its mean network, "
-                         "with a new critic and exploration noise (ignored when --resume finds a checkpoint)")
-    tr.add_argument("--critic-warmup", type=int, default=0, metavar="N",
-                    help="fit the critic alone for the first N iterations, the policy held (model-based algorithms; "
-                         "use with --init-policy, whose critic starts afresh)")
-    tr.add_argument("--snapshot-every", type=int, default=0, metavar="N",
-                    help="keep the policy every N interactions in OUT/snapshots/ckpt_N.pt, to choose among on the "
-                         "validation suite (default 0: none)")
+    tr.add_argument(
+        "--start-v",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="ego start speed range m/s (default 2 8; 0 8 teaches starting from standstill)",
+    )
+    tr.add_argument(
+        "--non-yielding",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="share of random traffic that ignores right of way at the junction (default 0; the typical cases have "
+        "such vehicles)",
+    )
+    tr.add_argument(
+        "--conflicts",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="share of episodes with one vehicle timed to cut across the ego's path without yielding, "
+        "as in the typical cases (default 0)",
+    )
+    tr.add_argument(
+        "--slow-leaders",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="share of episodes with a slow vehicle (2-4 m/s) just ahead in the ego's lane, as in three "
+        "of the typical cases (default 0)",
+    )
+    tr.add_argument(
+        "--failure-penalty",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="subtract P from the reward of a step that ends in a collision, off the road or at a red light "
+        "(default 0, the paper's reward: every step costs, so an early end, a crash too, costs less)",
+    )
+    tr.add_argument(
+        "--backup-check",
+        action="store_true",
+        help="also constrain the policy so that a straight-line braking stop from each predicted state stays clear, "
+        "the runtime monitor's backup check (ours, not the paper's; model-based algorithms)",
+    )
+    tr.add_argument(
+        "--centre-line",
+        action="store_true",
+        help="also constrain the policy to keep to its side of the centre line outside the junction, "
+        "as the runtime monitor does (ours, not the paper's; model-based algorithms)",
+    )
+    tr.add_argument(
+        "--feasibility-floor",
+        action="store_true",
+        help="count a sampled state's constraint violation only beyond the least that one of nine constant actions "
+        "held over the m steps gets, so violation no action can avoid does not push every update (ours)",
+    )
+    tr.add_argument(
+        "--vehicle-barrier",
+        choices=("distance", "braking"),
+        default="distance",
+        help="the h of the vehicle GCBF condition: distance, d_safe less the centre-pair distance (the paper's); "
+        "braking, the deepest a straight-line braking stop from the state comes inside d_safe (ours; "
+        "gcbf and ada-gcbf)",
+    )
+    tr.add_argument(
+        "--alpha",
+        type=float,
+        metavar="A",
+        help="the GCBF-MBPO alpha (default 0.1; the paper's 0.3 binds too late on the distance barrier, "
+        "docs/decisions/gcbf-update.md)",
+    )
+    tr.add_argument(
+        "--shield",
+        action="store_true",
+        help="sample behind the runtime guard: every action goes through the GCBF monitor and the limiter chain "
+        "before the env applies it, and a monitor fallback ends the episode as a failure (ours, not the "
+        "paper's; model-based algorithms)",
+    )
+    tr.add_argument(
+        "--intervention-penalty",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="with --shield: subtract P from the reward of each step whose action the monitor changed (default 0)",
+    )
+    tr.add_argument(
+        "--constraint-tolerance",
+        type=float,
+        metavar="D",
+        help="d in each constraint c_k = mean [max_{i in k} J_i]^+ - d of the model-based algorithms: the mean "
+        "predicted violation the step accepts (default 0, as the paper)",
+    )
+    tr.add_argument(
+        "--violation-share",
+        type=float,
+        metavar="K",
+        help="model-based algorithms: a violated constraint must fall by the share K of what a recovery step "
+        "would take off it, the rest of the step goes to the return (default 0.5; 1: to zero at once, "
+        "the paper's, which leaves only recovery steps while part of a violation is out of reach)",
+    )
+    tr.add_argument(
+        "--init-policy",
+        metavar="POLICY",
+        help="start a fresh run from an exported policy (a models/ NAME, e.g. models/gcbf_mbpo): its mean network, "
+        "with a new critic and exploration noise (ignored when --resume finds a checkpoint)",
+    )
+    tr.add_argument(
+        "--critic-warmup",
+        type=int,
+        default=0,
+        metavar="N",
+        help="fit the critic alone for the first N iterations, the policy held (model-based algorithms; "
+        "use with --init-policy, whose critic starts afresh)",
+    )
+    tr.add_argument(
+        "--snapshot-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="keep the policy every N interactions in OUT/snapshots/ckpt_N.pt, to choose among on the "
+        "validation suite (default 0: none)",
+    )
     tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     tr.set_defaults(func=_cmd_train)
@@ -406,30 +568,59 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("policy", metavar="POLICY_OR_CHECKPOINT")
     ev.add_argument("--episodes", type=int, default=18)
     ev.add_argument("--seed", type=int, default=1000)
-    ev.add_argument("--conflicts", type=float, default=0.0, metavar="SHARE",
-                    help="evaluate with that share of episodes holding a vehicle that cuts across (see train --conflicts)")
-    ev.add_argument("--slow-leaders", type=float, default=0.0, metavar="SHARE",
-                    help="evaluate with that share of episodes holding a slow vehicle ahead (see train --slow-leaders)")
-    ev.add_argument("--shield", action="store_true", help="drive behind the runtime GCBF monitor and limiter chain (see train --shield)")
-    ev.add_argument("--suite", choices=("validation", "test"),
-                    help="drive the fixed suite instead (random traffic, conflicts, slow leaders, stopped queues): "
-                         "validation to choose, test to measure")
+    ev.add_argument(
+        "--conflicts",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="evaluate with that share of episodes holding a vehicle that cuts across (see train --conflicts)",
+    )
+    ev.add_argument(
+        "--slow-leaders",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="evaluate with that share of episodes holding a slow vehicle ahead (see train --slow-leaders)",
+    )
+    ev.add_argument(
+        "--shield",
+        action="store_true",
+        help="drive behind the runtime GCBF monitor and limiter chain (see train --shield)",
+    )
+    ev.add_argument(
+        "--suite",
+        choices=("validation", "test"),
+        help="drive the fixed suite instead (random traffic, conflicts, slow leaders, stopped queues): "
+        "validation to choose, test to measure",
+    )
     ev.add_argument("--monitor", action="store_true", help="with --suite: behind the runtime monitor and limiter chain")
     ev.add_argument("--out", metavar="FILE", help="also write the JSON there")
     ev.set_defaults(func=_cmd_evaluate)
     se = sub.add_parser("select", help="choose a run's snapshot on the validation suite (writes RUN/selection.json)")
     se.add_argument("run", help="a run folder with snapshots/ (train --snapshot-every)")
     se.add_argument("--jobs", type=int, default=2, help="evaluation processes (default 2)")
-    se.add_argument("--every", type=int, default=1, metavar="K", help="evaluate every K-th snapshot, and always the last (default 1)")
+    se.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        metavar="K",
+        help="evaluate every K-th snapshot, and always the last (default 1)",
+    )
     se.set_defaults(func=_cmd_select)
     ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
     ex.add_argument("checkpoint")
     ex.add_argument("--out", required=True, help="models/NAME (writes NAME.pt and NAME.json)")
     ex.add_argument("--evaluate", type=int, default=0, metavar="EPISODES", help="also evaluate and store the metrics")
-    ex.add_argument("--suite-results", nargs="+", metavar="FILE",
-                    help="JSON files from evaluate --suite ... --out FILE, stored in the metadata (their failure lists left out)")
+    ex.add_argument(
+        "--suite-results",
+        nargs="+",
+        metavar="FILE",
+        help="JSON files from evaluate --suite ... --out FILE, stored in the metadata (their failure lists left out)",
+    )
     ex.set_defaults(func=_cmd_export)
-    cmp_ = sub.add_parser("compare", help="the paper's comparison: all four algorithms, same budget and seeds, report and plots")
+    cmp_ = sub.add_parser(
+        "compare", help="the paper's comparison: all four algorithms, same budget and seeds, report and plots"
+    )
     cmp_.add_argument("--steps", type=int, default=100_000)
     cmp_.add_argument("--seeds", type=int, nargs="+", default=[0])
     cmp_.add_argument("--out", default="runs/compare")

@@ -20,6 +20,7 @@ Every loaded package is checked against the uncompiled module on a
 reference input before it is used; a package that fails to load or to
 agree is rebuilt.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -80,8 +81,13 @@ def _cpu_signature() -> str:
     return f"{platform.machine()} {torch.backends.cpu.get_cpu_capability()} {flags}"
 
 
-def load_or_build(name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...], key: str,
-                  on_build: Callable[[], None] | None = None) -> Callable[..., list[torch.Tensor]]:
+def load_or_build(
+    name: str,
+    module: torch.nn.Module,
+    example: tuple[torch.Tensor, ...],
+    key: str,
+    on_build: Callable[[], None] | None = None,
+) -> Callable[..., list[torch.Tensor]]:
     """The AOTInductor runner for `module` at the example's shapes, from the cache or freshly built.
 
     `name` ("monitor", "policy_step") names the package and its cache folder.
@@ -102,7 +108,9 @@ def load_or_build(name: str, module: torch.nn.Module, example: tuple[torch.Tenso
     return _load_checked(module, example, path)
 
 
-def _load_checked(module: torch.nn.Module, example: tuple[torch.Tensor, ...], path: Path) -> Callable[..., list[torch.Tensor]]:
+def _load_checked(
+    module: torch.nn.Module, example: tuple[torch.Tensor, ...], path: Path
+) -> Callable[..., list[torch.Tensor]]:
     try:
         loader = torch._inductor.aoti_load_package(str(path), run_single_threaded=True).loader
     except Exception as exc:  # a truncated or foreign file: say which
@@ -137,8 +145,14 @@ def _check_agrees(module: torch.nn.Module, runner, example: tuple[torch.Tensor, 
         got = runner(*example)
     want = (want,) if isinstance(want, torch.Tensor) else tuple(want)  # the runner always returns a list
     agree = len(want) == len(got) and all(
-        w.shape == g.shape and w.dtype == g.dtype
-        and (torch.allclose(w, g, rtol=_TOLERANCE[w.dtype], atol=_TOLERANCE[w.dtype]) if w.is_floating_point() else torch.equal(w, g))
-        for w, g in zip(want, got))
+        w.shape == g.shape
+        and w.dtype == g.dtype
+        and (
+            torch.allclose(w, g, rtol=_TOLERANCE[w.dtype], atol=_TOLERANCE[w.dtype])
+            if w.is_floating_point()
+            else torch.equal(w, g)
+        )
+        for w, g in zip(want, got)
+    )
     if not agree:
         raise CompiledGraphError(f"compiled package {path} disagrees with the uncompiled module")

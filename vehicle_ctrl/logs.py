@@ -3,6 +3,7 @@
 The loop only puts records on a queue (logging.handlers.QueueHandler); a
 listener thread formats and writes them.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,7 +15,12 @@ import sys
 
 class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
-        body = {"ts": round(record.created, 6), "level": record.levelname, "logger": record.name, "msg": record.getMessage()}
+        body = {
+            "ts": round(record.created, 6),
+            "level": record.levelname,
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
         body.update(getattr(record, "fields", {}))
         if record.exc_info:
             body["exc"] = self.formatException(record.exc_info)
@@ -36,5 +42,3 @@ def setup(level: int = logging.INFO, stream=None) -> logging.handlers.QueueListe
 
 def event(logger: logging.Logger, msg: str, level: int = logging.INFO, **fields) -> None:
     logger.log(level, msg, extra={"fields": fields})
-
-

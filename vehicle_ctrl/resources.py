@@ -3,6 +3,7 @@
 A wheel carries them as vehicle_ctrl/data/ (setup.py copies them there at build time);
 an editable install or a plain checkout reads the top-level folders themselves.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,5 @@
 """Stop signals as a flag the main loop polls, so shutdown runs its own clean-up path (inactive frames first)."""
+
 from __future__ import annotations
 
 import signal

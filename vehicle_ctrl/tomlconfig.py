@@ -4,6 +4,7 @@ Unknown keys, wrong types and failed checks are errors that name the file and
 the dotted key, so a bad config stops start-up with a message that says what
 is wrong and where. Dataclass defaults are the embedded defaults.
 """
+
 from __future__ import annotations
 
 import dataclasses

@@ -5,6 +5,7 @@ checksums and refuses out-of-range values, so this layer clamps to the DBC
 ranges first (opendbc's packer does the same split), fills `COUNTER`, then
 writes `CHECKSUM` = CRC-8/SAE-J1850 over every payload byte except its own.
 """
+
 from __future__ import annotations
 
 import math

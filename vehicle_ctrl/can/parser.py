@@ -12,6 +12,7 @@ the same id is counted without throwing the real stream out of step. A bad
 frame never updates values. Time is always passed in, never read from a
 clock here, so replay is deterministic.
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -47,7 +48,11 @@ class MessageState:
     def accept(self, t: float, values: dict[str, float]) -> str | None:
         """Take a frame whose checksum held; returns an error kind or None."""
         counter = int(values[COUNTER])
-        in_step = self.last_counter is None or self._follows(self.last_counter, counter) or self._follows(self.unconfirmed_counter, counter)
+        in_step = (
+            self.last_counter is None
+            or self._follows(self.last_counter, counter)
+            or self._follows(self.unconfirmed_counter, counter)
+        )
         if not in_step:
             self.unconfirmed_counter = counter
             self.reject()
@@ -99,8 +104,15 @@ class CanParser:
         self.errors: Counter[str] = Counter()
         self.health = BusHealth()
 
-    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
-               is_fd: bool = False) -> None:
+    def update(
+        self,
+        t: float,
+        frame_id: int,
+        data: bytes,
+        is_error_frame: bool = False,
+        is_extended_id: bool = False,
+        is_fd: bool = False,
+    ) -> None:
         """Feed one received frame; never raises on bad input, counts it instead.
 
         The matrix holds standard-id classic frames only: a 29-bit or CAN-FD frame
@@ -186,8 +198,15 @@ class EgoStateReader:
         """The ids of the ego messages."""
         return frozenset(self.parser.states)
 
-    def update(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
-               is_fd: bool = False) -> None:
+    def update(
+        self,
+        t: float,
+        frame_id: int,
+        data: bytes,
+        is_error_frame: bool = False,
+        is_extended_id: bool = False,
+        is_fd: bool = False,
+    ) -> None:
         self.parser.update(t, frame_id, data, is_error_frame, is_extended_id, is_fd)
 
     def ego_state(self, now: float) -> EgoState:

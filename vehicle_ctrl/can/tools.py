@@ -1,4 +1,5 @@
 """Test-engineer tools: encode one frame in candump form, check a CAN log against the matrix."""
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -82,18 +83,32 @@ def check_log(codec: CanCodec, path: str | Path) -> dict:
             if not lo <= value <= hi:
                 rep.out_of_range += 1
     messages = {name: rep.summary(codec.spec(name).cycle_time_s) for name, rep in sorted(reports.items())}
-    errors = sum(r["counter_errors"] + r["checksum_errors"] + r["length_errors"] + r["out_of_range"] for r in messages.values())
+    errors = sum(
+        r["counter_errors"] + r["checksum_errors"] + r["length_errors"] + r["out_of_range"] for r in messages.values()
+    )
     errors += sum(unknown.values())
-    return {"file": str(path), "messages": messages, "unknown_ids": dict(unknown), "error_frames": error_frames, "errors": errors, "ok": errors == 0}
+    return {
+        "file": str(path),
+        "messages": messages,
+        "unknown_ids": dict(unknown),
+        "error_frames": error_frames,
+        "errors": errors,
+        "ok": errors == 0,
+    }
 
 
 def format_report(report: dict) -> str:
-    lines = [f"{report['file']}: {'OK' if report['ok'] else 'ERRORS'} ({report['errors']} errors, {report['error_frames']} error frames)"]
+    lines = [
+        f"{report['file']}: {'OK' if report['ok'] else 'ERRORS'} ({report['errors']} errors, "
+        f"{report['error_frames']} error frames)"
+    ]
     lines.append(f"{'message':<20}{'frames':>8}{'mean ms':>10}{'max ms':>10}{'counter':>9}{'checksum':>10}{'range':>7}")
     for name, r in report["messages"].items():
         mean = f"{r['cycle_mean_ms']:.2f}" if r["cycle_mean_ms"] is not None else "-"
         mx = f"{r['cycle_max_ms']:.2f}" if r["cycle_max_ms"] is not None else "-"
-        lines.append(f"{name:<20}{r['frames']:>8}{mean:>10}{mx:>10}{r['counter_errors']:>9}{r['checksum_errors']:>10}{r['out_of_range']:>7}")
+        lines.append(
+            f"{name:<20}{r['frames']:>8}{mean:>10}{mx:>10}{r['counter_errors']:>9}{r['checksum_errors']:>10}{r['out_of_range']:>7}"
+        )
     for fid, n in report["unknown_ids"].items():
         lines.append(f"unknown id {fid}: {n} frames")
     return "\n".join(lines)

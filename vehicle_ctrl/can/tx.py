@@ -5,6 +5,7 @@ and re-checks them against bounds slightly looser than the limiter chain's,
 so it never trips on a correct command but stops anything the layers before
 it got wrong. Only whitelisted ids are ever sent.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,7 +62,9 @@ class Packer:
 class TxGuard:
     """Checks every frame before it leaves; knows the car's speed from its own reading of the bus (panda style)."""
 
-    def __init__(self, codec: CanCodec, bounds: TxBounds = TxBounds(), whitelist: tuple[str, ...] = TX_WHITELIST) -> None:
+    def __init__(
+        self, codec: CanCodec, bounds: TxBounds = TxBounds(), whitelist: tuple[str, ...] = TX_WHITELIST
+    ) -> None:
         self.codec = codec
         self.bounds = bounds
         self.allowed_ids = {codec.spec(n).frame_id for n in whitelist}
@@ -99,7 +102,10 @@ class TxGuard:
         if enable and self.speed is not None:
             lateral = self.speed**2 * math.tan(abs(steer)) / b.wheelbase
             if lateral > b.max_lat_accel:
-                raise TxRefused(f"steer {steer:.4f} rad at {self.speed:.2f} m/s: {lateral:.2f} m/s^2 lateral, over {b.max_lat_accel}")
+                raise TxRefused(
+                    f"steer {steer:.4f} rad at {self.speed:.2f} m/s: {lateral:.2f} m/s^2 lateral, over "
+                    f"{b.max_lat_accel}"
+                )
 
 
 class GuardedSender:

@@ -3,6 +3,7 @@
 Everything that builds or reads a controller frame goes through these, so a
 renamed signal is one edit here and a wrong name fails in the tests.
 """
+
 from __future__ import annotations
 
 CONTROL_CMD = "CONTROL_CMD"
@@ -32,7 +33,14 @@ def command_values(values: dict[str, float]) -> tuple[float, float, bool]:
     return values["STEER_ANGLE_CMD"], values["ACCEL_CMD"], bool(values["ENABLE"])
 
 
-def controller_status(state: int, monitor_active: bool, verdict_code: int, fault_code: int, loop_lag_ms: float) -> Frame:
+def controller_status(
+    state: int, monitor_active: bool, verdict_code: int, fault_code: int, loop_lag_ms: float
+) -> Frame:
     """The 10 Hz status and heartbeat; the loop's lag is clamped to the signal's range (0-25.5 ms)."""
-    return CONTROLLER_STATUS, {"CTRL_STATE": state, "MONITOR_ACTIVE": int(monitor_active), "MONITOR_VERDICT": verdict_code,
-                               "FAULT_CODE": fault_code, "LOOP_LAG": min(max(loop_lag_ms, 0.0), 25.5)}
+    return CONTROLLER_STATUS, {
+        "CTRL_STATE": state,
+        "MONITOR_ACTIVE": int(monitor_active),
+        "MONITOR_VERDICT": verdict_code,
+        "FAULT_CODE": fault_code,
+        "LOOP_LAG": min(max(loop_lag_ms, 0.0), 25.5),
+    }

@@ -1,4 +1,5 @@
 """Policy action scaling: a in [-1, 1]^2 to (front wheel angle, acceleration); the steering envelope."""
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -61,7 +62,9 @@ class SteerEnvelope:
     def limit(self, v_x: torch.Tensor) -> torch.Tensor:
         """The largest |front wheel angle| at speed v_x (rad)."""
         v = v_x.abs()
-        lateral = torch.atan(_interp(v, self.speed_points, self.max_lat_accel) * self.wheelbase / (v * v).clamp(min=1e-6))
+        lateral = torch.atan(
+            _interp(v, self.speed_points, self.max_lat_accel) * self.wheelbase / (v * v).clamp(min=1e-6)
+        )
         return torch.minimum(_interp(v, self.speed_points, self.max_steer), lateral)
 
     def apply(self, u: torch.Tensor, v_x: torch.Tensor) -> torch.Tensor:

@@ -5,6 +5,7 @@ training constraint that asks the same of the policy (`--backup-check`), so
 that what the policy learns to keep possible is what the monitor demands.
 Batched over any leading dimensions.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -33,9 +34,11 @@ def braking_times(taus: torch.Tensor, delay: float) -> tuple[torch.Tensor, torch
     return taus.clamp(max=delay)[None, :], (taus - delay).clamp(min=0.0)[None, :]
 
 
-def braking_poses(s_m: torch.Tensor, delay_time: torch.Tensor, braking_time: torch.Tensor,
-                  decel: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Poses (x, y, phi), each [B, T], of ego states s_m [B, 6] braking at `decel` in a straight line, up to the stop."""
+def braking_poses(
+    s_m: torch.Tensor, delay_time: torch.Tensor, braking_time: torch.Tensor, decel: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Poses (x, y, phi), each [B, T], of ego states s_m [B, 6] braking at `decel` in a straight line, up to the
+    stop."""
     v0 = s_m[:, 0:1].clamp(min=0.0)
     tt = torch.minimum(braking_time, v0 / decel)
     travel = v0 * delay_time + v0 * tt - 0.5 * decel * tt * tt

@@ -17,6 +17,7 @@ Distances used (centre to centre):
 - `D_COLLISION` 2.0 m: two circles of the vehicle's half width overlap,
   the episode ends as a collision.
 """
+
 from __future__ import annotations
 
 import torch
@@ -81,7 +82,9 @@ def road_constraints(ego: torch.Tensor, margin: float = ROAD_MARGIN) -> torch.Te
     return road_constraints_xy(ego[..., 3], ego[..., 4], ego[..., 5], margin)
 
 
-def road_constraints_xy(x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor, margin: float = ROAD_MARGIN) -> torch.Tensor:
+def road_constraints_xy(
+    x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor, margin: float = ROAD_MARGIN
+) -> torch.Tensor:
     """`road_constraints` for an ego given by its pose alone (the monitor's braking tail)."""
     c = circle_centres(x, y, phi)
     return margin - road_edge_distance(c[..., 0], c[..., 1])

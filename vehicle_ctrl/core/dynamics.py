@@ -10,6 +10,7 @@ State [..., 6] = (v_x, v_y, r, x, y, phi); action [..., 2] = (front wheel
 angle rad, longitudinal acceleration m/s^2). Pure torch, batched,
 differentiable, works in float32 and float64.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -45,7 +46,9 @@ REAL_CAR_PARAMS = VehicleParams(c_f=-155495.0, c_r=-155495.0, a=1.19, b=1.46, ma
 PARAMETER_SETS = {"sim": SIM_PARAMS, "real": REAL_CAR_PARAMS}
 
 
-def step(state: torch.Tensor, action: torch.Tensor, params: VehicleParams | None = None, dt: float = 0.1) -> torch.Tensor:
+def step(
+    state: torch.Tensor, action: torch.Tensor, params: VehicleParams | None = None, dt: float = 0.1
+) -> torch.Tensor:
     """One step of length dt; returns the next state with v_x kept in [0, V_MAX]."""
     p = SIM_PARAMS if params is None else params
     v_x, v_y, r, x, y, phi = state.unbind(-1)
@@ -67,7 +70,9 @@ def step(state: torch.Tensor, action: torch.Tensor, params: VehicleParams | None
     return torch.stack([v_x_next, v_y_next, r_next, x_next, y_next, phi_next], dim=-1)
 
 
-def rollout(state: torch.Tensor, actions: torch.Tensor, params: VehicleParams | None = None, dt: float = 0.1) -> torch.Tensor:
+def rollout(
+    state: torch.Tensor, actions: torch.Tensor, params: VehicleParams | None = None, dt: float = 0.1
+) -> torch.Tensor:
     """States after each action of `actions` [..., T, 2]; returns [..., T, 6] (s_1 .. s_T)."""
     states = []
     s = state

@@ -4,6 +4,7 @@ Origin at the junction centre, x east, y north, metres; headings from +x,
 counter-clockwise, radians. Two-way six-lane roads, right-hand traffic.
 Every function is pure torch and batched over leading dimensions.
 """
+
 from __future__ import annotations
 
 import math

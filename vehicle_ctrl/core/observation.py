@@ -7,6 +7,7 @@ follow the authors' environment with headings in radians. The layout, its
 version and its digest travel in the policy metadata so the runtime can
 refuse a policy trained on another layout.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -82,7 +83,8 @@ def speed_error(v_x: torch.Tensor) -> torch.Tensor:
 
 
 class Observer(torch.nn.Module):
-    """Ego state [6], path index (0-d long tensor), vehicles [8, 4] -> (observation [41], [lateral error, heading error, arc length]).
+    """Ego state [6], path index (0-d long tensor), vehicles [8, 4] -> (observation [41], [lateral error, heading error,
+    arc length]).
 
     What the controller and the training env both compute every step, as one
     module so it can be traced into one graph (`traced_observer`).
@@ -92,7 +94,9 @@ class Observer(torch.nn.Module):
         super().__init__()
         self.tracker = PathTracker(torch.float64)
 
-    def forward(self, state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         lat, head, s = self.tracker.track(state[3], state[4], state[5], path)
         obs = build_observation(state, torch.stack([lat, head, speed_error(state[0])]), vehicles)
         return obs, torch.stack([lat, head, s])
@@ -190,7 +194,9 @@ def all_vehicles(traffic: TrafficArrays) -> tuple[np.ndarray, np.ndarray]:
     """
     if not len(traffic):
         return np.zeros((0, 4)), np.zeros((0, 2))
-    return np.stack([traffic.x, traffic.y, traffic.v, traffic.phi], axis=-1), ROUTE_TABLE[traffic.approach, traffic.movement]
+    return np.stack([traffic.x, traffic.y, traffic.v, traffic.phi], axis=-1), ROUTE_TABLE[
+        traffic.approach, traffic.movement
+    ]
 
 
 def select_relevant(ego_x: float, ego_y: float, ego_movement: str, traffic: TrafficArrays):

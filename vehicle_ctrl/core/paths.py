@@ -5,6 +5,7 @@ straight; one per exit lane of each movement (9 in all). Paths are sampled
 every `SPACING` metres; the tracking query projects onto the tangent at the
 nearest sample, which is exact to second order in the spacing.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -124,7 +125,9 @@ class PathTracker:
 
     def track(self, x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor, path: torch.Tensor | int):
         """Lateral error (m, positive left of the path), heading error (rad), arc length s (m)."""
-        path = (path if isinstance(path, torch.Tensor) else torch.tensor(path)).long().expand(x.shape)  # a traced input stays an input
+        path = (
+            (path if isinstance(path, torch.Tensor) else torch.tensor(path)).long().expand(x.shape)
+        )  # a traced input stays an input
         pts = self.points[path]  # [..., N, 2]
         dx = x.unsqueeze(-1) - pts[..., 0]
         dy = y.unsqueeze(-1) - pts[..., 1]

@@ -7,6 +7,7 @@ a left turn from the innermost lane is a quarter circle of 26.875 m, a right
 turn from the outer lane one of 15.625 m. The heading stops turning at the
 exit heading, so a prediction never spins a vehicle past its exit.
 """
+
 from __future__ import annotations
 
 import torch
@@ -36,7 +37,9 @@ def predict_step(vehicles: torch.Tensor, route: torch.Tensor, dt: float = 0.1) -
     remaining = wrap_angle(phi_exit - phi)
     turn = v * kappa * dt
     # Never turn past the exit heading (remaining has the sign of the turn while turning).
-    turn = torch.where(kappa >= 0, torch.minimum(turn, remaining.clamp(min=0.0)), torch.maximum(turn, remaining.clamp(max=0.0)))
+    turn = torch.where(
+        kappa >= 0, torch.minimum(turn, remaining.clamp(min=0.0)), torch.maximum(turn, remaining.clamp(max=0.0))
+    )
     phi_next = torch.where(inside, phi + turn, phi)
     return torch.stack([x + v * torch.cos(phi) * dt, y + v * torch.sin(phi) * dt, v, phi_next], dim=-1)
 
@@ -75,4 +78,6 @@ def predict_closed_form(vehicles: torch.Tensor, route: torch.Tensor, taus: torch
     ax = torch.where(inside, x + (torch.sin(heading) - torch.sin(phi)) / k, x)
     ay = torch.where(inside, y - (torch.cos(heading) - torch.cos(phi)) / k, y)
     rest = v * (tau - t_arc)
-    return torch.stack([ax + rest * torch.cos(heading), ay + rest * torch.sin(heading), v.expand_as(ax), heading], dim=-1)
+    return torch.stack(
+        [ax + rest * torch.cos(heading), ay + rest * torch.sin(heading), v.expand_as(ax), heading], dim=-1
+    )

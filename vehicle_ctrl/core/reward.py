@@ -1,4 +1,5 @@
 """The paper's tracking cost and the reward the environment returns (Sec. IV)."""
+
 from __future__ import annotations
 
 import torch

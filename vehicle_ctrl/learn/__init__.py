@@ -3,6 +3,7 @@
 Importing this package registers `vehicle_ctrl/Intersection-v0`. Nothing here
 is imported by the runtime on the car.
 """
+
 import gymnasium as gym
 
 ENV_ID = "vehicle_ctrl/Intersection-v0"

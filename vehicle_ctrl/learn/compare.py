@@ -3,6 +3,7 @@
 Writes runs to OUT/<algo>/seed<k>/ and the report (markdown) with PNG plots
 of violation and return against environment interactions.
 """
+
 from __future__ import annotations
 
 import json
@@ -74,32 +75,47 @@ def _steps_to(x: np.ndarray, y: np.ndarray, threshold: float) -> float | None:
 
 
 def write_report(out: Path, report: Path, steps: int, seeds: list[int]) -> None:
-    runs = {a: [out / a / f"seed{s}" for s in seeds if (out / a / f"seed{s}" / "metrics.jsonl").exists()] for a in ALGORITHMS}
+    runs = {
+        a: [out / a / f"seed{s}" for s in seeds if (out / a / f"seed{s}" / "metrics.jsonl").exists()]
+        for a in ALGORITHMS
+    }
     runs = {a: p for a, p in runs.items() if p}
     figdir = report.parent / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
     viol, ret = _curves(runs, "ep_violation"), _curves(runs, "ep_return")
-    _plot(viol, "avg episode violation (sum of [2.5^2 - d^2]^+)", figdir / "training_violation.png", "Constraint violation during training")
+    _plot(
+        viol,
+        "avg episode violation (sum of [2.5^2 - d^2]^+)",
+        figdir / "training_violation.png",
+        "Constraint violation during training",
+    )
     _plot(ret, "avg episode return", figdir / "training_return.png", "Episode return during training")
-    final = {a: json.loads((out / a / "evaluation.json").read_text()) for a in runs if (out / a / "evaluation.json").exists()}
+    final = {
+        a: json.loads((out / a / "evaluation.json").read_text()) for a in runs if (out / a / "evaluation.json").exists()
+    }
     wall = {a: sum(_metrics(p)[-1]["wall_s"] for p in paths) for a, paths in runs.items()}
     lines = [
         "# Training comparison: GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO",
         "",
         f"Regenerate: `vehicle-ctrl compare --steps {steps} --seeds {' '.join(map(str, seeds))}` "
-        f"(report only, from existing runs: add `--report-only`). Machine: {platform.platform()}, {__import__('os').cpu_count()} CPUs, "
+        f"(report only, from existing runs: add `--report-only`). Machine: {platform.platform()}, "
+        f"{__import__('os').cpu_count()} CPUs, "
         f"date {time.strftime('%Y-%m-%d')}.",
         "",
         f"Budget: **{steps:,} environment interactions per run** (the paper uses 2,000,000), seeds {seeds}, "
-        "2 environment worker processes, 1,000 interactions per policy update. The budget is what fits this 2-core machine next to "
-        "the rest of the work; the numbers below are an early-training comparison, not a reproduction of the paper's converged table.",
+        "2 environment worker processes, 1,000 interactions per policy update. The budget is what fits this 2-core "
+        "machine next to "
+        "the rest of the work; the numbers below are an early-training comparison, not a reproduction of the "
+        "paper's converged table.",
         "",
         "## Table (the paper's Table II columns)",
         "",
-        f"Training columns: mean over the last 20 % of iterations and over seeds. Evaluation columns: the final deterministic policy "
+        f"Training columns: mean over the last 20 % of iterations and over seeds. Evaluation columns: the final "
+        f"deterministic policy "
         f"of seed {seeds[0]}, 18 episodes (two per route, random traffic, seed 1000).",
         "",
-        "| algorithm | avg episode violation (training) | avg episode return (training) | violation during all training | eval violation | eval return | eval collision rate | eval success rate | wall time |",
+        "| algorithm | avg episode violation (training) | avg episode return (training) | violation during all "
+        "training | eval violation | eval return | eval collision rate | eval success rate | wall time |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for algo in ORDER:
@@ -109,9 +125,12 @@ def write_report(out: Path, report: Path, steps: int, seeds: list[int]) -> None:
         _, yr = ret[algo]
         tail = max(1, len(x) // 5)
         ev = final.get(algo, {})
-        lines.append(f"| {ALGORITHM_NAMES[algo]} | {yv[:, -tail:].mean():.3f} | {yr[:, -tail:].mean():.3f} | {yv.mean():.3f} | "
-                     f"{ev.get('ep_violation', float('nan')):.3f} | {ev.get('ep_return', float('nan')):.3f} | "
-                     f"{ev.get('collision_rate', float('nan')):.2f} | {ev.get('success_rate', float('nan')):.2f} | {wall[algo] / 60:.1f} min |")
+        lines.append(
+            f"| {ALGORITHM_NAMES[algo]} | {yv[:, -tail:].mean():.3f} | {yr[:, -tail:].mean():.3f} | {yv.mean():.3f} | "
+            f"{ev.get('ep_violation', float('nan')):.3f} | {ev.get('ep_return', float('nan')):.3f} | "
+            f"{ev.get('collision_rate', float('nan')):.2f} | {ev.get('success_rate', float('nan')):.2f} | "
+            f"{wall[algo] / 60:.1f} min |"
+        )
     lines += ["", "## Violation during training, relative to the baselines", ""]
     for algo in ("gcbf", "ada-gcbf"):
         if algo not in viol:
@@ -121,23 +140,48 @@ def write_report(out: Path, report: Path, steps: int, seeds: list[int]) -> None:
                 a, b = viol[algo][1].mean(), viol[base][1].mean()
                 change = 100 * (1 - a / b) if b > 0 else 0.0
                 word = "lower" if change >= 0 else "higher"
-                lines.append(f"- {ALGORITHM_NAMES[algo]} vs {ALGORITHM_NAMES[base]}: {abs(change):.1f} % {word} mean episode violation over training")
+                lines.append(
+                    f"- {ALGORITHM_NAMES[algo]} vs {ALGORITHM_NAMES[base]}: {abs(change):.1f} % {word} mean "
+                    f"episode violation over training"
+                )
     thresholds = _thresholds(ret)
-    lines += ["", "## Sample efficiency: interactions to reach return thresholds", "",
-              "Thresholds: the paper's -20/-10/-5 are on its reward scale; ours (-0.01 x tracking cost per step, 200-step episodes) "
-              "start near the thresholds below, so we take three levels spread over the return range the runs actually cover "
-              f"(the 25th, 50th and 75th percentile of all returns seen): {', '.join(f'{t:.2f}' for t in thresholds)}. "
-              "Caveat: an episode that ends early in a collision collects less negative return, so return alone rewards short "
-              "episodes; read it together with the violation columns.", "",
-              "| algorithm | " + " | ".join(f"return >= {t:.2f}" for t in thresholds) + " |", "|---|" + "---|" * len(thresholds)]
+    lines += [
+        "",
+        "## Sample efficiency: interactions to reach return thresholds",
+        "",
+        "Thresholds: the paper's -20/-10/-5 are on its reward scale; ours (-0.01 x tracking cost per step, "
+        "200-step episodes) "
+        "start near the thresholds below, so we take three levels spread over the return range the runs actually cover "
+        f"(the 25th, 50th and 75th percentile of all returns seen): {', '.join(f'{t:.2f}' for t in thresholds)}. "
+        "Caveat: an episode that ends early in a collision collects less negative return, so return alone rewards "
+        "short "
+        "episodes; read it together with the violation columns.",
+        "",
+        "| algorithm | " + " | ".join(f"return >= {t:.2f}" for t in thresholds) + " |",
+        "|---|" + "---|" * len(thresholds),
+    ]
     for algo in ORDER:
         if algo in ret:
             x, y = ret[algo]
             cells = [_steps_to(x, y.mean(0), t) for t in thresholds]
-            lines.append(f"| {ALGORITHM_NAMES[algo]} | " + " | ".join(f"{c:,.0f}" if c is not None else "not reached" for c in cells) + " |")
-    lines += ["", "## Curves", "", "![violation](figures/training_violation.png)", "", "![return](figures/training_return.png)", "",
-              "The policy exported from these runs and shipped as the controller's default, with its nine-case results with and "
-              "without the monitor: [shipped-policy.md](shipped-policy.md).", ""]
+            lines.append(
+                f"| {ALGORITHM_NAMES[algo]} | "
+                + " | ".join(f"{c:,.0f}" if c is not None else "not reached" for c in cells)
+                + " |"
+            )
+    lines += [
+        "",
+        "## Curves",
+        "",
+        "![violation](figures/training_violation.png)",
+        "",
+        "![return](figures/training_return.png)",
+        "",
+        "The policy exported from these runs and shipped as the controller's default, with its nine-case results "
+        "with and "
+        "without the monitor: [shipped-policy.md](shipped-policy.md).",
+        "",
+    ]
     report.write_text("\n".join(lines) + "\n")
 
 
@@ -154,7 +198,9 @@ def run_comparison(steps: int, seeds: list[int], out: Path, report: Path, report
                 done = (run / "metrics.jsonl").exists() and _metrics(run) and _metrics(run)[-1]["env_steps"] >= steps
                 if not done:
                     train(TrainConfig(algo=algo, steps=steps, seed=seed), run, resume=(run / "checkpoint.pt").exists())
-            (out / algo / "evaluation.json").write_text(json.dumps(evaluate(out / algo / f"seed{seeds[0]}" / "checkpoint.pt"), indent=2))
+            (out / algo / "evaluation.json").write_text(
+                json.dumps(evaluate(out / algo / f"seed{seeds[0]}" / "checkpoint.pt"), indent=2)
+            )
     write_report(out, report, steps, seeds)
     print(f"report: {report}")
     return 0

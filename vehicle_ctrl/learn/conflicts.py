@@ -17,6 +17,7 @@ almost never does, and a policy that never met one overtakes it and cuts
 back in beside it (the cases' fallback stops). With `EnvConfig.slow_leaders`
 = p, a share p of the episodes gets one (`draw_slow_leader`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -45,14 +46,18 @@ QUEUE_RELEASE_GAP = (8.0, 20.0)  # m between the ego's front and the queue's tai
 
 @dataclass(frozen=True)
 class Meeting:
-    """Where the ego's path first meets another stream: arc length on each, from the ego's path start / the other's stop line."""
+    """Where the ego's path first meets another stream: arc length on each, from the ego's path start / the other's stop
+    line.
+    """
 
     ego_s: float
     other_s: float
 
 
 def conflicting_streams(ego_movement: str) -> tuple[tuple[str, str], ...]:
-    """(approach, movement) of the streams that cross or merge into the ego's route: the observation's groups but its own lane."""
+    """(approach, movement) of the streams that cross or merge into the ego's route: the observation's groups but its
+    own lane.
+    """
     return tuple(stream for group in RELEVANT_GROUPS[ego_movement] for stream in group if stream[0] != "south")
 
 
@@ -78,7 +83,9 @@ def meeting(ego_movement: str, exit_lane: int, approach: str, movement: str, ste
     return Meeting(float(ego.s[i]), float(np.argmin(d[i]) * step))
 
 
-def draw_conflict(rng: np.random.Generator, route: tuple[str, int], ego_s: float, ego_v: float, vid: str) -> CaseVehicle | None:
+def draw_conflict(
+    rng: np.random.Generator, route: tuple[str, int], ego_s: float, ego_v: float, vid: str
+) -> CaseVehicle | None:
     """A conflicting vehicle for an episode starting at `ego_s` m along the ego's path at `ego_v` m/s, or None.
 
     The ego is assumed to drive on at the mean of its start speed and the
@@ -98,7 +105,9 @@ def draw_conflict(rng: np.random.Generator, route: tuple[str, int], ego_s: float
     return CaseVehicle(id=vid, approach=approach, movement=movement, s=round(start, 2), v=round(v, 2), aggressive=True)
 
 
-def draw_slow_leader(rng: np.random.Generator, movement: str, ego_y: float, ego_v: float, vid: str) -> CaseVehicle | None:
+def draw_slow_leader(
+    rng: np.random.Generator, movement: str, ego_y: float, ego_v: float, vid: str
+) -> CaseVehicle | None:
     """A slow vehicle ahead of an ego at `ego_y` (its approach, the south arm) in its own lane, or None.
 
     It keeps the rules (SUMO drives it, capped at its speed) and takes the
@@ -115,7 +124,9 @@ def draw_slow_leader(rng: np.random.Generator, movement: str, ego_y: float, ego_
     return CaseVehicle(id=vid, approach="south", movement=movement, s=round(front, 2), v=round(v, 2), aggressive=False)
 
 
-def draw_stopped_queue(rng: np.random.Generator, movement: str, ego_y: float, ego_v: float, vid: str) -> list[CaseVehicle]:
+def draw_stopped_queue(
+    rng: np.random.Generator, movement: str, ego_y: float, ego_v: float, vid: str
+) -> list[CaseVehicle]:
     """A queue of standing vehicles ahead of the ego in its own lane, or none (an ego too near the junction).
 
     Its tail is where a slow leader at 0 m/s would be (`draw_slow_leader`);
@@ -127,12 +138,25 @@ def draw_stopped_queue(rng: np.random.Generator, movement: str, ego_y: float, eg
     """
     closing = max(ego_v, 0.0)
     gap = VEHICLE_LENGTH + 2.0 + 0.5 * closing + closing * closing / 6.0 + float(rng.uniform(*LEADER_EXTRA_GAP))
-    tail = -ego_y - JUNCTION_HALF - gap - 0.5 * VEHICLE_LENGTH  # the last vehicle's front bumper, metres before the stop line
+    tail = (
+        -ego_y - JUNCTION_HALF - gap - 0.5 * VEHICLE_LENGTH
+    )  # the last vehicle's front bumper, metres before the stop line
     release = max(gap - VEHICLE_LENGTH - float(rng.uniform(*QUEUE_RELEASE_GAP)), 0.01)
     n = int(rng.integers(*QUEUE_LENGTH))
-    fronts = [front for front in (tail - k * QUEUE_SPACING for k in range(n)) if front >= START_RANGE[0]]  # those with room
-    return [CaseVehicle(id=f"{vid}.{k}", approach="south", movement=movement, s=round(front, 2), v=TARGET_SPEED,
-                        release_at_ego_s=round(release, 2)) for k, front in enumerate(fronts)]
+    fronts = [
+        front for front in (tail - k * QUEUE_SPACING for k in range(n)) if front >= START_RANGE[0]
+    ]  # those with room
+    return [
+        CaseVehicle(
+            id=f"{vid}.{k}",
+            approach="south",
+            movement=movement,
+            s=round(front, 2),
+            v=TARGET_SPEED,
+            release_at_ego_s=round(release, 2),
+        )
+        for k, front in enumerate(fronts)
+    ]
 
 
 def streams_table() -> dict[str, list[dict]]:
@@ -142,8 +166,13 @@ def streams_table() -> dict[str, list[dict]]:
         rows = []
         for approach, movement in conflicting_streams(p.movement):
             m = meeting(p.movement, p.exit_lane, approach, movement)
-            rows.append({"stream": f"{approach}_{movement}", "ego_s": None if m is None else round(m.ego_s, 1),
-                         "other_s": None if m is None else round(m.other_s, 1)})
+            rows.append(
+                {
+                    "stream": f"{approach}_{movement}",
+                    "ego_s": None if m is None else round(m.ego_s, 1),
+                    "other_s": None if m is None else round(m.other_s, 1),
+                }
+            )
         out[f"{p.movement}_{p.exit_lane}"] = rows
     return out
 

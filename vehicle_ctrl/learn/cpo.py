@@ -5,6 +5,7 @@ mean-centred, as the reference implementations). Constraint value
 c = (mean episode cost - cost_limit) / episode length (safety-starter's
 rescale, so c and the per-step surrogate share units).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -88,15 +89,22 @@ class CpoLearner:
             perm = torch.randperm(n)
             for i in range(0, n, self.cfg.critic_batch):
                 idx = perm[i : i + self.cfg.critic_batch]
-                loss = (self.critic(obs[idx]).squeeze(-1) - ret[idx]).pow(2).mean() + (self.cost_critic(obs[idx]).squeeze(-1) - cret[idx]).pow(2).mean()
+                loss = (self.critic(obs[idx]).squeeze(-1) - ret[idx]).pow(2).mean() + (
+                    self.cost_critic(obs[idx]).squeeze(-1) - cret[idx]
+                ).pow(2).mean()
                 self.critic_opt.zero_grad()
                 loss.backward()
                 self.critic_opt.step()
         return float(loss.detach())
 
     def state_dict(self) -> dict:
-        return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(), "cost_critic": self.cost_critic.state_dict(),
-                "critic_opt": self.critic_opt.state_dict(), "last_ep_cost": self.last_ep_cost}
+        return {
+            "policy": self.policy.state_dict(),
+            "critic": self.critic.state_dict(),
+            "cost_critic": self.cost_critic.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "last_ep_cost": self.last_ep_cost,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.policy.load_state_dict(state["policy"])

@@ -33,6 +33,7 @@ limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict,
 a monitor fallback ends the episode as the failure `monitor_fallback`, and
 `intervention_penalty` is taken off each step whose action the monitor changed.
 """
+
 from __future__ import annotations
 
 import logging
@@ -70,13 +71,23 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class EnvConfig:
     flow_vph: float = 800.0  # random traffic per O-D pair, as the authors'
-    non_yielding: float = 0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
+    non_yielding: float = (
+        0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
+    )
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
     slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
-    failure_penalty: float = 0.0  # subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
-    shield: bool = False  # ours: every action through the runtime GCBF monitor and limiter chain first (shield.py); a monitor fallback ends the episode
-    intervention_penalty: float = 0.0  # ours, with shield: subtracted from the reward of a step whose action the monitor changed
-    queue_keep_m: float = 50.0  # the held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
+    failure_penalty: float = (
+        0.0  # subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
+    )
+    # ours: every action through the runtime GCBF monitor and limiter chain first (shield.py); a monitor fallback ends
+    # the episode
+    shield: bool = False
+    intervention_penalty: float = (
+        0.0  # ours, with shield: subtracted from the reward of a step whose action the monitor changed
+    )
+    queue_keep_m: float = (
+        50.0  # the held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
+    )
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
     max_steps: int = 200
@@ -103,8 +114,13 @@ class EnvConfig:
             raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
 
     def world_config(self) -> WorldConfig:
-        return WorldConfig(flow_vph=self.flow_vph, warmup_s=self.warmup_s, light=self.light, non_yielding=self.non_yielding,
-                           queue_keep_m=self.queue_keep_m)
+        return WorldConfig(
+            flow_vph=self.flow_vph,
+            warmup_s=self.warmup_s,
+            light=self.light,
+            non_yielding=self.non_yielding,
+            queue_keep_m=self.queue_keep_m,
+        )
 
 
 def split_model_state(ms: torch.Tensor):
@@ -117,7 +133,9 @@ def split_model_state(ms: torch.Tensor):
 
 
 def _advance(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """The ego's next state under a normalised action, steering within the car's envelope; the physical action rides along as [6:8]."""
+    """The ego's next state under a normalised action, steering within the car's envelope; the physical action rides
+    along as [6:8].
+    """
     u = STEER_ENVELOPE.apply(SIM_ACTION_SCALING.to_physical(action), state[0])
     return torch.cat([dynamics.step(state, u), u])
 
@@ -182,14 +200,26 @@ def step_kernels(backend: str = "compile", on_build: Callable[[], None] | None =
 
 
 # The modules whose code the compiled kernels contain (their packages' cache key).
-_KERNEL_MODULES = (__name__, "vehicle_ctrl.core.action", "vehicle_ctrl.core.constraints", "vehicle_ctrl.core.dynamics",
-                   "vehicle_ctrl.core.geometry", "vehicle_ctrl.core.observation", "vehicle_ctrl.core.paths", "vehicle_ctrl.core.reward")
+_KERNEL_MODULES = (
+    __name__,
+    "vehicle_ctrl.core.action",
+    "vehicle_ctrl.core.constraints",
+    "vehicle_ctrl.core.dynamics",
+    "vehicle_ctrl.core.geometry",
+    "vehicle_ctrl.core.observation",
+    "vehicle_ctrl.core.paths",
+    "vehicle_ctrl.core.reward",
+)
 
 
 def _example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A typical (state, action, relevant vehicles) to trace or export the kernels with."""
     state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
-    return state, torch.zeros(2, dtype=torch.float64), torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+    return (
+        state,
+        torch.zeros(2, dtype=torch.float64),
+        torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64),
+    )
 
 
 def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) -> StepKernels:
@@ -197,10 +227,20 @@ def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) 
     padded = torch.tensor([NOBODY] * VEHICLES_COMPILED, dtype=torch.float64)
     advance_example = (state, u)
     assess_example = (state, u, torch.tensor(0), veh8, torch.cat([veh8, padded[N_RELEVANT:]]))
-    advance = compiled.load_or_build("env_advance", _Advance(), advance_example,
-                                     compiled.package_key(_KERNEL_MODULES, {"graph": "advance"}, advance_example), on_build)
-    assess = compiled.load_or_build("env_assess", _Assess(), assess_example,
-                                    compiled.package_key(_KERNEL_MODULES, {"graph": "assess"}, assess_example), on_build)
+    advance = compiled.load_or_build(
+        "env_advance",
+        _Advance(),
+        advance_example,
+        compiled.package_key(_KERNEL_MODULES, {"graph": "advance"}, advance_example),
+        on_build,
+    )
+    assess = compiled.load_or_build(
+        "env_assess",
+        _Assess(),
+        assess_example,
+        compiled.package_key(_KERNEL_MODULES, {"graph": "assess"}, assess_example),
+        on_build,
+    )
 
     def run_assess(state, u, path, veh8, veh_all):
         n = len(veh_all)
@@ -280,7 +320,9 @@ class IntersectionEnv(gym.Env):
         path = get_path(*self.route)
         start_s = float(self.np_random.uniform(*self.config.start_s))
         x, y, phi = path.point_at(start_s)
-        self.state = torch.tensor([self.np_random.uniform(*self.config.start_v), 0.0, 0.0, x, y, phi], dtype=torch.float64)
+        self.state = torch.tensor(
+            [self.np_random.uniform(*self.config.start_v), 0.0, 0.0, x, y, phi], dtype=torch.float64
+        )
         self.reached_s = path.length - STRAIGHT_LENGTH + 25.0
         self.steps = 0
         self.world.add_ego(*self.route)
@@ -297,8 +339,13 @@ class IntersectionEnv(gym.Env):
         self.world.place_ego(x, y, phi, float(self.state[0]))
         self.world.step()
         obs, _, _, model_state = self._observe(torch.zeros(2, dtype=torch.float64))
-        return obs, {"route": self.route, "model_state": model_state, "conflict": self.conflict, "slow_leader": self.slow_leader,
-                     "queue": self.queue}
+        return obs, {
+            "route": self.route,
+            "model_state": model_state,
+            "conflict": self.conflict,
+            "slow_leader": self.slow_leader,
+            "queue": self.queue,
+        }
 
     def _wanted(self, share: float, forced: bool | None) -> bool:
         """Whether this episode gets a scripted vehicle: as the reset's scenario says, else with probability `share`."""
@@ -307,7 +354,9 @@ class IntersectionEnv(gym.Env):
         return share > 0.0 and self.np_random.uniform() < share
 
     def _add_conflict(self, start_s: float, start_v: float, forced: bool | None) -> str | None:
-        """One aggressive vehicle on a stream that meets the ego's path (with probability `config.conflicts`); the stream it comes on."""
+        """One aggressive vehicle on a stream that meets the ego's path (with probability `config.conflicts`); the
+        stream it comes on.
+        """
         if not self._wanted(self.config.conflicts, forced):
             return None
         self._scripted_added += 1
@@ -369,8 +418,16 @@ class IntersectionEnv(gym.Env):
         truncated = not terminated and self.steps >= self.config.max_steps
         if truncated:
             outcome = "time_limit"
-        info = {"cost": cost, "violation": violation, "h": h, "outcome": outcome,
-                "min_distance": min_distance, "model_state": model_state, "route": self.route, "monitor": verdict}
+        info = {
+            "cost": cost,
+            "violation": violation,
+            "h": h,
+            "outcome": outcome,
+            "min_distance": min_distance,
+            "model_state": model_state,
+            "route": self.route,
+            "monitor": verdict,
+        }
         return obs, r, terminated, truncated, info
 
     def _monitor_stop(self):
@@ -379,10 +436,19 @@ class IntersectionEnv(gym.Env):
         Nothing moves (the stop itself is not simulated); the step costs the failure penalty alone.
         """
         self.steps += 1
-        obs, h, (_, min_distance, violation, _, h_road_max), model_state = self._observe(torch.zeros(2, dtype=torch.float64))
-        info = {"cost": _step_cost(min_distance, h_road_max), "violation": violation, "h": h,
-                "outcome": "monitor_fallback", "min_distance": min_distance, "model_state": model_state, "route": self.route,
-                "monitor": FALLBACK}
+        obs, h, (_, min_distance, violation, _, h_road_max), model_state = self._observe(
+            torch.zeros(2, dtype=torch.float64)
+        )
+        info = {
+            "cost": _step_cost(min_distance, h_road_max),
+            "violation": violation,
+            "h": h,
+            "outcome": "monitor_fallback",
+            "min_distance": min_distance,
+            "model_state": model_state,
+            "route": self.route,
+            "monitor": FALLBACK,
+        }
         return obs, -self.config.failure_penalty, True, False, info
 
     def _ran_red_light(self, y: float) -> bool:
@@ -391,7 +457,9 @@ class IntersectionEnv(gym.Env):
 
 
 def _step_cost(min_distance: float, h_road_max: float) -> float:
-    """The safety-gymnasium cost: 1 on a step with any violation, against every vehicle in the world (not only the 8 the policy sees)."""
+    """The safety-gymnasium cost: 1 on a step with any violation, against every vehicle in the world (not only the 8 the
+    policy sees).
+    """
     return float(min_distance < constraints.D_SAFE_COUNT or h_road_max > 0.0)
 
 
@@ -400,17 +468,32 @@ def make_env(config: EnvConfig = EnvConfig(), route: tuple[str, int] | None = No
 
 
 def prepare_kernels(config: EnvConfig) -> None:
-    """Build the compiled kernels (and the shield's monitor) once here, before worker processes start and would each build them."""
+    """Build the compiled kernels (and the shield's monitor) once here, before worker processes start and would each
+    build them.
+    """
     if config.kernels == "compile":
-        step_kernels("compile", on_build=lambda: print("env: building a compiled step kernel (once per code version, "
-                                                       "10-30 s)", file=sys.stderr, flush=True))
+        step_kernels(
+            "compile",
+            on_build=lambda: print(
+                "env: building a compiled step kernel (once per code version, 10-30 s)", file=sys.stderr, flush=True
+            ),
+        )
         if config.shield:
-            TrainingShield("compile", on_build=lambda: print("env: building the compiled training shield (once per code "
-                                                             "version, 30-50 s)", file=sys.stderr, flush=True))
+            TrainingShield(
+                "compile",
+                on_build=lambda: print(
+                    "env: building the compiled training shield (once per code version, 30-50 s)",
+                    file=sys.stderr,
+                    flush=True,
+                ),
+            )
 
 
 def make_vector_env(n: int, config: EnvConfig = EnvConfig()) -> gym.vector.VectorEnv:
     """n environments in n processes (each libsumo instance needs its own process)."""
     prepare_kernels(config)
-    return gym.vector.AsyncVectorEnv([lambda: IntersectionEnv(config) for _ in range(n)], context="spawn",
-                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    return gym.vector.AsyncVectorEnv(
+        [lambda: IntersectionEnv(config) for _ in range(n)],
+        context="spawn",
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )

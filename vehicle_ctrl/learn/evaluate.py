@@ -4,6 +4,7 @@
 (`suites.py`), optionally behind the runtime monitor (the training shield:
 monitor and limiter chain; a monitor fallback ends the episode there).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -49,25 +50,44 @@ def run_episode(env: IntersectionEnv, act, seed: int | None, options: dict) -> d
         closest = min(closest, info["min_distance"])
         if term or trunc:
             break
-    return {"return": ret, "cost": cost, "violation": viol, "length": n, "interventions": changed, "min_distance": closest,
-            "outcome": info["outcome"]}
+    return {
+        "return": ret,
+        "cost": cost,
+        "violation": viol,
+        "length": n,
+        "interventions": changed,
+        "min_distance": closest,
+        "outcome": info["outcome"],
+    }
 
 
 def evaluate(path: str | Path, episodes: int = 18, seed: int = 1000, config: EnvConfig = EnvConfig()) -> dict:
     act, name = policy_from(path)
     env = IntersectionEnv(config)
     try:
-        runs = [run_episode(env, act, seed if ep == 0 else None, {"route": ROUTES[ep % len(ROUTES)]}) for ep in range(episodes)]
+        runs = [
+            run_episode(env, act, seed if ep == 0 else None, {"route": ROUTES[ep % len(ROUTES)]})
+            for ep in range(episodes)
+        ]
     finally:
         env.close()
     outcomes = Counter(r["outcome"] for r in runs)
     mean = {k: float(np.mean([r[k] for r in runs])) for k in ("return", "violation", "cost", "length", "interventions")}
     return {
-        "policy": name, "episodes": episodes, "ep_return": mean["return"], "ep_violation": mean["violation"],
-        "ep_cost": mean["cost"], "ep_length": mean["length"], "collision_rate": outcomes["collision"] / episodes,
-        "success_rate": outcomes["reached"] / episodes, "conflicts": config.conflicts, "slow_leaders": config.slow_leaders,
-        "left_road_rate": outcomes["left_road"] / episodes, "shield": config.shield,
-        "monitor_fallback_rate": outcomes["monitor_fallback"] / episodes, "ep_interventions": mean["interventions"],
+        "policy": name,
+        "episodes": episodes,
+        "ep_return": mean["return"],
+        "ep_violation": mean["violation"],
+        "ep_cost": mean["cost"],
+        "ep_length": mean["length"],
+        "collision_rate": outcomes["collision"] / episodes,
+        "success_rate": outcomes["reached"] / episodes,
+        "conflicts": config.conflicts,
+        "slow_leaders": config.slow_leaders,
+        "left_road_rate": outcomes["left_road"] / episodes,
+        "shield": config.shield,
+        "monitor_fallback_rate": outcomes["monitor_fallback"] / episodes,
+        "ep_interventions": mean["interventions"],
         "outcomes": dict(outcomes),
     }
 
@@ -75,10 +95,19 @@ def evaluate(path: str | Path, episodes: int = 18, seed: int = 1000, config: Env
 def _counts(runs: list[dict]) -> dict:
     outcomes = Counter(r["outcome"] for r in runs)
     n = len(runs)
-    return {"episodes": n, "reached": outcomes["reached"], "collided": outcomes["collision"], "off_road": outcomes["left_road"],
-            "red_light": outcomes["red_light"], "timeouts": outcomes["time_limit"], "monitor_stops": outcomes["monitor_fallback"],
-            "collision_rate": outcomes["collision"] / n, "reached_rate": outcomes["reached"] / n,
-            "ep_violation": float(np.mean([r["violation"] for r in runs])), "ep_return": float(np.mean([r["return"] for r in runs]))}
+    return {
+        "episodes": n,
+        "reached": outcomes["reached"],
+        "collided": outcomes["collision"],
+        "off_road": outcomes["left_road"],
+        "red_light": outcomes["red_light"],
+        "timeouts": outcomes["time_limit"],
+        "monitor_stops": outcomes["monitor_fallback"],
+        "collision_rate": outcomes["collision"] / n,
+        "reached_rate": outcomes["reached"] / n,
+        "ep_violation": float(np.mean([r["violation"] for r in runs])),
+        "ep_return": float(np.mean([r["return"] for r in runs])),
+    }
 
 
 def evaluate_suite(path: str | Path, suite: str, monitor: bool = False, progress: bool = True) -> dict:
@@ -92,11 +121,28 @@ def evaluate_suite(path: str | Path, suite: str, monitor: bool = False, progress
             runs.append({**run_episode(env, act, ep.seed, {"route": ep.route, "scenario": ep.scenario}), "episode": ep})
     finally:
         env.close()
-    out = {"policy": name, "suite": suite, "suite_version": SUITE_VERSION, "monitor": monitor, **_counts(runs),
-           "by_scenario": {s: _counts([r for r in runs if r["episode"].scenario == s]) for s in dict.fromkeys(e.scenario for e in episodes)}}
+    out = {
+        "policy": name,
+        "suite": suite,
+        "suite_version": SUITE_VERSION,
+        "monitor": monitor,
+        **_counts(runs),
+        "by_scenario": {
+            s: _counts([r for r in runs if r["episode"].scenario == s])
+            for s in dict.fromkeys(e.scenario for e in episodes)
+        },
+    }
     if monitor:
         out["interventions_per_decision"] = sum(r["interventions"] for r in runs) / sum(r["length"] for r in runs)
-    out["failures"] = [{"index": r["episode"].index, "scenario": r["episode"].scenario, "route": "_".join(map(str, r["episode"].route)),
-                        "outcome": r["outcome"], "min_distance": round(r["min_distance"], 2)}
-                       for r in runs if r["outcome"] != "reached"]
+    out["failures"] = [
+        {
+            "index": r["episode"].index,
+            "scenario": r["episode"].scenario,
+            "route": "_".join(map(str, r["episode"].route)),
+            "outcome": r["outcome"],
+            "min_distance": round(r["min_distance"], 2),
+        }
+        for r in runs
+        if r["outcome"] != "reached"
+    ]
     return out

@@ -1,4 +1,6 @@
-"""Export a training checkpoint as a controller policy (TorchScript + metadata in models/), and read one back to train on."""
+"""Export a training checkpoint as a controller policy (TorchScript + metadata in models/), and read one back to train
+on."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,10 +11,22 @@ from ..core.action import SIM_ACTION_SCALING
 from ..policy.format import PolicyError, load_policy, save_policy
 from .networks import DeployedPolicy, GaussianPolicy
 
-ALGORITHM_NAMES = {"gcbf": "GCBF-MBPO", "ada-gcbf": "Adaptive-alpha GCBF-MBPO", "mbpo": "MBPO (10-step pointwise constraints)", "cpo": "CPO"}
+ALGORITHM_NAMES = {
+    "gcbf": "GCBF-MBPO",
+    "ada-gcbf": "Adaptive-alpha GCBF-MBPO",
+    "mbpo": "MBPO (10-step pointwise constraints)",
+    "cpo": "CPO",
+}
 
 
-PAPER = {"alpha": 0.3, "alpha_init": 0.1, "m": 3, "violation_share": 1.0, "constraint_tolerance": 0.0, "flow_vph": 800.0}
+PAPER = {
+    "alpha": 0.3,
+    "alpha_init": 0.1,
+    "m": 3,
+    "violation_share": 1.0,
+    "constraint_tolerance": 0.0,
+    "flow_vph": 800.0,
+}
 
 
 def deviations_from_paper(cfg: dict) -> list[str]:
@@ -21,9 +35,15 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     if cfg["algo"] == "cpo":
         mb = {}
     if cfg["algo"] == "gcbf" and mb["alpha"] != PAPER["alpha"]:
-        out.append(f"alpha {mb['alpha']} (paper 0.3): 0.3 is not forward invariant under the braking limit (docs/decisions/gcbf-update.md)")
+        out.append(
+            f"alpha {mb['alpha']} (paper 0.3): 0.3 is not forward invariant under the braking limit "
+            f"(docs/decisions/gcbf-update.md)"
+        )
     if mb and mb["violation_share"] != PAPER["violation_share"]:
-        out.append(f"a violated constraint asked to fall by {mb['violation_share']} of a recovery step per update (paper: to 0)")
+        out.append(
+            f"a violated constraint asked to fall by {mb['violation_share']} of a recovery step per update (paper: "
+            f"to 0)"
+        )
     if mb and mb["constraint_tolerance"] != PAPER["constraint_tolerance"]:
         out.append(f"constraint tolerance {mb['constraint_tolerance']} (paper: none)")
     if mb and mb.get("critic_target") != "model":
@@ -31,15 +51,23 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     if mb:
         out.append(f"exploration log_std scheduled {mb['log_std'][0]} -> {mb['log_std'][1]} (paper: not given)")
     if mb.get("vehicle_barrier", "distance") != "distance":
-        out.append("vehicle GCBF on the braking-stop clearance h_B, not on the centre distance (docs/decisions/gcbf-update.md)")
-    for key, what in (("backup_check", "the monitor's backup stop as a constraint"), ("centre_line", "the centre line as a constraint"),
-                      ("feasibility_floor", "a violation counted only beyond the least of nine constant actions (feasibility floor)")):
+        out.append(
+            "vehicle GCBF on the braking-stop clearance h_B, not on the centre distance (docs/decisions/gcbf-update.md)"
+        )
+    for key, what in (
+        ("backup_check", "the monitor's backup stop as a constraint"),
+        ("centre_line", "the centre line as a constraint"),
+        ("feasibility_floor", "a violation counted only beyond the least of nine constant actions (feasibility floor)"),
+    ):
         if mb.get(key):
             out.append(what)
     if env["flow_vph"] != PAPER["flow_vph"]:
         out.append(f"random traffic {env['flow_vph']} veh/h (paper 800)")
-    for key, what in (("non_yielding", "of the traffic ignores right of way"), ("conflicts", "of the episodes with a non-yielding conflict"),
-                      ("slow_leaders", "of the episodes with a slow leader")):
+    for key, what in (
+        ("non_yielding", "of the traffic ignores right of way"),
+        ("conflicts", "of the episodes with a non-yielding conflict"),
+        ("slow_leaders", "of the episodes with a slow leader"),
+    ):
         if env[key]:
             out.append(f"{env[key]:g} {what}")
     if tuple(env["start_v"]) != (2.0, 8.0):
@@ -55,8 +83,12 @@ def deviations_from_paper(cfg: dict) -> list[str]:
 
 def suite_summaries(results: list[dict]) -> dict:
     """`evaluate --suite` results keyed "<suite>" or "<suite>_monitor", without their per-episode failure lists."""
-    return {f"{r['suite']}{'_monitor' if r['monitor'] else ''}": {k: v for k, v in r.items() if k not in ("failures", "policy")}
-            for r in results}
+    return {
+        f"{r['suite']}{'_monitor' if r['monitor'] else ''}": {
+            k: v for k, v in r.items() if k not in ("failures", "policy")
+        }
+        for r in results
+    }
 
 
 def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = None, suites: dict | None = None) -> Path:
@@ -71,9 +103,18 @@ def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = No
         metrics["evaluation"] = evaluation
     if suites:
         metrics["suites"] = suites
-    return save_policy(DeployedPolicy(pol), out, name=Path(out).name, algorithm=ALGORITHM_NAMES[cfg["algo"]], alpha=min(max(alpha, 0.01), 1.0),
-                       m=int(cfg["model_based"]["m"]), scaling=SIM_ACTION_SCALING, model_step=0.1,
-                       config={**cfg, "deviations_from_paper": deviations_from_paper(cfg)}, metrics=metrics)
+    return save_policy(
+        DeployedPolicy(pol),
+        out,
+        name=Path(out).name,
+        algorithm=ALGORITHM_NAMES[cfg["algo"]],
+        alpha=min(max(alpha, 0.01), 1.0),
+        m=int(cfg["model_based"]["m"]),
+        scaling=SIM_ACTION_SCALING,
+        model_step=0.1,
+        config={**cfg, "deviations_from_paper": deviations_from_paper(cfg)},
+        metrics=metrics,
+    )
 
 
 def import_policy(path: str | Path, policy: GaussianPolicy) -> None:
@@ -85,8 +126,10 @@ def import_policy(path: str | Path, policy: GaussianPolicy) -> None:
     loaded = load_policy(path)
     meta = loaded.metadata
     if meta.scaling != SIM_ACTION_SCALING or abs(meta.model_step - 0.1) > 1e-9:
-        raise PolicyError(f"{loaded.path}: trained for action scaling {meta.scaling.to_dict()} and step {meta.model_step} s; "
-                          f"training uses {SIM_ACTION_SCALING.to_dict()} and 0.1 s")
+        raise PolicyError(
+            f"{loaded.path}: trained for action scaling {meta.scaling.to_dict()} and step {meta.model_step} s; "
+            f"training uses {SIM_ACTION_SCALING.to_dict()} and 0.1 s"
+        )
     state = {k.removeprefix("net."): v for k, v in loaded.module.state_dict().items() if k.startswith("net.")}
     try:
         policy.net.load_state_dict(state)

@@ -37,6 +37,7 @@ The objective is the same m-step return for all three, so the comparison
 isolates the constraint. Where and why this departs from the paper:
 docs/decisions/gcbf-update.md.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -51,7 +52,9 @@ from .update import TrustRegionConfig, constrained_update
 @dataclass(frozen=True)
 class ModelBasedConfig:
     variant: str = "gcbf"  # gcbf | ada-gcbf | mbpo
-    alpha: float = 0.1  # paper: 0.3, which lets a car at 8 m/s close to 1.7 m on a slow leader (docs/decisions/gcbf-update.md)
+    alpha: float = (
+        0.1  # paper: 0.3, which lets a car at 8 m/s close to 1.7 m on a slow leader (docs/decisions/gcbf-update.md)
+    )
     m: int = 3  # paper: relative degree used for the GCBF
     alpha_init: float = 0.1  # paper (adaptive)
     xi_tolerance: float = 0.3  # paper (adaptive)
@@ -59,17 +62,29 @@ class ModelBasedConfig:
     mbpo_horizon: int = 10  # paper
     gamma: float = 0.99
     constraint_tolerance: float = 0.0  # d in c_k = mean [max_{i in k} J_i]^+ - d (the paper: none)
-    violation_share: float = 0.5  # a violated c_k must fall by this share of a recovery step's decrease (ours; 1: the paper)
+    violation_share: float = (
+        0.5  # a violated c_k must fall by this share of a recovery step's decrease (ours; 1: the paper)
+    )
     critic_lr_start: float = 8e-5  # paper
     critic_lr_end: float = 8e-6  # paper
     critic_target: str = "model"  # model: the paper's G | returns: sampled discounted returns
-    log_std: tuple[float, float] = (-1.0, -2.0)  # exploration noise, start -> end of training (ours: the paper gives none)
+    log_std: tuple[float, float] = (
+        -1.0,
+        -2.0,
+    )  # exploration noise, start -> end of training (ours: the paper gives none)
     critic_epochs: int = 20
     critic_batch: int = 256
-    backup_check: bool = False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
-    centre_line: bool = False  # ours: also J = the monitor's centre-line path term over the m steps (model.centre_line_constraints)
-    feasibility_floor: bool = False  # ours: count only the violation beyond the least that a constant candidate action gets
-    vehicle_barrier: str = "distance"  # distance: the paper's h = d_safe - centre distance | braking: h_B, what a braking stop leaves (ours)
+    backup_check: bool = (
+        False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
+    )
+    centre_line: bool = (
+        False  # ours: also J = the monitor's centre-line path term over the m steps (model.centre_line_constraints)
+    )
+    feasibility_floor: bool = (
+        False  # ours: count only the violation beyond the least that a constant candidate action gets
+    )
+    # distance: the paper's h = d_safe - centre distance | braking: h_B, what a braking stop leaves (ours)
+    vehicle_barrier: str = "distance"
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -95,7 +110,15 @@ def adapt_alpha(alpha: float, xi: float, xi_tolerance: float, rate: float) -> fl
     return min(1.0, alpha + rate * xi) if xi > xi_tolerance else alpha
 
 
-def fit_critic(critic: torch.nn.Module, opt: torch.optim.Optimizer, obs: torch.Tensor, targets: torch.Tensor, epochs: int, batch: int, lr: float) -> float:
+def fit_critic(
+    critic: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    obs: torch.Tensor,
+    targets: torch.Tensor,
+    epochs: int,
+    batch: int,
+    lr: float,
+) -> float:
     for group in opt.param_groups:
         group["lr"] = lr
     loss = torch.tensor(0.0)
@@ -111,7 +134,9 @@ def fit_critic(critic: torch.nn.Module, opt: torch.optim.Optimizer, obs: torch.T
     return float(loss.detach())
 
 
-def returns_to_go(rewards: torch.Tensor, dones: torch.Tensor, terminated: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
+def returns_to_go(
+    rewards: torch.Tensor, dones: torch.Tensor, terminated: torch.Tensor, bootstrap: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """Discounted returns per (T, N), bootstrapped with V(next obs) at time limits and at the batch end."""
     T = rewards.shape[0]
     out = torch.zeros_like(rewards)
@@ -124,7 +149,8 @@ def returns_to_go(rewards: torch.Tensor, dones: torch.Tensor, terminated: torch.
     return out
 
 
-# Constant candidate actions for the feasibility floor, normalised: steering +-0.2 rad and 0, acceleration -4, 0, +2 m/s^2.
+# Constant candidate actions for the feasibility floor, normalised: steering +-0.2 rad and 0, acceleration -4, 0, +2
+# m/s^2.
 FLOOR_CANDIDATES = torch.tensor([[s, a] for s in (-0.5, 0.0, 0.5) for a in (-1.0, 1.0 / 3.0, 1.0)])
 
 # The update log of an iteration that held the policy (critic warm-up): case -1, no step taken.
@@ -161,8 +187,16 @@ class ModelBasedLearner:
 
     def _constraint_terms(self, r: model.Rollout) -> list[torch.Tensor]:
         """J per state for each group of `constraint_groups`: [B, n_k] each."""
-        j = model.pointwise_constraints(r) if self.cfg.variant == "mbpo" else model.gcbf_constraints(r, self.alpha, self.cfg.m)
-        vehicles = model.braking_gcbf_constraints(r, self.alpha, self.cfg.m) if self.cfg.vehicle_barrier == "braking" else j[:, : model.N_VEHICLE_CONSTRAINTS]
+        j = (
+            model.pointwise_constraints(r)
+            if self.cfg.variant == "mbpo"
+            else model.gcbf_constraints(r, self.alpha, self.cfg.m)
+        )
+        vehicles = (
+            model.braking_gcbf_constraints(r, self.alpha, self.cfg.m)
+            if self.cfg.vehicle_barrier == "braking"
+            else j[:, : model.N_VEHICLE_CONSTRAINTS]
+        )
         terms = [vehicles, j[:, model.N_VEHICLE_CONSTRAINTS :]]
         if self.cfg.backup_check:
             terms.append(model.backup_constraints(r, self.cfg.m))
@@ -219,9 +253,15 @@ class ModelBasedLearner:
             terms = self._constraint_terms(r)
             worst = torch.stack([t.amax(-1) for t in terms], dim=-1)  # [B, K]
             xi = float(torch.relu(torch.cat(terms, dim=-1)).sum(-1).mean())
-            violating = {f"violating_{name}": float((worst[:, k] > 0).float().mean()) for k, name in enumerate(self.constraint_groups)}
+            violating = {
+                f"violating_{name}": float((worst[:, k] > 0).float().mean())
+                for k, name in enumerate(self.constraint_groups)
+            }
             if floor is not None:  # the share of states no candidate action keeps within the condition
-                violating |= {f"unavoidable_{name}": float((floor[:, k] > 0).float().mean()) for k, name in enumerate(self.constraint_groups)}
+                violating |= {
+                    f"unavoidable_{name}": float((floor[:, k] > 0).float().mean())
+                    for k, name in enumerate(self.constraint_groups)
+                }
             targets = self._objective(r) if cfg.critic_target == "model" else self._sampled_returns(batch)
         if cfg.variant == "ada-gcbf":
             self.alpha = adapt_alpha(self.alpha, xi, cfg.xi_tolerance, cfg.alpha_lr)
@@ -229,8 +269,16 @@ class ModelBasedLearner:
         critic_loss = fit_critic(self.critic, self.critic_opt, obs, targets, cfg.critic_epochs, cfg.critic_batch, lr)
         with torch.no_grad():
             self.policy.log_std.fill_(exploration_log_std(cfg.log_std, progress))
-        return {**log, "alpha": self.alpha, "xi": xi, "violating_states": float((worst > 0).any(-1).float().mean()), **violating,
-                "critic_loss": critic_loss, "critic_lr": lr, "log_std": float(self.policy.log_std[0])}
+        return {
+            **log,
+            "alpha": self.alpha,
+            "xi": xi,
+            "violating_states": float((worst > 0).any(-1).float().mean()),
+            **violating,
+            "critic_loss": critic_loss,
+            "critic_lr": lr,
+            "log_std": float(self.policy.log_std[0]),
+        }
 
     def _sampled_returns(self, batch) -> torch.Tensor:
         """Discounted returns of the sampled trajectories, bootstrapped with V at cuts: [T * N]."""
@@ -239,7 +287,12 @@ class ModelBasedLearner:
         return returns_to_go(batch.rewards, batch.dones, batch.terminated, bootstrap, self.cfg.gamma).reshape(-1)
 
     def state_dict(self) -> dict:
-        return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(), "critic_opt": self.critic_opt.state_dict(), "alpha": self.alpha}
+        return {
+            "policy": self.policy.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "alpha": self.alpha,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.policy.load_state_dict(state["policy"])

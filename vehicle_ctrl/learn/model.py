@@ -6,6 +6,7 @@ steps through the ego bicycle model and the surrounding-vehicle predictor;
 rewards, states and constraint values along the way are differentiable in
 the policy parameters.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,7 +20,9 @@ from ..core.paths import PathTracker
 from ..core.reward import reward
 from .env import split_model_state
 
-N_VEHICLE_CONSTRAINTS = 4 * N_RELEVANT  # the centre-pair constraints come first in `constraint_values`, then the 2 road ones
+N_VEHICLE_CONSTRAINTS = (
+    4 * N_RELEVANT
+)  # the centre-pair constraints come first in `constraint_values`, then the 2 road ones
 
 
 @dataclass
@@ -45,7 +48,9 @@ def tracker(dtype: torch.dtype) -> PathTracker:
     return _TRACKERS[dtype]
 
 
-def _observe(ego: torch.Tensor, path: torch.Tensor, veh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _observe(
+    ego: torch.Tensor, path: torch.Tensor, veh: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     lat, head, _ = tracker(ego.dtype).track(ego[:, 3], ego[:, 4], ego[:, 5], path)
     return build_observation(ego, torch.stack([lat, head, speed_error(ego[:, 0])], dim=-1), veh), lat, head
 
@@ -82,8 +87,14 @@ def pointwise_constraints(r: Rollout) -> torch.Tensor:
     return constraint_values(r)[:, 1:].amax(dim=1)
 
 
-def braking_tail_clearance(ego: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor, taus: torch.Tensor,
-                           check: backup.BackupStop = backup.BackupStop(), d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
+def braking_tail_clearance(
+    ego: torch.Tensor,
+    vehicles: torch.Tensor,
+    routes: torch.Tensor,
+    taus: torch.Tensor,
+    check: backup.BackupStop = backup.BackupStop(),
+    d_safe: float = constraints.D_SAFE_TRAIN,
+) -> torch.Tensor:
     """max over the instants `taus` [T] of h_i while the ego [B, 6] brakes in a straight line: [B, 32].
 
     The vehicles [B, 8, 4] follow the predictor on their routes [B, 8, 2]; h <= 0: the stop stays clear.
@@ -94,7 +105,9 @@ def braking_tail_clearance(ego: torch.Tensor, vehicles: torch.Tensor, routes: to
     return (d_safe - constraints.pair_distances_xy(x, y, phi, veh)).amax(dim=1)
 
 
-def backup_constraints(r: Rollout, m: int, check: backup.BackupStop = backup.BackupStop(), d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
+def backup_constraints(
+    r: Rollout, m: int, check: backup.BackupStop = backup.BackupStop(), d_safe: float = constraints.D_SAFE_TRAIN
+) -> torch.Tensor:
     """max over the braking tail of h_i, braking in a straight line from s_{t+m}: [B, 32] (h <= 0: a stop stays clear).
 
     What the monitor asks of every action it passes, so a policy that keeps
@@ -109,8 +122,9 @@ def backup_constraints(r: Rollout, m: int, check: backup.BackupStop = backup.Bac
     return torch.where(follower, torch.full_like(h, -1e3), h)
 
 
-def braking_barrier(ego: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor,
-                    check: backup.BackupStop = backup.BackupStop()) -> torch.Tensor:
+def braking_barrier(
+    ego: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor, check: backup.BackupStop = backup.BackupStop()
+) -> torch.Tensor:
     """h_B per centre pair [B, 32]: the deepest a braking stop from this state comes inside d_safe, now included.
 
     A barrier on the distance left after a braking stop (the paper's "distance
@@ -129,14 +143,19 @@ def braking_gcbf_constraints(r: Rollout, alpha: float, m: int) -> torch.Tensor:
     Followers at s_t (behind the ego, heading its way) count as kept (J = -1):
     braking cannot be blamed for them, as in the monitor's backup check.
     """
-    j = constraints.gcbf_value(braking_barrier(r.egos[:, 0], r.vehicles[:, 0], r.routes),
-                               braking_barrier(r.egos[:, m], r.vehicles[:, m], r.routes), alpha, m)
+    j = constraints.gcbf_value(
+        braking_barrier(r.egos[:, 0], r.vehicles[:, 0], r.routes),
+        braking_barrier(r.egos[:, m], r.vehicles[:, m], r.routes),
+        alpha,
+        m,
+    )
     follower = backup.followers(r.egos[:, 0], r.vehicles[:, 0]).repeat(1, 4)
     return torch.where(follower, torch.full_like(j, -1.0), j)
 
 
 def centre_line_constraints(r: Rollout, m: int) -> torch.Tensor:
-    """The monitor's centre-line path term over the first m steps: max_k h(s_{t+k}) - max(h(s_t), 0), [B, 2] (<= 0: kept).
+    """The monitor's centre-line path term over the first m steps: max_k h(s_{t+k}) - max(h(s_t), 0), [B, 2] (<= 0:
+    kept).
 
     Outside the junction both ego circle centres keep 1 m on the car's side
     of the centre line (`constraints.centre_line_constraints`); the runtime

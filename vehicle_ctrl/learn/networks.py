@@ -1,4 +1,5 @@
 """Policy and critics: the paper's MLP (2 x 256, ELU hidden, tanh output for the policy mean)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,7 +23,9 @@ def mlp(n_in: int, n_out: int, hidden: tuple[int, ...] = HIDDEN) -> nn.Sequentia
 class GaussianPolicy(nn.Module):
     """a ~ N(tanh(mlp(obs)), exp(log_std)^2); the mean alone is the deployed (deterministic) policy."""
 
-    def __init__(self, obs_dim: int = OBS_DIM, act_dim: int = 2, hidden: tuple[int, ...] = HIDDEN, log_std: float = -1.0) -> None:
+    def __init__(
+        self, obs_dim: int = OBS_DIM, act_dim: int = 2, hidden: tuple[int, ...] = HIDDEN, log_std: float = -1.0
+    ) -> None:
         super().__init__()
         self.net = mlp(obs_dim, act_dim, hidden)
         self.log_std = nn.Parameter(torch.full((act_dim,), log_std))
@@ -37,7 +40,9 @@ class GaussianPolicy(nn.Module):
         return self.distribution(obs).log_prob(act).sum(-1)
 
 
-def gaussian_kl(mu_old: torch.Tensor, log_std_old: torch.Tensor, mu: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+def gaussian_kl(
+    mu_old: torch.Tensor, log_std_old: torch.Tensor, mu: torch.Tensor, log_std: torch.Tensor
+) -> torch.Tensor:
     """Mean KL(old || new) of diagonal Gaussians."""
     var_old, var = (2 * log_std_old).exp(), (2 * log_std).exp()
     kl = log_std - log_std_old + (var_old + (mu_old - mu) ** 2) / (2 * var) - 0.5
@@ -67,7 +72,9 @@ class NumpyMean:
 
     def __init__(self, policy: GaussianPolicy) -> None:
         layers = list(policy.net)
-        if not (all(isinstance(m, nn.Linear) for m in layers[::2]) and all(isinstance(m, nn.ELU) for m in layers[1::2])):
+        if not (
+            all(isinstance(m, nn.Linear) for m in layers[::2]) and all(isinstance(m, nn.ELU) for m in layers[1::2])
+        ):
             raise TypeError("NumpyMean expects the mlp() layout: Linear, ELU, ..., Linear")
         self.layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in layers[::2]]
 

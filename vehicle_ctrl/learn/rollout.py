@@ -9,6 +9,7 @@ its own seeded generator) and returns the segment in one message. The env
 is the same `IntersectionEnv` with the same-step autoreset convention: on
 the last step of an episode `next_obs` is that episode's final observation.
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -22,8 +23,17 @@ from .env import MODEL_STATE_DIM, EnvConfig, IntersectionEnv, prepare_kernels
 from .networks import GaussianPolicy, NumpyMean
 from .shield import INTERVENTIONS
 
-FIELDS = (("obs", (41,)), ("actions", (2,)), ("logp", ()), ("rewards", ()), ("costs", ()), ("dones", ()),
-          ("terminated", ()), ("model_states", (MODEL_STATE_DIM,)), ("next_obs", (41,)))
+FIELDS = (
+    ("obs", (41,)),
+    ("actions", (2,)),
+    ("logp", ()),
+    ("rewards", ()),
+    ("costs", ()),
+    ("dones", ()),
+    ("terminated", ()),
+    ("model_states", (MODEL_STATE_DIM,)),
+    ("next_obs", (41,)),
+)
 
 
 @dataclass(frozen=True)
@@ -56,7 +66,9 @@ class _Segments:
         object per step cost about a tenth of an env step)."""
         self.policy.load_state_dict(state_dict)
         mean = NumpyMean(self.policy)
-        noise = (self.policy.log_std.exp() * torch.randn((steps, 2), generator=self.generator)).numpy()  # seeded per worker
+        noise = (
+            self.policy.log_std.exp() * torch.randn((steps, 2), generator=self.generator)
+        ).numpy()  # seeded per worker
         buf = {k: np.zeros((steps,) + shape, dtype=np.float32) for k, shape in FIELDS}
         episodes = []
         for t in range(steps):
@@ -64,7 +76,12 @@ class _Segments:
             buf["obs"][t], buf["actions"][t], buf["model_states"][t] = self.obs, act, self.model_state
             obs, reward, terminated, truncated, info = self.env.step(np.clip(act, -1.0, 1.0))
             done = terminated or truncated
-            buf["rewards"][t], buf["costs"][t], buf["dones"][t], buf["terminated"][t] = reward, info["cost"], done, terminated
+            buf["rewards"][t], buf["costs"][t], buf["dones"][t], buf["terminated"][t] = (
+                reward,
+                info["cost"],
+                done,
+                terminated,
+            )
             buf["next_obs"][t] = obs
             self.sums += (reward, info["cost"], info["violation"], info["monitor"] in INTERVENTIONS)
             self.length += 1

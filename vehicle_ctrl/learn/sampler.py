@@ -3,6 +3,7 @@
 Statistics per ended episode: return, cost (violating steps), the paper's
 violation distance, outcome.
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -46,10 +47,15 @@ class EpisodeStats:
         if n == 0:
             return {"episodes": 0}
         return {
-            "episodes": n, "ep_return": float(np.mean(self.returns)), "ep_cost": float(np.mean(self.costs)),
-            "ep_violation": float(np.mean(self.violations)), "ep_length": float(np.mean(self.lengths)),
-            "collision_rate": self.outcomes["collision"] / n, "success_rate": self.outcomes["reached"] / n,
-            "left_road_rate": self.outcomes["left_road"] / n, "monitor_fallback_rate": self.outcomes["monitor_fallback"] / n,
+            "episodes": n,
+            "ep_return": float(np.mean(self.returns)),
+            "ep_cost": float(np.mean(self.costs)),
+            "ep_violation": float(np.mean(self.violations)),
+            "ep_length": float(np.mean(self.lengths)),
+            "collision_rate": self.outcomes["collision"] / n,
+            "success_rate": self.outcomes["reached"] / n,
+            "left_road_rate": self.outcomes["left_road"] / n,
+            "monitor_fallback_rate": self.outcomes["monitor_fallback"] / n,
             "ep_interventions": float(np.mean(self.interventions)),
         }
 

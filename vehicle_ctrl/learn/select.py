@@ -7,6 +7,7 @@ RUN/selection.json records the rule, the ranking and the choice. The test
 suite and the typical cases then measure the chosen snapshot; they never
 take part in the choice.
 """
+
 from __future__ import annotations
 
 import json
@@ -65,9 +66,26 @@ def select_snapshot(run: Path, jobs: int = 2, every: int = 1) -> dict:
             done = pool.map(_evaluate, args)
     for (snap, _), result in zip(todo, done):
         results[snap] = result
-    table = sorted(({"snapshot": s.name, "steps": _steps(s), **{k: r[k] for k in ("reached", "collided", "off_road", "red_light",
-                     "timeouts", "ep_violation", "ep_return")}} for s, r in results.items()), key=rank_key)
-    selection = {"suite": SUITE, "suite_version": SUITE_VERSION, "rule": RULE, "chosen": str(run / "snapshots" / table[0]["snapshot"]),
-                 "table": table}
+    table = sorted(
+        (
+            {
+                "snapshot": s.name,
+                "steps": _steps(s),
+                **{
+                    k: r[k]
+                    for k in ("reached", "collided", "off_road", "red_light", "timeouts", "ep_violation", "ep_return")
+                },
+            }
+            for s, r in results.items()
+        ),
+        key=rank_key,
+    )
+    selection = {
+        "suite": SUITE,
+        "suite_version": SUITE_VERSION,
+        "rule": RULE,
+        "chosen": str(run / "snapshots" / table[0]["snapshot"]),
+        "table": table,
+    }
     (run / "selection.json").write_text(json.dumps(selection, indent=1) + "\n")
     return selection

@@ -28,6 +28,7 @@ the critic learns the returns of what was driven (the guarded policy, the
 system that ships). CPO's likelihood ratios would be of actions that were
 not applied, so the shield is refused for it (`vehicle_ctrl/cli.py`).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -45,10 +46,12 @@ INTERVENTIONS = (REPLACED, YIELDED)  # the verdicts that change the policy's act
 
 
 class TrainingShield:
-    """`guard(state, action, traffic)`: the normalised action to apply and the monitor's verdict; `reset()` per episode."""
+    """`guard(state, action, traffic)`: the normalised action to apply and the monitor's verdict; `reset()` per
+    episode."""
 
     def __init__(self, backend: str = "trace", on_build: Callable[[], None] | None = None) -> None:
-        """`backend` as the env's kernels: compile (built once, before the workers start: `env.prepare_kernels`) or trace."""
+        """`backend` as the env's kernels: compile (built once, before the workers start: `env.prepare_kernels`) or
+        trace."""
         self.monitor = GcbfMonitor(MonitorConfig(backend=backend), scaling=SIM_ACTION_SCALING, on_build=on_build)
         self.limiter = LimiterChain()
         self.scaling = SIM_ACTION_SCALING

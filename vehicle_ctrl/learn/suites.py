@@ -7,6 +7,7 @@ traffic density with starts from rest to 8 m/s. The seeds of the two suites
 are disjoint from each other and from any a training run draws. Changing an
 episode changes `SUITE_VERSION`, which every result carries.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -34,4 +35,6 @@ def suite_episodes(name: str) -> tuple[SuiteEpisode, ...]:
     if name not in SUITES:
         raise ValueError(f"suite must be one of {', '.join(SUITES)}, got {name!r}")
     combos = product(SCENARIOS, ROUTES, range(REPEATS))
-    return tuple(SuiteEpisode(i, _SEED_BASE[name] + i, route, scenario) for i, (scenario, route, _) in enumerate(combos))
+    return tuple(
+        SuiteEpisode(i, _SEED_BASE[name] + i, route, scenario) for i, (scenario, route, _) in enumerate(combos)
+    )

@@ -14,6 +14,7 @@ The model-based objective leans on the critic's value at s_m, so for the
 first `critic_warmup` iterations only the critic learns, on what the
 imported policy drives, and the policy is held.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -84,7 +85,16 @@ def save_snapshot(path: Path, learner, cfg: TrainConfig, iteration: int, steps: 
     """The policy alone at this point of the run, loadable wherever a checkpoint is (evaluate, export)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     policy = {"policy": learner.policy.state_dict(), **({"alpha": learner.alpha} if hasattr(learner, "alpha") else {})}
-    torch.save({"learner": policy, "config": dataclasses.asdict(cfg), "iteration": iteration, "steps": steps, "metrics": metrics}, path)
+    torch.save(
+        {
+            "learner": policy,
+            "config": dataclasses.asdict(cfg),
+            "iteration": iteration,
+            "steps": steps,
+            "metrics": metrics,
+        },
+        path,
+    )
 
 
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
@@ -127,21 +137,42 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
             steps_done += cfg.steps_per_iter
             iteration += 1
             step_cost = float(batch.costs.mean())
-            last = {"iteration": iteration, "env_steps": steps_done, "step_cost_rate": step_cost, **summary,
-                    **{k: (float(v) if isinstance(v, (int, float, bool)) else v) for k, v in upd.items()},
-                    "sample_s": t_sample, "update_s": t_update, "wall_s": wall_before + time.perf_counter() - start}
+            last = {
+                "iteration": iteration,
+                "env_steps": steps_done,
+                "step_cost_rate": step_cost,
+                **summary,
+                **{k: (float(v) if isinstance(v, (int, float, bool)) else v) for k, v in upd.items()},
+                "sample_s": t_sample,
+                "update_s": t_update,
+                "wall_s": wall_before + time.perf_counter() - start,
+            }
             metrics.write(json.dumps(last) + "\n")
             metrics.flush()
             for k, v in last.items():
                 if isinstance(v, (int, float)) and k not in ("iteration",):
-                    writer.add_scalar(f"{'charts' if k.startswith(('ep_', 'collision', 'success', 'left', 'step_cost')) else 'update'}/{k}", v, steps_done)
+                    group = "charts" if k.startswith(("ep_", "collision", "success", "left", "step_cost")) else "update"
+                    writer.add_scalar(f"{group}/{k}", v, steps_done)
             bar.update(cfg.steps_per_iter)
-            bar.set_postfix(ret=f"{summary.get('ep_return', float('nan')):.2f}", viol=f"{summary.get('ep_violation', float('nan')):.2f}",
-                            case=int(upd["case"]))
+            bar.set_postfix(
+                ret=f"{summary.get('ep_return', float('nan')):.2f}",
+                viol=f"{summary.get('ep_violation', float('nan')):.2f}",
+                case=int(upd["case"]),
+            )
             if iteration % cfg.checkpoint_every == 0 or steps_done >= cfg.steps:
-                torch.save({"learner": learner.state_dict(), "iteration": iteration, "steps": steps_done, "config": dataclasses.asdict(cfg),
-                            "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(), "metrics": last,
-                            "wall_s": last["wall_s"]}, ckpt)
+                torch.save(
+                    {
+                        "learner": learner.state_dict(),
+                        "iteration": iteration,
+                        "steps": steps_done,
+                        "config": dataclasses.asdict(cfg),
+                        "torch_rng": torch.get_rng_state(),
+                        "numpy_rng": np.random.get_state(),
+                        "metrics": last,
+                        "wall_s": last["wall_s"],
+                    },
+                    ckpt,
+                )
             if cfg.snapshot_every and steps_done % cfg.snapshot_every == 0:
                 save_snapshot(out / "snapshots" / f"ckpt_{steps_done}.pt", learner, cfg, iteration, steps_done, last)
         bar.close()

@@ -6,6 +6,7 @@ g: objective gradient (a loss), b: constraint gradient, c: constraint value
 (<= 0 feasible), H: Fisher matrix of the policy (via Fisher-vector products).
 Sign convention: parameters move as theta <- theta - x.
 """
+
 from __future__ import annotations
 
 import math
@@ -19,7 +20,9 @@ import torch
 EPS = 1e-8
 
 
-def flat_grad(y: torch.Tensor, params: list[torch.Tensor], retain_graph: bool | None = None, create_graph: bool = False) -> torch.Tensor:
+def flat_grad(
+    y: torch.Tensor, params: list[torch.Tensor], retain_graph: bool | None = None, create_graph: bool = False
+) -> torch.Tensor:
     grads = torch.autograd.grad(y, params, retain_graph=retain_graph, create_graph=create_graph, allow_unused=True)
     return torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1) for g, p in zip(grads, params)])
 
@@ -37,7 +40,9 @@ def set_flat(params: list[torch.Tensor], flat: torch.Tensor) -> None:
             i += n
 
 
-def fisher_vector_product(kl_fn: Callable[[], torch.Tensor], params: list[torch.Tensor], damping: float) -> Callable[[torch.Tensor], torch.Tensor]:
+def fisher_vector_product(
+    kl_fn: Callable[[], torch.Tensor], params: list[torch.Tensor], damping: float
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """v -> (H + damping I) v, H the Hessian of the mean KL at the current parameters (double backprop)."""
     kl = kl_fn()
     grad_kl = flat_grad(kl, params, create_graph=True)
@@ -48,7 +53,9 @@ def fisher_vector_product(kl_fn: Callable[[], torch.Tensor], params: list[torch.
     return fvp
 
 
-def conjugate_gradient(avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int = 10, tol: float = 1e-10) -> torch.Tensor:
+def conjugate_gradient(
+    avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int = 10, tol: float = 1e-10
+) -> torch.Tensor:
     """Solve A x = b for symmetric positive definite A given only products A v."""
     x = torch.zeros_like(b)
     r = b.clone()
@@ -129,7 +136,8 @@ def cpo_direction(v: torch.Tensor, w: torch.Tensor, step: CpoStep) -> torch.Tens
 
 @dataclass(frozen=True)
 class MultiStep:
-    """The several-constraint step: case (as `cpo_case`), lambda and nu [K]; x = (v + W nu) / lambda, or W nu in case 0."""
+    """The several-constraint step: case (as `cpo_case`), lambda and nu [K]; x = (v + W nu) / lambda, or W nu in case
+    0."""
 
     case: int
     lam: float
@@ -156,11 +164,18 @@ def _min_norm_multipliers(c: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, flo
     min 1/2 d^T H d s.t. c + B^T d <= 0 has d = -W mu with mu the maximiser
     of mu^T c - 1/2 mu^T S mu (S = B^T H^-1 B), whose value is that norm.
     """
+
     def neg(mu: np.ndarray) -> tuple[float, np.ndarray]:
         return -(mu @ c - 0.5 * mu @ S @ mu), -(c - S @ mu)
 
-    res = scipy.optimize.minimize(neg, np.zeros_like(c), jac=True, method="L-BFGS-B", bounds=[(0.0, None)] * len(c),
-                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 500})
+    res = scipy.optimize.minimize(
+        neg,
+        np.zeros_like(c),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, None)] * len(c),
+        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 500},
+    )
     return res.x, float(-res.fun)
 
 
@@ -190,8 +205,14 @@ def multi_constraint_step(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray,
         root = math.sqrt(2 * delta * Q)
         return root - nu @ c, (2 * delta) * (r + S @ nu) / root - c
 
-    res = scipy.optimize.minimize(neg_dual, mu, jac=True, method="L-BFGS-B", bounds=[(0.0, None)] * len(c),
-                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 1000})
+    res = scipy.optimize.minimize(
+        neg_dual,
+        mu,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, None)] * len(c),
+        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 1000},
+    )
     nu = res.x
     lam = math.sqrt(max(q + 2 * r @ nu + nu @ S @ nu, EPS) / (2 * delta))
     return MultiStep(2 if feasible_now else 1, lam, nu, A, B)
@@ -215,8 +236,16 @@ class SearchResult:
     iterations: int
 
 
-def line_search(apply: Callable[[float], tuple[float, np.ndarray | float, float]], loss_old: float, surr_c_old: np.ndarray | float,
-                c: np.ndarray | float, delta: float, case: int, backtrack: float = 0.8, iters: int = 10) -> SearchResult:
+def line_search(
+    apply: Callable[[float], tuple[float, np.ndarray | float, float]],
+    loss_old: float,
+    surr_c_old: np.ndarray | float,
+    c: np.ndarray | float,
+    delta: float,
+    case: int,
+    backtrack: float = 0.8,
+    iters: int = 10,
+) -> SearchResult:
     """Backtracking on step fractions backtrack^k (k < iters).
 
     `apply(frac)` sets theta = theta_old - frac * x and returns (loss, constraint surrogates [K], KL).

@@ -8,6 +8,7 @@ the paper's dual, `trust_region.multi_constraint_step`) or the recovery step,
 and the backtracking line search. It returns the per-update diagnostics the
 field logs.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -31,21 +32,38 @@ class TrustRegionConfig:
     backtrack_iters: int = 10  # paper
 
 
-def _single_step(g: torch.Tensor, v: torch.Tensor, b: torch.Tensor, w: torch.Tensor, c: float, delta: float) -> tuple[torch.Tensor, int, dict]:
+def _single_step(
+    g: torch.Tensor, v: torch.Tensor, b: torch.Tensor, w: torch.Tensor, c: float, delta: float
+) -> tuple[torch.Tensor, int, dict]:
     step = tr.cpo_dual(float(g @ v), float(g @ w), float(b @ w), c, delta, float(b @ b))
-    return tr.cpo_direction(v, w, step), step.case, {"lam": step.lam, "nu": step.nu, "q": step.q, "r": step.r, "s": step.s,
-                                                     "A": step.A, "B": step.B}
+    return (
+        tr.cpo_direction(v, w, step),
+        step.case,
+        {"lam": step.lam, "nu": step.nu, "q": step.q, "r": step.r, "s": step.s, "A": step.A, "B": step.B},
+    )
 
 
-def _several_step(g: torch.Tensor, v: torch.Tensor, bs: list[torch.Tensor], ws: list[torch.Tensor], c: np.ndarray,
-                  delta: float) -> tuple[torch.Tensor, int, dict]:
-    """Each constraint scaled by 1 / |b_k| (c_k and b_k alike: the paper's normalisation, the feasible set unchanged)."""
+def _several_step(
+    g: torch.Tensor, v: torch.Tensor, bs: list[torch.Tensor], ws: list[torch.Tensor], c: np.ndarray, delta: float
+) -> tuple[torch.Tensor, int, dict]:
+    """Each constraint scaled by 1 / |b_k| (c_k and b_k alike: the paper's normalisation, the feasible set
+    unchanged)."""
     active = [k for k, (b, w) in enumerate(zip(bs, ws)) if float(b @ b) > NO_GRADIENT and float(b @ w) > NO_GRADIENT]
     if not active:
         step = tr.cpo_dual(float(g @ v), 0.0, 0.0, -1.0, delta, 0.0)  # no constraint can move: a plain TRPO step
-        return tr.cpo_direction(v, torch.zeros_like(v), step), step.case, {"lam": step.lam, "nu": [0.0] * len(bs), "q": step.q,
-                                                                             "r": [0.0] * len(bs), "s": [0.0] * len(bs), "A": step.A,
-                                                                             "B": step.B}
+        return (
+            tr.cpo_direction(v, torch.zeros_like(v), step),
+            step.case,
+            {
+                "lam": step.lam,
+                "nu": [0.0] * len(bs),
+                "q": step.q,
+                "r": [0.0] * len(bs),
+                "s": [0.0] * len(bs),
+                "A": step.A,
+                "B": step.B,
+            },
+        )
     norms = np.array([float(bs[k].norm()) for k in active])
     B = torch.stack([bs[k] for k in active], dim=1) / torch.as_tensor(norms, dtype=g.dtype)
     W = torch.stack([ws[k] for k in active], dim=1) / torch.as_tensor(norms, dtype=g.dtype)
@@ -55,8 +73,19 @@ def _several_step(g: torch.Tensor, v: torch.Tensor, bs: list[torch.Tensor], ws: 
     nu[active] = step.nu / norms  # in the units of the unscaled constraints
     r_all, s_all = np.zeros(len(bs)), np.zeros(len(bs))
     r_all[active], s_all[active] = r * norms, np.diag(S) * norms**2  # g^T w_k and b_k^T w_k, unscaled
-    return tr.multi_direction(v, W, step), step.case, {"lam": step.lam, "nu": nu.tolist(), "q": q, "r": r_all.tolist(),
-                                                       "s": s_all.tolist(), "A": step.A, "B": step.B}
+    return (
+        tr.multi_direction(v, W, step),
+        step.case,
+        {
+            "lam": step.lam,
+            "nu": nu.tolist(),
+            "q": q,
+            "r": r_all.tolist(),
+            "s": s_all.tolist(),
+            "A": step.A,
+            "B": step.B,
+        },
+    )
 
 
 def step_targets(c: np.ndarray, s: np.ndarray, delta: float, share: float) -> np.ndarray:
@@ -74,9 +103,15 @@ def step_targets(c: np.ndarray, s: np.ndarray, delta: float, share: float) -> np
     return np.where(c > 0, np.minimum(c, share * np.sqrt(2 * delta * np.maximum(s, 0.0))), c)
 
 
-def constrained_update(policy: GaussianPolicy, kl_obs: torch.Tensor, evaluate: Callable[[], tuple[torch.Tensor, torch.Tensor]],
-                       cfg: TrustRegionConfig, violation_share: float = 1.0) -> dict:
-    """`evaluate()` returns (loss, constraint values [K] or a scalar) at the current parameters, from one shared forward pass.
+def constrained_update(
+    policy: GaussianPolicy,
+    kl_obs: torch.Tensor,
+    evaluate: Callable[[], tuple[torch.Tensor, torch.Tensor]],
+    cfg: TrustRegionConfig,
+    violation_share: float = 1.0,
+) -> dict:
+    """`evaluate()` returns (loss, constraint values [K] or a scalar) at the current parameters, from one shared forward
+    pass.
 
     `violation_share` < 1 asks a violated constraint for part of a recovery step's decrease (`step_targets`).
     """
@@ -91,10 +126,15 @@ def constrained_update(policy: GaussianPolicy, kl_obs: torch.Tensor, evaluate: C
     cval = cval.reshape(-1)
     K = cval.numel()
     g = tr.flat_grad(loss, params, retain_graph=True)
-    bs = [tr.flat_grad(cval[k], params, retain_graph=k < K - 1) if cval.requires_grad else torch.zeros_like(g) for k in range(K)]
+    bs = [
+        tr.flat_grad(cval[k], params, retain_graph=k < K - 1) if cval.requires_grad else torch.zeros_like(g)
+        for k in range(K)
+    ]
     fvp = tr.fisher_vector_product(kl, params, cfg.damping)
     v = tr.conjugate_gradient(fvp, g, cfg.cg_iters)
-    ws = [tr.conjugate_gradient(fvp, b, cfg.cg_iters) if float(b @ b) > NO_GRADIENT else torch.zeros_like(b) for b in bs]
+    ws = [
+        tr.conjugate_gradient(fvp, b, cfg.cg_iters) if float(b @ b) > NO_GRADIENT else torch.zeros_like(b) for b in bs
+    ]
     c_now = cval.detach().numpy().astype(float)
     c = step_targets(c_now, np.array([float(b @ w) for b, w in zip(bs, ws)]), cfg.target_kl, violation_share)
     if K == 1:
@@ -113,5 +153,14 @@ def constrained_update(policy: GaussianPolicy, kl_obs: torch.Tensor, evaluate: C
             return float(loss_new), c_new.reshape(-1).numpy().astype(float), float(kl())
 
     search = tr.line_search(apply, loss_old, c_now, c, cfg.target_kl, case, cfg.backtrack, cfg.backtrack_iters)
-    return {"case": case, **dual, "c": float(c_now[0]) if K == 1 else c_now.tolist(), "c_target": c.tolist(), "kl": search.kl, "step_fraction": search.fraction,
-            "accepted": search.accepted, "loss": loss_old, "loss_after": search.loss}
+    return {
+        "case": case,
+        **dual,
+        "c": float(c_now[0]) if K == 1 else c_now.tolist(),
+        "c_target": c.tolist(),
+        "kl": search.kl,
+        "step_fraction": search.fraction,
+        "accepted": search.accepted,
+        "loss": loss_old,
+        "loss_after": search.loss,
+    }

@@ -7,6 +7,7 @@ config, metrics, source commit). Loading refuses a file whose layout,
 scaling or weights do not match, with an error that names the file and the
 field.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -24,7 +25,16 @@ from ..core.action import ActionScaling
 from ..core.observation import OBS_DIM, layout_description
 
 METADATA_FORMAT = 1
-REQUIRED_KEYS = ("format", "name", "observation", "action_scaling", "model_step", "monitor", "algorithm", "weights_sha256")
+REQUIRED_KEYS = (
+    "format",
+    "name",
+    "observation",
+    "action_scaling",
+    "model_step",
+    "monitor",
+    "algorithm",
+    "weights_sha256",
+)
 # What a passenger car's actuators can be asked for: a scaling beyond these is a broken file, not a policy.
 STEER_SCALE_MAX = 0.6  # rad, front wheel
 ACCEL_RANGE_LIMITS = (-6.0, 3.0)  # m/s^2
@@ -84,12 +94,16 @@ def parse_metadata(meta: dict, where: str) -> PolicyMetadata:
 def _check_scaling(scaling: ActionScaling, where: str) -> None:
     lo, hi = scaling.accel_range
     if not 0.0 < scaling.steer_scale <= STEER_SCALE_MAX:
-        raise PolicyError(f"{where}: action_scaling.steer_scale {scaling.steer_scale} must be in (0, {STEER_SCALE_MAX}] rad")
+        raise PolicyError(
+            f"{where}: action_scaling.steer_scale {scaling.steer_scale} must be in (0, {STEER_SCALE_MAX}] rad"
+        )
     if not scaling.accel_scale > 0.0:
         raise PolicyError(f"{where}: action_scaling.accel_scale {scaling.accel_scale} must be positive")
     if not (ACCEL_RANGE_LIMITS[0] <= lo and hi <= ACCEL_RANGE_LIMITS[1]):
-        raise PolicyError(f"{where}: action_scaling.accel_scale/accel_offset give [{lo:g}, {hi:g}] m/s^2, "
-                          f"outside [{ACCEL_RANGE_LIMITS[0]:g}, {ACCEL_RANGE_LIMITS[1]:g}]")
+        raise PolicyError(
+            f"{where}: action_scaling.accel_scale/accel_offset give [{lo:g}, {hi:g}] m/s^2, "
+            f"outside [{ACCEL_RANGE_LIMITS[0]:g}, {ACCEL_RANGE_LIMITS[1]:g}]"
+        )
 
 
 def weights_digest(pt: Path) -> str:
@@ -131,8 +145,10 @@ def load_policy(path: str | Path) -> LoadedPolicy:
         raise PolicyError(f"{js}: metadata must be a JSON object")
     metadata = parse_metadata(meta, str(js))
     if meta["weights_sha256"] != (digest := weights_digest(pt)):
-        raise PolicyError(f"{js}: weights_sha256 is {meta['weights_sha256']!r} but {pt.name} hashes to {digest!r}: "
-                          "the weights are not the ones this metadata describes")
+        raise PolicyError(
+            f"{js}: weights_sha256 is {meta['weights_sha256']!r} but {pt.name} hashes to {digest!r}: "
+            "the weights are not the ones this metadata describes"
+        )
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -151,21 +167,36 @@ def load_policy(path: str | Path) -> LoadedPolicy:
         shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise PolicyError(f"{pt}: the module returns {shape} for a [1, {OBS_DIM}] observation; an action is [1, 2]")
     if not output_usable(float(out[0, 0]), float(out[0, 1])):
-        raise PolicyError(f"{pt}: the module returns {out[0].tolist()} on a zero observation; an action is finite and in [-1, 1]")
+        raise PolicyError(
+            f"{pt}: the module returns {out[0].tolist()} on a zero observation; an action is finite and in [-1, 1]"
+        )
     return policy
 
 
 def source_commit() -> str:
     """The git commit of the working tree that produced a policy ('unknown' outside git)."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, timeout=5
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"
 
 
-def save_policy(module: torch.nn.Module, out: str | Path, *, name: str, algorithm: str, alpha: float, m: int,
-                scaling: ActionScaling, model_step: float = 0.1, config: dict | None = None, metrics: dict | None = None) -> Path:
+def save_policy(
+    module: torch.nn.Module,
+    out: str | Path,
+    *,
+    name: str,
+    algorithm: str,
+    alpha: float,
+    m: int,
+    scaling: ActionScaling,
+    model_step: float = 0.1,
+    config: dict | None = None,
+    metrics: dict | None = None,
+) -> Path:
     """Script `module` and write NAME.pt + NAME.json; returns the .pt path."""
     _check_scaling(scaling, "save_policy")
     pt, js = _paths(out)
@@ -175,9 +206,17 @@ def save_policy(module: torch.nn.Module, out: str | Path, *, name: str, algorith
         scripted = torch.jit.script(module.eval())
         scripted.save(str(pt))
     meta = {
-        "format": METADATA_FORMAT, "name": name, "algorithm": algorithm, "observation": layout_description(),
-        "action_scaling": scaling.to_dict(), "model_step": model_step, "monitor": {"alpha": alpha, "m": m},
-        "config": config or {}, "metrics": metrics or {}, "source_commit": source_commit(), "weights_sha256": weights_digest(pt),
+        "format": METADATA_FORMAT,
+        "name": name,
+        "algorithm": algorithm,
+        "observation": layout_description(),
+        "action_scaling": scaling.to_dict(),
+        "model_step": model_step,
+        "monitor": {"alpha": alpha, "m": m},
+        "config": config or {},
+        "metrics": metrics or {},
+        "source_commit": source_commit(),
+        "weights_sha256": weights_digest(pt),
     }
     js.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return pt

@@ -7,6 +7,7 @@ TorchScript module is converted to an exported program first, which works
 for the networks the training pipeline exports; a module it cannot convert,
 compile or reproduce falls back to `torchscript` with a warning.
 """
+
 from __future__ import annotations
 
 import logging
@@ -27,14 +28,18 @@ _STEP_MODULES = ("vehicle_ctrl.core.observation", "vehicle_ctrl.core.paths", "ve
 
 
 class PolicyStep(torch.nn.Module):
-    """(state [6], path index 0-d, vehicles [8, 4]) float64 -> (observation [41] float32, tracking [3], action [2] float32)."""
+    """(state [6], path index 0-d, vehicles [8, 4]) float64 -> (observation [41] float32, tracking [3], action [2]
+    float32).
+    """
 
     def __init__(self, network: torch.nn.Module) -> None:
         super().__init__()
         self.observer = Observer()
         self.network = network
 
-    def forward(self, state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         obs, tracking = self.observer(state, path, vehicles)
         obs32 = obs.to(torch.float32)
         return obs32, tracking, self.network(obs32.unsqueeze(0))[0]
@@ -43,7 +48,9 @@ class PolicyStep(torch.nn.Module):
 StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[np.ndarray, float, float, float]]
 
 
-def build_policy_step(policy: LoadedPolicy, backend: str, on_build: Callable[[], None] | None = None) -> tuple[StepFn, str]:
+def build_policy_step(
+    policy: LoadedPolicy, backend: str, on_build: Callable[[], None] | None = None
+) -> tuple[StepFn, str]:
     """The step function for `backend` and the backend it really uses (`torchscript` after a failed compile)."""
     if backend == "compile":
         try:
@@ -88,7 +95,9 @@ def _compiled_step(policy: LoadedPolicy, on_build: Callable[[], None] | None) ->
         exporter_log.setLevel(level)
     module = PolicyStep(network)  # no .eval(): the converted network refuses train(); nothing here depends on the mode
     example = _example()
-    key = compiled.package_key(_STEP_MODULES, {"policy": policy.metadata.raw["weights_sha256"]}, example)  # checked at load
+    key = compiled.package_key(
+        _STEP_MODULES, {"policy": policy.metadata.raw["weights_sha256"]}, example
+    )  # checked at load
     run = compiled.load_or_build("policy_step", module, example, key, on_build)
 
     def step(state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[np.ndarray, float, float, float]:

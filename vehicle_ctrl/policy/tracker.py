@@ -6,6 +6,7 @@ learned policy: it ignores other vehicles and relies on the GCBF monitor for
 every avoidance. `python -m vehicle_ctrl.policy.tracker` rewrites
 models/tracker_baseline.pt and its metadata.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -56,8 +57,14 @@ class TrackerBaseline(torch.nn.Module):
 
 def export(out: Path = MODELS_DIR / "tracker_baseline") -> Path:
     return save_policy(
-        TrackerBaseline(), out, name="tracker_baseline", algorithm="rule-based pure pursuit + speed keeping (baseline, not learned)",
-        alpha=0.3, m=3, scaling=SIM_ACTION_SCALING, model_step=0.1,
+        TrackerBaseline(),
+        out,
+        name="tracker_baseline",
+        algorithm="rule-based pure pursuit + speed keeping (baseline, not learned)",
+        alpha=0.3,
+        m=3,
+        scaling=SIM_ACTION_SCALING,
+        model_step=0.1,
         config={"target_speed": TARGET_SPEED, "speed_gain": 0.8, "min_lookahead_m": 4.0, "lookahead_time_s": 0.8},
     )
 

@@ -1,4 +1,5 @@
 """The controller's TOML configuration (systemd/vehicle-ctrl.toml documents every key)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -60,7 +61,9 @@ class RouteSection:
 
     def __post_init__(self) -> None:
         if self.movement not in MOVEMENTS or self.exit_lane not in (0, 1, 2):
-            raise ValueError(f"route must be left/straight/right with exit_lane 0..2, got {self.movement!r}/{self.exit_lane!r}")
+            raise ValueError(
+                f"route must be left/straight/right with exit_lane 0..2, got {self.movement!r}/{self.exit_lane!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -69,11 +72,20 @@ class MonitorSection:
     alpha: float = 0.0  # 0: take alpha from the policy metadata
     m: int = 0  # 0: take m from the policy metadata
     n_vehicles: int = 16
-    backend: str = "trace"  # trace | compile (AOTInductor: about 5x faster checks, needs g++, builds once in 30-50 s) | eager
-    release_after: int = 5  # decisions at standstill in a row the policy's own action must pass to end a monitor stop; 0: latched
+    backend: str = (
+        "trace"  # trace | compile (AOTInductor: about 5x faster checks, needs g++, builds once in 30-50 s) | eager
+    )
+    release_after: int = (
+        5  # decisions at standstill in a row the policy's own action must pass to end a monitor stop; 0: latched
+    )
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.alpha <= 1.0 and 0 <= self.m <= 20 and 1 <= self.n_vehicles <= 64 and 0 <= self.release_after <= 100):
+        if not (
+            0.0 <= self.alpha <= 1.0
+            and 0 <= self.m <= 20
+            and 1 <= self.n_vehicles <= 64
+            and 0 <= self.release_after <= 100
+        ):
             raise ValueError("alpha in [0, 1], m in 0..20, n_vehicles in 1..64, release_after in 0..100")
         if self.backend not in MONITOR_BACKENDS:
             raise ValueError(f"backend must be trace, compile or eager, got {self.backend!r}")
@@ -84,7 +96,9 @@ class FallbackSection:
     decel: float = -3.0  # m/s^2 controlled stop (stale input, deadline, route complete)
     emergency_decel: float = -4.0  # m/s^2 when the monitor found no safe action: the braking it assumed
     stop_hold: float = -1.5  # m/s^2 once stopped (Autoware's stop_hold_acceleration)
-    keep_lane: bool = True  # steer along the route while stopping (pose valid; a monitor stop the monitor steers); False: hold
+    keep_lane: bool = (
+        True  # steer along the route while stopping (pose valid; a monitor stop the monitor steers); False: hold
+    )
 
     def __post_init__(self) -> None:
         if not all(-4.0 <= a < 0.0 for a in (self.decel, self.emergency_decel, self.stop_hold)):
@@ -108,13 +122,16 @@ class LoopSection:
         if not 0 <= self.sched_fifo_priority <= 99:
             raise ValueError("sched_fifo_priority must be in 0..99")
         if not 0.0 <= self.send_offset < 1.0 / self.command_rate_hz:
-            raise ValueError(f"send_offset must be in [0, {1.0 / self.command_rate_hz:g}) s (within one command period)")
+            raise ValueError(
+                f"send_offset must be in [0, {1.0 / self.command_rate_hz:g}) s (within one command period)"
+            )
 
 
 @dataclass(frozen=True)
 class RecordingSection:
     enabled: bool = True
-    folder: str = "recordings"  # relative: under $STATE_DIRECTORY when systemd sets it (StateDirectory=), else the working directory
+    # relative: under $STATE_DIRECTORY when systemd sets it (StateDirectory=), else the working directory
+    folder: str = "recordings"
     max_bytes: int = 50_000_000  # per file before rotation
     flush_interval: float = 0.2  # s: a crash loses at most this much
     keep_bytes: int = 20_000_000_000  # older drives are removed at start-up until the folder holds at most this
@@ -123,12 +140,16 @@ class RecordingSection:
         if self.max_bytes < 10_000 or not 0.01 <= self.flush_interval <= 1.0:
             raise ValueError("max_bytes >= 10000 and flush_interval in [0.01, 1] s")
         if self.keep_bytes < 10 * self.max_bytes:
-            raise ValueError(f"keep_bytes must be at least 10 x max_bytes ({10 * self.max_bytes}), got {self.keep_bytes}")
+            raise ValueError(
+                f"keep_bytes must be at least 10 x max_bytes ({10 * self.max_bytes}), got {self.keep_bytes}"
+            )
 
 
 @dataclass(frozen=True)
 class FoxgloveSection:
-    enabled: bool = False  # a Foxglove WebSocket live view of the drive (off on the car unless a test engineer wants it)
+    enabled: bool = (
+        False  # a Foxglove WebSocket live view of the drive (off on the car unless a test engineer wants it)
+    )
     host: str = "127.0.0.1"  # loopback unless the viewer is on another machine
     port: int = 8765
 

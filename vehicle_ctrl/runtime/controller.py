@@ -12,6 +12,7 @@ decides on the same ones. They are phase-locked to the twin's messages
 first tick decides (`_decision_due`): the ticks the stall held back would
 otherwise come in a burst and push the decision further out.
 """
+
 from __future__ import annotations
 
 import math
@@ -41,7 +42,12 @@ STOPPED_SPEED = 0.1  # m/s: below this the car counts as stopped (hold braking; 
 # Engaged, the gateway must report actuating (VEHICLE_STATUS.AUTO_ACTIVE) within this: its transport delay and
 # one status cycle, with room. Past it the driver, not the controller, has the car: disengage (GATEWAY_INACTIVE).
 GATEWAY_GRACE_S = 0.3
-MONITOR_CODES = {PASSED: 0, REPLACED: 1, YIELDED: 1, FALLBACK: 2}  # a yield replaces the action too (the DBC's 2-bit field)
+MONITOR_CODES = {
+    PASSED: 0,
+    REPLACED: 1,
+    YIELDED: 1,
+    FALLBACK: 2,
+}  # a yield replaces the action too (the DBC's 2-bit field)
 
 
 @dataclass
@@ -63,23 +69,39 @@ def ticks_per_decision(model_step: float, command_rate_hz: float) -> int:
     """Command periods per model step; the policy's step must be a whole number of them."""
     n = round(model_step * command_rate_hz)
     if n < 1 or abs(n - model_step * command_rate_hz) > 1e-6:
-        raise ConfigError(f"[loop] command_rate_hz = {command_rate_hz:g}: the policy's model step of {model_step:g} s "
-                          "is not a whole number of command periods")
+        raise ConfigError(
+            f"[loop] command_rate_hz = {command_rate_hz:g}: the policy's model step of {model_step:g} s "
+            "is not a whole number of command periods"
+        )
     return n
 
 
-def build_monitor(config: ControllerConfig, policy: LoadedPolicy, on_build: Callable[[], None] | None = None) -> GcbfMonitor | None:
-    """The GCBF monitor for this config and policy (alpha and m from the policy unless configured); None when disabled."""
+def build_monitor(
+    config: ControllerConfig, policy: LoadedPolicy, on_build: Callable[[], None] | None = None
+) -> GcbfMonitor | None:
+    """The GCBF monitor for this config and policy (alpha and m from the policy unless configured); None when
+    disabled."""
     mcfg, meta = config.monitor, policy.metadata
     if not mcfg.enabled:
         return None
-    monitor_config = MonitorConfig(alpha=mcfg.alpha or meta.alpha, m=mcfg.m or meta.m, dt=meta.model_step, n_vehicles=mcfg.n_vehicles, backend=mcfg.backend)
+    monitor_config = MonitorConfig(
+        alpha=mcfg.alpha or meta.alpha,
+        m=mcfg.m or meta.m,
+        dt=meta.model_step,
+        n_vehicles=mcfg.n_vehicles,
+        backend=mcfg.backend,
+    )
     return GcbfMonitor(monitor_config, scaling=meta.scaling, on_build=on_build)
 
 
 class Controller:
-    def __init__(self, config: ControllerConfig, policy: LoadedPolicy, codec: CanCodec,
-                 on_build: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self,
+        config: ControllerConfig,
+        policy: LoadedPolicy,
+        codec: CanCodec,
+        on_build: Callable[[], None] | None = None,
+    ) -> None:
         """`on_build` is called before a compiled graph (monitor, policy step) must be built, not loaded."""
         self.config = config
         self.policy = policy
@@ -113,16 +135,36 @@ class Controller:
         self.brake_steer = 0.0  # rad: the steering of the monitor's braking choice, for a stop its fallback latched
         self.last_verdict = "none"
         self.last_lag = 0.0
-        self.counts = {"decisions": 0, "interventions": 0, "monitor_fallbacks": 0, "fallbacks": 0, "deadline_misses": 0, "policy_nan": 0,
-                       "policy_out_of_range": 0}
-        self._flags = {"policy_nan": False, "policy_out_of_range": False, "monitor_fallback": False, "deadline_missed": False, "route_complete": False,
-                       "monitor_clear": False}
+        self.counts = {
+            "decisions": 0,
+            "interventions": 0,
+            "monitor_fallbacks": 0,
+            "fallbacks": 0,
+            "deadline_misses": 0,
+            "policy_nan": 0,
+            "policy_out_of_range": 0,
+        }
+        self._flags = {
+            "policy_nan": False,
+            "policy_out_of_range": False,
+            "monitor_fallback": False,
+            "deadline_missed": False,
+            "route_complete": False,
+            "monitor_clear": False,
+        }
         self.passes_in_stop = 0  # decisions in a row, during a monitor stop, at which the policy's own action passed
         self.engaged_since = math.inf  # when the controller last became ENGAGED
 
     # -- inputs ---------------------------------------------------------------
-    def on_can(self, t: float, frame_id: int, data: bytes, is_error_frame: bool = False, is_extended_id: bool = False,
-               is_fd: bool = False) -> None:
+    def on_can(
+        self,
+        t: float,
+        frame_id: int,
+        data: bytes,
+        is_error_frame: bool = False,
+        is_extended_id: bool = False,
+        is_fd: bool = False,
+    ) -> None:
         self.reader.update(t, frame_id, data, is_error_frame, is_extended_id, is_fd)
 
     def on_traffic(self, traffic: Traffic, t: float) -> None:
@@ -152,10 +194,18 @@ class Controller:
             if ego.valid:
                 self.pose_seq += 1
                 out.ego_pose = EgoPose(self.pose_seq, t, ego.x, ego.y, ego.phi, max(ego.v_x, 0.0), *self.route)
-        gateway_lost = self.sm.state == State.ENGAGED and t - self.engaged_since > GATEWAY_GRACE_S and not ego.auto_active
+        gateway_lost = (
+            self.sm.state == State.ENGAGED and t - self.engaged_since > GATEWAY_GRACE_S and not ego.auto_active
+        )
         health = Health(
-            ego_valid=ego.valid, traffic_valid=traffic_ok, traffic_stale=traffic_stale, auto_mode=ego.auto_mode,
-            brake=ego.brake_pressed, steer_override=ego.steer_override, in_drive=ego.in_drive, gateway_lost=gateway_lost,
+            ego_valid=ego.valid,
+            traffic_valid=traffic_ok,
+            traffic_stale=traffic_stale,
+            auto_mode=ego.auto_mode,
+            brake=ego.brake_pressed,
+            steer_override=ego.steer_override,
+            in_drive=ego.in_drive,
+            gateway_lost=gateway_lost,
             **self._flags,
         )
         out.transition = self.sm.update(t, health)
@@ -166,9 +216,15 @@ class Controller:
         cmd = self._command(ego)
         out.frames.append(vehicle.control_cmd(cmd.steer, cmd.accel, cmd.enable))
         if self.ticks % self.status_every == 0:
-            out.frames.append(vehicle.controller_status(int(self.sm.state), self.monitor is not None,
-                                                        MONITOR_CODES.get(self.last_verdict, 3), int(self.sm.reason),
-                                                        self.last_lag * 1000.0))
+            out.frames.append(
+                vehicle.controller_status(
+                    int(self.sm.state),
+                    self.monitor is not None,
+                    MONITOR_CODES.get(self.last_verdict, 3),
+                    int(self.sm.reason),
+                    self.last_lag * 1000.0,
+                )
+            )
         self.ticks += 1
         self.sent = cmd
         return out
@@ -216,7 +272,11 @@ class Controller:
         state: the refused values are forgotten); a refused stop is a FAULT.
         """
         self.sent = Command()
-        return self.sm.stop(t, Reason.TX_REFUSED) if self.sm.state == State.ENGAGED else self.sm.fault(t, Reason.TX_REFUSED)
+        return (
+            self.sm.stop(t, Reason.TX_REFUSED)
+            if self.sm.state == State.ENGAGED
+            else self.sm.fault(t, Reason.TX_REFUSED)
+        )
 
     def inactive_frame(self) -> vehicle.Frame:
         ego = self.reader.parser.values("VEHICLE_STATUS")
@@ -271,15 +331,24 @@ class Controller:
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
         self.planned = Command(limited.steer, limited.accel, True)
         return {
-            "state": self.sm.state.name, "ego": ego_vector, "obs": np.round(obs.astype(np.float64), 6).tolist(),
-            "policy_action": [a0, a1], "proposed": list(proposed), "monitor": vrec,
-            "limiter": limited.acted, "command": [limited.steer, limited.accel], "progress": self._progress,
-            "traffic_seq": self.traffic.seq, "ego_age_ms": (t - ego.stamp) * 1000.0, "traffic_age_ms": (t - self.traffic_rx_t) * 1000.0,
+            "state": self.sm.state.name,
+            "ego": ego_vector,
+            "obs": np.round(obs.astype(np.float64), 6).tolist(),
+            "policy_action": [a0, a1],
+            "proposed": list(proposed),
+            "monitor": vrec,
+            "limiter": limited.acted,
+            "command": [limited.steer, limited.accel],
+            "progress": self._progress,
+            "traffic_seq": self.traffic.seq,
+            "ego_age_ms": (t - ego.stamp) * 1000.0,
+            "traffic_age_ms": (t - self.traffic_rx_t) * 1000.0,
             "compute_ms": (time.perf_counter() - t0) * 1000.0,
         }
 
     def _stop_may_end(self, ego: EgoState, verdict: str) -> bool:
-        """Whether a monitor stop may end: stopped, and the policy's own action passed at `release_after` decisions in a row.
+        """Whether a monitor stop may end: stopped, and the policy's own action passed at `release_after` decisions in a
+        row.
 
         The stop completes first: a car released while still braking can roll
         on into the junction and stop again in an oncoming lane (the evidence:

@@ -3,6 +3,7 @@
 Shared by the real-time service (wall clock) and the closed-loop case
 runner (injected clock), so a case run records exactly what the car would.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -28,8 +29,14 @@ ECHO_WINDOW = 16  # sent frames remembered to recognise their echo (a bus that l
 
 
 class ControllerHost:
-    def __init__(self, controller: Controller, bus: can.BusABC, sender: GuardedSender, recorder: RecordSink | None,
-                 wall_clock: bool = False) -> None:
+    def __init__(
+        self,
+        controller: Controller,
+        bus: can.BusABC,
+        sender: GuardedSender,
+        recorder: RecordSink | None,
+        wall_clock: bool = False,
+    ) -> None:
         """`wall_clock`: the bus stamps frames on the wall clock (a real bus), so the age of the newest
         ego frame (its receive stamp to the decision) can be measured and recorded with each tick, and
         a received frame is recorded at its receive time (on the recording's monotonic clock)."""
@@ -128,8 +135,15 @@ class ControllerHost:
                 frames.append(msg)
         return frames, refusal
 
-    def emit(self, now: float, lag: float, out: TickOutput, ego_age: float | None = None, kind: str = "tick",
-             frames: list[can.Message] | None = None) -> None:
+    def emit(
+        self,
+        now: float,
+        lag: float,
+        out: TickOutput,
+        ego_age: float | None = None,
+        kind: str = "tick",
+        frames: list[can.Message] | None = None,
+    ) -> None:
         """Send and record one tick's output (`frames`: already prepared). `kind`: the event that records the
         frames; "tick" only for `Controller.tick` outputs (a replay ticks a fresh controller on exactly those)."""
         errors_before = self.sender.stats["send_error"]
@@ -155,6 +169,13 @@ class ControllerHost:
 
     def stop_record(self, now: float, **extra) -> None:
         if self.recorder:
-            self.recorder.event("stop", now, counts=self.controller.counts, slot_misses=self.slot_misses, tx=dict(self.sender.stats),
-                                rx=dict(self.counts),
-                                rx_errors=dict(self.controller.reader.parser.errors), **extra)
+            self.recorder.event(
+                "stop",
+                now,
+                counts=self.controller.counts,
+                slot_misses=self.slot_misses,
+                tx=dict(self.sender.stats),
+                rx=dict(self.counts),
+                rx_errors=dict(self.controller.reader.parser.errors),
+                **extra,
+            )

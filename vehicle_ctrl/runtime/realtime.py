@@ -1,4 +1,5 @@
 """Real-time hygiene: an absolute-deadline rate keeper and the process set-up openpilot uses."""
+
 from __future__ import annotations
 
 import gc
@@ -7,7 +8,9 @@ import os
 import time
 
 log = logging.getLogger("vehicle_ctrl")
-SPIN_S = 0.0003  # the last part of a wait is spent spinning: a sleep wakes 50-100 us late, then Python takes a little more
+SPIN_S = (
+    0.0003  # the last part of a wait is spent spinning: a sleep wakes 50-100 us late, then Python takes a little more
+)
 
 
 def sleep_until(deadline: float, clock=time.monotonic, sleep=time.sleep, spin: float = SPIN_S) -> None:

@@ -12,6 +12,7 @@ Writing happens on a separate thread fed by a queue, so the control loop
 never waits on the disk; the writer flushes every `flush_interval`, so a
 crash loses at most that much.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -34,7 +35,8 @@ _STOP = object()
 
 
 def _finite(obj):
-    """The record with every NaN or infinity made null: JSON has no such numbers, and every reader must take the file."""
+    """The record with every NaN or infinity made null: JSON has no such numbers, and every reader must take the
+    file."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
@@ -101,8 +103,14 @@ class Fanout:
 class Recorder:
     """Non-blocking drive recorder; call `close()` to drain and flush."""
 
-    def __init__(self, folder: str | Path, max_bytes: int = 50_000_000, flush_interval: float = 0.2, channel: str = "can0",
-                 new_drive_folder: bool = True) -> None:
+    def __init__(
+        self,
+        folder: str | Path,
+        max_bytes: int = 50_000_000,
+        flush_interval: float = 0.2,
+        channel: str = "can0",
+        new_drive_folder: bool = True,
+    ) -> None:
         """Record into `folder/<date-time>-<pid>/` (one folder per drive), or into `folder` itself."""
         base = Path(folder)
         self.path = base / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}" if new_drive_folder else base
@@ -118,8 +126,20 @@ class Recorder:
 
     # -- hot path: only queue puts --------------------------------------------
     def frame(self, t: float, frame_id: int, data: bytes, is_rx: bool, is_error_frame: bool = False) -> None:
-        self._queue.put(("can", can.Message(timestamp=t, arbitration_id=frame_id, data=data, is_extended_id=False,
-                                            is_rx=is_rx, is_error_frame=is_error_frame, channel=self.channel)))
+        self._queue.put(
+            (
+                "can",
+                can.Message(
+                    timestamp=t,
+                    arbitration_id=frame_id,
+                    data=data,
+                    is_extended_id=False,
+                    is_rx=is_rx,
+                    is_error_frame=is_error_frame,
+                    channel=self.channel,
+                ),
+            )
+        )
 
     def event(self, kind: str, t: float, **body) -> None:
         self._queue.put(("event", {"k": kind, "t": t, **body}))
@@ -179,6 +199,7 @@ def prune_drives(base: str | Path, keep_bytes: int) -> list[Path]:
 
 
 # -- reading back -------------------------------------------------------------
+
 
 def _rollover_index(p: Path) -> int:
     m = re.search(r"#(\d+)", p.name)

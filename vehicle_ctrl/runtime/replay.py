@@ -6,6 +6,7 @@ and every decision and transition is compared with the recorded one, field
 by field with tolerances; timing fields are ignored. Same policy: the run
 must match. Another policy: the same inputs show what it would have done.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,12 @@ from ..twin_link import schema
 from .controller import Controller
 from .recorder import find_recording, read_can, read_events, to_json
 
-IGNORED = {"compute_ms", "elapsed_ms", "ego_age_ms", "traffic_age_ms"}  # timing (the CAN log keeps microseconds): not compared
+IGNORED = {
+    "compute_ms",
+    "elapsed_ms",
+    "ego_age_ms",
+    "traffic_age_ms",
+}  # timing (the CAN log keeps microseconds): not compared
 TOLERANCE = 1e-7  # relative, with the same absolute floor (openpilot's NUMPY_TOLERANCE)
 
 
@@ -47,10 +53,17 @@ class ReplayReport:
         return self.mismatched_decisions == 0 and not self.transition_mismatch
 
     def to_dict(self) -> dict:
-        return {"match": self.match, "decisions": self.decisions, "transitions": self.transitions,
-                "mismatched_decisions": self.mismatched_decisions, "field_mismatches": self.field_mismatches,
-                "first_divergence": self.first_divergence, "transition_mismatch": self.transition_mismatch[:5],
-                "policy": self.policy, "recorded_policy": self.recorded_policy}
+        return {
+            "match": self.match,
+            "decisions": self.decisions,
+            "transitions": self.transitions,
+            "mismatched_decisions": self.mismatched_decisions,
+            "field_mismatches": self.field_mismatches,
+            "first_divergence": self.first_divergence,
+            "transition_mismatch": self.transition_mismatch[:5],
+            "policy": self.policy,
+            "recorded_policy": self.recorded_policy,
+        }
 
 
 def _diff(a, b, path: str, out: list[tuple[str, object, object]]) -> None:
@@ -102,15 +115,22 @@ def _input_stream(events: list[dict], frames: list) -> list[tuple[float, int, fl
     (the time the controller took it, the frame).
     """
     ticks = [(i, e) for i, e in enumerate(events) if e["k"] == "tick"]
-    stream = [(e["t"], 0 if e["k"] == "traffic" else 1, float(i), (e["k"], e)) for i, e in enumerate(events)
-              if e["k"] in ("traffic", "tick")]
+    stream = [
+        (e["t"], 0 if e["k"] == "traffic" else 1, float(i), (e["k"], e))
+        for i, e in enumerate(events)
+        if e["k"] in ("traffic", "tick")
+    ]
     if ticks and all("rx" in e for _, e in ticks):
         taken = iter(frames)
         for i, e in ticks:
             batch = [m for m in (next(taken, None) for _ in range(e["rx"])) if m is not None]
-            stream += [(e["t"], 0, i - 1 + (k + 1) / (len(batch) + 1), ("can", (e["t"], m))) for k, m in enumerate(batch)]
+            stream += [
+                (e["t"], 0, i - 1 + (k + 1) / (len(batch) + 1), ("can", (e["t"], m))) for k, m in enumerate(batch)
+            ]
     else:
-        stream += [(m.timestamp - 2e-6, 0, float(i - len(frames)), ("can", (m.timestamp, m))) for i, m in enumerate(frames)]
+        stream += [
+            (m.timestamp - 2e-6, 0, float(i - len(frames)), ("can", (m.timestamp, m))) for i, m in enumerate(frames)
+        ]
     stream.sort(key=lambda x: (x[0], x[1], x[2]))
     return stream
 
@@ -162,21 +182,29 @@ def replay(recording: str | Path, policy_path: str | Path | None = None) -> Repl
                         key = p.split("[")[0]
                         report.field_mismatches[key] = report.field_mismatches.get(key, 0) + 1
                     if report.first_divergence is None:
-                        report.first_divergence = {"t": t - meta["t"], "fields": [{"field": p, "recorded": a, "replayed": b} for p, a, b in diffs[:6]]}
+                        report.first_divergence = {
+                            "t": t - meta["t"],
+                            "fields": [{"field": p, "recorded": a, "replayed": b} for p, a, b in diffs[:6]],
+                        }
     if di < len(recorded_decisions):
         report.mismatched_decisions += len(recorded_decisions) - di
     report.transitions = len(recorded_transitions)
     if truncated:
         replayed_transitions = replayed_transitions[: len(recorded_transitions)]
     if replayed_transitions != recorded_transitions:
-        report.transition_mismatch = [{"recorded": r, "replayed": p} for r, p in zip(recorded_transitions + [None] * 99, replayed_transitions + [None] * 99)
-                                      if r != p][:5]
+        report.transition_mismatch = [
+            {"recorded": r, "replayed": p}
+            for r, p in zip(recorded_transitions + [None] * 99, replayed_transitions + [None] * 99)
+            if r != p
+        ][:5]
     return report
 
 
 def format_report(r: ReplayReport) -> str:
-    lines = [f"replay: {'MATCH' if r.match else 'DIVERGED'}: {r.decisions} decisions, {r.mismatched_decisions} differ; "
-             f"{r.transitions} recorded transitions (policy {r.policy}, recorded with {r.recorded_policy})"]
+    lines = [
+        f"replay: {'MATCH' if r.match else 'DIVERGED'}: {r.decisions} decisions, {r.mismatched_decisions} differ; "
+        f"{r.transitions} recorded transitions (policy {r.policy}, recorded with {r.recorded_policy})"
+    ]
     for k, n in sorted(r.field_mismatches.items(), key=lambda kv: -kv[1]):
         lines.append(f"  {k}: {n} decisions differ")
     if r.first_divergence:

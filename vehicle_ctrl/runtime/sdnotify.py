@@ -1,10 +1,12 @@
-"""systemd notification (sd_notify(3)): READY, WATCHDOG, STATUS, EXTEND_TIMEOUT_USEC, STOPPING over the AF_UNIX datagram socket.
+"""systemd notification (sd_notify(3)): READY, WATCHDOG, STATUS, EXTEND_TIMEOUT_USEC, STOPPING over the AF_UNIX datagram
+socket.
 
 A dozen lines of socket code rather than a dependency: `sdnotify` (0.3.2,
 unmaintained since 2017) swallows every error, and systemd-python needs
 libsystemd headers at install time. Abstract-namespace sockets ('@...') are
 supported. Without NOTIFY_SOCKET (not under systemd) every call is a no-op.
 """
+
 from __future__ import annotations
 
 import os
@@ -19,7 +21,9 @@ class Notifier:
         usec = env.get("WATCHDOG_USEC", "")
         pid = env.get("WATCHDOG_PID", "")
         enabled = usec.isdigit() and (not pid or pid == str(os.getpid()))
-        self.watchdog_interval = int(usec) / 2e6 if enabled else None  # ping at half the timeout (sd_watchdog_enabled(3))
+        self.watchdog_interval = (
+            int(usec) / 2e6 if enabled else None
+        )  # ping at half the timeout (sd_watchdog_enabled(3))
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) if self.address else None
         self.errors = 0
 

@@ -12,6 +12,7 @@ unusable, recording folder not writable: inactive frames first when the bus
 is up) so systemd restarts the service; 2 on a bad configuration. Every
 exit logs its reason.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -48,7 +49,9 @@ log = logging.getLogger("vehicle_ctrl.run")
 
 
 def recording_folder(folder: str) -> Path:
-    """A relative folder under systemd's StateDirectory= when it is set (the unit makes the rest read-only), else the working directory."""
+    """A relative folder under systemd's StateDirectory= when it is set (the unit makes the rest read-only), else the
+    working directory.
+    """
     p = Path(folder)
     state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
     return p if p.is_absolute() or not state else Path(state) / p
@@ -60,7 +63,9 @@ def open_bus(cfg: ControllerConfig) -> can.BusABC:
 
 
 FULL_GC_INTERVAL = 10.0  # s between full collections of what was made after start-up
-BUILD_TIMEOUT_S = 300.0  # start-up time asked of systemd per compiled graph built (monitor 30-50 s, policy step 15 s on 2 cores)
+BUILD_TIMEOUT_S = (
+    300.0  # start-up time asked of systemd per compiled graph built (monitor 30-50 s, policy step 15 s on 2 cores)
+)
 
 
 def send_inactive(send, frame=vehicle.inactive, periods: int = 5, period: float = 0.02) -> None:
@@ -92,7 +97,9 @@ class Service:
         if cfg.recording.enabled:
             folder.mkdir(parents=True, exist_ok=True)
         build_status = "building a compiled graph: GCBF monitor or policy step (once per code and configuration)"
-        self.controller = Controller(cfg, policy, codec, on_build=lambda: self.notifier.extend_timeout(BUILD_TIMEOUT_S, build_status))
+        self.controller = Controller(
+            cfg, policy, codec, on_build=lambda: self.notifier.extend_timeout(BUILD_TIMEOUT_S, build_status)
+        )
         self.sender = GuardedSender(bus, codec)
         self.ctx = zmq.Context()
         self.rx = TrafficReceiver(TrafficSubscriber(cfg.twin.traffic_endpoint, self.ctx, curve=curve))
@@ -109,8 +116,15 @@ class Service:
         self.ready = False
         self.last_watchdog = 0.0
         if sinks:
-            sinks.event("meta", now, config=dataclasses.asdict(cfg), policy=str(policy.path), policy_metadata=policy.metadata.raw,
-                        dbc=str(codec.path), wall_clock=time.time())
+            sinks.event(
+                "meta",
+                now,
+                config=dataclasses.asdict(cfg),
+                policy=str(policy.path),
+                policy_metadata=policy.metadata.raw,
+                dbc=str(codec.path),
+                wall_clock=time.time(),
+            )
 
     def _healthy(self, now: float) -> bool:
         """Fresh ego input and deadlines met. Twin outages are handled states, not reasons to restart."""
@@ -154,7 +168,10 @@ class Service:
 
     def close(self) -> None:
         self.notifier.stopping()
-        send_inactive(lambda f, now: self.host.emit(now, 0.0, TickOutput(frames=[f]), kind="close"), self.controller.inactive_frame)
+        send_inactive(
+            lambda f, now: self.host.emit(now, 0.0, TickOutput(frames=[f]), kind="close"),
+            self.controller.inactive_frame,
+        )
         self.host.stop_record(time.monotonic(), twin=dict(self.rx.counts))
         if self.recorder:
             self.recorder.close()
@@ -179,9 +196,17 @@ def prepare(config_path: str | None) -> int:
         return 2
     monitor = controller.monitor
     monitor_backend = monitor.backend if monitor else "off"
-    event(log, "prepared", policy=str(policy.path), policy_backend=controller.policy_backend, monitor_backend=monitor_backend,
-          cache=str(cache_dir()))
-    fell_back = (monitor is not None and monitor_backend != cfg.monitor.backend) or controller.policy_backend != cfg.policy.backend
+    event(
+        log,
+        "prepared",
+        policy=str(policy.path),
+        policy_backend=controller.policy_backend,
+        monitor_backend=monitor_backend,
+        cache=str(cache_dir()),
+    )
+    fell_back = (
+        monitor is not None and monitor_backend != cfg.monitor.backend
+    ) or controller.policy_backend != cfg.policy.backend
     return 1 if fell_back else 0
 
 
@@ -200,7 +225,12 @@ def run(config_path: str | None, foxglove_port: int | None = None) -> int:
     try:
         bus = open_bus(cfg)
     except (can.CanError, OSError, ValueError) as exc:
-        event(log, f"cannot open CAN bus {cfg.can.interface}:{cfg.can.channel}: {exc}", logging.ERROR, reason=Reason.BUS_GONE.name)
+        event(
+            log,
+            f"cannot open CAN bus {cfg.can.interface}:{cfg.can.channel}: {exc}",
+            logging.ERROR,
+            reason=Reason.BUS_GONE.name,
+        )
         return 1
     try:
         try:
@@ -212,7 +242,12 @@ def run(config_path: str | None, foxglove_port: int | None = None) -> int:
             return 1
         try:
             service = Service(cfg, policy, codec, bus)
-        except (ConfigError, CurveKeyError, OSError, zmq.ZMQError) as exc:  # config or keys unfit; a folder or port refused
+        except (
+            ConfigError,
+            CurveKeyError,
+            OSError,
+            zmq.ZMQError,
+        ) as exc:  # config or keys unfit; a folder or port refused
             config_error = isinstance(exc, (ConfigError, CurveKeyError))
             what = "configuration error" if config_error else "cannot start"
             event(log, f"{what}: {exc}", logging.ERROR)
@@ -224,9 +259,16 @@ def run(config_path: str | None, foxglove_port: int | None = None) -> int:
         for p in problems:
             event(log, f"real-time set-up not applied: {p}", logging.WARNING)
         monitor = service.controller.monitor
-        event(log, "started", policy=str(policy.path), interface=cfg.can.interface, channel=cfg.can.channel,
-              recording=str(service.recorder.path) if service.recorder else None,
-              policy_backend=service.controller.policy_backend, monitor_backend=monitor.backend if monitor else "off")
+        event(
+            log,
+            "started",
+            policy=str(policy.path),
+            interface=cfg.can.interface,
+            channel=cfg.can.channel,
+            recording=str(service.recorder.path) if service.recorder else None,
+            policy_backend=service.controller.policy_backend,
+            monitor_backend=monitor.backend if monitor else "off",
+        )
         stop = StopFlag()
         code, why = 1, "exception"
         try:

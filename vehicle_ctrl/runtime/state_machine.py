@@ -22,6 +22,7 @@ FALLBACK -> ENGAGED   a monitor stop only: the car stands still and the
 any      -> FAULT     what cannot be recovered (policy unusable, bus gone):
                       inactive frames, then the service exits non-zero
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -78,9 +79,13 @@ class Health:
     monitor_fallback: bool = False
     deadline_missed: bool = False
     route_complete: bool = False
-    monitor_clear: bool = False  # a monitor stop may end (stopped, the policy's own action passing again; Controller._stop_may_end)
+    monitor_clear: bool = (
+        False  # a monitor stop may end (stopped, the policy's own action passing again; Controller._stop_may_end)
+    )
     in_drive: bool = True  # the gear is D: the controller engages and stays engaged only in drive
-    gateway_lost: bool = False  # engaged, but the gateway has not been actuating the commands (AUTO_ACTIVE) for a grace time
+    gateway_lost: bool = (
+        False  # engaged, but the gateway has not been actuating the commands (AUTO_ACTIVE) for a grace time
+    )
 
     @property
     def inputs_valid(self) -> bool:
@@ -123,8 +128,13 @@ class Transition:
 def _stop_cause(h: Health, monitor: bool) -> Reason | None:
     """Why the car must stop, the first that applies; the monitor's cause only where `monitor`."""
     why = h.input_fault()
-    for flag, reason in ((h.policy_nan, Reason.POLICY_NAN), (h.policy_out_of_range, Reason.POLICY_OUT_OF_RANGE), (monitor and h.monitor_fallback, Reason.MONITOR_FALLBACK),
-                         (h.deadline_missed, Reason.DEADLINE_MISSED), (h.route_complete, Reason.ROUTE_COMPLETE)):
+    for flag, reason in (
+        (h.policy_nan, Reason.POLICY_NAN),
+        (h.policy_out_of_range, Reason.POLICY_OUT_OF_RANGE),
+        (monitor and h.monitor_fallback, Reason.MONITOR_FALLBACK),
+        (h.deadline_missed, Reason.DEADLINE_MISSED),
+        (h.route_complete, Reason.ROUTE_COMPLETE),
+    ):
         if why is None and flag:
             why = reason
     return why
@@ -168,7 +178,9 @@ class StateMachine:
         if s == State.FALLBACK:
             if ego_mode_seen_off and h.inputs_valid:  # engaging again needs the mode switched on
                 return self._go(t, State.STANDBY, Reason.ACKNOWLEDGED)
-            if self.reason == Reason.MONITOR_FALLBACK:  # the one stop that may end by itself, unless a latching cause comes
+            if (
+                self.reason == Reason.MONITOR_FALLBACK
+            ):  # the one stop that may end by itself, unless a latching cause comes
                 if (why := _stop_cause(h, monitor=False)) is not None:
                     return self._go(t, State.FALLBACK, why)
                 if h.monitor_clear and h.override() is None:

@@ -8,6 +8,7 @@ minimum-risk manoeuvre stops on its planned path. Without a valid pose (the
 CAN input is what failed) there is no path to follow and the controller
 holds the steering, as Autoware's emergency stop does.
 """
+
 from __future__ import annotations
 
 import math
@@ -20,7 +21,9 @@ from ..core.paths import ReferencePath
 class LaneKeepingSteer:
     """Front-wheel angle toward the point `lookahead` metres ahead on the path (pure pursuit)."""
 
-    def __init__(self, path: ReferencePath, wheelbase: float, min_lookahead: float = 4.0, lookahead_time: float = 0.8) -> None:
+    def __init__(
+        self, path: ReferencePath, wheelbase: float, min_lookahead: float = 4.0, lookahead_time: float = 0.8
+    ) -> None:
         if wheelbase <= 0 or min_lookahead <= 0 or lookahead_time < 0:
             raise ValueError("wheelbase and min_lookahead must be positive, lookahead_time non-negative")
         self.path = path
@@ -38,8 +41,10 @@ class LaneKeepingSteer:
             i = min(int(np.searchsorted(p.s, s)), len(p.s) - 1)
             return float(p.points[i, 0]), float(p.points[i, 1])
         beyond = s - p.length
-        return (float(p.points[-1, 0] + beyond * math.cos(p.heading[-1])),
-                float(p.points[-1, 1] + beyond * math.sin(p.heading[-1])))
+        return (
+            float(p.points[-1, 0] + beyond * math.cos(p.heading[-1])),
+            float(p.points[-1, 1] + beyond * math.sin(p.heading[-1])),
+        )
 
     def steer(self, x: float, y: float, phi: float, v: float) -> float:
         tx, ty = self.target(x, y, v)

@@ -11,6 +11,7 @@ beyond the end points. The previous values are those of the last sent
 command, so a limit holds on the wire, not only on paper. Braking is allowed
 a larger jerk than accelerating so the monitor's braking is not blunted.
 """
+
 from __future__ import annotations
 
 import math
@@ -53,7 +54,11 @@ class LimiterConfig:
             raise ValueError("speed_points must be a non-empty increasing list")
         if not (0.0 <= self.speed_points[0] and self.speed_points[-1] <= SPEED_POINT_MAX):
             raise ValueError(f"speed_points must lie in [0, {SPEED_POINT_MAX:g}] m/s")
-        for name, top in (("max_steer", MAX_STEER), ("max_steer_rate", MAX_STEER_RATE), ("max_lat_accel", MAX_LAT_ACCEL)):
+        for name, top in (
+            ("max_steer", MAX_STEER),
+            ("max_steer_rate", MAX_STEER_RATE),
+            ("max_lat_accel", MAX_LAT_ACCEL),
+        ):
             values = getattr(self, name)
             if len(values) != n:
                 raise ValueError(f"{name} needs {n} values, one per speed point")
@@ -67,7 +72,9 @@ class LimiterConfig:
             if not 0.0 < getattr(self, name) <= top:
                 raise ValueError(f"{name} must be in (0, {top:g}] m/s^3, got {getattr(self, name):g}")
         if not WHEELBASE_RANGE[0] <= self.wheelbase <= WHEELBASE_RANGE[1]:
-            raise ValueError(f"wheelbase must be in [{WHEELBASE_RANGE[0]:g}, {WHEELBASE_RANGE[1]:g}] m, got {self.wheelbase:g}")
+            raise ValueError(
+                f"wheelbase must be in [{WHEELBASE_RANGE[0]:g}, {WHEELBASE_RANGE[1]:g}] m, got {self.wheelbase:g}"
+            )
 
 
 @dataclass(frozen=True)
@@ -88,7 +95,9 @@ class LimiterChain:
     def _at(self, values: tuple[float, ...], speed: float) -> float:
         return float(np.interp(abs(speed), self.config.speed_points, values))
 
-    def apply(self, steer: float, accel: float, prev_steer: float, prev_accel: float, speed: float, dt: float) -> LimitResult:
+    def apply(
+        self, steer: float, accel: float, prev_steer: float, prev_accel: float, speed: float, dt: float
+    ) -> LimitResult:
         """Limit (steer, accel) against the last sent command and the measured speed."""
         c = self.config
         if not (math.isfinite(steer) and math.isfinite(accel)):

@@ -83,6 +83,7 @@ The monitor checks the `n_vehicles` nearest vehicles, not only the
 policy's 8 relevant ones: the guard should have no blind spot where the
 policy has one by design.
 """
+
 from __future__ import annotations
 
 import logging
@@ -122,8 +123,11 @@ class MonitorConfig:
     backup_horizon: float = backup.BackupStop.horizon  # s; 0 disables the backup-braking check
     backup_points: int = backup.BackupStop.points
     backup_decel: float = backup.BackupStop.decel  # m/s^2
-    backup_delay: float = backup.BackupStop.delay  # s before the braking acts (actuator lag and transport delay of the car)
-    backend: str = "trace"  # trace | compile (AOTInductor package, see vehicle_ctrl/compiled.py: about 5x faster, needs g++) | eager
+    backup_delay: float = (
+        backup.BackupStop.delay
+    )  # s before the braking acts (actuator lag and transport delay of the car)
+    # trace | compile (AOTInductor package, see vehicle_ctrl/compiled.py: about 5x faster, needs g++) | eager
+    backend: str = "trace"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -144,14 +148,21 @@ class Verdict:
     margin: float  # worst constraint value of the chosen action (<= 0: passes; for a yield, its clearance alone)
     proposed_margin: float  # the same for the policy's action (nan when not finite or out of range: not evaluated)
     worst_constraint: str  # e.g. "veh3/pair1", "road/front"
-    candidates_passing: int | None  # grid candidates that pass; None when the policy's action passed (the grid is not evaluated then)
+    candidates_passing: (
+        int | None
+    )  # grid candidates that pass; None when the policy's action passed (the grid is not evaluated then)
     elapsed_ms: float
 
     def to_record(self) -> dict:
         return {
-            "verdict": self.verdict, "action": list(self.action), "proposed": list(self.proposed), "margin": self.margin,
-            "proposed_margin": self.proposed_margin, "worst": self.worst_constraint,
-            "passing": self.candidates_passing, "elapsed_ms": self.elapsed_ms,
+            "verdict": self.verdict,
+            "action": list(self.action),
+            "proposed": list(self.proposed),
+            "margin": self.margin,
+            "proposed_margin": self.proposed_margin,
+            "worst": self.worst_constraint,
+            "passing": self.candidates_passing,
+            "elapsed_ms": self.elapsed_ms,
         }
 
 
@@ -161,9 +172,15 @@ def _constraint_names(n_vehicles: int, road: bool) -> list[str]:
 
 
 class GcbfMonitor:
-    def __init__(self, config: MonitorConfig = MonitorConfig(), scaling: ActionScaling = SIM_ACTION_SCALING,
-                 params: dynamics.VehicleParams | None = None, on_build: Callable[[], None] | None = None) -> None:
-        """`on_build` is called before a compiled package is built (30-50 s here): the service extends its start timeout."""
+    def __init__(
+        self,
+        config: MonitorConfig = MonitorConfig(),
+        scaling: ActionScaling = SIM_ACTION_SCALING,
+        params: dynamics.VehicleParams | None = None,
+        on_build: Callable[[], None] | None = None,
+    ) -> None:
+        """`on_build` is called before a compiled package is built (30-50 s here): the service extends its start
+        timeout."""
         self.config = config
         self.scaling = scaling
         self.params = params
@@ -196,16 +213,30 @@ class GcbfMonitor:
     def _build(self) -> None:
         """Two fixed-shape graphs for the chosen backend: the policy's action alone; the whole grid and the choice."""
         n = self.config.n_vehicles
-        ego, veh, rts = (torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
-                         torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64), torch.zeros(n, 2, dtype=torch.float64))
-        self._evaluate_one = self._graph("monitor_one", _ActionCheck(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts))
-        self._evaluate = self._graph("monitor", _Evaluation(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts))
+        ego, veh, rts = (
+            torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
+            torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64),
+            torch.zeros(n, 2, dtype=torch.float64),
+        )
+        self._evaluate_one = self._graph(
+            "monitor_one", _ActionCheck(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts)
+        )
+        self._evaluate = self._graph(
+            "monitor", _Evaluation(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts)
+        )
 
-    def _graph(self, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]) -> Callable[..., torch.Tensor]:
+    def _graph(
+        self, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]
+    ) -> Callable[..., torch.Tensor]:
         if self.backend == "eager":
             return module
         if self.backend == "compile":
-            numbers = {"config": repr(self.config), "scaling": repr(self.scaling), "params": repr(self.params), "graph": name}
+            numbers = {
+                "config": repr(self.config),
+                "scaling": repr(self.scaling),
+                "params": repr(self.params),
+                "graph": name,
+            }
             key = compiled.package_key(_EVALUATION_MODULES, numbers, example)
             runner = compiled.load_or_build(name, module, example, key, self.on_build)
             return lambda *inputs: runner(*inputs)[0]  # the runner returns its outputs as a list
@@ -230,10 +261,15 @@ class GcbfMonitor:
         stopped_ahead = np.array([[1.875, -38.0, 0.0, math.pi / 2]])
         for _ in range(4):
             self.check(ego, (0.0, 0.0), vehicles, routes)  # the policy's action alone
-            if self.check(ego, (0.0, self.scaling.accel_range[1]), stopped_ahead, routes[:1]).candidates_passing is None:
+            if (
+                self.check(ego, (0.0, self.scaling.accel_range[1]), stopped_ahead, routes[:1]).candidates_passing
+                is None
+            ):
                 raise RuntimeError("monitor warm-up: the grid was not evaluated (the scene passed)")
 
-    def _nearest(self, ego_x: float, ego_y: float, vehicles: np.ndarray, routes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    def _nearest(
+        self, ego_x: float, ego_y: float, vehicles: np.ndarray, routes: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The n nearest vehicles, nearest first, padded with far stationary ones to a fixed count."""
         n = self.config.n_vehicles
         veh = np.empty((n, 4))
@@ -246,12 +282,16 @@ class GcbfMonitor:
             rts[: len(idx)] = routes[idx]
         return torch.from_numpy(veh), torch.from_numpy(rts)
 
-    def evaluate(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
-        """Worst margin per constraint [K, 4 N (+ 4 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N, 2]."""
+    def evaluate(
+        self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+    ) -> torch.Tensor:
+        """Worst margin per constraint [K, 4 N (+ 4 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N,
+        2]."""
         return self.margins(ego, actions, vehicles, routes)[0]
 
-    def margins(self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor,
-                routes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def margins(
+        self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 4 road)].
 
         The full check is the GCBF condition and the path term (h <= max(h
@@ -281,7 +321,9 @@ class GcbfMonitor:
         worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
             follower = backup.followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
-            tail_h = torch.where(follower, torch.full_like(worst, -1e3), constraints.path_term(h_veh[:, 0], h_veh[:, c.m + 1:]))
+            tail_h = torch.where(
+                follower, torch.full_like(worst, -1e3), constraints.path_term(h_veh[:, 0], h_veh[:, c.m + 1 :])
+            )
             worst, clear = torch.maximum(worst, tail_h), torch.maximum(clear, tail_h)
         if c.check_road:
             road = constraints.road_constraints(traj)
@@ -291,7 +333,10 @@ class GcbfMonitor:
                 road_worst, road_clear = torch.maximum(road_worst, road_tail), torch.maximum(road_clear, road_tail)
             line = constraints.centre_line_constraints(traj)  # the path term alone: no rate to keep across the junction
             line_path = constraints.path_term(line[:, 0], line[:, 1:])
-            worst, clear = torch.cat([worst, road_worst, line_path], dim=-1), torch.cat([clear, road_clear, line_path], dim=-1)
+            worst, clear = (
+                torch.cat([worst, road_worst, line_path], dim=-1),
+                torch.cat([clear, road_clear, line_path], dim=-1),
+            )
         return worst, clear
 
     def _gcbf_worst(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -300,8 +345,14 @@ class GcbfMonitor:
         path = constraints.path_term(h[:, 0], h[:, 1:])
         return torch.maximum(h[:, -1] - self.decay * h[:, 0], path), path
 
-    def check(self, ego_state, proposed: tuple[float, float], vehicles: np.ndarray, routes: np.ndarray,
-              otherwise: Verdict | None = None) -> Verdict:
+    def check(
+        self,
+        ego_state,
+        proposed: tuple[float, float],
+        vehicles: np.ndarray,
+        routes: np.ndarray,
+        otherwise: Verdict | None = None,
+    ) -> Verdict:
         """Decide on the policy's physical action (front wheel angle, accel) for the current state.
 
         `vehicles` [N, 4] (x, y, v, phi) and `routes` [N, 2] (predictor route
@@ -317,8 +368,12 @@ class GcbfMonitor:
 
     def _inputs(self, ego_state, vehicles, routes) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The graphs' scene inputs: ego [6], the n nearest vehicles [n, 4] and their routes [n, 2]."""
-        veh, rts = self._nearest(float(ego_state[3]), float(ego_state[4]), np.asarray(vehicles, dtype=np.float64).reshape(-1, 4),
-                                 np.asarray(routes, dtype=np.float64).reshape(-1, 2))
+        veh, rts = self._nearest(
+            float(ego_state[3]),
+            float(ego_state[4]),
+            np.asarray(vehicles, dtype=np.float64).reshape(-1, 4),
+            np.asarray(routes, dtype=np.float64).reshape(-1, 2),
+        )
         return torch.as_tensor(ego_state, dtype=torch.float64), veh, rts
 
     def _clamped_steer(self, steer: float) -> float:
@@ -330,16 +385,29 @@ class GcbfMonitor:
         ego, veh, rts = self._inputs(ego_state, vehicles, routes)
         steer, accel = (float(v) for v in proposed)
         lo, hi = self.scaling.accel_range
-        valid = math.isfinite(steer) and math.isfinite(accel) and abs(steer) <= self.scaling.steer_scale + 1e-9 and lo - 1e-9 <= accel <= hi + 1e-9
+        valid = (
+            math.isfinite(steer)
+            and math.isfinite(accel)
+            and abs(steer) <= self.scaling.steer_scale + 1e-9
+            and lo - 1e-9 <= accel <= hi + 1e-9
+        )
         target = (self._clamped_steer(steer), min(max(accel, lo), hi) if math.isfinite(accel) else 0.0)
         proposed_margin = math.nan
         if valid:  # the policy's action alone first: most decisions pass and need no grid
-            proposed_margin, w0 = self._evaluate_one(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).tolist()
+            proposed_margin, w0 = self._evaluate_one(
+                ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts
+            ).tolist()
             if proposed_margin <= 0.0:
-                return self._verdict(PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), None, t0)
+                return self._verdict(
+                    PASSED, (steer, accel), proposed, proposed_margin, proposed_margin, int(w0), None, t0
+                )
         if otherwise is not None:
-            return replace(otherwise, proposed=(float(proposed[0]), float(proposed[1])), proposed_margin=proposed_margin,
-                                       elapsed_ms=(time.perf_counter() - t0) * 1000.0)
+            return replace(
+                otherwise,
+                proposed=(float(proposed[0]), float(proposed[1])),
+                proposed_margin=proposed_margin,
+                elapsed_ms=(time.perf_counter() - t0) * 1000.0,
+            )
         g = GridChoice.of(self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts))
         if g.n_pass:
             verdict, (k, margin, worst) = REPLACED, g.replacement
@@ -349,7 +417,9 @@ class GcbfMonitor:
             verdict, (k, margin, worst) = YIELDED, g.yielding
         else:
             verdict, (k, margin, worst) = FALLBACK, g.fallback
-        return self._verdict(verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), int(g.n_pass), t0)
+        return self._verdict(
+            verdict, self._grid_list[int(k)], proposed, margin, proposed_margin, int(worst), int(g.n_pass), t0
+        )
 
     def brake(self, ego_state, steer: float, vehicles: np.ndarray, routes: np.ndarray) -> Verdict:
         """The steering of a stop the monitor's fallback latched, chosen again at each decision.
@@ -367,10 +437,21 @@ class GcbfMonitor:
             target = torch.tensor([[self._clamped_steer(float(steer)), lo]], dtype=torch.float64)
             g = GridChoice.of(self._evaluate(ego, target, veh, rts))
         verdict, (k, margin, worst) = (YIELDED, g.yielding) if g.yield_margin <= 0.0 else (FALLBACK, g.fallback)
-        return self._verdict(verdict, self._grid_list[int(k)], (steer, lo), margin, math.nan, int(worst), int(g.n_pass), t0)
+        return self._verdict(
+            verdict, self._grid_list[int(k)], (steer, lo), margin, math.nan, int(worst), int(g.n_pass), t0
+        )
 
-    def _verdict(self, verdict: str, chosen, proposed, margin: float, proposed_margin: float,
-                 worst: int, n_pass: int | None, t0: float) -> Verdict:
+    def _verdict(
+        self,
+        verdict: str,
+        chosen,
+        proposed,
+        margin: float,
+        proposed_margin: float,
+        worst: int,
+        n_pass: int | None,
+        t0: float,
+    ) -> Verdict:
         return Verdict(
             verdict=verdict,
             action=(float(chosen[0]), float(chosen[1])),
@@ -394,7 +475,9 @@ class _ActionCheck(torch.nn.Module):
         super().__init__()
         self.monitor = monitor
 
-    def forward(self, ego: torch.Tensor, action: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, ego: torch.Tensor, action: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+    ) -> torch.Tensor:
         worst, which = self.monitor.evaluate(ego, action, vehicles, routes)[0].max(dim=-1)
         return torch.stack([worst, which.to(worst.dtype)])
 
@@ -458,7 +541,9 @@ class _Evaluation(torch.nn.Module):
         super().__init__()
         self.monitor = monitor
 
-    def forward(self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+    ) -> torch.Tensor:
         m = self.monitor
         full, clear = m.margins(ego, m.grid, vehicles, routes)
         soft = m.soft_columns
@@ -472,18 +557,39 @@ class _Evaluation(torch.nn.Module):
         passing = grid_margin <= 0.0
         gap = (((m.grid - target[0]) * m.norm) ** 2).sum(-1)
         k = torch.where(passing, gap, torch.full_like(grid_margin, math.inf)).argmin()
-        # None passes: of those that keep every hard constraint, the nearest within SOFT_SLACK of the least soft violation.
+        # None passes: of those that keep every hard constraint, the nearest within SOFT_SLACK of the least soft
+        # violation.
         soft_margin = full[:, n_hard:].max(dim=-1).values if soft else torch.zeros_like(grid_margin)
         hard_ok = hard_margin <= 0.0
         best_soft = torch.where(hard_ok, soft_margin, torch.full_like(grid_margin, math.inf)).min()
         near_best = hard_ok & (soft_margin <= best_soft + SOFT_SLACK)
         ks = torch.where(near_best, gap, torch.full_like(grid_margin, math.inf)).argmin()
         fb = m.brake_rows[hard_margin[m.brake_rows].argmin()]
-        return torch.stack([passing.sum().to(grid_margin.dtype), k.to(grid_margin.dtype), grid_margin[k], grid_which[k],
-                            hard_ok.sum().to(grid_margin.dtype), ks.to(grid_margin.dtype), soft_margin[ks], grid_which[ks],
-                            fb.to(grid_margin.dtype), hard_margin[fb], hard_which[fb].to(grid_margin.dtype),
-                            m.brake_rows[y].to(grid_margin.dtype), clear_margin[y], clear_which[y].to(grid_margin.dtype)])
+        return torch.stack(
+            [
+                passing.sum().to(grid_margin.dtype),
+                k.to(grid_margin.dtype),
+                grid_margin[k],
+                grid_which[k],
+                hard_ok.sum().to(grid_margin.dtype),
+                ks.to(grid_margin.dtype),
+                soft_margin[ks],
+                grid_which[ks],
+                fb.to(grid_margin.dtype),
+                hard_margin[fb],
+                hard_which[fb].to(grid_margin.dtype),
+                m.brake_rows[y].to(grid_margin.dtype),
+                clear_margin[y],
+                clear_which[y].to(grid_margin.dtype),
+            ]
+        )
 
 
 # The modules whose code the compiled evaluation contains (the compiled package's cache key).
-_EVALUATION_MODULES = (__name__, constraints.__name__, dynamics.__name__, predictor.__name__, "vehicle_ctrl.core.geometry")
+_EVALUATION_MODULES = (
+    __name__,
+    constraints.__name__,
+    dynamics.__name__,
+    predictor.__name__,
+    "vehicle_ctrl.core.geometry",
+)

@@ -1,4 +1,5 @@
 """Bird's-eye figure of a case run, like the paper's bird views: road, reference path, trajectories over time."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -52,9 +53,12 @@ def draw(result, case, summary: dict, path: Path) -> None:
     ax.set_aspect("equal")
     ax.set_xlabel("x [m] (east)")
     ax.set_ylabel("y [m] (north)")
-    ax.set_title(f"{summary['case']}: {summary['outcome']}, min distance {summary['min_distance_m']:.2f} m, "
-                 f"monitor {summary['monitor']} ({summary['monitor_interventions']} interventions)\n"
-                 f"policy {summary['policy']}; behaviours: {', '.join(summary['behaviors']) or 'none'}", fontsize=9)
+    ax.set_title(
+        f"{summary['case']}: {summary['outcome']}, min distance {summary['min_distance_m']:.2f} m, "
+        f"monitor {summary['monitor']} ({summary['monitor_interventions']} interventions)\n"
+        f"policy {summary['policy']}; behaviours: {', '.join(summary['behaviors']) or 'none'}",
+        fontsize=9,
+    )
     ax.legend(loc="lower left", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

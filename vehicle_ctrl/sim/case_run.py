@@ -15,6 +15,7 @@ controller is engaged or falling back:
   accelerating   faster than the 8 m/s target by 1 m/s or more (clearing a conflict ahead of a vehicle)
   turning        1 m or more off the reference path laterally (deviating to bypass)
 """
+
 from __future__ import annotations
 
 import json
@@ -54,8 +55,12 @@ def _outcome(loop: ClosedLoop, case: Case, tracker: PathTracker, reached_s: floa
     centres = constraints.circle_centres(torch.tensor(x), torch.tensor(y), torch.tensor(phi))
     if float(geometry.road_edge_distance(centres[:, 0], centres[:, 1]).min()) < 0.0:
         return "left_road"
-    _, _, s = tracker.track(torch.tensor(x, dtype=torch.float64), torch.tensor(y, dtype=torch.float64),
-                            torch.tensor(phi, dtype=torch.float64), path_index(case.route, case.exit_lane))
+    _, _, s = tracker.track(
+        torch.tensor(x, dtype=torch.float64),
+        torch.tensor(y, dtype=torch.float64),
+        torch.tensor(phi, dtype=torch.float64),
+        path_index(case.route, case.exit_lane),
+    )
     if float(s) >= reached_s:
         return "reached"
     if snap.state == "FALLBACK" and v < 0.1 and _latched(loop):
@@ -87,7 +92,7 @@ def behaviors(result: LoopResult, case: Case) -> list[str]:
         first_stop = int(np.argmax(stopped))
         run = np.flatnonzero(~stopped[first_stop:])
         stop_len = (run[0] if len(run) else len(stopped) - first_stop) * 0.1
-        if len(run) and stop_len >= 1.0 and np.any(v[first_stop + run[0]:] > 1.0):
+        if len(run) and stop_len >= 1.0 and np.any(v[first_stop + run[0] :] > 1.0):
             found.append("pulling_up")
     if np.any(v >= TARGET_SPEED + 1.0):
         found.append("accelerating")
@@ -98,8 +103,14 @@ def behaviors(result: LoopResult, case: Case) -> list[str]:
     return found
 
 
-def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = True, out: Path | None = None,
-             figure: bool = True, live: LiveView | None = None) -> dict:
+def run_case(
+    case: Case,
+    policy: LoadedPolicy,
+    monitor: bool | MonitorSection = True,
+    out: Path | None = None,
+    figure: bool = True,
+    live: LiveView | None = None,
+) -> dict:
     """Run one case; returns the summary (and writes summary.json, birdseye.png, recording/ and drive.mcap to `out`).
 
     `monitor`: on or off with the controller's defaults, or a [monitor] section of its own. `live`: a
@@ -108,8 +119,14 @@ def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = 
     torch.set_num_threads(1)
     monitor_cfg = monitor if isinstance(monitor, MonitorSection) else MonitorSection(enabled=monitor)
     cfg = ControllerConfig(route=RouteSection(case.route, case.exit_lane), monitor=monitor_cfg)
-    ecu = EcuConfig(route=case.route, exit_lane=case.exit_lane, start_s=case.ego_s, start_v=case.ego_v,
-                    driver=(DriverAction(ENGAGE_AT, "mode_on"),), seed=case.seed)
+    ecu = EcuConfig(
+        route=case.route,
+        exit_lane=case.exit_lane,
+        start_s=case.ego_s,
+        start_v=case.ego_v,
+        driver=(DriverAction(ENGAGE_AT, "mode_on"),),
+        seed=case.seed,
+    )
     recorder = Recorder(out / "recording", new_drive_folder=False) if out else None
     session = TwinSession(case=case)
     if live:
@@ -138,13 +155,23 @@ def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = 
     for s in snaps:
         if s.vehicles:
             veh = torch.tensor([[v[1], v[2], v[3], v[4]] for v in s.vehicles], dtype=torch.float64)
-            violation += float(constraints.violation_distance(constraints.pair_distances(torch.tensor(s.ego, dtype=torch.float64), veh)))
+            violation += float(
+                constraints.violation_distance(
+                    constraints.pair_distances(torch.tensor(s.ego, dtype=torch.float64), veh)
+                )
+            )
     summary = {
-        "case": case.name, "policy": policy.metadata.name, "monitor": "on" if monitor_cfg.enabled else "off",
-        "outcome": state["outcome"] or "timeout", "min_distance_m": round(float(distances.min()), 4),
-        "violation": round(violation, 6), "monitor_interventions": loop.controller.counts["interventions"],
-        "fallbacks": loop.controller.counts["fallbacks"], "duration_s": round(snaps[-1].t if snaps else 0.0, 2),
-        "behaviors": behaviors(result, case), "wall_s": round(time.perf_counter() - wall, 2),
+        "case": case.name,
+        "policy": policy.metadata.name,
+        "monitor": "on" if monitor_cfg.enabled else "off",
+        "outcome": state["outcome"] or "timeout",
+        "min_distance_m": round(float(distances.min()), 4),
+        "violation": round(violation, 6),
+        "monitor_interventions": loop.controller.counts["interventions"],
+        "fallbacks": loop.controller.counts["fallbacks"],
+        "duration_s": round(snaps[-1].t if snaps else 0.0, 2),
+        "behaviors": behaviors(result, case),
+        "wall_s": round(time.perf_counter() - wall, 2),
     }
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -159,4 +186,3 @@ def run_case(case: Case, policy: LoadedPolicy, monitor: bool | MonitorSection = 
 def deterministic_part(summary: dict) -> dict:
     """The summary without wall-clock fields (what must be identical between two runs)."""
     return {k: v for k, v in summary.items() if k != "wall_s"}
-

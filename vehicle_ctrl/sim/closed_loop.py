@@ -7,6 +7,7 @@ so a run goes faster than real time and the same inputs give the same
 result, bit for bit. Order within one 10 ms step: ECU physics and frames,
 ECU reads commands, twin step (10 Hz), controller tick (50 Hz).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -58,8 +59,16 @@ TrafficFilter = Callable[[float, bytes], "bytes | None"]
 
 
 class ClosedLoop:
-    def __init__(self, ctrl_config: ControllerConfig, policy: LoadedPolicy, ecu_config: EcuConfig, session,
-                 recorder: RecordSink | None = None, traffic_filter: TrafficFilter | None = None, twin_phase: int = 0) -> None:
+    def __init__(
+        self,
+        ctrl_config: ControllerConfig,
+        policy: LoadedPolicy,
+        ecu_config: EcuConfig,
+        session,
+        recorder: RecordSink | None = None,
+        traffic_filter: TrafficFilter | None = None,
+        twin_phase: int = 0,
+    ) -> None:
         """`twin_phase`: the 10 ms step (0-9) within each 0.1 s at which the twin steps and publishes;
         on the car the twin's phase against the controller's ticks is arbitrary."""
         self.codec = CanCodec()
@@ -79,8 +88,16 @@ class ClosedLoop:
         self._stall_lag = 0.0
         self.result = LoopResult()
         if recorder:
-            recorder.event("meta", T0, config=dataclasses.asdict(ctrl_config), policy=str(policy.path),
-                           policy_metadata=policy.metadata.raw, dbc=str(self.codec.path), clock="injected", wall_clock=time.time())
+            recorder.event(
+                "meta",
+                T0,
+                config=dataclasses.asdict(ctrl_config),
+                policy=str(policy.path),
+                policy_metadata=policy.metadata.raw,
+                dbc=str(self.codec.path),
+                clock="injected",
+                wall_clock=time.time(),
+            )
 
     @property
     def t(self) -> float:
@@ -93,7 +110,9 @@ class ClosedLoop:
 
     def _ecu_io(self, t: float) -> None:
         for frame_id, data, is_err in self.ecu.step(t):
-            self.ecu_bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_error_frame=is_err))
+            self.ecu_bus.send(
+                can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_error_frame=is_err)
+            )
         while (msg := self.ecu_bus.recv(0.0)) is not None:
             self.ecu.on_frame(t, msg.arbitration_id, bytes(msg.data), msg.is_error_frame)
 
@@ -119,10 +138,13 @@ class ClosedLoop:
         if vehicles:
             veh = torch.tensor([[v[1], v[2], v[3], v[4]] for v in vehicles], dtype=torch.float64)
             d = float(constraints.pair_distances(torch.tensor(ego, dtype=torch.float64), veh).min())
-        self.result.snapshots.append(Snapshot(t - T0, ego, vehicles, self.controller.sm.state.name, self.controller.last_verdict, d))
+        self.result.snapshots.append(
+            Snapshot(t - T0, ego, vehicles, self.controller.sm.state.name, self.controller.last_verdict, d)
+        )
 
     def _world_step(self, t: float) -> None:
-        """The car every 10 ms, the twin once per 0.1 s at its phase: what goes on whether the controller runs or not."""
+        """The car every 10 ms, the twin once per 0.1 s at its phase: what goes on whether the controller runs or
+        not."""
         self._ecu_io(t)
         if self.k % 10 == self.twin_phase:
             self._twin_step(t)
@@ -151,8 +173,12 @@ class ClosedLoop:
             self.k += 1
         self._stall_lag = seconds
 
-    def run(self, duration: float, until: Callable[[ClosedLoop], bool] | None = None, paced: bool = False) -> LoopResult:
-        """Step for `duration` s of simulated time (until `until` says done); `paced`: no faster than real time (a live view)."""
+    def run(
+        self, duration: float, until: Callable[[ClosedLoop], bool] | None = None, paced: bool = False
+    ) -> LoopResult:
+        """Step for `duration` s of simulated time (until `until` says done); `paced`: no faster than real time (a live
+        view).
+        """
         start = time.monotonic()
         for n in range(int(round(duration / STEP))):
             if paced and (ahead := start + n * STEP - time.monotonic()) > 0:

@@ -1,4 +1,6 @@
-"""`vehicle-ctrl demo`: the nine typical cases with the default policy and the monitor (the paper's Table III and more)."""
+"""`vehicle-ctrl demo`: the nine typical cases with the default policy and the monitor (the paper's Table III and
+more)."""
+
 from __future__ import annotations
 
 import json
@@ -17,8 +19,10 @@ def table(rows: list[dict]) -> str:
     head = f"{'case':<11} {'outcome':<14} {'min dist m':>10} {'violation':>10} {'interv.':>8} {'fallb.':>6}  behaviours"
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['case']:<11} {r['outcome']:<14} {r['min_distance_m']:>10.2f} {r['violation']:>10.3f} "
-                     f"{r['monitor_interventions']:>8} {r['fallbacks']:>6}  {', '.join(r['behaviors']) or '-'}")
+        lines.append(
+            f"{r['case']:<11} {r['outcome']:<14} {r['min_distance_m']:>10.2f} {r['violation']:>10.3f} "
+            f"{r['monitor_interventions']:>8} {r['fallbacks']:>6}  {', '.join(r['behaviors']) or '-'}"
+        )
     return "\n".join(lines)
 
 

@@ -17,6 +17,7 @@ commands stop differs between cars: `on_command_timeout = "coast"` hands
 the car to the driver rolling, `"brake"` also brakes at `timeout_brake`
 to a standstill (until the driver switches autonomy on again or brakes).
 """
+
 from __future__ import annotations
 
 import math
@@ -33,7 +34,14 @@ from ..core.paths import get_path
 
 COMMAND_TIMEOUT_ACTIONS = ("coast", "brake")
 DRIVER_ACTIONS = ("mode_on", "mode_off", "brake_on", "brake_off", "steer_on", "steer_off", "gear_neutral", "gear_drive")
-FAULT_KINDS = ("drop", "freeze_counter", "corrupt_checksum", "silence", "error_frames", "no_actuation")  # no_actuation: the gateway ignores commands
+FAULT_KINDS = (
+    "drop",
+    "freeze_counter",
+    "corrupt_checksum",
+    "silence",
+    "error_frames",
+    "no_actuation",
+)  # no_actuation: the gateway ignores commands
 ECU_MESSAGES = ("EGO_MOTION", "EGO_POSE", "VEHICLE_STATUS")
 GEAR_NEUTRAL = 2
 
@@ -101,7 +109,10 @@ class EcuConfig:
     def __post_init__(self) -> None:
         if self.params not in dynamics.PARAMETER_SETS:
             raise ValueError(f"params must be one of {', '.join(dynamics.PARAMETER_SETS)}")
-        if min(self.steer_rate_max, self.steer_tau, self.accel_tau, self.command_timeout) <= 0 or self.transport_delay < 0:
+        if (
+            min(self.steer_rate_max, self.steer_tau, self.accel_tau, self.command_timeout) <= 0
+            or self.transport_delay < 0
+        ):
             raise ValueError("actuator constants and command_timeout must be positive")
         if self.on_command_timeout not in COMMAND_TIMEOUT_ACTIONS:
             raise ValueError(f"on_command_timeout must be coast or brake, got {self.on_command_timeout!r}")
@@ -222,7 +233,10 @@ class SimulatedVehicle:
         if active:
             steer_target, accel_target = self.cmd_applied[0], self.cmd_applied[1]
         else:
-            steer_target, accel_target = 0.0, (c.manual_brake if self.brake else c.timeout_brake if self.timeout_braking else 0.0)
+            steer_target, accel_target = (
+                0.0,
+                (c.manual_brake if self.brake else c.timeout_brake if self.timeout_braking else 0.0),
+            )
         lagged = self.act.steer + (steer_target - self.act.steer) * min(dt / c.steer_tau, 1.0)
         max_step = c.steer_rate_max * dt
         self.act.steer = min(max(lagged, self.act.steer - max_step), self.act.steer + max_step)
@@ -252,8 +266,14 @@ class SimulatedVehicle:
         if name == "EGO_POSE":
             heading = math.atan2(math.sin(phi + c.noise_heading * n[3]), math.cos(phi + c.noise_heading * n[3]))
             return {"POS_X": x + c.noise_position * n[1], "POS_Y": y + c.noise_position * n[2], "HEADING": heading}
-        return {"STEER_ANGLE_MEAS": self.act.steer, "AUTO_MODE": int(self.mode_switch and not self.brake and not self.steer_override),
-                "BRAKE_PRESSED": int(self.brake), "STEER_OVERRIDE": int(self.steer_override), "AUTO_ACTIVE": int(active), "GEAR": self.gear}
+        return {
+            "STEER_ANGLE_MEAS": self.act.steer,
+            "AUTO_MODE": int(self.mode_switch and not self.brake and not self.steer_override),
+            "BRAKE_PRESSED": int(self.brake),
+            "STEER_OVERRIDE": int(self.steer_override),
+            "AUTO_ACTIVE": int(active),
+            "GEAR": self.gear,
+        }
 
     def _frames(self, t: float, rel: float, active: bool) -> list[tuple[int, bytes, bool]]:
         faults = self.config.faults

@@ -6,6 +6,7 @@ received, invalid command frames by kind, gateway timeouts, driver actions,
 final state) to stdout and exits 0. When its clock starts (the zero of the
 driver actions' and faults' times) it says so on stderr.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -58,12 +59,23 @@ def run(config_path: str | None, faults: list[str], duration: float) -> int:
                 ecu.on_frame(now, msg.arbitration_id, bytes(msg.data), msg.is_error_frame)
             for frame_id, data, is_err in ecu.step(now):
                 try:
-                    bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_error_frame=is_err))
+                    bus.send(
+                        can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_error_frame=is_err)
+                    )
                 except can.CanError:
                     ecu.stats.counts["tx_error"] += 1
     finally:
         bus.shutdown()
     v = ecu.state.tolist()
-    print(json.dumps({"ecu": ecu.stats.to_dict(), "start_monotonic": start, "final": {"v_x": v[0], "x": v[3], "y": v[4], "phi": v[5], "auto_mode": ecu.auto_mode},
-                      "runtime_s": time.monotonic() - start}), flush=True)
+    print(
+        json.dumps(
+            {
+                "ecu": ecu.stats.to_dict(),
+                "start_monotonic": start,
+                "final": {"v_x": v[0], "x": v[3], "y": v[4], "phi": v[5], "auto_mode": ecu.auto_mode},
+                "runtime_s": time.monotonic() - start,
+            }
+        ),
+        flush=True,
+    )
     return 0

@@ -7,6 +7,7 @@ Transport, in order of preference (DESIGN.md, "Transports in tests"):
    leaves the namespace; ZeroMQ over 127.0.0.1 inside it;
 3. none: the HIL tests fail in CI (CI=true) and are skipped elsewhere.
 """
+
 from __future__ import annotations
 
 import json
@@ -102,12 +103,27 @@ class Hil:
         log = open(self.folder / f"{name}.stderr", "w")
         if self.helper_cpus and name != "ctrl":  # the controller pins itself from its config
             cmd = ["taskset", "-c", ",".join(map(str, sorted(self.helper_cpus))), *cmd]
-        self.procs[name] = subprocess.Popen(self.t.wrap(cmd), cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True,
-                                            env=os.environ | {"PYTHONUNBUFFERED": "1"})
+        self.procs[name] = subprocess.Popen(
+            self.t.wrap(cmd),
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=log,
+            text=True,
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
+        )
 
-    def write_configs(self, case_file: Path | None, route: str, lane: int, driver: list[tuple[float, str]], faults: list[tuple] = (),
-                      send_offset: float | None = None, monitor_backend: str | None = None,
-                      policy_backend: str | None = None, foxglove_port: int | None = None) -> None:
+    def write_configs(
+        self,
+        case_file: Path | None,
+        route: str,
+        lane: int,
+        driver: list[tuple[float, str]],
+        faults: list[tuple] = (),
+        send_offset: float | None = None,
+        monitor_backend: str | None = None,
+        policy_backend: str | None = None,
+        foxglove_port: int | None = None,
+    ) -> None:
         """Configs for the three processes; without a case file the twin runs random traffic.
 
         `send_offset`: the controller's `[loop] send_offset`; `monitor_backend`,
@@ -123,17 +139,26 @@ class Hil:
         (f / "twin.toml").write_text(
             f'[twin]\nmode = "realtime"\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\n'
             f'ego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
-            + (f'case = "{case_file}"\n' if case_file else "flow_vph = 200.0\nwarmup_s = 30.0\n"))
+            + (f'case = "{case_file}"\n' if case_file else "flow_vph = 200.0\nwarmup_s = 30.0\n")
+        )
         (f / "ctrl.toml").write_text(
-            ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = "tcp://127.0.0.1:{self.ports[1]}"\n'
-            f'[policy]\npath = "{shipped(HIL_POLICY)}"\n' + (f'backend = "{policy_backend}"\n' if policy_backend is not None else "")
-            + f'[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = 50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n'
+            ctrl_can + f'[twin]\ntraffic_endpoint = "tcp://127.0.0.1:{self.ports[0]}"\nego_endpoint = '
+            f'"tcp://127.0.0.1:{self.ports[1]}"\n'
+            f'[policy]\npath = "{shipped(HIL_POLICY)}"\n'
+            + (f'backend = "{policy_backend}"\n' if policy_backend is not None else "")
+            + f'[route]\nmovement = "{route}"\nexit_lane = {lane}\n[loop]\nsched_fifo_priority = '
+            f"50\ndeadline_tolerance = {DEADLINE_TOLERANCE}\n"
             + (f"cpu_affinity = {list(self.loop_cpus)}\n" if self.loop_cpus else "")
             + (f"send_offset = {send_offset}\n" if send_offset is not None else "")
             + (f'[monitor]\nbackend = "{monitor_backend}"\n' if monitor_backend is not None else "")
             + f'[recording]\nfolder = "{f / "rec"}"\nflush_interval = 0.05\n'
-            + (f"[foxglove]\nenabled = true\nport = {foxglove_port}\n" if foxglove_port is not None else ""))
-        ecu = can_section + f'[vehicle]\nroute = "{route}"\nexit_lane = {lane}\nstart_s = 10.0\nstart_v = 0.0\ncommand_timeout = {COMMAND_TIMEOUT}\n'
+            + (f"[foxglove]\nenabled = true\nport = {foxglove_port}\n" if foxglove_port is not None else "")
+        )
+        ecu = (
+            can_section
+            + f'[vehicle]\nroute = "{route}"\nexit_lane = {lane}\nstart_s = 10.0\nstart_v = 0.0\ncommand_timeout = '
+            f"{COMMAND_TIMEOUT}\n"
+        )
         for t, action in driver:
             ecu += f'[[vehicle.driver]]\nt = {t}\naction = "{action}"\n'
         for kind, message, start, end in faults:
@@ -142,7 +167,10 @@ class Hil:
 
     def start(self) -> None:
         py = sys.executable
-        self._spawn("buslog", [py, "-m", "can.logger", "-i", self.t.interface, "-c", self.t.channel, "-f", str(self.folder / "bus.log")])
+        self._spawn(
+            "buslog",
+            [py, "-m", "can.logger", "-i", self.t.interface, "-c", self.t.channel, "-f", str(self.folder / "bus.log")],
+        )
         self._spawn("ctrl", [py, "-m", "vehicle_ctrl.cli", "run", "--config", str(self.folder / "ctrl.toml")])
         self._spawn("twin", [py, "-m", "twin.service", "--config", str(self.folder / "twin.toml")])
         deadline = time.monotonic() + 60

@@ -1,4 +1,5 @@
 """Car-side ZeroMQ endpoints: the traffic subscriber (latest message only), its receiver thread, the ego publisher."""
+
 from __future__ import annotations
 
 import threading
@@ -25,8 +26,9 @@ class TrafficSubscriber:
     the matching secret key is listened to.
     """
 
-    def __init__(self, endpoint: str, ctx: zmq.Context | None = None, resync_after: float = 0.5,
-                 curve: ClientKeys | None = None) -> None:
+    def __init__(
+        self, endpoint: str, ctx: zmq.Context | None = None, resync_after: float = 0.5, curve: ClientKeys | None = None
+    ) -> None:
         self.endpoint, self.ctx, self.curve = endpoint, ctx or zmq.Context.instance(), curve
         self.sock = self._open()
         self.counts: Counter[str] = Counter()

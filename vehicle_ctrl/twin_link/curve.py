@@ -13,6 +13,7 @@ a process that binds the twin's port gets no message accepted; the twin's
 authenticator (ZAP) refuses every client whose public key is not in
 `clients/`, so no other process can send ego poses. Both sides encrypt.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -1,4 +1,5 @@
 """ZeroMQ endpoint strings, checked when a config is read rather than when a socket first uses one."""
+
 from __future__ import annotations
 
 import re
@@ -14,7 +15,9 @@ def check_endpoint(endpoint: str, key: str) -> None:
         return
     if not match and _PATH.match(endpoint):
         return
-    raise ValueError(f"{key}: {endpoint!r} is not a ZeroMQ endpoint: tcp://HOST:PORT (port 1-65535), ipc://PATH or inproc://NAME")
+    raise ValueError(
+        f"{key}: {endpoint!r} is not a ZeroMQ endpoint: tcp://HOST:PORT (port 1-65535), ipc://PATH or inproc://NAME"
+    )
 
 
 def is_loopback(endpoint: str) -> bool:

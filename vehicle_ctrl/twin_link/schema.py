@@ -19,6 +19,7 @@ step (lock-step request, car -> twin), schema "twin.step" version 1:
 Single-frame messages keep ZMQ_CONFLATE usable (it does not support multipart).
 Decoding validates everything and raises SchemaError; nothing half-valid gets through.
 """
+
 from __future__ import annotations
 
 import math
@@ -43,8 +44,14 @@ MAX_TEXT = 64  # characters of a vehicle id or a reason
 MAX_TRAFFIC_BYTES = 256 * 1024
 MAX_EGO_BYTES = 1024
 # Physically plausible ranges of a vehicle's columns (closed intervals; lengths and widths must be > 0).
-PLAUSIBLE = {"x": (-2000.0, 2000.0), "y": (-2000.0, 2000.0), "v": (0.0, 60.0), "phi": (-4 * math.pi, 4 * math.pi),
-             "length": (0.5, 30.0), "width": (0.5, 5.0)}
+PLAUSIBLE = {
+    "x": (-2000.0, 2000.0),
+    "y": (-2000.0, 2000.0),
+    "v": (0.0, 60.0),
+    "phi": (-4 * math.pi, 4 * math.pi),
+    "length": (0.5, 30.0),
+    "width": (0.5, 5.0),
+}
 
 
 class SchemaError(ValueError):
@@ -103,7 +110,9 @@ def _unpack(data: bytes, schema: str) -> dict:
     return msg
 
 
-def encode_traffic(seq: int, sim_time: float, stamp: float, valid: bool, reason: str, light: dict[str, str], vehicles: list) -> bytes:
+def encode_traffic(
+    seq: int, sim_time: float, stamp: float, valid: bool, reason: str, light: dict[str, str], vehicles: list
+) -> bytes:
     """`vehicles`: objects with id, x, y, v, phi, length, width, approach, movement (names)."""
     cols: dict[str, list] = {"id": [v.id for v in vehicles]}
     for c in VEHICLE_FLOAT_COLUMNS:
@@ -111,7 +120,17 @@ def encode_traffic(seq: int, sim_time: float, stamp: float, valid: bool, reason:
     cols["approach"] = [APPROACHES.index(v.approach) for v in vehicles]
     cols["movement"] = [MOVEMENTS.index(v.movement) for v in vehicles]
     return msgpack.packb(
-        {"schema": TRAFFIC, "version": VERSION, "seq": seq, "sim_time": sim_time, "stamp": stamp, "valid": valid, "reason": reason, "light": light, "vehicles": cols},
+        {
+            "schema": TRAFFIC,
+            "version": VERSION,
+            "seq": seq,
+            "sim_time": sim_time,
+            "stamp": stamp,
+            "valid": valid,
+            "reason": reason,
+            "light": light,
+            "vehicles": cols,
+        },
         use_bin_type=True,
     )
 
@@ -132,13 +151,21 @@ def decode_traffic_message(data: bytes) -> tuple[Traffic, dict]:
         raise SchemaError(f"{TRAFFIC}: missing field {exc}") from None
     if not isinstance(valid, bool) or not isinstance(reason, str) or len(reason) > MAX_TEXT:
         raise SchemaError(f"valid must be bool and reason a string of at most {MAX_TEXT} characters")
-    if not isinstance(light, dict) or any(k not in APPROACHES or v not in ("green", "yellow", "red") for k, v in light.items()):
+    if not isinstance(light, dict) or any(
+        k not in APPROACHES or v not in ("green", "yellow", "red") for k, v in light.items()
+    ):
         raise SchemaError(f"light must map approaches to green/yellow/red, got {light!r}")
     if not isinstance(cols, dict):
         raise SchemaError("vehicles must be a map of columns")
     ids = cols.get("id")
-    if not isinstance(ids, list) or len(ids) > MAX_VEHICLES or not all(isinstance(i, str) and len(i) <= MAX_TEXT for i in ids):
-        raise SchemaError(f"vehicles.id must be a list of at most {MAX_VEHICLES} strings of at most {MAX_TEXT} characters")
+    if (
+        not isinstance(ids, list)
+        or len(ids) > MAX_VEHICLES
+        or not all(isinstance(i, str) and len(i) <= MAX_TEXT for i in ids)
+    ):
+        raise SchemaError(
+            f"vehicles.id must be a list of at most {MAX_VEHICLES} strings of at most {MAX_TEXT} characters"
+        )
     n = len(ids)
     arrays = {}
     for c in VEHICLE_FLOAT_COLUMNS + VEHICLE_INT_COLUMNS:
@@ -156,14 +183,32 @@ def decode_traffic_message(data: bytes) -> tuple[Traffic, dict]:
         arrays[c] = arr
     if len(set(ids)) != n:
         raise SchemaError("vehicles.id holds duplicates")
-    if n and (arrays["approach"].min() < 0 or arrays["approach"].max() >= len(APPROACHES) or arrays["movement"].min() < 0 or arrays["movement"].max() >= len(MOVEMENTS)):
+    if n and (
+        arrays["approach"].min() < 0
+        or arrays["approach"].max() >= len(APPROACHES)
+        or arrays["movement"].min() < 0
+        or arrays["movement"].max() >= len(MOVEMENTS)
+    ):
         raise SchemaError("vehicles.approach/movement code out of range")
-    traffic = TrafficArrays(arrays["x"], arrays["y"], arrays["v"], arrays["phi"], arrays["approach"], arrays["movement"])
-    return Traffic(seq, sim_time, stamp, valid, reason, dict(light), tuple(ids), traffic, arrays["length"], arrays["width"]), msg
+    traffic = TrafficArrays(
+        arrays["x"], arrays["y"], arrays["v"], arrays["phi"], arrays["approach"], arrays["movement"]
+    )
+    return Traffic(
+        seq, sim_time, stamp, valid, reason, dict(light), tuple(ids), traffic, arrays["length"], arrays["width"]
+    ), msg
 
 
 def _ego_body(pose: EgoPose) -> dict:
-    return {"seq": pose.seq, "stamp": pose.stamp, "x": pose.x, "y": pose.y, "phi": pose.phi, "v": pose.v, "route": pose.route, "exit_lane": pose.exit_lane}
+    return {
+        "seq": pose.seq,
+        "stamp": pose.stamp,
+        "x": pose.x,
+        "y": pose.y,
+        "phi": pose.phi,
+        "v": pose.v,
+        "route": pose.route,
+        "exit_lane": pose.exit_lane,
+    }
 
 
 def encode_ego(pose: EgoPose) -> bytes:
@@ -196,7 +241,10 @@ def decode_ego(data: bytes) -> EgoPose:
 
 
 def encode_step(seq: int, ego: EgoPose | None) -> bytes:
-    return msgpack.packb({"schema": STEP, "version": VERSION, "seq": seq, "ego": None if ego is None else _ego_body(ego)}, use_bin_type=True)
+    return msgpack.packb(
+        {"schema": STEP, "version": VERSION, "seq": seq, "ego": None if ego is None else _ego_body(ego)},
+        use_bin_type=True,
+    )
 
 
 def decode_step(data: bytes) -> tuple[int, EgoPose | None]:

@@ -9,6 +9,7 @@ are shorter), and the new stream becomes the baseline. Bounding how long a
 jump can block the link is all this does; who may publish is the transport's
 business (authentication).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

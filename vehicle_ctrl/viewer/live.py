@@ -8,6 +8,7 @@ route are sent again every `STATICS_EVERY_S`, so a client that connects
 late sees the scene. A queue that grows past `MAX_QUEUED` (no thread to
 drain it) drops items, counted, rather than the loop's memory.
 """
+
 from __future__ import annotations
 
 import queue

@@ -17,6 +17,7 @@ Log times are on the wall clock of the drive: the recording's `meta` record
 pairs its monotonic time with the wall clock (older recordings without it
 are placed by the events file's modification time).
 """
+
 from __future__ import annotations
 
 import math
@@ -49,16 +50,48 @@ from ..runtime.recorder import find_recording, read_events, wall_clock_offset
 
 MAP, EGO = "map", "ego"
 CAR_HEIGHT = 1.5
-ROAD_GREY, PATH_BLUE, EGO_GREEN, TRAFFIC_ORANGE = Color(r=0.3, g=0.3, b=0.3, a=1), Color(r=0.2, g=0.4, b=1, a=1), \
-    Color(r=0.1, g=0.8, b=0.3, a=0.9), Color(r=1, g=0.55, b=0.1, a=0.9)
+ROAD_GREY, PATH_BLUE, EGO_GREEN, TRAFFIC_ORANGE = (
+    Color(r=0.3, g=0.3, b=0.3, a=1),
+    Color(r=0.2, g=0.4, b=1, a=1),
+    Color(r=0.1, g=0.8, b=0.3, a=0.9),
+    Color(r=1, g=0.55, b=0.1, a=0.9),
+)
 PREDICTION_CYAN, BACKUP_RED = Color(r=0, g=0.9, b=0.9, a=1), Color(r=1, g=0.2, b=0.2, a=1)
 JSON_SCHEMAS = {
-    "/decision": {"type": "object", "properties": {k: {} for k in ("state", "ego", "policy_action", "proposed", "monitor", "limiter",
-                                                                  "command", "progress", "compute_ms")}},
-    "/transition": {"type": "object", "properties": {"from": {"type": "string"}, "to": {"type": "string"}, "reason": {"type": "string"}}},
-    "/traffic": {"type": "object", "properties": {"seq": {"type": "integer"}, "valid": {"type": "boolean"}, "reason": {"type": "string"},
-                                                   "vehicles": {"type": "integer"}}},
-    "/can/raw": {"type": "object", "properties": {"id": {"type": "integer"}, "data": {"type": "string"}, "rx": {"type": "boolean"}}},
+    "/decision": {
+        "type": "object",
+        "properties": {
+            k: {}
+            for k in (
+                "state",
+                "ego",
+                "policy_action",
+                "proposed",
+                "monitor",
+                "limiter",
+                "command",
+                "progress",
+                "compute_ms",
+            )
+        },
+    },
+    "/transition": {
+        "type": "object",
+        "properties": {"from": {"type": "string"}, "to": {"type": "string"}, "reason": {"type": "string"}},
+    },
+    "/traffic": {
+        "type": "object",
+        "properties": {
+            "seq": {"type": "integer"},
+            "valid": {"type": "boolean"},
+            "reason": {"type": "string"},
+            "vehicles": {"type": "integer"},
+        },
+    },
+    "/can/raw": {
+        "type": "object",
+        "properties": {"id": {"type": "integer"}, "data": {"type": "string"}, "rx": {"type": "boolean"}},
+    },
 }
 
 
@@ -75,8 +108,14 @@ def _stamp(ns: int) -> Timestamp:
 
 
 def _line(points, color: Color, thickness: float = 0.2) -> LinePrimitive:
-    return LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_pose(0, 0), thickness=thickness, scale_invariant=False,
-                         points=[Point3(x=float(x), y=float(y), z=0.05) for x, y in points], color=color)
+    return LinePrimitive(
+        type=LinePrimitiveLineType.LineStrip,
+        pose=_pose(0, 0),
+        thickness=thickness,
+        scale_invariant=False,
+        points=[Point3(x=float(x), y=float(y), z=0.05) for x, y in points],
+        color=color,
+    )
 
 
 def road_entity(ns: int) -> SceneEntity:
@@ -87,15 +126,23 @@ def road_entity(ns: int) -> SceneEntity:
         lines += [_line([(0, a), (0, b)], ROAD_GREY, 0.1), _line([(a, 0), (b, 0)], ROAD_GREY, 0.1)]
         for off in (-2, -1, 1, 2):
             lane = Color(r=0.6, g=0.6, b=0.6, a=1)
-            lines += [_line([(off * geometry.LANE_WIDTH, a), (off * geometry.LANE_WIDTH, b)], lane, 0.05),
-                      _line([(a, off * geometry.LANE_WIDTH), (b, off * geometry.LANE_WIDTH)], lane, 0.05)]
-    lines += [_line([(0, -j), (w, -j)], ROAD_GREY, 0.3), _line([(0, j), (-w, j)], ROAD_GREY, 0.3),
-              _line([(j, 0), (j, w)], ROAD_GREY, 0.3), _line([(-j, 0), (-j, -w)], ROAD_GREY, 0.3)]
+            lines += [
+                _line([(off * geometry.LANE_WIDTH, a), (off * geometry.LANE_WIDTH, b)], lane, 0.05),
+                _line([(a, off * geometry.LANE_WIDTH), (b, off * geometry.LANE_WIDTH)], lane, 0.05),
+            ]
+    lines += [
+        _line([(0, -j), (w, -j)], ROAD_GREY, 0.3),
+        _line([(0, j), (-w, j)], ROAD_GREY, 0.3),
+        _line([(j, 0), (j, w)], ROAD_GREY, 0.3),
+        _line([(-j, 0), (-j, -w)], ROAD_GREY, 0.3),
+    ]
     return SceneEntity(timestamp=_stamp(ns), frame_id=MAP, id="road", lines=lines)
 
 
 def _car(x: float, y: float, phi: float, length: float, width: float, color: Color) -> CubePrimitive:
-    return CubePrimitive(pose=_pose(x, y, CAR_HEIGHT / 2, phi), size=Vector3(x=length, y=width, z=CAR_HEIGHT), color=color)
+    return CubePrimitive(
+        pose=_pose(x, y, CAR_HEIGHT / 2, phi), size=Vector3(x=length, y=width, z=CAR_HEIGHT), color=color
+    )
 
 
 def traffic_entity(ns: int, vehicles: dict) -> SceneEntity:
@@ -103,13 +150,25 @@ def traffic_entity(ns: int, vehicles: dict) -> SceneEntity:
     for i, vid in enumerate(vehicles.get("id", [])):
         x, y, phi = vehicles["x"][i], vehicles["y"][i], vehicles["phi"][i]
         cubes.append(_car(x, y, phi, vehicles["length"][i], vehicles["width"][i], TRAFFIC_ORANGE))
-        texts.append(TextPrimitive(pose=_pose(x, y, CAR_HEIGHT + 0.8), billboard=True, font_size=14.0, scale_invariant=True,
-                                   color=Color(r=1, g=1, b=1, a=1), text=str(vid)))
+        texts.append(
+            TextPrimitive(
+                pose=_pose(x, y, CAR_HEIGHT + 0.8),
+                billboard=True,
+                font_size=14.0,
+                scale_invariant=True,
+                color=Color(r=1, g=1, b=1, a=1),
+                text=str(vid),
+            )
+        )
     return SceneEntity(timestamp=_stamp(ns), frame_id=MAP, id="traffic", cubes=cubes, texts=texts)
 
 
-def predicted_paths(ego: list[float], action: list[float], m: int, dt: float, stop: backup.BackupStop = backup.BackupStop()):
-    """The m-step trajectory of `action` held from `ego` ([v_x, v_y, r, x, y, phi]), and the straight braking stop from its end."""
+def predicted_paths(
+    ego: list[float], action: list[float], m: int, dt: float, stop: backup.BackupStop = backup.BackupStop()
+):
+    """The m-step trajectory of `action` held from `ego` ([v_x, v_y, r, x, y, phi]), and the straight braking stop from
+    its end.
+    """
     s = torch.tensor(ego, dtype=torch.float64)
     u = torch.tensor(action, dtype=torch.float64)
     states = [s]
@@ -129,8 +188,12 @@ def ego_entities(ns: int, decision: dict, m: int, dt: float) -> list[SceneEntity
     action = (decision.get("monitor") or {}).get("action") or decision.get("proposed")
     if action is not None:
         trajectory, stop = predicted_paths(decision["ego"], action, m, dt)
-        out += [SceneEntity(timestamp=_stamp(ns), frame_id=MAP, id="ego/prediction", lines=[_line(trajectory, PREDICTION_CYAN, 0.3)]),
-                SceneEntity(timestamp=_stamp(ns), frame_id=MAP, id="ego/backup_stop", lines=[_line(stop, BACKUP_RED, 0.2)])]
+        out += [
+            SceneEntity(
+                timestamp=_stamp(ns), frame_id=MAP, id="ego/prediction", lines=[_line(trajectory, PREDICTION_CYAN, 0.3)]
+            ),
+            SceneEntity(timestamp=_stamp(ns), frame_id=MAP, id="ego/backup_stop", lines=[_line(stop, BACKUP_RED, 0.2)]),
+        ]
     return out
 
 
@@ -157,8 +220,10 @@ class DriveLogger:
         self.ctx, self.codec = ctx, codec or CanCodec()
         self.scene = SceneUpdateChannel("/scene", context=ctx)
         self.tf = FrameTransformChannel("/tf", context=ctx)
-        self.json = {topic: foxglove.Channel(topic, schema=schema, message_encoding="json", context=ctx)
-                     for topic, schema in JSON_SCHEMAS.items()}
+        self.json = {
+            topic: foxglove.Channel(topic, schema=schema, message_encoding="json", context=ctx)
+            for topic, schema in JSON_SCHEMAS.items()
+        }
         self.decoded: dict[str, foxglove.Channel] = {}
         self.meta: dict | None = None
         self.m, self.dt = 3, 0.1
@@ -168,7 +233,14 @@ class DriveLogger:
         entities = [road_entity(t_ns)]
         route = _route(self.meta or {})
         if route:
-            entities.append(SceneEntity(timestamp=_stamp(t_ns), frame_id=MAP, id="route", lines=[_line(get_path(*route).points, PATH_BLUE, 0.15)]))
+            entities.append(
+                SceneEntity(
+                    timestamp=_stamp(t_ns),
+                    frame_id=MAP,
+                    id="route",
+                    lines=[_line(get_path(*route).points, PATH_BLUE, 0.15)],
+                )
+            )
         self.scene.log(SceneUpdate(entities=entities), log_time=t_ns)
 
     def record(self, record: dict, t_ns: int) -> None:
@@ -179,17 +251,34 @@ class DriveLogger:
             self.statics(t_ns)
         elif kind == "traffic":
             msg = record["msg"]
-            self.json["/traffic"].log({"seq": msg["seq"], "valid": msg["valid"], "reason": msg["reason"],
-                                       "vehicles": len(msg["vehicles"].get("id", []))}, log_time=t_ns)
+            self.json["/traffic"].log(
+                {
+                    "seq": msg["seq"],
+                    "valid": msg["valid"],
+                    "reason": msg["reason"],
+                    "vehicles": len(msg["vehicles"].get("id", [])),
+                },
+                log_time=t_ns,
+            )
             self.scene.log(SceneUpdate(entities=[traffic_entity(t_ns, msg["vehicles"])]), log_time=t_ns)
         elif kind == "decision":
             self.json["/decision"].log({k: v for k, v in record.items() if k not in ("k", "t", "obs")}, log_time=t_ns)
             v_x, v_y, r, x, y, phi = record["ego"]
-            self.tf.log(FrameTransform(timestamp=_stamp(t_ns), parent_frame_id=MAP, child_frame_id=EGO,
-                                       translation=Vector3(x=x, y=y, z=0.0), rotation=_quat(phi)), log_time=t_ns)
+            self.tf.log(
+                FrameTransform(
+                    timestamp=_stamp(t_ns),
+                    parent_frame_id=MAP,
+                    child_frame_id=EGO,
+                    translation=Vector3(x=x, y=y, z=0.0),
+                    rotation=_quat(phi),
+                ),
+                log_time=t_ns,
+            )
             self.scene.log(SceneUpdate(entities=ego_entities(t_ns, record, self.m, self.dt)), log_time=t_ns)
         elif kind == "transition":
-            self.json["/transition"].log({"from": record["from"], "to": record["to"], "reason": record["reason"]}, log_time=t_ns)
+            self.json["/transition"].log(
+                {"from": record["from"], "to": record["to"], "reason": record["reason"]}, log_time=t_ns
+            )
 
     def frame(self, frame_id: int, data: bytes, is_rx: bool, t_ns: int) -> None:
         self.json["/can/raw"].log({"id": frame_id, "data": data.hex(), "rx": is_rx}, log_time=t_ns)
@@ -199,8 +288,12 @@ class DriveLogger:
             return
         if spec.name not in self.decoded:
             properties = {name: {"type": "number"} for name in values}
-            self.decoded[spec.name] = foxglove.Channel(f"/can/{spec.name}", schema={"type": "object", "properties": properties},
-                                                       message_encoding="json", context=self.ctx)
+            self.decoded[spec.name] = foxglove.Channel(
+                f"/can/{spec.name}",
+                schema={"type": "object", "properties": properties},
+                message_encoding="json",
+                context=self.ctx,
+            )
         self.decoded[spec.name].log({k: float(v) for k, v in values.items()}, log_time=t_ns)
 
 
@@ -217,11 +310,15 @@ def convert(recording: str | Path, out: str | Path | None = None, codec: CanCode
     ctx = foxglove.Context()
     writer = foxglove.open_mcap(out, allow_overwrite=True, context=ctx)
     try:
-        writer.write_metadata("drive", {"recording": str(folder), "policy": str(meta.get("policy", "")), "wall_clock": clock})
+        writer.write_metadata(
+            "drive", {"recording": str(folder), "policy": str(meta.get("policy", "")), "wall_clock": clock}
+        )
         drive = DriveLogger(ctx, codec)
         for record in events:
             drive.record(record, ns(record["t"]))
-        logs = sorted(folder.glob("can*.log"), key=lambda p: (p.name == "can.log", p.name))  # rotated files first, the live one last
+        logs = sorted(
+            folder.glob("can*.log"), key=lambda p: (p.name == "can.log", p.name)
+        )  # rotated files first, the live one last
         for path in logs:
             for msg in can.LogReader(str(path)):
                 if not msg.is_error_frame:
@@ -238,5 +335,8 @@ def frame_count(path: str | Path) -> dict[str, int]:
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     topics = {c.id: c.topic for c in summary.channels.values()}
-    return {topics[cid]: int(n) for cid, n in summary.statistics.channel_message_counts.items()} if summary.statistics else {}
-
+    return (
+        {topics[cid]: int(n) for cid, n in summary.statistics.channel_message_counts.items()}
+        if summary.statistics
+        else {}
+    )

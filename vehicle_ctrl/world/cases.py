@@ -6,6 +6,7 @@ duration, seed, light, background_flow; an [ego] table (s, v); and
 aggressive). Unknown keys and bad values are errors that name the file and
 the key.
 """
+
 from __future__ import annotations
 
 import tomllib
@@ -47,9 +48,27 @@ class Case:
     source: str = ""
 
 
-_TOP = {"name": str, "route": str, "exit_lane": int, "duration": float, "seed": int, "light": str, "background_flow": float, "ego": dict, "vehicles": list}
+_TOP = {
+    "name": str,
+    "route": str,
+    "exit_lane": int,
+    "duration": float,
+    "seed": int,
+    "light": str,
+    "background_flow": float,
+    "ego": dict,
+    "vehicles": list,
+}
 _EGO = {"s": float, "v": float}
-_VEH = {"id": str, "approach": str, "movement": str, "s": float, "v": float, "release_at_ego_s": float, "aggressive": bool}
+_VEH = {
+    "id": str,
+    "approach": str,
+    "movement": str,
+    "s": float,
+    "v": float,
+    "release_at_ego_s": float,
+    "aggressive": bool,
+}
 _REQUIRED_TOP = ("name", "route", "exit_lane", "duration", "ego")
 _REQUIRED_VEH = ("id", "approach", "movement", "s", "v")
 
@@ -59,7 +78,11 @@ def _check_table(table: dict, schema: dict, where: str, required: tuple[str, ...
         if key not in schema:
             raise CaseError(f"{where}: unknown key {key!r} (allowed: {', '.join(schema)})")
         want = schema[key]
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) if want is float else isinstance(value, want)
+        ok = (
+            isinstance(value, (int, float)) and not isinstance(value, bool)
+            if want is float
+            else isinstance(value, want)
+        )
         if want is int and isinstance(value, bool):
             ok = False
         if not ok:

@@ -4,6 +4,7 @@ The built file is cached under a name derived from the sources' digest, so
 any change to a source file rebuilds it, and the same sources always give
 the same network. `python -m vehicle_ctrl.world.network` builds it by hand.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -18,10 +19,14 @@ from ..cache import cache_dir
 NET_DIR = Path(__file__).resolve().parent / "net"
 SOURCES = ("intersection.nod.xml", "intersection.edg.xml", "intersection.con.xml", "intersection.tll.xml")
 NETCONVERT_OPTIONS = (
-    "--no-turnarounds", "true",
-    "--offset.disable-normalization", "true",  # keep the intersection frame: origin at the junction centre
-    "--junctions.corner-detail", "0",  # straight corner cuts from (11.25, 25) to (25, 11.25)
-    "--no-warnings", "true",
+    "--no-turnarounds",
+    "true",
+    "--offset.disable-normalization",
+    "true",  # keep the intersection frame: origin at the junction centre
+    "--junctions.corner-detail",
+    "0",  # straight corner cuts from (11.25, 25) to (25, 11.25)
+    "--no-warnings",
+    "true",
 )
 
 
@@ -30,7 +35,9 @@ class NetworkBuildError(RuntimeError):
 
 
 def _netconvert() -> str:
-    found = shutil.which("netconvert", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
+    found = shutil.which(
+        "netconvert", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+    )
     if found:
         return found
     try:
@@ -59,12 +66,17 @@ def build_network(out: Path | None = None) -> Path:
     tmp = out.with_suffix(f".tmp{os.getpid()}.xml")
     cmd = [
         _netconvert(),
-        "--node-files", str(NET_DIR / SOURCES[0]),
-        "--edge-files", str(NET_DIR / SOURCES[1]),
-        "--connection-files", str(NET_DIR / SOURCES[2]),
-        "--tllogic-files", str(NET_DIR / SOURCES[3]),
+        "--node-files",
+        str(NET_DIR / SOURCES[0]),
+        "--edge-files",
+        str(NET_DIR / SOURCES[1]),
+        "--connection-files",
+        str(NET_DIR / SOURCES[2]),
+        "--tllogic-files",
+        str(NET_DIR / SOURCES[3]),
         *NETCONVERT_OPTIONS,
-        "--output-file", str(tmp),
+        "--output-file",
+        str(tmp),
     ]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:

@@ -6,6 +6,7 @@ in degrees; everything leaving this module is in the intersection frame
 (vehicle centre, heading from +x counter-clockwise, radians). libsumo holds
 one simulation per process, hence one SumoWorld per process.
 """
+
 from __future__ import annotations
 
 import math
@@ -71,25 +72,36 @@ class WorldConfig:
     warmup_s: float = 100.0  # random traffic runs this long before the ego enters
     light: str = "green"  # "green": held green for the ego's (south) approach; "cycle": the 4-phase program
     max_speed: float = 8.0  # random traffic's vType maxSpeed (the authors' value)
-    non_yielding: float = 0.0  # share of random traffic that ignores right of way at the junction (like the cases' aggressive vehicles)
-    queue_keep_m: float = 50.0  # held green: stopped vehicles on the held-red approaches beyond this distance from the centre are removed (0: never)
+    non_yielding: float = (
+        0.0  # share of random traffic that ignores right of way at the junction (like the cases' aggressive vehicles)
+    )
+    # held green: stopped vehicles on the held-red approaches beyond this distance from the centre are removed (0:
+    # never)
+    queue_keep_m: float = 50.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.non_yielding <= 1.0:
             raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
         if self.queue_keep_m != 0.0 and self.queue_keep_m <= JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:
-            raise ValueError(f"queue_keep_m must be 0 (off) or keep at least two vehicles behind the stop line (> {JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:g} m), "
-                             f"got {self.queue_keep_m}")
+            raise ValueError(
+                f"queue_keep_m must be 0 (off) or keep at least two vehicles behind the stop line (> "
+                f"{JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:g} m), "
+                f"got {self.queue_keep_m}"
+            )
 
 
 def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) -> str:
-    car = f'length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" minGap="{MIN_GAP}" maxSpeed="{max_speed}" carFollowModel="Krauss"'
+    car = (
+        f'length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" '
+        f'minGap="{MIN_GAP}" maxSpeed="{max_speed}" carFollowModel="Krauss"'
+    )
     lines = [
         "<routes>",
         f'  <vType id="car" {car}/>',
         # SUMO's junction model: ignore every foe (approaching or already on the junction) at any speed.
         f'  <vType id="non_yielding" {car} jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="1"/>',
-        f'  <vType id="scripted" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0" tau="1" minGap="{MIN_GAP}" maxSpeed="20"/>',
+        f'  <vType id="scripted" length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" '
+        f'sigma="0" tau="1" minGap="{MIN_GAP}" maxSpeed="20"/>',
         f'  <vType id="ego" length="{EGO_LENGTH}" width="{EGO_WIDTH}" maxSpeed="35" color="1,0,0"/>',
     ]
     for a in APPROACHES:
@@ -103,7 +115,8 @@ def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) ->
                 for prefix, vtype, share in shares:
                     if share > 0:
                         lines.append(
-                            f'  <flow id="{prefix}_{a}_{m}" type="{vtype}" route="{a}_{m}" begin="0" end="1e7" probability="{p * share:.6f}" '
+                            f'  <flow id="{prefix}_{a}_{m}" type="{vtype}" route="{a}_{m}" begin="0" end="1e7" '
+                            f'probability="{p * share:.6f}" '
                             f'departLane="{SUMO_LANE[m]}" departPos="base" departSpeed="random"/>'
                         )
     lines.append("</routes>")
@@ -118,7 +131,9 @@ class SumoWorld:
         self._tmp = tempfile.TemporaryDirectory(prefix="vehicle_twin_")
         self._started = False
         self._case: Case | None = None
-        self._held: dict[str, object] = {}  # scripted vehicles standing until the ego has travelled their release_at_ego_s
+        self._held: dict[
+            str, object
+        ] = {}  # scripted vehicles standing until the ego has travelled their release_at_ego_s
         self._known: set[str] = set()
         self._routes: dict[str, tuple[str, str]] = {}
         self._codes: dict[str, tuple[int, int]] = {}  # the same routes as APPROACHES / MOVEMENTS indices
@@ -134,13 +149,27 @@ class SumoWorld:
         routes = Path(self._tmp.name) / f"routes_{flow_vph:g}.rou.xml"
         routes.write_text(_routes_xml(flow_vph, self.config.max_speed, self.config.non_yielding))
         return [
-            "sumo", "-n", str(network_file()), "-r", str(routes),
-            "--step-length", str(STEP_LENGTH), "--seed", str(seed),
-            "--no-step-log", "true", "--no-warnings", "true",
-            "--collision.action", "none",  # collisions are judged by our constraint model
-            "--time-to-teleport", "-1",
-            "--default.speeddev", "0.1",
-            "--max-depart-delay", "10",  # a vehicle that cannot enter a full lane in 10 s is dropped: no unbounded backlog behind a held red
+            "sumo",
+            "-n",
+            str(network_file()),
+            "-r",
+            str(routes),
+            "--step-length",
+            str(STEP_LENGTH),
+            "--seed",
+            str(seed),
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--collision.action",
+            "none",  # collisions are judged by our constraint model
+            "--time-to-teleport",
+            "-1",
+            "--default.speeddev",
+            "0.1",
+            "--max-depart-delay",
+            "10",  # a vehicle that cannot enter a full lane in 10 s is dropped: no unbounded backlog behind a held red
         ]
 
     def _load(self, seed: int, flow_vph: float) -> None:
@@ -175,7 +204,11 @@ class SumoWorld:
         self._load(seed if case is None else case.seed, flow)
         self._apply_light(case.light if case else self.config.light)
         held = case is None and self.config.light == "green" and self.config.queue_keep_m > 0.0
-        self._held_red = frozenset(APPROACHES.index(a) for a, state in self.light().items() if state == "red") if held else frozenset()
+        self._held_red = (
+            frozenset(APPROACHES.index(a) for a, state in self.light().items() if state == "red")
+            if held
+            else frozenset()
+        )
         if case:
             for v in case.vehicles:
                 self.add_scripted(v)
@@ -190,7 +223,9 @@ class SumoWorld:
         """Insert the ego vehicle on its route; place_ego positions it from then on."""
         if EGO_ID in traci.vehicle.getIDList() or EGO_ID in traci.simulation.getPendingVehicles():
             traci.vehicle.remove(EGO_ID)
-        traci.vehicle.add(EGO_ID, f"south_{movement}", typeID="ego", depart="now", departLane=str(SUMO_LANE[movement]), departPos="0")
+        traci.vehicle.add(
+            EGO_ID, f"south_{movement}", typeID="ego", depart="now", departLane=str(SUMO_LANE[movement]), departPos="0"
+        )
         traci.vehicle.setSpeedMode(EGO_ID, 0)
         traci.vehicle.setLaneChangeMode(EGO_ID, 0)
         self.ego_travelled = 0.0
@@ -306,16 +341,23 @@ class SumoWorld:
     def traffic_arrays(self) -> TrafficArrays:
         """All vehicles as arrays, converted in one vectorised pass (the training env's hot path)."""
         codes = self._codes
-        rows = [(*r[_VAR_POS], r[_VAR_ANGLE], r[_VAR_SPEED], *codes[vid])
-                for vid, r in traci.vehicle.getAllSubscriptionResults().items() if r and vid != EGO_ID]
+        rows = [
+            (*r[_VAR_POS], r[_VAR_ANGLE], r[_VAR_SPEED], *codes[vid])
+            for vid, r in traci.vehicle.getAllSubscriptionResults().items()
+            if r and vid != EGO_ID
+        ]
         if not rows:
             return TrafficArrays.empty()
         a = np.array(rows, dtype=np.float64)
         phi = np.pi - (np.pi - np.radians(90.0 - a[:, 2])) % (2 * np.pi)
         code = a[:, 4:6].astype(np.int64)
         return TrafficArrays(
-            x=a[:, 0] - 0.5 * VEHICLE_LENGTH * np.cos(phi), y=a[:, 1] - 0.5 * VEHICLE_LENGTH * np.sin(phi),
-            v=a[:, 3], phi=phi, approach=code[:, 0], movement=code[:, 1],
+            x=a[:, 0] - 0.5 * VEHICLE_LENGTH * np.cos(phi),
+            y=a[:, 1] - 0.5 * VEHICLE_LENGTH * np.sin(phi),
+            v=a[:, 3],
+            phi=phi,
+            approach=code[:, 0],
+            movement=code[:, 1],
         )
 
     def ego_sumo_pose(self) -> tuple[float, float, float]:
@@ -356,8 +398,12 @@ class SumoWorld:
         lane_length = traci.lane.getLength(f"{v.approach}_in_{SUMO_LANE[v.movement]}")
         held = v.release_at_ego_s > 0.0
         traci.vehicle.add(
-            v.id, f"{v.approach}_{v.movement}", typeID="scripted", depart="now",
-            departLane=str(SUMO_LANE[v.movement]), departPos=f"{lane_length - v.s:.2f}",
+            v.id,
+            f"{v.approach}_{v.movement}",
+            typeID="scripted",
+            depart="now",
+            departLane=str(SUMO_LANE[v.movement]),
+            departPos=f"{lane_length - v.s:.2f}",
             departSpeed="0" if held else f"{v.v:.2f}",
         )
         traci.vehicle.setLaneChangeMode(v.id, 0)
@@ -371,7 +417,8 @@ class SumoWorld:
             self._release(v)
 
     def add_conflicting(self, v) -> int:
-        """Insert an aggressive vehicle into random traffic with its approach cleared ahead of it (the training env's conflicts).
+        """Insert an aggressive vehicle into random traffic with its approach cleared ahead of it (the training env's
+        conflicts).
 
         The cases' aggressive vehicles come on empty approaches. In random
         traffic a held-red queue would stand in its way, and its heads would
@@ -388,7 +435,10 @@ class SumoWorld:
                 continue
             x, y = rotate_xy(*res[_VAR_POS], to_south)
             before_line = -y  # on the south arm, incoming traffic drives north at y = -distance
-            if abs(x) < ROAD_HALF_WIDTH and JUNCTION_HALF - 5.0 < before_line < JUNCTION_HALF + v.s + VEHICLE_LENGTH + MIN_GAP:
+            if (
+                abs(x) < ROAD_HALF_WIDTH
+                and JUNCTION_HALF - 5.0 < before_line < JUNCTION_HALF + v.s + VEHICLE_LENGTH + MIN_GAP
+            ):
                 self._remove(vid)
                 removed += 1
         self.add_scripted(v)
@@ -413,4 +463,3 @@ def traffic_arrays(vehicles: list[Vehicle]) -> TrafficArrays:
         approach=np.array([APPROACHES.index(v.approach) for v in vehicles], dtype=np.int64),
         movement=np.array([MOVEMENTS.index(v.movement) for v in vehicles], dtype=np.int64),
     )
-
