@@ -19,18 +19,16 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit  # noqa: E402
+from vehicle_ctrl.policy.format import load_policy
+from vehicle_ctrl.runtime.config import MonitorSection
+from vehicle_ctrl.sim.case_run import run_case
+from vehicle_ctrl.world.cases import case_names, load_case
 
-from vehicle_ctrl.policy.format import load_policy  # noqa: E402
-from vehicle_ctrl.runtime.config import MonitorSection  # noqa: E402
-from vehicle_ctrl.sim.case_run import run_case  # noqa: E402
-from vehicle_ctrl.world.cases import case_names, load_case  # noqa: E402
+from ._common import emit
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import sys
 import tempfile
 import time
 from collections import Counter
@@ -32,17 +31,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, median_spread, percentiles_ms  # noqa: E402
+from vehicle_ctrl.can.codec import CanCodec
+from vehicle_ctrl.can.tx import Packer
+from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+from vehicle_ctrl.learn.networks import DeployedPolicy, GaussianPolicy
+from vehicle_ctrl.policy.format import LoadedPolicy, load_policy, save_policy
+from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, PolicySection, RouteSection
+from vehicle_ctrl.runtime.controller import Controller
+from vehicle_ctrl.twin_link import schema
 
-from vehicle_ctrl.can.codec import CanCodec  # noqa: E402
-from vehicle_ctrl.can.tx import Packer  # noqa: E402
-from vehicle_ctrl.core.action import SIM_ACTION_SCALING  # noqa: E402
-from vehicle_ctrl.learn.networks import DeployedPolicy, GaussianPolicy  # noqa: E402
-from vehicle_ctrl.policy.format import LoadedPolicy, load_policy, save_policy  # noqa: E402
-from vehicle_ctrl.runtime.config import ControllerConfig, MonitorSection, PolicySection, RouteSection  # noqa: E402
-from vehicle_ctrl.runtime.controller import Controller  # noqa: E402
-from vehicle_ctrl.twin_link import schema  # noqa: E402
+from ._common import emit, median_spread, percentiles_ms
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -17,18 +17,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, median_spread  # noqa: E402
+from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv, make_vector_env
+from vehicle_ctrl.learn.networks import GaussianPolicy
+from vehicle_ctrl.learn.rollout import RolloutWorkers
 
-from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv, make_vector_env  # noqa: E402
-from vehicle_ctrl.learn.networks import GaussianPolicy  # noqa: E402
-from vehicle_ctrl.learn.rollout import RolloutWorkers  # noqa: E402
+from ._common import emit, median_spread
 
 
 def measure(workers: int, steps: int, runs: int, config: EnvConfig) -> dict:

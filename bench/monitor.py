@@ -17,16 +17,14 @@ import argparse
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, median_spread, percentiles_ms  # noqa: E402
+from vehicle_ctrl.core import predictor
+from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig
 
-from vehicle_ctrl.core import predictor  # noqa: E402
-from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig  # noqa: E402
+from ._common import emit, median_spread, percentiles_ms
 
 NORTH = math.pi / 2
 

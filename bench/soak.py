@@ -22,7 +22,7 @@ reported as a ratio to cyclictest's p99 wake-up latency
 (`period_p99_error_to_cyclictest_p99`): the loop's own jitter against what
 this machine gives any real-time thread. The target is <= 1.5.
 
-    .venv/bin/python bench/soak.py --minutes 1
+    .venv/bin/python -m bench.soak --minutes 1
 """
 
 from __future__ import annotations
@@ -42,12 +42,11 @@ from pathlib import Path
 import can
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit  # noqa: E402
+from vehicle_ctrl.runtime.recorder import read_events
+from vehicle_ctrl.runtime.service import prepare
+from vehicle_ctrl.sim.hil import DEADLINE_TOLERANCE, Hil, close_transport, open_transport
 
-from vehicle_ctrl.runtime.recorder import read_events  # noqa: E402
-from vehicle_ctrl.runtime.service import prepare  # noqa: E402
-from vehicle_ctrl.sim.hil import DEADLINE_TOLERANCE, Hil, close_transport, open_transport  # noqa: E402
+from ._common import emit
 
 
 def rss_kib(pid: int) -> int:

@@ -7,25 +7,22 @@ throughout: an upper bound, since the leader also yields and brakes), against
 the arc length the ego needs to reach its exit. Reads the suite's episodes
 through the environment (SUMO), no policy.
 
-    .venv/bin/python bench/suite_reachability.py [--suite validation]
+    .venv/bin/python -m bench.suite_reachability [--suite validation]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit  # noqa: E402
+from vehicle_ctrl.core.constraints import VEHICLE_LENGTH
+from vehicle_ctrl.core.paths import get_path
+from vehicle_ctrl.learn.env import IntersectionEnv
+from vehicle_ctrl.learn.suites import SUITE_ENV, SUITE_VERSION, suite_episodes
 
-from vehicle_ctrl.core.constraints import VEHICLE_LENGTH  # noqa: E402
-from vehicle_ctrl.core.paths import get_path  # noqa: E402
-from vehicle_ctrl.learn.env import IntersectionEnv  # noqa: E402
-from vehicle_ctrl.learn.suites import SUITE_ENV, SUITE_VERSION, suite_episodes  # noqa: E402
+from ._common import emit
 
 FOLLOW_GAP = 2.0  # m between the follower's front and the leader's rear
 

@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, median_spread  # noqa: E402
+from vehicle_ctrl.learn.train import ALGORITHMS, TrainConfig, train
 
-from vehicle_ctrl.learn.train import ALGORITHMS, TrainConfig, train  # noqa: E402
+from ._common import emit, median_spread
 
 
 def main() -> None:

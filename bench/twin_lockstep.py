@@ -18,10 +18,9 @@ from pathlib import Path
 
 import zmq
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, median_spread, percentiles_ms  # noqa: E402
+from vehicle_ctrl.twin_link import schema
 
-from vehicle_ctrl.twin_link import schema  # noqa: E402
+from ._common import emit, median_spread, percentiles_ms
 
 
 def main() -> None:

@@ -7,26 +7,24 @@ and the least violation of the nine constant candidate actions of
 `--feasibility-floor` (`gcbf_mbpo.FLOOR_CANDIDATES`), grouped by the
 observation's vehicle groups of each route.
 
-    .venv/bin/python bench/unavoidable_violations.py [--states 3000]
+    .venv/bin/python -m bench.unavoidable_violations [--states 3000]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit  # noqa: E402
+from vehicle_ctrl.core.observation import RELEVANT_GROUPS, SLOTS_PER_GROUP
+from vehicle_ctrl.learn import model
+from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
+from vehicle_ctrl.learn.evaluate import policy_from
+from vehicle_ctrl.learn.gcbf_mbpo import FLOOR_CANDIDATES, ModelBasedConfig
 
-from vehicle_ctrl.core.observation import RELEVANT_GROUPS, SLOTS_PER_GROUP  # noqa: E402
-from vehicle_ctrl.learn import model  # noqa: E402
-from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv  # noqa: E402
-from vehicle_ctrl.learn.evaluate import policy_from  # noqa: E402
-from vehicle_ctrl.learn.gcbf_mbpo import FLOOR_CANDIDATES, ModelBasedConfig  # noqa: E402
+from ._common import emit
 
 REPO = Path(__file__).resolve().parents[1]
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

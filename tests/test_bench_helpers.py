@@ -1,10 +1,10 @@
 """The HIL harness and the soak's helpers (bench/soak.py): gaps attributed to machine stalls on
 constructed stamps; the pinned set-up; the drive timed from the ECU's clock."""
 
-import importlib.util
 import json
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -12,22 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench import soak
 from vehicle_ctrl.runtime.config import load_config
 from vehicle_ctrl.sim.hil import Hil, Transport
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-
-def _soak():
-    sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location("soak_bench", BENCH / "soak.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 def test_gaps_are_attributed_to_the_probe_stalls_they_overlap():
-    soak = _soak()
     stamps = np.arange(500) * 0.02
     stamps[300:] += 0.025  # a 45 ms gap from 5.98 s
     stamps = np.delete(stamps, [100, 101])  # a 60 ms gap from 1.98 s
@@ -82,3 +72,20 @@ def test_hil_says_why_when_the_ecu_exits_before_its_clock_starts(tmp_path):
     hil._spawn("ecu", [sys.executable, "-m", "vehicle_ctrl.cli", "ecu-sim", "--config", str(tmp_path / "ecu.toml")])
     with pytest.raises(RuntimeError, match="ecu exited early.*route"):
         hil._wait_for_ecu_clock()
+
+
+BENCHMARKS = sorted(
+    p.stem for p in (Path(__file__).resolve().parents[1] / "bench").glob("*.py") if not p.stem.startswith("_")
+)
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_every_benchmark_runs_as_a_module_of_the_bench_package(name):
+    res = subprocess.run(
+        [sys.executable, "-m", f"bench.{name}", "--help"],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0 and "usage:" in res.stdout, res.stderr[-2000:]
