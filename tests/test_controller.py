@@ -356,7 +356,7 @@ def test_missed_deadline_leads_to_fallback():
     try:
         c = loop.controller
         t = loop.t
-        while c.ticks < c.next_decision_tick:  # up to the next deciding tick
+        while c.ticks < c.schedule.next_tick:  # up to the next deciding tick
             c.tick(t)
             t += 0.02
         out = c.tick(t, lag=0.2)
@@ -380,15 +380,18 @@ def test_after_a_stall_the_first_tick_decides_and_its_lag_is_checked(tolerance):
     try:
         c = loop.controller
         loop.step()
-        while c.last_decision_t != pytest.approx(loop.t - 0.01, abs=1e-6):  # just after a deciding tick
+        while c.schedule.last_t != pytest.approx(loop.t - 0.01, abs=1e-6):  # just after a deciding tick
             loop.step()
-        decided_at, tick = c.last_decision_t, c.ticks
+        decided_at, tick = c.schedule.last_t, c.ticks
         decisions = c.counts["decisions"]
         loop.stall_controller(0.15)
         loop.step()
-        assert c.ticks == tick + 1 and c.last_decision_t == pytest.approx(decided_at + 0.16, abs=1e-6)
+        assert c.ticks == tick + 1 and c.schedule.last_t == pytest.approx(decided_at + 0.16, abs=1e-6)
         assert c.counts["decisions"] == decisions + 1  # decided, on fresh inputs
-        assert c.next_decision_tick - tick in (c.decision_every - 1, c.decision_every)  # on the tick count again
+        assert c.schedule.next_tick - tick in (
+            c.schedule.decision_every - 1,
+            c.schedule.decision_every,
+        )  # on the tick count again
         missed = tolerance < 0.15
         assert c.counts["deadline_misses"] == int(missed)
         assert c.sm.state == (State.FALLBACK if missed else State.ENGAGED)

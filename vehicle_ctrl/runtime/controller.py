@@ -5,12 +5,8 @@ with explicit timestamps, so a recorded drive replays to the same decisions.
 One `tick(t)` per command period (20 ms): validate inputs, decide every
 model step (policy -> GCBF monitor -> limiter chain), step the state
 machine, and emit the CONTROL_CMD frame (and CONTROLLER_STATUS at 10 Hz).
-Decisions are counted in ticks, not in clock time, so the jitter of the
-ticks' wake-up times never moves them and a replay of the recorded ticks
-decides on the same ones. They are phase-locked to the twin's messages
-(see `_ticks_to_next_decision`). After a stall of the process, though, the
-first tick decides (`_decision_due`): the ticks the stall held back would
-otherwise come in a burst and push the decision further out.
+When to decide is `schedule.DecisionSchedule`'s; the latched controlled
+stop, its steering and its release are `stops.ControlledStop`'s.
 """
 
 from __future__ import annotations
@@ -36,9 +32,10 @@ from ..safety.monitor import FALLBACK, PASSED, REPLACED, YIELDED, GcbfMonitor, M
 from ..tomlconfig import ConfigError
 from ..twin_link.schema import EgoPose, Traffic
 from .config import ControllerConfig
+from .schedule import DecisionSchedule
 from .state_machine import Health, Reason, State, StateMachine, Transition
+from .stops import Command, ControlledStop
 
-STOPPED_SPEED = 0.1  # m/s: below this the car counts as stopped (hold braking; a monitor stop may end)
 # Engaged, the gateway must report actuating (VEHICLE_STATUS.AUTO_ACTIVE) within this: its transport delay and
 # one status cycle, with room. Past it the driver, not the controller, has the car: disengage (GATEWAY_INACTIVE).
 GATEWAY_GRACE_S = 0.3
@@ -48,13 +45,6 @@ MONITOR_CODES = {
     YIELDED: 1,
     FALLBACK: 2,
 }  # a yield replaces the action too (the DBC's 2-bit field)
-
-
-@dataclass
-class Command:
-    steer: float = 0.0
-    accel: float = 0.0
-    enable: bool = False
 
 
 @dataclass
@@ -108,7 +98,6 @@ class Controller:
         meta = policy.metadata
         self.scaling = meta.scaling
         self.model_step = meta.model_step
-        self.decision_every = ticks_per_decision(meta.model_step, config.loop.command_rate_hz)
         self.monitor = build_monitor(config, policy, on_build)
         self.policy_step, self.policy_backend = build_policy_step(policy, config.policy.backend, on_build)
         self.limiter = LimiterChain(config.limits)
@@ -118,7 +107,6 @@ class Controller:
         self.path_index = path_index(*self.route)
         path = get_path(*self.route)
         self.path_length = path.length
-        self.lane_keep = LaneKeepingSteer(path, config.limits.wheelbase) if config.fallback.keep_lane else None
         self._path_tensor = torch.tensor(self.path_index)
         self.traffic: Traffic | None = None
         self._monitor_vehicles = (np.zeros((0, 4)), np.zeros((0, 2)))  # of the newest traffic message
@@ -126,13 +114,16 @@ class Controller:
         self.tick_period = 1.0 / config.loop.command_rate_hz
         self.status_every = int(round(config.loop.command_rate_hz / config.loop.status_rate_hz))
         self.ticks = 0
-        self.next_decision_tick = 0
-        self.last_decision_tick: int | None = None
-        self.last_decision_t = -math.inf
+        self.schedule = DecisionSchedule(
+            meta.model_step, self.tick_period, ticks_per_decision(meta.model_step, config.loop.command_rate_hz)
+        )
+        lane_keep = LaneKeepingSteer(path, config.limits.wheelbase) if config.fallback.keep_lane else None
+        self.stop = ControlledStop(
+            config.fallback, config.monitor.release_after, self.limiter, lane_keep, self.tick_period
+        )
         self.pose_seq = 0
         self.sent = Command()  # the last command put in a frame
         self.planned = Command()  # the engaged command from the last decision
-        self.brake_steer = 0.0  # rad: the steering of the monitor's braking choice, for a stop its fallback latched
         self.last_verdict = "none"
         self.last_lag = 0.0
         self.counts = {
@@ -152,7 +143,6 @@ class Controller:
             "route_complete": False,
             "monitor_clear": False,
         }
-        self.passes_in_stop = 0  # decisions in a row, during a monitor stop, at which the policy's own action passed
         self.engaged_since = math.inf  # when the controller last became ENGAGED
 
     # -- inputs ---------------------------------------------------------------
@@ -183,14 +173,13 @@ class Controller:
         out = TickOutput()
         ego = self.reader.ego_state(t)
         traffic_ok, traffic_stale = self.traffic_state(t)
-        if self._decision_due(t):
+        if self.schedule.due(self.ticks, t):
             late = lag > self.config.loop.deadline_tolerance
             self._flags["deadline_missed"] = late
             self.counts["deadline_misses"] += int(late)
             self.last_lag = lag
             out.decision = self._decide(t, ego, traffic_ok)
-            self.last_decision_tick, self.last_decision_t = self.ticks, t
-            self.next_decision_tick = self.ticks + self._ticks_to_next_decision(t)
+            self.schedule.decided(self.ticks, t, t - self.traffic_rx_t if self.traffic is not None else None)
             if ego.valid:
                 self.pose_seq += 1
                 out.ego_pose = EgoPose(self.pose_seq, t, ego.x, ego.y, ego.phi, max(ego.v_x, 0.0), *self.route)
@@ -228,34 +217,6 @@ class Controller:
         self.ticks += 1
         self.sent = cmd
         return out
-
-    def _decision_due(self, t: float) -> bool:
-        """On its tick, or at the first tick more than a model step (and half a tick) after the last decision.
-
-        The second happens only after a stall: the ticks it held back come in
-        a burst (the rate keeper catches up) or not at all (it restarts its
-        schedule after 10 periods), and counting them would decide up to a
-        model step later still, on a world that has moved on. This tick also
-        carries the stall's lag to the deadline check, which a decision on a
-        tick after the schedule restarted would not see.
-        """
-        return self.ticks >= self.next_decision_tick or self._late_for_decision(t)
-
-    def _late_for_decision(self, t: float) -> bool:
-        return t - self.last_decision_t > self.model_step + 0.5 * self.tick_period
-
-    def _ticks_to_next_decision(self, t: float) -> int:
-        """One model step of ticks, or one tick fewer while the twin's messages arrive out of phase.
-
-        The twin publishes once per model step on its own schedule. A decision
-        that sees a message 60-80 ms old decides on an old world; one that
-        comes a tick sooner each time until the newest message is at most one
-        tick old stays in phase after that (2-4 decisions). Only a live stream
-        counts: an older message is an outage, which the traffic timeout handles.
-        """
-        age = t - self.traffic_rx_t
-        out_of_phase = self.traffic is not None and 1.5 * self.tick_period < age < 1.5 * self.model_step
-        return self.decision_every - 1 if out_of_phase else self.decision_every
 
     @property
     def deadline_missed(self) -> bool:
@@ -307,13 +268,13 @@ class Controller:
             action, vrec = verdict.action, verdict.to_record()
             self.last_verdict = verdict.verdict
             if stop is not None:
-                self.brake_steer = stop.action[0]
+                self.stop.brake_steer = stop.action[0]
                 vrec["stop"] = stop.to_record()
-                self._flags["monitor_clear"] = self._stop_may_end(ego, verdict.verdict)
+                self._flags["monitor_clear"] = self.stop.may_end(ego, verdict.verdict)
             else:
-                self.passes_in_stop = 0
+                self.stop.passes = 0
                 if verdict.verdict == FALLBACK:
-                    self.brake_steer = verdict.action[0]  # the stop this latches starts on the candidate it chose
+                    self.stop.brake_steer = verdict.action[0]  # the stop this latches starts on the candidate it chose
         else:
             action = proposed if not (nan or out_of_range) else (self.sent.steer, self.config.fallback.decel)
             vrec = {"verdict": "off"}
@@ -323,11 +284,7 @@ class Controller:
         self.counts["interventions"] += int(self.last_verdict not in (PASSED, "none"))
         self.counts["monitor_fallbacks"] += int(self.last_verdict == FALLBACK)
         prev = self._previous_for_limiter(ego)
-        # The rate limits act over the ticks since the last decision (a tick less while locking the phase);
-        # a decision after a stall, which may come a tick after the last one, over one model step.
-        since = self.model_step
-        if self.last_decision_tick is not None and not self._late_for_decision(t):
-            since = (self.ticks - self.last_decision_tick) * self.tick_period
+        since = self.schedule.since_last(self.ticks, t)
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
         self.planned = Command(limited.steer, limited.accel, True)
         return {
@@ -346,19 +303,6 @@ class Controller:
             "compute_ms": (time.perf_counter() - t0) * 1000.0,
         }
 
-    def _stop_may_end(self, ego: EgoState, verdict: str) -> bool:
-        """Whether a monitor stop may end: stopped, and the policy's own action passed at `release_after` decisions in a
-        row.
-
-        The stop completes first: a car released while still braking can roll
-        on into the junction and stop again in an oncoming lane (the evidence:
-        docs/design-notes.md). A driver sees stop, then go, never a brake pulse.
-        """
-        release = self.config.monitor.release_after
-        ok = release > 0 and ego.v_x < STOPPED_SPEED and verdict == PASSED
-        self.passes_in_stop = self.passes_in_stop + 1 if ok else 0
-        return ok and self.passes_in_stop >= release
-
     def _previous_for_limiter(self, ego: EgoState) -> Command:
         """The last sent command while active; the vehicle's own state while inactive (no jump on engagement)."""
         if self.sent.enable:
@@ -372,35 +316,5 @@ class Controller:
         if state == State.ENGAGED:
             return self.planned
         if state == State.FALLBACK and not override:
-            return self._fallback_command(ego)
+            return self.stop.command(ego, self.sm.reason == Reason.MONITOR_FALLBACK, self.sent)
         return Command(ego.steer_meas if ego.valid else 0.0, 0.0, False)
-
-    def _fallback_command(self, ego: EgoState) -> Command:
-        """Latched controlled stop: deceleration built up through the jerk limit, steering by cause.
-
-        A monitor fallback steers by the monitor: at each decision of the stop
-        it chooses again among its braking candidates (`GcbfMonitor.brake`:
-        of those that stay clear, the one nearest the steering now, else the
-        least violating), starting from the candidate of the decision that
-        latched it: a held steering or a held candidate goes stale as the scene
-        changes, and steering back into the lane undoes the choice
-        (docs/design-notes.md). Every other fallback (stale or invalid traffic,
-        missed deadline, an unusable policy output, route complete, a refused
-        command) comes without a checked scene, and there the stop
-        follows the route (`LaneKeepingSteer`) while the pose is valid and the
-        car moves, through the same limiter chain as any command. Without a
-        pose, or once stopped, the steering is held.
-        """
-        fb = self.config.fallback
-        monitor_stop = self.sm.reason == Reason.MONITOR_FALLBACK
-        decel = fb.emergency_decel if monitor_stop else fb.decel
-        stopped = ego.valid and ego.v_x < STOPPED_SPEED
-        target = fb.stop_hold if stopped else decel
-        prev = self.sent if self.sent.enable else Command(ego.steer_meas, ego.a_x, True)
-        steer = prev.steer
-        if monitor_stop and ego.valid and not stopped:
-            steer = self.brake_steer
-        elif self.lane_keep is not None and ego.valid and not stopped:
-            steer = self.lane_keep.steer(ego.x, ego.y, ego.phi, ego.v_x)
-        lim = self.limiter.apply(steer, target, prev.steer, prev.accel, ego.v_x, self.tick_period)
-        return Command(lim.steer, lim.accel, True)

@@ -80,7 +80,7 @@ class Health:
     deadline_missed: bool = False
     route_complete: bool = False
     monitor_clear: bool = (
-        False  # a monitor stop may end (stopped, the policy's own action passing again; Controller._stop_may_end)
+        False  # a monitor stop may end (stopped, the policy's own action passing again; stops.ControlledStop.may_end)
     )
     in_drive: bool = True  # the gear is D: the controller engages and stays engaged only in drive
     gateway_lost: bool = (
