@@ -113,8 +113,7 @@ def run(controller: Controller, t: float, n: int, verdicts: Counter | None = Non
     samples = []
     for _ in range(n):
         t0 = time.perf_counter()
-        controller._decide(t, ego, True)
-        cmd = controller.planned
+        cmd = controller.decide(t, ego, True).command
         packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": cmd.steer, "ACCEL_CMD": cmd.accel, "ENABLE": 1})
         samples.append(time.perf_counter() - t0)
         if verdicts is not None:

@@ -47,6 +47,12 @@ MONITOR_CODES = {
 }  # a yield replaces the action too (the DBC's 2-bit field)
 
 
+@dataclass(frozen=True)
+class Decision:
+    command: Command  # the engaged command it plans (limited, enabled)
+    record: dict  # what the recording keeps of it
+
+
 @dataclass
 class TickOutput:
     frames: list[tuple[str, dict[str, float]]] = field(default_factory=list)
@@ -178,7 +184,9 @@ class Controller:
             self._flags["deadline_missed"] = late
             self.counts["deadline_misses"] += int(late)
             self.last_lag = lag
-            out.decision = self._decide(t, ego, traffic_ok)
+            decision = self.decide(t, ego, traffic_ok)
+            if decision is not None:
+                self.planned, out.decision = decision.command, decision.record
             self.schedule.decided(self.ticks, t, t - self.traffic_rx_t if self.traffic is not None else None)
             if ego.valid:
                 self.pose_seq += 1
@@ -244,7 +252,9 @@ class Controller:
         return vehicle.inactive(ego.get("STEER_ANGLE_MEAS", 0.0))
 
     # -- decision -------------------------------------------------------------
-    def _decide(self, t: float, ego: EgoState, traffic_ok: bool) -> dict | None:
+    def decide(self, t: float, ego: EgoState, traffic_ok: bool) -> Decision | None:
+        """One pass of the pipeline (observation -> policy -> output check -> monitor -> limiters); None without valid
+        inputs."""
         for flag in ("policy_nan", "policy_out_of_range", "monitor_fallback", "monitor_clear"):
             self._flags[flag] = False
         if not (ego.valid and traffic_ok):
@@ -286,8 +296,7 @@ class Controller:
         prev = self._previous_for_limiter(ego)
         since = self.schedule.since_last(self.ticks, t)
         limited = self.limiter.apply(action[0], action[1], prev.steer, prev.accel, ego.v_x, since)
-        self.planned = Command(limited.steer, limited.accel, True)
-        return {
+        record = {
             "state": self.sm.state.name,
             "ego": ego_vector,
             "obs": np.round(obs.astype(np.float64), 6).tolist(),
@@ -302,6 +311,7 @@ class Controller:
             "traffic_age_ms": (t - self.traffic_rx_t) * 1000.0,
             "compute_ms": (time.perf_counter() - t0) * 1000.0,
         }
+        return Decision(Command(limited.steer, limited.accel, True), record)
 
     def _previous_for_limiter(self, ego: EgoState) -> Command:
         """The last sent command while active; the vehicle's own state while inactive (no jump on engagement)."""
