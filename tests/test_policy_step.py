@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from vehicle_ctrl import compiled
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
 from vehicle_ctrl.core.observation import N_RELEVANT
 from vehicle_ctrl.policy.format import load_policy, save_policy
@@ -100,3 +101,26 @@ def test_a_network_the_converter_cannot_take_falls_back_to_torchscript(monkeypat
     config = tmp_path / "ctrl.toml"
     config.write_text(f'[policy]\npath = "{tmp_path / "counting"}"\nbackend = "compile"\n[monitor]\nenabled = false\n')
     assert prepare(str(config)) == 1
+
+
+def test_a_compiled_packages_key_covers_every_module_its_builder_imports(tmp_path, monkeypatch):
+    closure = compiled.source_closure("vehicle_ctrl.safety.monitor")
+    # the braking tail's module, which the monitor's graph contains and a hand-kept list once left off
+    assert {"vehicle_ctrl.core.backup", "vehicle_ctrl.core.constraints", "vehicle_ctrl.core.predictor"} <= set(closure)
+    assert not any(m.startswith(("vehicle_ctrl.runtime", "vehicle_ctrl.learn")) for m in closure)
+    assert "vehicle_ctrl.policy.format" in compiled.source_closure("vehicle_ctrl.policy.step")
+    example = (torch.zeros(3),)
+    before = compiled.package_key("vehicle_ctrl.safety.monitor", {}, example)
+    backup_file = Path(compiled.importlib.util.find_spec("vehicle_ctrl.core.backup").origin)
+    changed = tmp_path / "backup.py"
+    changed.write_bytes(backup_file.read_bytes() + b"\n# changed\n")
+    real_find_spec = compiled.importlib.util.find_spec
+
+    def find_spec(name, *args):
+        spec = real_find_spec(name, *args)
+        if name == "vehicle_ctrl.core.backup":
+            spec = compiled.importlib.util.spec_from_file_location(name, changed)
+        return spec
+
+    monkeypatch.setattr(compiled.importlib.util, "find_spec", find_spec)
+    assert compiled.package_key("vehicle_ctrl.safety.monitor", {}, example) != before

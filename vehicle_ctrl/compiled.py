@@ -11,8 +11,10 @@ shared library with a C++ wrapper, and calls it with no Python in between
 (bench/monitor.py and bench/decision.py measure the backends).
 
 A package is keyed by everything that changes the compiled code: the
-sources of the functions it contains, its numbers (configuration, or a
-policy file's digest), the input shapes, the torch version and the CPU.
+sources of the module that builds the graph and of every vehicle_ctrl
+module it imports, read from the imports themselves (`source_closure`),
+its numbers (configuration, or a policy file's digest), the input shapes,
+the torch version and the CPU.
 Building the monitor takes 30-50 s on the 2-core VM, the policy step about
 15 s, once per update (`vehicle-ctrl run --prepare` at install time); a
 service start that must build tells systemd to wait for it (`on_build`).
@@ -23,13 +25,14 @@ agree is rebuilt.
 
 from __future__ import annotations
 
+import ast
 import hashlib
-import inspect
+import importlib.util
 import logging
 import os
 import platform
-import sys
 from collections.abc import Callable, Sequence
+from functools import cache
 from pathlib import Path
 from types import MappingProxyType
 
@@ -59,11 +62,51 @@ def warn_fallback(logger: logging.Logger, what: str, fallback: str, exc: Excepti
     logger.warning("%s 'compile' failed (%s: %s); using '%s'", what, type(exc).__name__, first_line, fallback)
 
 
-def package_key(modules: Sequence[str], numbers: dict, example: Sequence[torch.Tensor]) -> str:
-    """Digest of what the compiled code depends on: source files, configuration, shapes, torch version, CPU."""
+@cache
+def source_closure(root: str) -> tuple[str, ...]:
+    """`root` and every vehicle_ctrl module it imports, directly or through others, sorted.
+
+    More than a graph contains (a module imported for its types counts too): a change there rebuilds a package it
+    did not need to, where a list kept by hand, once a module is left off, keeps a stale one.
+    """
+    seen: set[str] = set()
+    todo = [root]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        spec = importlib.util.find_spec(name)
+        package = name if spec.submodule_search_locations else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(Path(spec.origin).read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = importlib.util.resolve_name("." * node.level + (node.module or ""), package)
+                candidates = [base] + [f"{base}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                candidates = [alias.name for alias in node.names]
+            else:
+                continue
+            todo += [c for c in candidates if c.split(".")[0] == "vehicle_ctrl" and _is_module(c)]
+    return tuple(sorted(seen))
+
+
+def _is_module(name: str) -> bool:
+    """Whether `name` is a module (not a function or class imported from one)."""
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ModuleNotFoundError, AttributeError, ValueError):
+        return False
+
+
+def package_key(root: str, numbers: dict, example: Sequence[torch.Tensor]) -> str:
+    """Digest of what the compiled code depends on: source files, configuration, shapes, torch version, CPU.
+
+    `root`: the module that builds the graph (its `__name__`); its import closure is hashed.
+    """
     h = hashlib.sha256()
-    for name in modules:
-        h.update(inspect.getsource(sys.modules[name]).encode())
+    for name in source_closure(root):
+        h.update(name.encode())
+        h.update(Path(importlib.util.find_spec(name).origin).read_bytes())
     h.update(repr(sorted(numbers.items())).encode())
     h.update(repr([(tuple(t.shape), str(t.dtype)) for t in example]).encode())
     # The package is machine code for the building CPU (-march=native): a cache copied to

@@ -199,19 +199,6 @@ def step_kernels(backend: str = "compile", on_build: Callable[[], None] | None =
     return traced
 
 
-# The modules whose code the compiled kernels contain (their packages' cache key).
-_KERNEL_MODULES = (
-    __name__,
-    "vehicle_ctrl.core.action",
-    "vehicle_ctrl.core.constraints",
-    "vehicle_ctrl.core.dynamics",
-    "vehicle_ctrl.core.geometry",
-    "vehicle_ctrl.core.observation",
-    "vehicle_ctrl.core.paths",
-    "vehicle_ctrl.core.reward",
-)
-
-
 def _example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A typical (state, action, relevant vehicles) to trace or export the kernels with."""
     state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
@@ -231,14 +218,14 @@ def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) 
         "env_advance",
         _Advance(),
         advance_example,
-        compiled.package_key(_KERNEL_MODULES, {"graph": "advance"}, advance_example),
+        compiled.package_key(__name__, {"graph": "advance"}, advance_example),
         on_build,
     )
     assess = compiled.load_or_build(
         "env_assess",
         _Assess(),
         assess_example,
-        compiled.package_key(_KERNEL_MODULES, {"graph": "assess"}, assess_example),
+        compiled.package_key(__name__, {"graph": "assess"}, assess_example),
         on_build,
     )
 

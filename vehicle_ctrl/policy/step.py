@@ -24,7 +24,6 @@ from .format import LoadedPolicy
 
 log = logging.getLogger(__name__)
 # The modules whose code the compiled step contains (with the policy file's digest: the package's cache key).
-_STEP_MODULES = ("vehicle_ctrl.core.observation", "vehicle_ctrl.core.paths", "vehicle_ctrl.core.geometry", __name__)
 
 
 class PolicyStep(torch.nn.Module):
@@ -95,9 +94,7 @@ def _compiled_step(policy: LoadedPolicy, on_build: Callable[[], None] | None) ->
         exporter_log.setLevel(level)
     module = PolicyStep(network)  # no .eval(): the converted network refuses train(); nothing here depends on the mode
     example = _example()
-    key = compiled.package_key(
-        _STEP_MODULES, {"policy": policy.metadata.raw["weights_sha256"]}, example
-    )  # checked at load
+    key = compiled.package_key(__name__, {"policy": policy.metadata.raw["weights_sha256"]}, example)  # checked at load
     run = compiled.load_or_build("policy_step", module, example, key, on_build)
 
     def step(state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[np.ndarray, float, float, float]:

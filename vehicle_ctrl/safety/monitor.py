@@ -237,7 +237,7 @@ class GcbfMonitor:
                 "params": repr(self.params),
                 "graph": name,
             }
-            key = compiled.package_key(_EVALUATION_MODULES, numbers, example)
+            key = compiled.package_key(__name__, numbers, example)
             runner = compiled.load_or_build(name, module, example, key, self.on_build)
             return lambda *inputs: runner(*inputs)[0]  # the runner returns its outputs as a list
         with torch.inference_mode(), warnings.catch_warnings():
@@ -583,13 +583,3 @@ class _Evaluation(torch.nn.Module):
                 clear_which[y].to(grid_margin.dtype),
             ]
         )
-
-
-# The modules whose code the compiled evaluation contains (the compiled package's cache key).
-_EVALUATION_MODULES = (
-    __name__,
-    constraints.__name__,
-    dynamics.__name__,
-    predictor.__name__,
-    "vehicle_ctrl.core.geometry",
-)
