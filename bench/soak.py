@@ -69,9 +69,8 @@ def rss_summary(rss: list[tuple[float, int]]) -> dict:
     }
 
 
-PROBE_PRIORITY = (
-    60  # above the controller's SCHED_FIFO 50: the probe waits for nothing on this machine but the kernel and the VM
-)
+# Above the controller's SCHED_FIFO 50: the probe waits for nothing on this machine but the kernel and the VM
+PROBE_PRIORITY = 60
 STALL_S = 0.02  # a 10 ms sleep that took over 20 ms: the machine did not run a real-time thread for 10 ms or more
 
 

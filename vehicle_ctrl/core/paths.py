@@ -125,9 +125,8 @@ class PathTracker:
 
     def track(self, x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor, path: torch.Tensor | int):
         """Lateral error (m, positive left of the path), heading error (rad), arc length s (m)."""
-        path = (
-            (path if isinstance(path, torch.Tensor) else torch.tensor(path)).long().expand(x.shape)
-        )  # a traced input stays an input
+        # A traced input stays an input
+        path = (path if isinstance(path, torch.Tensor) else torch.tensor(path)).long().expand(x.shape)
         pts = self.points[path]  # [..., N, 2]
         dx = x.unsqueeze(-1) - pts[..., 0]
         dy = y.unsqueeze(-1) - pts[..., 1]

@@ -138,9 +138,8 @@ def draw_stopped_queue(
     """
     closing = max(ego_v, 0.0)
     gap = VEHICLE_LENGTH + 2.0 + 0.5 * closing + closing * closing / 6.0 + float(rng.uniform(*LEADER_EXTRA_GAP))
-    tail = (
-        -ego_y - JUNCTION_HALF - gap - 0.5 * VEHICLE_LENGTH
-    )  # the last vehicle's front bumper, metres before the stop line
+    # The last vehicle's front bumper, metres before the stop line
+    tail = -ego_y - JUNCTION_HALF - gap - 0.5 * VEHICLE_LENGTH
     release = max(gap - VEHICLE_LENGTH - float(rng.uniform(*QUEUE_RELEASE_GAP)), 0.01)
     n = int(rng.integers(*QUEUE_LENGTH))
     fronts = [

@@ -71,23 +71,19 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class EnvConfig:
     flow_vph: float = 800.0  # random traffic per O-D pair, as the authors'
-    non_yielding: float = (
-        0.0  # share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
-    )
+    # Share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
+    non_yielding: float = 0.0
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
     slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
-    failure_penalty: float = (
-        0.0  # subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
-    )
+    # Subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
+    failure_penalty: float = 0.0
     # ours: every action through the runtime GCBF monitor and limiter chain first (shield.py); a monitor fallback ends
     # the episode
     shield: bool = False
-    intervention_penalty: float = (
-        0.0  # ours, with shield: subtracted from the reward of a step whose action the monitor changed
-    )
-    queue_keep_m: float = (
-        50.0  # the held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
-    )
+    # Ours, with shield: subtracted from the reward of a step whose action the monitor changed
+    intervention_penalty: float = 0.0
+    # The held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
+    queue_keep_m: float = 50.0
     warmup_s: float = 60.0
     light: str = "green"  # held green for the ego's approach, as in the authors' training
     max_steps: int = 200

@@ -52,9 +52,8 @@ from .update import TrustRegionConfig, constrained_update
 @dataclass(frozen=True)
 class ModelBasedConfig:
     variant: str = "gcbf"  # gcbf | ada-gcbf | mbpo
-    alpha: float = (
-        0.1  # paper: 0.3, which lets a car at 8 m/s close to 1.7 m on a slow leader (docs/decisions/gcbf-update.md)
-    )
+    # Paper: 0.3, which lets a car at 8 m/s close to 1.7 m on a slow leader (docs/decisions/gcbf-update.md)
+    alpha: float = 0.1
     m: int = 3  # paper: relative degree used for the GCBF
     alpha_init: float = 0.1  # paper (adaptive)
     xi_tolerance: float = 0.3  # paper (adaptive)
@@ -62,9 +61,8 @@ class ModelBasedConfig:
     mbpo_horizon: int = 10  # paper
     gamma: float = 0.99
     constraint_tolerance: float = 0.0  # d in c_k = mean [max_{i in k} J_i]^+ - d (the paper: none)
-    violation_share: float = (
-        0.5  # a violated c_k must fall by this share of a recovery step's decrease (ours; 1: the paper)
-    )
+    # A violated c_k must fall by this share of a recovery step's decrease (ours; 1: the paper)
+    violation_share: float = 0.5
     critic_lr_start: float = 8e-5  # paper
     critic_lr_end: float = 8e-6  # paper
     critic_target: str = "model"  # model: the paper's G | returns: sampled discounted returns
@@ -74,15 +72,12 @@ class ModelBasedConfig:
     )  # exploration noise, start -> end of training (ours: the paper gives none)
     critic_epochs: int = 20
     critic_batch: int = 256
-    backup_check: bool = (
-        False  # ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
-    )
-    centre_line: bool = (
-        False  # ours: also J = the monitor's centre-line path term over the m steps (model.centre_line_constraints)
-    )
-    feasibility_floor: bool = (
-        False  # ours: count only the violation beyond the least that a constant candidate action gets
-    )
+    # Ours: also J = the monitor's backup-stop clearance from s_{t+m} (model.backup_constraints)
+    backup_check: bool = False
+    # Ours: also J = the monitor's centre-line path term over the m steps (model.centre_line_constraints)
+    centre_line: bool = False
+    # Ours: count only the violation beyond the least that a constant candidate action gets
+    feasibility_floor: bool = False
     # distance: the paper's h = d_safe - centre distance | braking: h_B, what a braking stop leaves (ours)
     vehicle_barrier: str = "distance"
 

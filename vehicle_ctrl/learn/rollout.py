@@ -66,9 +66,8 @@ class _Segments:
         object per step cost about a tenth of an env step)."""
         self.policy.load_state_dict(state_dict)
         mean = NumpyMean(self.policy)
-        noise = (
-            self.policy.log_std.exp() * torch.randn((steps, 2), generator=self.generator)
-        ).numpy()  # seeded per worker
+        # Seeded per worker
+        noise = (self.policy.log_std.exp() * torch.randn((steps, 2), generator=self.generator)).numpy()
         buf = {k: np.zeros((steps,) + shape, dtype=np.float32) for k, shape in FIELDS}
         episodes = []
         for t in range(steps):

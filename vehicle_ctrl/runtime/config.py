@@ -72,12 +72,10 @@ class MonitorSection:
     alpha: float = 0.0  # 0: take alpha from the policy metadata
     m: int = 0  # 0: take m from the policy metadata
     n_vehicles: int = 16
-    backend: str = (
-        "trace"  # trace | compile (AOTInductor: about 5x faster checks, needs g++, builds once in 30-50 s) | eager
-    )
-    release_after: int = (
-        5  # decisions at standstill in a row the policy's own action must pass to end a monitor stop; 0: latched
-    )
+    # trace | compile (AOTInductor: about 5x faster checks, needs g++, builds once in 30-50 s) | eager
+    backend: str = "trace"
+    # Decisions at standstill in a row the policy's own action must pass to end a monitor stop; 0: latched
+    release_after: int = 5
 
     def __post_init__(self) -> None:
         if not (
@@ -96,9 +94,8 @@ class FallbackSection:
     decel: float = -3.0  # m/s^2 controlled stop (stale input, deadline, route complete)
     emergency_decel: float = -4.0  # m/s^2 when the monitor found no safe action: the braking it assumed
     stop_hold: float = -1.5  # m/s^2 once stopped (Autoware's stop_hold_acceleration)
-    keep_lane: bool = (
-        True  # steer along the route while stopping (pose valid; a monitor stop the monitor steers); False: hold
-    )
+    # Steer along the route while stopping (pose valid; a monitor stop the monitor steers); False: hold
+    keep_lane: bool = True
 
     def __post_init__(self) -> None:
         if not all(-4.0 <= a < 0.0 for a in (self.decel, self.emergency_decel, self.stop_hold)):
@@ -147,9 +144,8 @@ class RecordingSection:
 
 @dataclass(frozen=True)
 class FoxgloveSection:
-    enabled: bool = (
-        False  # a Foxglove WebSocket live view of the drive (off on the car unless a test engineer wants it)
-    )
+    # A Foxglove WebSocket live view of the drive (off on the car unless a test engineer wants it)
+    enabled: bool = False
     host: str = "127.0.0.1"  # loopback unless the viewer is on another machine
     port: int = 8765
 

@@ -8,9 +8,8 @@ import os
 import time
 
 log = logging.getLogger("vehicle_ctrl")
-SPIN_S = (
-    0.0003  # the last part of a wait is spent spinning: a sleep wakes 50-100 us late, then Python takes a little more
-)
+# The last part of a wait is spent spinning: a sleep wakes 50-100 us late, then Python takes a little more
+SPIN_S = 0.0003
 
 
 def sleep_until(deadline: float, clock=time.monotonic, sleep=time.sleep, spin: float = SPIN_S) -> None:

@@ -21,9 +21,8 @@ class Notifier:
         usec = env.get("WATCHDOG_USEC", "")
         pid = env.get("WATCHDOG_PID", "")
         enabled = usec.isdigit() and (not pid or pid == str(os.getpid()))
-        self.watchdog_interval = (
-            int(usec) / 2e6 if enabled else None
-        )  # ping at half the timeout (sd_watchdog_enabled(3))
+        # Ping at half the timeout (sd_watchdog_enabled(3))
+        self.watchdog_interval = int(usec) / 2e6 if enabled else None
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) if self.address else None
         self.errors = 0
 

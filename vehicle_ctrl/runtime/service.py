@@ -63,9 +63,8 @@ def open_bus(cfg: ControllerConfig) -> can.BusABC:
 
 
 FULL_GC_INTERVAL = 10.0  # s between full collections of what was made after start-up
-BUILD_TIMEOUT_S = (
-    300.0  # start-up time asked of systemd per compiled graph built (monitor 30-50 s, policy step 15 s on 2 cores)
-)
+# Start-up time asked of systemd per compiled graph built (monitor 30-50 s, policy step 15 s on 2 cores)
+BUILD_TIMEOUT_S = 300.0
 
 
 def send_inactive(send, frame=vehicle.inactive, periods: int = 5, period: float = 0.02) -> None:

@@ -79,13 +79,11 @@ class Health:
     monitor_fallback: bool = False
     deadline_missed: bool = False
     route_complete: bool = False
-    monitor_clear: bool = (
-        False  # a monitor stop may end (stopped, the policy's own action passing again; stops.ControlledStop.may_end)
-    )
+    # A monitor stop may end (stopped, the policy's own action passing again; stops.ControlledStop.may_end)
+    monitor_clear: bool = False
     in_drive: bool = True  # the gear is D: the controller engages and stays engaged only in drive
-    gateway_lost: bool = (
-        False  # engaged, but the gateway has not been actuating the commands (AUTO_ACTIVE) for a grace time
-    )
+    # Engaged, but the gateway has not been actuating the commands (AUTO_ACTIVE) for a grace time
+    gateway_lost: bool = False
 
     @property
     def inputs_valid(self) -> bool:

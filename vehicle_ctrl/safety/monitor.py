@@ -123,9 +123,8 @@ class MonitorConfig:
     backup_horizon: float = backup.BackupStop.horizon  # s; 0 disables the backup-braking check
     backup_points: int = backup.BackupStop.points
     backup_decel: float = backup.BackupStop.decel  # m/s^2
-    backup_delay: float = (
-        backup.BackupStop.delay
-    )  # s before the braking acts (actuator lag and transport delay of the car)
+    # s before the braking acts (actuator lag and transport delay of the car)
+    backup_delay: float = backup.BackupStop.delay
     # trace | compile (AOTInductor package, see vehicle_ctrl/compiled.py: about 5x faster, needs g++) | eager
     backend: str = "trace"
 

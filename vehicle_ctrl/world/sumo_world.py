@@ -72,9 +72,8 @@ class WorldConfig:
     warmup_s: float = 100.0  # random traffic runs this long before the ego enters
     light: str = "green"  # "green": held green for the ego's (south) approach; "cycle": the 4-phase program
     max_speed: float = 8.0  # random traffic's vType maxSpeed (the authors' value)
-    non_yielding: float = (
-        0.0  # share of random traffic that ignores right of way at the junction (like the cases' aggressive vehicles)
-    )
+    # Share of random traffic that ignores right of way at the junction (like the cases' aggressive vehicles)
+    non_yielding: float = 0.0
     # held green: stopped vehicles on the held-red approaches beyond this distance from the centre are removed (0:
     # never)
     queue_keep_m: float = 50.0
