@@ -263,3 +263,15 @@ def test_reward_is_zero_on_perfect_tracking_and_negative_otherwise():
     assert float(reward.reward(torch.tensor(8.0), z, z, z, z, z)) == 0.0
     r = reward.reward(torch.tensor(6.0), torch.tensor(1.0), z, z, z, z)
     assert float(r) == pytest.approx(-0.01 * (0.05 * 4 + 0.8))
+
+
+def test_a_braking_prediction_follows_the_same_path_and_stops_after_v2_over_2d():
+    vehicles = torch.tensor([[0.0, -40.0, 8.0, math.pi / 2], [10.0, 5.0, 5.0, math.pi]], dtype=torch.float64)
+    routes = torch.tensor([[0.0, math.pi / 2], [predictor.turn_curvature("left"), -math.pi / 2]], dtype=torch.float64)
+    taus = torch.tensor([0.0, 0.5, 1.0, 2.0, 3.0], dtype=torch.float64)
+    braking = predictor.predict_braking(vehicles, routes, taus, 4.0)
+    travelled = braking[:, 0, 1] + 40.0  # the straight one
+    assert travelled.tolist() == pytest.approx([0.0, 3.5, 6.0, 8.0, 8.0])  # 8 t - 2 t^2, then stopped at 64 / 8
+    # The turning one, 3 m along its arc after 1 s (5 - 2), is where it would be after 0.6 s at 5 m/s.
+    same_distance = predictor.predict_closed_form(vehicles[1:], routes[1:], torch.tensor([0.6], dtype=torch.float64))
+    assert braking[2, 1, :2].tolist() == pytest.approx(same_distance[0, 0, :2].tolist())

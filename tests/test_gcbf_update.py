@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from vehicle_ctrl.core import constraints, dynamics, predictor
+from vehicle_ctrl.core import backup, constraints, dynamics, predictor
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
 from vehicle_ctrl.learn.export import deviations_from_paper
@@ -53,24 +53,28 @@ def _follow_slow_leader(
     v_leader: float = 2.5,
     gap: float = 30.0,
     steps: int = 150,
+    leader_brakes_at: float = math.inf,
 ) -> float:
     """An ego keeping 8 m/s behind a slow leader, the GCBF condition enforced at every step; its closest centre-pair
     distance.
 
     At each step the acceleration nearest the speed keeper's is taken among those
     that, held for m steps, meet h(s_{t+m}) <= (1 - alpha)^m h(s_t) for every
-    pair; where none does, full braking.
+    pair; where none does, full braking. From `leader_brakes_at` (s) the leader
+    brakes to a stop at 4.5 m/s^2, which the prediction does not know.
     """
     ego = torch.tensor([v0, 0.0, 0.0, 5.625, -60.0, math.pi / 2], dtype=torch.float64)
     leader = torch.tensor([[5.625, -60.0 + gap, v_leader, math.pi / 2]], dtype=torch.float64)
     route = torch.tensor([[0.0, math.pi / 2]], dtype=torch.float64)
     closest = math.inf
-    for _ in range(steps):
+    for k in range(steps):
         wanted = min(max(8.0 - float(ego[0]), -4.0), 2.0)
         ok = (_condition(barrier, ego, leader, ACCELS, alpha, m) <= 0).all(-1)
         a = ACCELS[ok][(ACCELS[ok] - wanted).abs().argmin()] if ok.any() else ACCELS[0]
         ego = dynamics.step(ego, torch.stack([torch.tensor(0.0, dtype=torch.float64), a]))
         leader = predictor.predict_step(leader, route)
+        if k * 0.1 >= leader_brakes_at:
+            leader[0, 2] = max(0.0, float(leader[0, 2]) - model.OTHERS_DECEL * 0.1)
         closest = min(closest, float(constraints.pair_distances(ego, leader).min()))
     return closest
 
@@ -87,6 +91,22 @@ def test_the_default_gcbf_condition_keeps_a_car_clear_of_a_slow_leader_under_its
 @pytest.mark.parametrize("v0", [8.0, 10.0])
 def test_the_braking_barrier_keeps_a_car_clear_of_a_slow_leader_at_any_alpha(v0, alpha):
     assert _follow_slow_leader(alpha, 3, v0, barrier=model.braking_barrier) >= constraints.D_SAFE_TRAIN - 0.02
+
+
+def constant_speed_braking_barrier(ego: torch.Tensor, veh: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
+    """The braking barrier with the other vehicles only ever keeping their speed."""
+    taus = torch.cat([torch.zeros(1, dtype=ego.dtype), backup.instants(3.0, 6, ego.dtype)])
+    return model.braking_tail_clearance(ego, veh, route, taus)
+
+
+@pytest.mark.parametrize("gap", [16.0, 20.0, 25.0])
+def test_the_braking_barrier_keeps_a_car_clear_of_a_leader_that_brakes_hard(gap):
+    follow = dict(v_leader=4.0, gap=gap, leader_brakes_at=1.0)
+    assert _follow_slow_leader(0.3, 3, 8.0, barrier=model.braking_barrier, **follow) >= constraints.D_SAFE_TRAIN - 0.05
+    if gap == 16.0:  # a barrier that takes the leader to keep its speed leaves too little room to stop behind it
+        assert (
+            _follow_slow_leader(0.3, 3, 8.0, barrier=constant_speed_braking_barrier, **follow) < constraints.D_COLLISION
+        )
 
 
 @pytest.mark.parametrize("ahead", [0.0, 2.0, 4.0, 8.0])

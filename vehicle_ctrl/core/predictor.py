@@ -81,3 +81,19 @@ def predict_closed_form(vehicles: torch.Tensor, route: torch.Tensor, taus: torch
     return torch.stack(
         [ax + rest * torch.cos(heading), ay + rest * torch.sin(heading), v.expand_as(ax), heading], dim=-1
     )
+
+
+def predict_braking(vehicles: torch.Tensor, route: torch.Tensor, taus: torch.Tensor, decel: float) -> torch.Tensor:
+    """`predict_closed_form` for vehicles braking at `decel` to a stop along the same paths: [..., T, N, 4].
+
+    The paths depend on the distance travelled alone, so a braking vehicle at tau is where one at the constant speed
+    s(tau) / tau would be; the returned speed is that mean speed.
+    """
+    v = vehicles[..., 2].clamp(min=0.0).unsqueeze(-2)  # [..., 1, N]
+    tau = taus[:, None]  # [T, 1]
+    braking = torch.minimum(tau, v / decel)
+    travelled = v * braking - 0.5 * decel * braking * braking
+    mean_speed = torch.where(tau > 0, travelled / tau.clamp(min=1e-9), v)  # [..., T, N]
+    moving = vehicles.unsqueeze(-3).expand(*vehicles.shape[:-2], len(taus), *vehicles.shape[-2:])
+    moving = torch.cat([moving[..., :2], mean_speed.unsqueeze(-1), moving[..., 3:]], dim=-1)
+    return predict_closed_form(moving, route.unsqueeze(-3), taus)

@@ -20,9 +20,9 @@ from ..core.paths import PathTracker
 from ..core.reward import reward
 from .env import split_model_state
 
-N_VEHICLE_CONSTRAINTS = (
-    4 * N_RELEVANT
-)  # the centre-pair constraints come first in `constraint_values`, then the 2 road ones
+# The centre-pair constraints come first in `constraint_values`, then the 2 road ones.
+N_VEHICLE_CONSTRAINTS = 4 * N_RELEVANT
+OTHERS_DECEL = 4.5  # m/s^2: the surrounding vehicles' braking in the braking barrier (their SUMO vType's decel)
 
 
 @dataclass
@@ -94,15 +94,21 @@ def braking_tail_clearance(
     taus: torch.Tensor,
     check: backup.BackupStop = backup.BackupStop(),
     d_safe: float = constraints.D_SAFE_TRAIN,
+    others_decel: float | None = None,
 ) -> torch.Tensor:
     """max over the instants `taus` [T] of h_i while the ego [B, 6] brakes in a straight line: [B, 32].
 
-    The vehicles [B, 8, 4] follow the predictor on their routes [B, 8, 2]; h <= 0: the stop stays clear.
+    The vehicles [B, 8, 4] follow the predictor on their routes [B, 8, 2]; with `others_decel`, each also braking at
+    that rate to a stop, whichever of the two comes closer. h <= 0: the stop stays clear.
     """
     delay_time, braking_time = backup.braking_times(taus, check.delay)
     x, y, phi = backup.braking_poses(ego, delay_time, braking_time, check.decel)  # [B, T]
     veh = predictor.predict_closed_form(vehicles.unsqueeze(1), routes.unsqueeze(1), taus)  # [B, T, 8, 4]
-    return (d_safe - constraints.pair_distances_xy(x, y, phi, veh)).amax(dim=1)
+    h = (d_safe - constraints.pair_distances_xy(x, y, phi, veh)).amax(dim=1)
+    if others_decel is None:
+        return h
+    braking = predictor.predict_braking(vehicles, routes, taus, others_decel)  # [B, T, 8, 4]
+    return torch.maximum(h, (d_safe - constraints.pair_distances_xy(x, y, phi, braking)).amax(dim=1))
 
 
 def backup_constraints(
@@ -131,10 +137,12 @@ def braking_barrier(
     to the constraint boundary", with the car's braking limit in it): where
     h_B <= 0 braking keeps every pair clear, so {h_B <= 0} is kept by braking
     whatever alpha, and a car passing in the next lane, which never comes
-    inside d_safe, does not count as closing in.
+    inside d_safe, does not count as closing in. Every other vehicle either
+    keeps its speed or brakes at `OTHERS_DECEL`, whichever comes closer: a
+    leader that brakes must not find the ego too close to stop behind it.
     """
     taus = torch.cat([torch.zeros(1, dtype=ego.dtype), backup.instants(check.horizon, check.points, ego.dtype)])
-    return braking_tail_clearance(ego, vehicles, routes, taus, check)
+    return braking_tail_clearance(ego, vehicles, routes, taus, check, others_decel=OTHERS_DECEL)
 
 
 def braking_gcbf_constraints(r: Rollout, alpha: float, m: int) -> torch.Tensor:
