@@ -236,9 +236,28 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from .learn.compare import run_comparison
+    from .learn.compare import write_report
+    from .learn.study import run_study
 
-    return run_comparison(args.steps, args.seeds, Path(args.out), Path(args.report), args.report_only)
+    study, report = Path(args.runs), Path(args.report)
+    try:
+        if not args.report_only:
+            run_study(
+                args.algos,
+                args.seeds,
+                args.steps,
+                study,
+                Path(args.out),
+                ray_address=args.ray or None,
+                use_ray=args.ray is not None,
+                test_episodes=args.test_episodes,
+            )
+        write_report(study, report)
+    except (ValueError, RuntimeError) as exc:
+        print(f"vehicle-ctrl compare: {exc}", file=sys.stderr)
+        return 2
+    print(f"report: {report}")
+    return 0
 
 
 def _policy(path: str | None):
@@ -619,13 +638,28 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
     )
     ex.set_defaults(func=_cmd_export)
     cmp_ = sub.add_parser(
-        "compare", help="the paper's comparison: all four algorithms, same budget and seeds, report and plots"
+        "compare", help="the paper's comparison: algorithms x seeds, each run's results in a study folder, one report"
     )
-    cmp_.add_argument("--steps", type=int, default=100_000)
-    cmp_.add_argument("--seeds", type=int, nargs="+", default=[0])
-    cmp_.add_argument("--out", default="runs/compare")
+    cmp_.add_argument("--algos", nargs="+", default=["ada-gcbf", "gcbf", "mbpo", "cpo"], metavar="ALGO")
+    cmp_.add_argument("--steps", type=int, default=2_000_000, help="interactions per run (default: the paper's)")
+    cmp_.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    cmp_.add_argument("--runs", default="docs/study", help="the study folder: each run's small results (committed)")
+    cmp_.add_argument("--out", default="runs/study", help="the run folders, with checkpoints (not committed)")
     cmp_.add_argument("--report", default="docs/results.md")
-    cmp_.add_argument("--report-only", action="store_true", help="rewrite the report from existing runs")
+    cmp_.add_argument("--report-only", action="store_true", help="write the report from the study folder alone")
+    cmp_.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        metavar="ADDRESS",
+        help="run each (algorithm, seed) as a Ray task; no address: a local Ray instance",
+    )
+    cmp_.add_argument(
+        "--test-episodes",
+        type=int,
+        metavar="N",
+        help="evaluate on the first N test-suite episodes only (smoke runs; default: all)",
+    )
     cmp_.set_defaults(func=_cmd_compare)
 
 

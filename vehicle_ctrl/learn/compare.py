@@ -1,14 +1,12 @@
-"""The paper's comparison: the four algorithms, same environment budget and seeds, one report.
+"""The comparison's report, from a study's files alone: the same files give the same report, byte for byte.
 
-Writes runs to OUT/<algo>/seed<k>/ and the report (markdown) with PNG plots
-of violation and return against environment interactions.
+Reads STUDY/<algo>/seed<N>/{config.json, metrics.jsonl, test.json} (`study.py`) and writes the report (markdown)
+with two figures: violation and return against environment interactions, mean and range over seeds.
 """
 
 from __future__ import annotations
 
 import json
-import platform
-import time
 from pathlib import Path
 
 import matplotlib
@@ -17,15 +15,46 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .evaluate import evaluate  # noqa: E402
 from .export import ALGORITHM_NAMES  # noqa: E402
-from .train import ALGORITHMS, TrainConfig, train  # noqa: E402
 
 ORDER = ("ada-gcbf", "gcbf", "mbpo", "cpo")  # the paper's table order
+# The paper's Table II (2 M interactions) and its headline figures.
+PAPER = {
+    "ada-gcbf": {"violation": 0.169, "return": -1.052},
+    "gcbf": {"violation": 0.374, "return": -0.769},
+    "mbpo": {"violation": 0.493, "return": -0.785},
+    "cpo": {"violation": 0.646, "return": -0.735},
+}
+PAPER_TARGETS = {"ada_vs_cpo": 73.8, "gcbf_vs_mbpo": 24.1, "mbpo_over_gcbf_interactions": 3.36}
+# Return thresholds, fixed before any study run. Our reward is -0.01 x the tracking cost per step; a car that stands
+# still for a whole 200-step episode pays 0.05 (8 m/s)^2 per step, -6.4 in all. The thresholds are a half, a quarter
+# and a sixth of that: waiting half the episode, a quarter of it, and a drive that reaches the exit with little
+# waiting. (The paper's -20, -10, -5 are on its own scale.)
+STAND_STILL_RETURN = -6.4
+THRESHOLDS = (STAND_STILL_RETURN / 2, STAND_STILL_RETURN / 4, STAND_STILL_RETURN / 6)
+FINAL_SHARE = 0.1  # "final" training figures: the mean over the last tenth of the updates
 
 
-def _metrics(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+def read_study(study: Path) -> dict[str, list[dict]]:
+    """{algo: [run, ...]} in seed order; a run is {seed, config, metrics, test}. Only finished runs (test.json)."""
+    out: dict[str, list[dict]] = {}
+    for algo in ORDER:
+        runs = []
+        for folder in sorted((study / algo).glob("seed*"), key=lambda p: int(p.name[4:])):
+            if not (folder / "test.json").exists():
+                continue
+            metrics = [json.loads(x) for x in (folder / "metrics.jsonl").read_text().splitlines() if x.strip()]
+            runs.append(
+                {
+                    "seed": int(folder.name[4:]),
+                    "config": json.loads((folder / "config.json").read_text()),
+                    "metrics": metrics,
+                    "test": json.loads((folder / "test.json").read_text()),
+                }
+            )
+        if runs:
+            out[algo] = runs
+    return out
 
 
 def _smooth(y: np.ndarray, k: int = 5) -> np.ndarray:
@@ -34,173 +63,129 @@ def _smooth(y: np.ndarray, k: int = 5) -> np.ndarray:
     return np.convolve(np.pad(y, (k // 2, k - 1 - k // 2), mode="edge"), np.ones(k) / k, mode="valid")
 
 
-def _curves(runs: dict[str, list[Path]], key: str):
-    out = {}
-    for algo, paths in runs.items():
-        series = []
-        for p in paths:
-            m = [r for r in _metrics(p) if key in r]
-            series.append((np.array([r["env_steps"] for r in m]), np.array([r[key] for r in m])))
-        n = min(len(s[0]) for s in series)
-        x = series[0][0][:n]
-        ys = np.stack([s[1][:n] for s in series])
-        out[algo] = (x, ys)
-    return out
+def curves(runs: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(interactions [n], values [seeds, n]) over the updates every seed has, updates without the key dropped."""
+    series = [[(m["env_steps"], m[key]) for m in run["metrics"] if m.get(key) is not None] for run in runs]
+    n = min(len(s) for s in series)
+    return np.array([x for x, _ in series[0][:n]], dtype=float), np.array([[y for _, y in s[:n]] for s in series])
 
 
-def _plot(curves: dict, ylabel: str, path: Path, title: str) -> None:
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for algo in ORDER:
-        if algo not in curves:
-            continue
-        x, ys = curves[algo]
-        mean = _smooth(ys.mean(0))
-        ax.plot(x, mean, label=ALGORITHM_NAMES[algo])
-        if ys.shape[0] > 1:
-            ax.fill_between(x, _smooth(ys.min(0)), _smooth(ys.max(0)), alpha=0.2)
-    ax.set_xlabel("environment interactions")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _steps_to(x: np.ndarray, y: np.ndarray, threshold: float) -> float | None:
-    """First interaction count where the smoothed curve reaches the threshold (returns are negative)."""
+def steps_to(x: np.ndarray, y: np.ndarray, threshold: float) -> float | None:
+    """The first interaction count where the smoothed curve reaches the threshold (returns are negative)."""
     hit = np.flatnonzero(_smooth(y) >= threshold)
     return float(x[hit[0]]) if len(hit) else None
 
 
-def write_report(out: Path, report: Path, steps: int, seeds: list[int]) -> None:
-    runs = {
-        a: [out / a / f"seed{s}" for s in seeds if (out / a / f"seed{s}" / "metrics.jsonl").exists()]
-        for a in ALGORITHMS
-    }
-    runs = {a: p for a, p in runs.items() if p}
-    figdir = report.parent / "figures"
-    figdir.mkdir(parents=True, exist_ok=True)
-    viol, ret = _curves(runs, "ep_violation"), _curves(runs, "ep_return")
-    _plot(
-        viol,
-        "avg episode violation (sum of [2.5^2 - d^2]^+)",
-        figdir / "training_violation.png",
-        "Constraint violation during training",
-    )
-    _plot(ret, "avg episode return", figdir / "training_return.png", "Episode return during training")
-    final = {
-        a: json.loads((out / a / "evaluation.json").read_text()) for a in runs if (out / a / "evaluation.json").exists()
-    }
-    wall = {a: sum(_metrics(p)[-1]["wall_s"] for p in paths) for a, paths in runs.items()}
+def _mean_std(values: list[float], fmt: str = "{:.3f}") -> str:
+    return fmt.format(np.mean(values)) + (" ± " + fmt.format(np.std(values)) if len(values) > 1 else "")
+
+
+def _plot(study: dict[str, list[dict]], key: str, ylabel: str, path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for algo, runs in study.items():
+        x, ys = curves(runs, key)
+        ax.plot(x, _smooth(ys.mean(0)), label=f"{ALGORITHM_NAMES[algo]} ({len(runs)} seeds)")
+        if len(runs) > 1:
+            ax.fill_between(x, _smooth(ys.min(0)), _smooth(ys.max(0)), alpha=0.2)
+    ax.set_xlabel("environment interactions")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, metadata={"Software": None})  # no version stamp: the same files, the same bytes
+    plt.close(fig)
+
+
+def _change(ours: float, base: float) -> float:
+    return 100.0 * (1.0 - ours / base) if base > 0 else 0.0
+
+
+def report_lines(study: dict[str, list[dict]], figures: str) -> list[str]:
+    steps = sorted({run["config"]["steps"] for runs in study.values() for run in runs})
+    seeds = sorted({run["seed"] for runs in study.values() for run in runs})
     lines = [
-        "# Training comparison: GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO",
+        "# The comparison: GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO",
         "",
-        f"Regenerate: `vehicle-ctrl compare --steps {steps} --seeds {' '.join(map(str, seeds))}` "
-        f"(report only, from existing runs: add `--report-only`). Machine: {platform.platform()}, "
-        f"{__import__('os').cpu_count()} CPUs, "
-        f"date {time.strftime('%Y-%m-%d')}.",
+        "Generated from the study's files by `vehicle-ctrl compare --report-only --runs STUDY`; `vehicle-ctrl compare"
+        " --steps N --seeds ...` runs what is missing first (`--ray [ADDRESS]` on a Ray cluster).",
         "",
-        f"Budget: **{steps:,} environment interactions per run** (the paper uses 2,000,000), seeds {seeds}, "
-        "2 environment worker processes, 1,000 interactions per policy update. The budget is what fits this 2-core "
-        "machine next to "
-        "the rest of the work; the numbers below are an early-training comparison, not a reproduction of the "
-        "paper's converged table.",
+        f"Interactions per run: {', '.join(f'{s:,}' for s in steps)} (the paper: 2,000,000); seeds: "
+        f"{', '.join(map(str, seeds))}. Each run's departures from the paper are listed in its config.json.",
         "",
-        "## Table (the paper's Table II columns)",
+        "## Table II columns",
         "",
-        f"Training columns: mean over the last 20 % of iterations and over seeds. Evaluation columns: the final "
-        f"deterministic policy "
-        f"of seed {seeds[0]}, 18 episodes (two per route, random traffic, seed 1000).",
+        "Training: mean over seeds (± std) of the mean over all updates (violation during training) and of the last "
+        f"{FINAL_SHARE:.0%} of updates (final). Test: the final policy of each seed on the test suite, alone.",
         "",
-        "| algorithm | avg episode violation (training) | avg episode return (training) | violation during all "
-        "training | eval violation | eval return | eval collision rate | eval success rate | wall time |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| algorithm | seeds | violation during training | final violation | final return | test collided | "
+        "test reached | test violation | paper violation | paper return |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for algo in ORDER:
-        if algo not in runs:
-            continue
-        x, yv = viol[algo]
-        _, yr = ret[algo]
-        tail = max(1, len(x) // 5)
-        ev = final.get(algo, {})
+    during: dict[str, float] = {}
+    for algo, runs in study.items():
+        _, viol = curves(runs, "ep_violation")
+        _, ret = curves(runs, "ep_return")
+        tail = max(1, int(round(viol.shape[1] * FINAL_SHARE)))
+        during[algo] = float(viol.mean())
+        tests = [run["test"] for run in runs]
         lines.append(
-            f"| {ALGORITHM_NAMES[algo]} | {yv[:, -tail:].mean():.3f} | {yr[:, -tail:].mean():.3f} | {yv.mean():.3f} | "
-            f"{ev.get('ep_violation', float('nan')):.3f} | {ev.get('ep_return', float('nan')):.3f} | "
-            f"{ev.get('collision_rate', float('nan')):.2f} | {ev.get('success_rate', float('nan')):.2f} | "
-            f"{wall[algo] / 60:.1f} min |"
+            f"| {ALGORITHM_NAMES[algo]} | {len(runs)} | {_mean_std(list(viol.mean(1)))} | "
+            f"{_mean_std(list(viol[:, -tail:].mean(1)))} | {_mean_std(list(ret[:, -tail:].mean(1)))} | "
+            f"{_mean_std([t['collided'] / t['episodes'] for t in tests], '{:.1%}')} | "
+            f"{_mean_std([t['reached'] / t['episodes'] for t in tests], '{:.1%}')} | "
+            f"{_mean_std([t['ep_violation'] for t in tests])} | {PAPER[algo]['violation']} | {PAPER[algo]['return']} |"
         )
-    lines += ["", "## Violation during training, relative to the baselines", ""]
-    for algo in ("gcbf", "ada-gcbf"):
-        if algo not in viol:
-            continue
-        for base in ("mbpo", "cpo"):
-            if base in viol:
-                a, b = viol[algo][1].mean(), viol[base][1].mean()
-                change = 100 * (1 - a / b) if b > 0 else 0.0
-                word = "lower" if change >= 0 else "higher"
-                lines.append(
-                    f"- {ALGORITHM_NAMES[algo]} vs {ALGORITHM_NAMES[base]}: {abs(change):.1f} % {word} mean "
-                    f"episode violation over training"
-                )
-    thresholds = _thresholds(ret)
+    lines += ["", "## Violation during training against the baselines", ""]
+    for ours, base, target in (("ada-gcbf", "cpo", "ada_vs_cpo"), ("gcbf", "mbpo", "gcbf_vs_mbpo")):
+        if ours in during and base in during:
+            change = _change(during[ours], during[base])
+            lines.append(
+                f"- {ALGORITHM_NAMES[ours]} against {ALGORITHM_NAMES[base]}: {abs(change):.1f} % "
+                f"{'lower' if change >= 0 else 'higher'} (the paper: {PAPER_TARGETS[target]} % lower)"
+            )
     lines += [
         "",
-        "## Sample efficiency: interactions to reach return thresholds",
+        "## Sample efficiency: interactions to reach a return",
         "",
-        "Thresholds: the paper's -20/-10/-5 are on its reward scale; ours (-0.01 x tracking cost per step, "
-        "200-step episodes) "
-        "start near the thresholds below, so we take three levels spread over the return range the runs actually cover "
-        f"(the 25th, 50th and 75th percentile of all returns seen): {', '.join(f'{t:.2f}' for t in thresholds)}. "
-        "Caveat: an episode that ends early in a collision collects less negative return, so return alone rewards "
-        "short "
-        "episodes; read it together with the violation columns.",
+        f"Thresholds fixed before the runs: {', '.join(f'{t:.2f}' for t in THRESHOLDS)}, a half, a quarter and a sixth"
+        f" of what standing still for a whole episode costs ({STAND_STILL_RETURN}). The curve is the mean over seeds,"
+        " smoothed over 5 updates.",
         "",
-        "| algorithm | " + " | ".join(f"return >= {t:.2f}" for t in thresholds) + " |",
-        "|---|" + "---|" * len(thresholds),
+        "| algorithm | " + " | ".join(f"return >= {t:.2f}" for t in THRESHOLDS) + " |",
+        "|---|" + "---|" * len(THRESHOLDS),
     ]
-    for algo in ORDER:
-        if algo in ret:
-            x, y = ret[algo]
-            cells = [_steps_to(x, y.mean(0), t) for t in thresholds]
-            lines.append(
-                f"| {ALGORITHM_NAMES[algo]} | "
-                + " | ".join(f"{c:,.0f}" if c is not None else "not reached" for c in cells)
-                + " |"
-            )
+    reach: dict[str, list[float | None]] = {}
+    for algo, runs in study.items():
+        x, ret = curves(runs, "ep_return")
+        reach[algo] = [steps_to(x, ret.mean(0), t) for t in THRESHOLDS]
+        cells = " | ".join(f"{c:,.0f}" if c is not None else "not reached" for c in reach[algo])
+        lines.append(f"| {ALGORITHM_NAMES[algo]} | {cells} |")
+    if "gcbf" in reach and "mbpo" in reach:
+        ratios = [m / g for m, g in zip(reach["mbpo"], reach["gcbf"]) if m is not None and g]
+        mean_ratio = f"{np.mean(ratios):.2f}" if ratios else "not defined (a threshold neither reached)"
+        lines += [
+            "",
+            f"MBPO's interactions over GCBF-MBPO's, over the thresholds both reach: {mean_ratio} "
+            f"(the paper: {PAPER_TARGETS['mbpo_over_gcbf_interactions']}).",
+        ]
     lines += [
         "",
         "## Curves",
         "",
-        "![violation](figures/training_violation.png)",
+        f"![violation]({figures}/study_violation.png)",
         "",
-        "![return](figures/training_return.png)",
-        "",
-        "The policy exported from these runs and shipped as the controller's default, with its nine-case results "
-        "with and "
-        "without the monitor: [shipped-policy.md](shipped-policy.md).",
+        f"![return]({figures}/study_return.png)",
         "",
     ]
-    report.write_text("\n".join(lines) + "\n")
+    return lines
 
 
-def _thresholds(ret: dict) -> list[float]:
-    allv = np.concatenate([ys.ravel() for _, ys in ret.values()])
-    return [float(np.percentile(allv, q)) for q in (25, 50, 75)]
-
-
-def run_comparison(steps: int, seeds: list[int], out: Path, report: Path, report_only: bool = False) -> int:
-    if not report_only:
-        for algo in ORDER:
-            for seed in seeds:
-                run = out / algo / f"seed{seed}"
-                done = (run / "metrics.jsonl").exists() and _metrics(run) and _metrics(run)[-1]["env_steps"] >= steps
-                if not done:
-                    train(TrainConfig(algo=algo, steps=steps, seed=seed), run, resume=(run / "checkpoint.pt").exists())
-            (out / algo / "evaluation.json").write_text(
-                json.dumps(evaluate(out / algo / f"seed{seeds[0]}" / "checkpoint.pt"), indent=2)
-            )
-    write_report(out, report, steps, seeds)
-    print(f"report: {report}")
-    return 0
+def write_report(study_dir: Path, report: Path) -> None:
+    study = read_study(study_dir)
+    if not study:
+        raise ValueError(f"{study_dir}: no finished run (STUDY/<algo>/seed<N>/test.json)")
+    figures = report.parent / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    _plot(study, "ep_violation", "episode violation (sum of [2.5^2 - d^2]^+)", figures / "study_violation.png")
+    _plot(study, "ep_return", "episode return", figures / "study_return.png")
+    report.write_text("\n".join(report_lines(study, "figures")) + "\n")

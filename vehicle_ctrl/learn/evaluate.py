@@ -110,10 +110,15 @@ def _counts(runs: list[dict]) -> dict:
     }
 
 
-def evaluate_suite(path: str | Path, suite: str, monitor: bool = False, progress: bool = True) -> dict:
-    """The policy on every episode of the named suite, alone or behind the monitor: counts, means, and each failure."""
+def evaluate_suite(
+    path: str | Path, suite: str, monitor: bool = False, progress: bool = True, limit: int | None = None
+) -> dict:
+    """The policy on every episode of the named suite, alone or behind the monitor: counts, means, and each failure.
+
+    `limit`: the first that many episodes only (smoke runs; the result's `episodes` says how many ran).
+    """
     act, name = policy_from(path)
-    episodes = suite_episodes(suite)
+    episodes = suite_episodes(suite)[:limit]
     env = IntersectionEnv(dataclasses.replace(SUITE_ENV, shield=monitor))
     runs = []
     try:

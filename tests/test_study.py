@@ -1,0 +1,41 @@
+"""The comparison study: a tiny matrix as Ray tasks on a local Ray instance, results in the study layout, a report
+that the same files reproduce byte for byte, and finished runs that are not run again."""
+
+import json
+
+import pytest
+
+from vehicle_ctrl.learn import compare
+from vehicle_ctrl.learn.study import FILES, run_study
+
+
+@pytest.mark.slow
+def test_a_tiny_study_on_local_ray_lands_in_the_study_layout_and_reports_reproducibly(tmp_path):
+    study, work = tmp_path / "study", tmp_path / "work"
+    ran = run_study(["gcbf", "cpo"], [0, 1], 2000, study, work, use_ray=True, test_episodes=2, log=lambda _: None)
+    assert sorted(r.name for r in ran) == ["cpo/seed0", "cpo/seed1", "gcbf/seed0", "gcbf/seed1"]
+    for name in ("cpo/seed0", "cpo/seed1", "gcbf/seed0", "gcbf/seed1"):
+        assert all((study / name / f).is_file() for f in FILES)
+        metrics = [json.loads(x) for x in (study / name / "metrics.jsonl").read_text().splitlines()]
+        assert [m["env_steps"] for m in metrics] == [1000, 2000]
+        assert {"ep_violation", "ep_return"} <= set(metrics[-1])
+        test = json.loads((study / name / "test.json").read_text())
+        assert test["suite"] == "test" and test["episodes"] == 2
+        assert json.loads((study / name / "config.json").read_text())["seed"] == int(name[-1])
+        assert (work / name / "checkpoint.pt").is_file()  # the checkpoints stay in the work folder
+    report = tmp_path / "docs" / "results.md"
+    compare.write_report(study, report)
+    first = {p.name: p.read_bytes() for p in [report, *sorted((report.parent / "figures").glob("*.png"))]}
+    text = report.read_text()
+    assert "| GCBF-MBPO | 2 |" in text and "| CPO | 2 |" in text and "MBPO (10-step" not in text
+    compare.write_report(study, report)
+    assert {p.name: p.read_bytes() for p in [report, *sorted((report.parent / "figures").glob("*.png"))]} == first
+    stamps = {p: p.stat().st_mtime_ns for p in study.rglob("*") if p.is_file()}
+    assert run_study(["gcbf", "cpo"], [0, 1], 2000, study, work, use_ray=True, log=lambda _: None) == []
+    assert {p: p.stat().st_mtime_ns for p in study.rglob("*") if p.is_file()} == stamps
+
+
+def test_an_unknown_algorithm_is_refused_before_anything_runs(tmp_path):
+    with pytest.raises(ValueError, match="unknown algorithm sac"):
+        run_study(["gcbf", "sac"], [0], 1000, tmp_path / "s", tmp_path / "w")
+    assert not (tmp_path / "s").exists()
