@@ -20,6 +20,7 @@ from functools import cache
 import numpy as np
 import torch
 
+from .example import example_ego, example_vehicles
 from .geometry import APPROACH_HEADING, APPROACHES, MOVEMENT_LANE, MOVEMENTS, lane_point
 from .paths import TARGET_SPEED, PathTracker
 from .predictor import route_descriptor
@@ -104,11 +105,10 @@ class Observer(torch.nn.Module):
 
 def traced_observer() -> torch.jit.ScriptModule:
     """`Observer` traced once: the same functions with a fraction of eager mode's per-op overhead (float64)."""
-    state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64)
-    vehicles = torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+    example = (example_ego(), torch.tensor(0), example_vehicles(N_RELEVANT))
     with torch.inference_mode(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 flags TorchScript as deprecated
-        return torch.jit.trace(Observer(), (state, torch.tensor(0), vehicles), check_trace=False)
+        return torch.jit.trace(Observer(), example, check_trace=False)
 
 
 # Relevant-vehicle groups per ego movement: 4 groups of 2 slots, each a set of

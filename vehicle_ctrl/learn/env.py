@@ -49,6 +49,7 @@ import torch
 from .. import compiled
 from ..core import constraints, dynamics, geometry
 from ..core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
+from ..core.example import example_ego, example_vehicles
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
@@ -197,12 +198,7 @@ def step_kernels(backend: str = "compile", on_build: Callable[[], None] | None =
 
 def _example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A typical (state, action, relevant vehicles) to trace or export the kernels with."""
-    state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, np.pi / 2], dtype=torch.float64)
-    return (
-        state,
-        torch.zeros(2, dtype=torch.float64),
-        torch.tensor([[1.875, -20.0, 5.0, np.pi / 2]] * N_RELEVANT, dtype=torch.float64),
-    )
+    return example_ego(), torch.zeros(2, dtype=torch.float64), example_vehicles(N_RELEVANT)
 
 
 def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) -> StepKernels:

@@ -11,7 +11,6 @@ compile or reproduce falls back to `torchscript` with a warning.
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from collections.abc import Callable
 
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 
 from .. import compiled
+from ..core.example import example_ego, example_vehicles
 from ..core.observation import N_RELEVANT, OBS_DIM, Observer, traced_observer
 from .format import LoadedPolicy
 
@@ -60,8 +60,7 @@ def build_policy_step(
 
 
 def _example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    state = torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64)
-    return state, torch.tensor(0), torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * N_RELEVANT, dtype=torch.float64)
+    return example_ego(), torch.tensor(0), example_vehicles(N_RELEVANT)
 
 
 def _torchscript_step(policy: LoadedPolicy) -> StepFn:

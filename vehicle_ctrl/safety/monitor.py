@@ -100,6 +100,7 @@ import torch
 from .. import compiled
 from ..core import backup, constraints, dynamics, predictor
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
+from ..core.example import example_ego, example_vehicles
 from . import MONITOR_BACKENDS
 
 PASSED, REPLACED, YIELDED, FALLBACK = "passed", "replaced", "yielded", "fallback"
@@ -212,11 +213,7 @@ class GcbfMonitor:
     def _build(self) -> None:
         """Two fixed-shape graphs for the chosen backend: the policy's action alone; the whole grid and the choice."""
         n = self.config.n_vehicles
-        ego, veh, rts = (
-            torch.tensor([5.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64),
-            torch.tensor([[1.875, -20.0, 5.0, math.pi / 2]] * n, dtype=torch.float64),
-            torch.zeros(n, 2, dtype=torch.float64),
-        )
+        ego, veh, rts = example_ego(), example_vehicles(n), torch.zeros(n, 2, dtype=torch.float64)
         self._evaluate_one = self._graph(
             "monitor_one", _ActionCheck(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts)
         )
