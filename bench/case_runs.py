@@ -10,8 +10,8 @@ import argparse
 import statistics
 from pathlib import Path
 
+from vehicle_ctrl.harness.case_run import run_case
 from vehicle_ctrl.policy.format import load_policy
-from vehicle_ctrl.sim.case_run import run_case
 from vehicle_ctrl.world.cases import case_names, load_case
 
 from ._common import emit, median_spread

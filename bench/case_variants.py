@@ -23,9 +23,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from vehicle_ctrl.harness.case_run import run_case
 from vehicle_ctrl.policy.format import load_policy
 from vehicle_ctrl.runtime.config import MonitorSection
-from vehicle_ctrl.sim.case_run import run_case
 from vehicle_ctrl.world.cases import case_names, load_case
 
 from ._common import emit

@@ -42,9 +42,9 @@ from pathlib import Path
 import can
 import numpy as np
 
+from vehicle_ctrl.harness.hil import DEADLINE_TOLERANCE, Hil, close_transport, open_transport
 from vehicle_ctrl.runtime.recorder import read_events
 from vehicle_ctrl.runtime.service import prepare
-from vehicle_ctrl.sim.hil import DEADLINE_TOLERANCE, Hil, close_transport, open_transport
 
 from ._common import emit
 

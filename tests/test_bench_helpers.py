@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from bench import soak
+from vehicle_ctrl.harness.hil import Hil, Transport
 from vehicle_ctrl.runtime.config import load_config
-from vehicle_ctrl.sim.hil import Hil, Transport
 
 
 def test_gaps_are_attributed_to_the_probe_stalls_they_overlap():

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+from vehicle_ctrl.harness.case_run import OUTCOMES, deterministic_part, run_case
 from vehicle_ctrl.policy.format import load_policy, save_policy
 from vehicle_ctrl.runtime.config import MonitorSection
 from vehicle_ctrl.runtime.recorder import read_events
 from vehicle_ctrl.runtime.replay import RecordingError, replay
-from vehicle_ctrl.sim.case_run import OUTCOMES, deterministic_part, run_case
 from vehicle_ctrl.world.cases import load_case
 
 REPO = Path(__file__).resolve().parents[1]

@@ -22,6 +22,8 @@ from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
 from vehicle_ctrl.can.tx import GuardedSender, Packer
 from vehicle_ctrl.core.paths import PathTracker, path_index
+from vehicle_ctrl.harness.closed_loop import ClosedLoop
+from vehicle_ctrl.harness.ecu import DriverAction, EcuConfig, Fault
 from vehicle_ctrl.policy.format import PolicyError, load_policy, save_policy, weights_digest
 from vehicle_ctrl.runtime.config import (
     ControllerConfig,
@@ -37,8 +39,6 @@ from vehicle_ctrl.runtime.recorder import Recorder, read_can, read_events
 from vehicle_ctrl.runtime.replay import format_report, replay
 from vehicle_ctrl.runtime.sdnotify import Notifier
 from vehicle_ctrl.runtime.state_machine import Health, Reason, State, StateMachine
-from vehicle_ctrl.sim.closed_loop import ClosedLoop
-from vehicle_ctrl.sim.ecu import DriverAction, EcuConfig, Fault
 from vehicle_ctrl.tomlconfig import ConfigError
 from vehicle_ctrl.world.cases import parse_case
 

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from foxglove_client import collect
 
+from vehicle_ctrl.harness.case_run import run_case
 from vehicle_ctrl.policy.format import load_policy
-from vehicle_ctrl.sim.case_run import run_case
 from vehicle_ctrl.viewer import mcap_export
 from vehicle_ctrl.viewer.live import LiveView
 from vehicle_ctrl.world.cases import load_case

@@ -20,9 +20,9 @@ import torch
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
 from vehicle_ctrl.core import constraints
+from vehicle_ctrl.harness.hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
 from vehicle_ctrl.runtime.recorder import read_can, read_events
 from vehicle_ctrl.runtime.replay import format_report, replay
-from vehicle_ctrl.sim.hil import COMMAND_TIMEOUT, ROBUST_TIMEOUT_PERIODS, Hil, close_transport, open_transport
 from vehicle_ctrl.viewer.mcap_export import convert, frame_count
 
 pytestmark = pytest.mark.hil

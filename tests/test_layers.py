@@ -7,7 +7,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "vehicle_ctrl"
 
-ABOVE_CORE = {"can", "twin_link", "policy", "safety", "world", "runtime", "viewer", "sim", "learn", "twin"}
+ABOVE_CORE = {"can", "twin_link", "policy", "safety", "world", "runtime", "viewer", "harness", "learn", "twin"}
 # package -> the packages it must not import (docs/architecture.md, "Packages"); "twin" is the top-level twin service
 FORBIDDEN = {
     "core": ABOVE_CORE,
@@ -15,8 +15,8 @@ FORBIDDEN = {
     "policy": ABOVE_CORE - {"policy"},
     "safety": ABOVE_CORE - {"safety"},
     "world": ABOVE_CORE - {"world"},
-    "learn": {"runtime", "viewer", "sim", "twin"},
-    "runtime": {"viewer", "sim", "learn", "twin", "world"},
+    "learn": {"runtime", "viewer", "harness", "twin"},
+    "runtime": {"viewer", "harness", "learn", "twin", "world"},
 }
 
 # The service is where the program is put together: it wires in the live view, which reads the recording format.
@@ -54,4 +54,4 @@ def test_a_package_imports_nothing_above_it(package):
 
 def test_the_reader_sees_relative_absolute_and_twin_imports():
     assert {"policy", "core"} <= imported_packages(PACKAGE / "learn" / "export.py")
-    assert {"world", "twin"} <= imported_packages(PACKAGE / "sim" / "case_run.py")
+    assert {"world", "twin"} <= imported_packages(PACKAGE / "harness" / "case_run.py")

@@ -12,9 +12,9 @@ from mcap.reader import make_reader
 
 from vehicle_ctrl.can.codec import CanCodec
 from vehicle_ctrl.can.tools import check_log
+from vehicle_ctrl.harness.case_run import run_case
 from vehicle_ctrl.policy.format import load_policy
 from vehicle_ctrl.runtime.recorder import read_can, read_events
-from vehicle_ctrl.sim.case_run import run_case
 from vehicle_ctrl.world.cases import load_case
 
 REPO = Path(__file__).resolve().parents[1]

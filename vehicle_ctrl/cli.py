@@ -83,7 +83,7 @@ def _cmd_keys(args: argparse.Namespace) -> int:
 
 
 def _cmd_ecu_sim(args: argparse.Namespace) -> int:
-    from .sim.ecu_service import run
+    from .harness.ecu_service import run
 
     return run(args.config, args.fault, args.duration)
 
@@ -280,8 +280,8 @@ def _cmd_case_list(_args: argparse.Namespace) -> int:
 
 
 def _cmd_case_run(args: argparse.Namespace) -> int:
+    from .harness.case_run import run_case
     from .policy.format import PolicyError
-    from .sim.case_run import run_case
     from .world.cases import CaseError, load_case
 
     try:
@@ -337,7 +337,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .sim.demo import run_demo
+    from .harness.demo import run_demo
 
     return run_demo(_policy(args.policy), Path(args.out), monitor=not args.no_monitor)
 
