@@ -31,7 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vehicle_ctrl.can import vehicle
 from vehicle_ctrl.can.codec import CanCodec
+from vehicle_ctrl.can.parser import GEAR_DRIVE
 from vehicle_ctrl.can.tx import Packer
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
 from vehicle_ctrl.learn.networks import DeployedPolicy, GaussianPolicy
@@ -98,9 +100,9 @@ def make_controller(
     for k in range(5):
         t = k * 0.01
         for name, values in (
-            ("EGO_MOTION", {"VX": 7.0}),
-            ("EGO_POSE", {"POS_X": 1.875, "POS_Y": -45.0, "HEADING": math.pi / 2}),
-            ("VEHICLE_STATUS", {"AUTO_MODE": 1, "GEAR": 3}),
+            vehicle.ego_motion(7.0, 0.0, 0.0, 0.0),
+            vehicle.ego_pose(1.875, -45.0, math.pi / 2),
+            vehicle.vehicle_status(0.0, True, False, False, False, GEAR_DRIVE),
         ):
             c.on_can(t, *packer.pack(name, values))
     c.on_traffic(traffic(blocker=blocker), 0.04)
@@ -114,7 +116,7 @@ def run(controller: Controller, t: float, n: int, verdicts: Counter | None = Non
     for _ in range(n):
         t0 = time.perf_counter()
         cmd = controller.decide(t, ego, True).command
-        packer.pack("CONTROL_CMD", {"STEER_ANGLE_CMD": cmd.steer, "ACCEL_CMD": cmd.accel, "ENABLE": 1})
+        packer.pack(*vehicle.control_cmd(cmd.steer, cmd.accel, True))
         samples.append(time.perf_counter() - t0)
         if verdicts is not None:
             verdicts[controller.last_verdict] += 1

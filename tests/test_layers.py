@@ -3,6 +3,7 @@
 import ast
 from pathlib import Path
 
+import cantools
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "vehicle_ctrl"
@@ -55,3 +56,21 @@ def test_a_package_imports_nothing_above_it(package):
 def test_the_reader_sees_relative_absolute_and_twin_imports():
     assert {"policy", "core"} <= imported_packages(PACKAGE / "learn" / "export.py")
     assert {"world", "twin"} <= imported_packages(PACKAGE / "harness" / "case_run.py")
+
+
+def test_only_the_can_package_names_a_dbc_message_or_signal():
+    """can/vehicle.py holds the car's CAN words; a name spelled out elsewhere would miss a rename there."""
+    db = cantools.database.load_file(str(PACKAGE.parent / "dbc" / "vehicle.dbc"))
+    names = {m.name for m in db.messages} | {s.name for m in db.messages for s in m.signals} - {"COUNTER", "CHECKSUM"}
+    wrong = {}
+    for path in [*PACKAGE.rglob("*.py"), *(PACKAGE.parent / "bench").glob("*.py")]:
+        if path.is_relative_to(PACKAGE / "can"):
+            continue
+        found = {
+            node.value
+            for node in ast.walk(ast.parse(path.read_text()))
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value in names
+        }
+        if found:
+            wrong[str(path.relative_to(PACKAGE.parent))] = sorted(found)
+    assert not wrong

@@ -1,7 +1,8 @@
-"""The controller's CAN words in one place (as openpilot's carcontroller): the frames it sends, by DBC name.
+"""The car's CAN words in one place (as openpilot's carstate and carcontroller): every frame by its DBC names.
 
-Everything that builds or reads a controller frame goes through these, so a
-renamed signal is one edit here and a wrong name fails in the tests.
+The controller's frames (CONTROL_CMD, CONTROLLER_STATUS) and the car's (EGO_MOTION, EGO_POSE, VEHICLE_STATUS), as
+the controller, the simulated ECU and the benches build and read them, so a renamed signal is one edit here and a
+wrong name fails in the tests. (The rx parser, `parser.py`, reads the car's frames into an EgoState.)
 """
 
 from __future__ import annotations
@@ -9,6 +10,10 @@ from __future__ import annotations
 CONTROL_CMD = "CONTROL_CMD"
 CONTROLLER_STATUS = "CONTROLLER_STATUS"
 TX_MESSAGES = (CONTROL_CMD, CONTROLLER_STATUS)
+EGO_MOTION = "EGO_MOTION"
+EGO_POSE = "EGO_POSE"
+VEHICLE_STATUS = "VEHICLE_STATUS"
+CAR_MESSAGES = (EGO_MOTION, EGO_POSE, VEHICLE_STATUS)  # what the car (or the simulated ECU) sends
 
 Frame = tuple[str, dict[str, float]]
 
@@ -31,6 +36,37 @@ def is_enabled_command(frame: Frame) -> bool:
 def command_values(values: dict[str, float]) -> tuple[float, float, bool]:
     """(steer, accel, enable) of a decoded CONTROL_CMD."""
     return values["STEER_ANGLE_CMD"], values["ACCEL_CMD"], bool(values["ENABLE"])
+
+
+def accel_command_range(codec) -> tuple[float, float]:
+    """The DBC's range of the commanded acceleration (m/s^2)."""
+    return codec.spec(CONTROL_CMD).limits["ACCEL_CMD"]
+
+
+def ego_motion(v_x: float, v_y: float, yaw_rate: float, a_x: float) -> Frame:
+    return EGO_MOTION, {"VX": v_x, "VY": v_y, "YAW_RATE": yaw_rate, "AX": a_x}
+
+
+def ego_pose(x: float, y: float, heading: float) -> Frame:
+    return EGO_POSE, {"POS_X": x, "POS_Y": y, "HEADING": heading}
+
+
+def vehicle_status(
+    steer_meas: float, auto_mode: bool, brake: bool, steer_override: bool, auto_active: bool, gear: int
+) -> Frame:
+    return VEHICLE_STATUS, {
+        "STEER_ANGLE_MEAS": steer_meas,
+        "AUTO_MODE": int(auto_mode),
+        "BRAKE_PRESSED": int(brake),
+        "STEER_OVERRIDE": int(steer_override),
+        "AUTO_ACTIVE": int(auto_active),
+        "GEAR": gear,
+    }
+
+
+def measured_steer(status: dict[str, float]) -> float:
+    """The wheel's measured angle from a decoded VEHICLE_STATUS; 0 before the first one."""
+    return status.get("STEER_ANGLE_MEAS", 0.0)
 
 
 def controller_status(

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..can import vehicle
 from ..can.codec import CanCodec, FrameError
 from ..can.parser import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, GEAR_DRIVE, MessageState
 from ..core import dynamics
@@ -42,7 +43,7 @@ FAULT_KINDS = (
     "error_frames",
     "no_actuation",
 )  # no_actuation: the gateway ignores commands
-ECU_MESSAGES = ("EGO_MOTION", "EGO_POSE", "VEHICLE_STATUS")
+ECU_MESSAGES = vehicle.CAR_MESSAGES
 GEAR_NEUTRAL = 2
 
 
@@ -148,7 +149,7 @@ class SimulatedVehicle:
         self.state = torch.tensor([config.start_v, 0.0, 0.0, x, y, phi], dtype=torch.float64)
         self.act = _Actuators()
         self.rng = np.random.default_rng(config.seed)
-        cmd_spec = codec.spec("CONTROL_CMD")
+        cmd_spec = codec.spec(vehicle.CONTROL_CMD)
         self.cmd_state = MessageState(cmd_spec.cycle_time_s, cmd_spec.counter_modulo)
         self.cmd_queue: deque[tuple[float, float, float, bool]] = deque()  # (apply time, steer, accel, enable)
         self.cmd_applied = (0.0, 0.0, False)
@@ -174,7 +175,7 @@ class SimulatedVehicle:
         if is_error_frame:
             return
         spec = self.codec.by_id.get(frame_id)
-        if spec is None or spec.name not in ("CONTROL_CMD", "CONTROLLER_STATUS"):
+        if spec is None or spec.name not in vehicle.TX_MESSAGES:
             if spec is None:
                 self.stats.counts["rx_unknown"] += 1
             return
@@ -183,17 +184,17 @@ class SimulatedVehicle:
         except FrameError as exc:
             self.stats.counts[f"cmd_{exc.kind}"] += 1
             return
-        if spec.name == "CONTROLLER_STATUS":
+        if spec.name == vehicle.CONTROLLER_STATUS:
             self.stats.counts["status_frames"] += 1
             return
         if self.cmd_state.accept(t, values) == "bad_counter":
             self.stats.counts["cmd_bad_counter"] += 1
             return
         self.stats.counts["cmd_valid"] += 1
-        lo, hi = self.codec.spec("CONTROL_CMD").limits["ACCEL_CMD"]
-        steer, accel = values["STEER_ANGLE_CMD"], min(max(values["ACCEL_CMD"], lo), hi)
+        lo, hi = vehicle.accel_command_range(self.codec)
+        steer, accel, enable = vehicle.command_values(values)
         self.last_valid_cmd_t = t
-        self.cmd_queue.append((t + self.config.transport_delay, steer, accel, bool(values["ENABLE"])))
+        self.cmd_queue.append((t + self.config.transport_delay, steer, min(max(accel, lo), hi), enable))
 
     # -- physics and gateway -------------------------------------------------
     def _driver_actions(self, rel: float) -> None:
@@ -261,19 +262,13 @@ class SimulatedVehicle:
         c = self.config
         v_x, v_y, r, x, y, phi = self.state.tolist()
         n = self.rng.standard_normal(4) if (c.noise_position or c.noise_speed or c.noise_heading) else np.zeros(4)
-        if name == "EGO_MOTION":
-            return {"VX": v_x + c.noise_speed * n[0], "VY": v_y, "YAW_RATE": r, "AX": self.act.accel}
-        if name == "EGO_POSE":
+        if name == vehicle.EGO_MOTION:
+            return vehicle.ego_motion(v_x + c.noise_speed * n[0], v_y, r, self.act.accel)[1]
+        if name == vehicle.EGO_POSE:
             heading = math.atan2(math.sin(phi + c.noise_heading * n[3]), math.cos(phi + c.noise_heading * n[3]))
-            return {"POS_X": x + c.noise_position * n[1], "POS_Y": y + c.noise_position * n[2], "HEADING": heading}
-        return {
-            "STEER_ANGLE_MEAS": self.act.steer,
-            "AUTO_MODE": int(self.mode_switch and not self.brake and not self.steer_override),
-            "BRAKE_PRESSED": int(self.brake),
-            "STEER_OVERRIDE": int(self.steer_override),
-            "AUTO_ACTIVE": int(active),
-            "GEAR": self.gear,
-        }
+            return vehicle.ego_pose(x + c.noise_position * n[1], y + c.noise_position * n[2], heading)[1]
+        auto_mode = self.mode_switch and not self.brake and not self.steer_override
+        return vehicle.vehicle_status(self.act.steer, auto_mode, self.brake, self.steer_override, active, self.gear)[1]
 
     def _frames(self, t: float, rel: float, active: bool) -> list[tuple[int, bytes, bool]]:
         faults = self.config.faults

@@ -248,8 +248,7 @@ class Controller:
         )
 
     def inactive_frame(self) -> vehicle.Frame:
-        ego = self.reader.parser.values("VEHICLE_STATUS")
-        return vehicle.inactive(ego.get("STEER_ANGLE_MEAS", 0.0))
+        return vehicle.inactive(vehicle.measured_steer(self.reader.parser.values(vehicle.VEHICLE_STATUS)))
 
     # -- decision -------------------------------------------------------------
     def decide(self, t: float, ego: EgoState, traffic_ok: bool) -> Decision | None:
