@@ -2,7 +2,7 @@
 
 The nine cases are deterministic: one drive each, and a change to the
 monitor or the policy that moves a decision by 0.1 s can turn an exit into a
-fallback stop or back (docs/design-notes.md). This drives every case from
+fallback stop or back (docs/decisions/stops-and-links.md). This drives every case from
 each ego start speed in --speeds and each shift of the start position in
 --shifts (metres along the route; the scripted vehicles unchanged), with the
 monitor on, and counts the outcomes. Prints JSON: counts over all drives,

@@ -135,7 +135,7 @@ def decision(d: dict) -> list[str]:
             f"The first three decisions after start-up, every one replaced (traced monitor): "
             f"{', '.join(_ms(x) for x in first)}, the slowest {d['baseline_replacing_first_vs_p50_ratio']:.1f} x "
             f"its p50 "
-            "(the monitor's warm-up runs the JIT's profiling calls of both its graphs; see docs/design-notes.md)."
+            "(the monitor's warm-up runs the JIT's profiling calls of both its graphs; see docs/decisions/monitor.md)."
         )
     out += [
         "",

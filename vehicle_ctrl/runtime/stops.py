@@ -39,7 +39,8 @@ class ControlledStop:
         in a row.
 
         The stop completes first: a car released while still braking can roll on into the junction and stop again in
-        an oncoming lane (the evidence: docs/design-notes.md). A driver sees stop, then go, never a brake pulse.
+        an oncoming lane (the evidence: docs/decisions/stops-and-links.md). A driver sees stop, then go, never a brake
+        pulse.
         """
         ok = self.release_after > 0 and ego.v_x < STOPPED_SPEED and verdict == PASSED
         self.passes = self.passes + 1 if ok else 0
@@ -51,11 +52,11 @@ class ControlledStop:
         A monitor stop steers by the monitor: at each decision of the stop it chooses again among its braking
         candidates (`GcbfMonitor.brake`: of those that stay clear, the one nearest the steering now, else the least
         violating), starting from the candidate of the decision that latched it: a held steering or a held candidate
-        goes stale as the scene changes, and steering back into the lane undoes the choice (docs/design-notes.md).
-        Every other stop (stale or invalid traffic, missed deadline, an unusable policy output, route complete, a
-        refused command) comes without a checked scene, and there the stop follows the route (`LaneKeepingSteer`)
-        while the pose is valid and the car moves, through the same limiter chain as any command. Without a pose, or
-        once stopped, the steering is held.
+        goes stale as the scene changes, and steering back into the lane undoes the choice
+        (docs/decisions/stops-and-links.md). Every other stop (stale or invalid traffic, missed deadline, an unusable
+        policy output, route complete, a refused command) comes without a checked scene, and there the stop follows the
+        route (`LaneKeepingSteer`) while the pose is valid and the car moves, through the same limiter chain as any
+        command. Without a pose, or once stopped, the steering is held.
         """
         decel = self.config.emergency_decel if monitor_stop else self.config.decel
         stopped = ego.valid and ego.v_x < STOPPED_SPEED

@@ -12,7 +12,7 @@ overtake, still clear of the 2.5 m violation distance), no deeper than now;
 the GCBF term then asks the margin back at its rate. A path term of
 h <= 0 there asked the impossible (no action leaves the margin in 0.1 s),
 failed every candidate and latched the fallback beside a car that was
-never a danger (right_2 of the typical cases; docs/design-notes.md).
+never a danger (right_2 of the typical cases; docs/decisions/monitor.md).
 
 Why hold the action instead of rolling the policy out on predicted states:
 the held action is exactly what the controller will send until the next
@@ -57,7 +57,7 @@ at `backup_decel` in a straight line, the vehicle constraints must hold
 up to `backup_horizon`, against the closed-form predictor, and so must the
 road edge (with `check_road`): a car heading for the edge at speed passed
 the 0.3 s check until its stop could no longer stay on the road (left_2 with
-a fine-tuned policy, bench/case_variants.py; docs/design-notes.md). The GCBF
+a fine-tuned policy, bench/case_variants.py; docs/decisions/monitor.md). The GCBF
 condition alone, with its 0.3 s horizon, only limits the closing rate
 relative to the current distance; it cannot see a crossing vehicle that is
 2 s away, and would leave the car nothing but a too-late fallback. Vehicles
@@ -77,7 +77,7 @@ oncoming car is a vehicle constraint of its own), and an emergency stop in
 the lane for a margin 0.1 m short is a hazard of its own: continued
 policies latched there in every left turn, 0.9-1.1 s after the start, where
 their first steering to the left, rate-limited on the car, came back too late
-(docs/design-notes.md).
+(docs/decisions/monitor.md).
 
 The monitor checks the `n_vehicles` nearest vehicles, not only the
 policy's 8 relevant ones: the guard should have no blind spot where the
@@ -424,7 +424,7 @@ class GcbfMonitor:
         steering closest to `steer` (the steering now; YIELDED), else the one
         with the least hard violation (FALLBACK), from the same grid pass as
         `check`: the scene moves on during a stop, so a steering chosen once
-        goes stale (the drives that showed it: docs/design-notes.md).
+        goes stale (the drives that showed it: docs/decisions/stops-and-links.md).
         """
         t0 = time.perf_counter()
         lo = self.scaling.accel_range[0]
