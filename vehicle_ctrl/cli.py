@@ -93,58 +93,12 @@ FOXGLOVE_PORT = 8765  # Foxglove's own default
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .learn.env import EnvConfig
-    from .learn.gcbf_mbpo import ModelBasedConfig
-    from .learn.train import TrainConfig, train
+    from .learn.train import train
+    from .learn.train_args import TrainArgs
     from .policy.format import PolicyError
 
     try:
-        env = EnvConfig(
-            non_yielding=args.non_yielding,
-            conflicts=args.conflicts,
-            slow_leaders=args.slow_leaders,
-            failure_penalty=args.failure_penalty,
-            shield=args.shield,
-            intervention_penalty=args.intervention_penalty,
-            start_v=tuple(args.start_v) if args.start_v else EnvConfig.start_v,
-        )
-        tolerance = {} if args.constraint_tolerance is None else {"constraint_tolerance": args.constraint_tolerance}
-        if args.violation_share is not None:
-            tolerance["violation_share"] = args.violation_share
-        if args.alpha is not None:
-            tolerance["alpha"] = args.alpha
-        for flag, on in (
-            ("--backup-check", args.backup_check),
-            ("--centre-line", args.centre_line),
-            ("--feasibility-floor", args.feasibility_floor),
-        ):
-            if on and args.algo == "cpo":
-                raise ValueError(
-                    f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): it constrains the model rollouts"
-                )
-        if args.shield and args.algo == "cpo":
-            raise ValueError(
-                "--shield needs a model-based algorithm (gcbf, ada-gcbf, mbpo): CPO's likelihood ratios "
-                "would be of actions the monitor did not let through"
-            )
-        cfg = TrainConfig(
-            algo=args.algo,
-            steps=args.steps,
-            seed=args.seed,
-            envs=args.envs,
-            steps_per_iter=args.steps_per_iter,
-            env=env,
-            init_policy=args.init_policy,
-            critic_warmup=args.critic_warmup,
-            snapshot_every=args.snapshot_every,
-            model_based=ModelBasedConfig(
-                backup_check=args.backup_check,
-                centre_line=args.centre_line,
-                feasibility_floor=args.feasibility_floor,
-                vehicle_barrier=args.vehicle_barrier,
-                **tolerance,
-            ),
-        )
+        cfg = TrainArgs.from_namespace(args).config()
     except ValueError as exc:
         print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
         return 2
@@ -446,138 +400,11 @@ def _add_drives(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
-    """Training, with every option of the paper's set-up and ours."""
+    """Training: the options are learn/train_args.py's TrainArgs fields."""
+    from .learn.train_args import add_arguments
+
     tr = sub.add_parser("train", help="train a policy (GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO)")
-    tr.add_argument("--algo", choices=("gcbf", "ada-gcbf", "mbpo", "cpo"), default="gcbf")
-    tr.add_argument("--steps", type=int, default=100_000, help="environment interactions (the paper: 2000000)")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--envs", type=int, default=2, help="environment worker processes")
-    tr.add_argument("--steps-per-iter", type=int, default=1000)
-    tr.add_argument(
-        "--start-v",
-        type=float,
-        nargs=2,
-        metavar=("LO", "HI"),
-        help="ego start speed range m/s (default 2 8; 0 8 teaches starting from standstill)",
-    )
-    tr.add_argument(
-        "--non-yielding",
-        type=float,
-        default=0.0,
-        metavar="SHARE",
-        help="share of random traffic that ignores right of way at the junction (default 0; the typical cases have "
-        "such vehicles)",
-    )
-    tr.add_argument(
-        "--conflicts",
-        type=float,
-        default=0.0,
-        metavar="SHARE",
-        help="share of episodes with one vehicle timed to cut across the ego's path without yielding, "
-        "as in the typical cases (default 0)",
-    )
-    tr.add_argument(
-        "--slow-leaders",
-        type=float,
-        default=0.0,
-        metavar="SHARE",
-        help="share of episodes with a slow vehicle (2-4 m/s) just ahead in the ego's lane, as in three "
-        "of the typical cases (default 0)",
-    )
-    tr.add_argument(
-        "--failure-penalty",
-        type=float,
-        default=0.0,
-        metavar="P",
-        help="subtract P from the reward of a step that ends in a collision, off the road or at a red light "
-        "(default 0, the paper's reward: every step costs, so an early end, a crash too, costs less)",
-    )
-    tr.add_argument(
-        "--backup-check",
-        action="store_true",
-        help="also constrain the policy so that a straight-line braking stop from each predicted state stays clear, "
-        "the runtime monitor's backup check (ours, not the paper's; model-based algorithms)",
-    )
-    tr.add_argument(
-        "--centre-line",
-        action="store_true",
-        help="also constrain the policy to keep to its side of the centre line outside the junction, "
-        "as the runtime monitor does (ours, not the paper's; model-based algorithms)",
-    )
-    tr.add_argument(
-        "--feasibility-floor",
-        action="store_true",
-        help="count a sampled state's constraint violation only beyond the least that one of nine constant actions "
-        "held over the m steps gets, so violation no action can avoid does not push every update (ours)",
-    )
-    tr.add_argument(
-        "--vehicle-barrier",
-        choices=("distance", "braking"),
-        default="distance",
-        help="the h of the vehicle GCBF condition: distance, d_safe less the centre-pair distance (the paper's); "
-        "braking, the deepest a straight-line braking stop from the state comes inside d_safe (ours; "
-        "gcbf and ada-gcbf)",
-    )
-    tr.add_argument(
-        "--alpha",
-        type=float,
-        metavar="A",
-        help="the GCBF-MBPO alpha (default 0.1; the paper's 0.3 binds too late on the distance barrier, "
-        "docs/decisions/gcbf-update.md)",
-    )
-    tr.add_argument(
-        "--shield",
-        action="store_true",
-        help="sample behind the runtime guard: every action goes through the GCBF monitor and the limiter chain "
-        "before the env applies it, and a monitor fallback ends the episode as a failure (ours, not the "
-        "paper's; model-based algorithms)",
-    )
-    tr.add_argument(
-        "--intervention-penalty",
-        type=float,
-        default=0.0,
-        metavar="P",
-        help="with --shield: subtract P from the reward of each step whose action the monitor changed (default 0)",
-    )
-    tr.add_argument(
-        "--constraint-tolerance",
-        type=float,
-        metavar="D",
-        help="d in each constraint c_k = mean [max_{i in k} J_i]^+ - d of the model-based algorithms: the mean "
-        "predicted violation the step accepts (default 0, as the paper)",
-    )
-    tr.add_argument(
-        "--violation-share",
-        type=float,
-        metavar="K",
-        help="model-based algorithms: a violated constraint must fall by the share K of what a recovery step "
-        "would take off it, the rest of the step goes to the return (default 0.5; 1: to zero at once, "
-        "the paper's, which leaves only recovery steps while part of a violation is out of reach)",
-    )
-    tr.add_argument(
-        "--init-policy",
-        metavar="POLICY",
-        help="start a fresh run from an exported policy (a models/ NAME, e.g. models/gcbf_mbpo): its mean network, "
-        "with a new critic and exploration noise (ignored when --resume finds a checkpoint)",
-    )
-    tr.add_argument(
-        "--critic-warmup",
-        type=int,
-        default=0,
-        metavar="N",
-        help="fit the critic alone for the first N iterations, the policy held (model-based algorithms; "
-        "use with --init-policy, whose critic starts afresh)",
-    )
-    tr.add_argument(
-        "--snapshot-every",
-        type=int,
-        default=0,
-        metavar="N",
-        help="keep the policy every N interactions in OUT/snapshots/ckpt_N.pt, to choose among on the "
-        "validation suite (default 0: none)",
-    )
-    tr.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, tb/, checkpoint.pt")
-    tr.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    add_arguments(tr)
     tr.set_defaults(func=_cmd_train)
 
 

@@ -1,0 +1,84 @@
+"""`vehicle-ctrl train`'s options come from one dataclass: each flag reaches the configuration it names."""
+
+import dataclasses
+
+import pytest
+
+from vehicle_ctrl.cli import build_parser
+from vehicle_ctrl.learn import train
+from vehicle_ctrl.learn.env import EnvConfig
+from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig
+from vehicle_ctrl.learn.train_args import ALGORITHMS, TrainArgs
+
+
+def _config(*argv: str) -> train.TrainConfig:
+    return TrainArgs.from_namespace(build_parser().parse_args(["train", *argv])).config()
+
+
+def test_every_flag_reaches_its_place_in_the_training_configuration():
+    cfg = _config(
+        "--out",
+        "r",
+        "--algo",
+        "ada-gcbf",
+        "--steps",
+        "5000",
+        "--seed",
+        "3",
+        "--start-v",
+        "0",
+        "8",
+        "--non-yielding",
+        "0.3",
+        "--conflicts",
+        "0.5",
+        "--slow-leaders",
+        "0.2",
+        "--failure-penalty",
+        "2",
+        "--backup-check",
+        "--feasibility-floor",
+        "--vehicle-barrier",
+        "braking",
+        "--alpha",
+        "0.3",
+        "--constraint-tolerance",
+        "0.03",
+        "--violation-share",
+        "0.4",
+        "--init-policy",
+        "models/gcbf_mbpo",
+        "--critic-warmup",
+        "20",
+        "--snapshot-every",
+        "1000",
+    )
+    want = train.TrainConfig(
+        algo="ada-gcbf",
+        steps=5000,
+        seed=3,
+        init_policy="models/gcbf_mbpo",
+        critic_warmup=20,
+        snapshot_every=1000,
+        env=EnvConfig(start_v=(0.0, 8.0), non_yielding=0.3, conflicts=0.5, slow_leaders=0.2, failure_penalty=2.0),
+        model_based=ModelBasedConfig(
+            backup_check=True,
+            feasibility_floor=True,
+            vehicle_barrier="braking",
+            alpha=0.3,
+            constraint_tolerance=0.03,
+            violation_share=0.4,
+        ),
+    )
+    assert dataclasses.asdict(cfg) == dataclasses.asdict(want)
+    assert dataclasses.asdict(_config("--out", "r")) == dataclasses.asdict(train.TrainConfig())  # the defaults
+
+
+def test_model_based_options_are_refused_for_cpo_and_the_algorithms_are_the_trainers():
+    with pytest.raises(ValueError, match="--shield needs a model-based algorithm"):
+        _config("--out", "r", "--algo", "cpo", "--shield")
+    with pytest.raises(ValueError, match="--feasibility-floor needs a model-based algorithm"):
+        _config("--out", "r", "--algo", "cpo", "--feasibility-floor")
+    assert ALGORITHMS == train.ALGORITHMS
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train"])  # --out is required

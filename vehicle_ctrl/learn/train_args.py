@@ -1,0 +1,137 @@
+"""`vehicle-ctrl train`'s options as one dataclass, one line of help each (CleanRL's style).
+
+The parser is made from the fields; why each option exists is in docs/decisions/, not in --help.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the parser is built for every vehicle-ctrl command: torch and SUMO load only to train
+    from .train import TrainConfig
+
+ALGORITHMS = ("gcbf", "ada-gcbf", "mbpo", "cpo")  # train.ALGORITHMS (a test keeps them equal)
+
+
+def _opt(default, help: str, **extra) -> dataclasses.Field:
+    return field(default=default, metadata={"help": help, **extra})
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    out: str = field(
+        default="", metadata={"help": "run folder: config.json, metrics.jsonl, tb/, checkpoint.pt", "required": True}
+    )
+    algo: str = _opt("gcbf", "the algorithm", choices=ALGORITHMS)
+    steps: int = _opt(100_000, "environment interactions (the paper: 2,000,000)")
+    seed: int = _opt(0, "seed of the networks, the noise and the episodes")
+    envs: int = _opt(2, "environment worker processes")
+    steps_per_iter: int = _opt(1000, "interactions per policy update (all workers)")
+    start_v: tuple[float, float] | None = _opt(None, "ego start speed range in m/s (default 2 8)", metavar=("LO", "HI"))
+    non_yielding: float = _opt(0.0, "share of random traffic that ignores right of way", metavar="SHARE")
+    conflicts: float = _opt(
+        0.0, "share of episodes with a vehicle timed to cut across without yielding", metavar="SHARE"
+    )
+    slow_leaders: float = _opt(
+        0.0, "share of episodes with a car at 2-4 m/s just ahead in the ego's lane", metavar="SHARE"
+    )
+    failure_penalty: float = _opt(0.0, "reward lost by a step that ends in a failure (the paper: 0)", metavar="P")
+    backup_check: bool = _opt(False, "constrain the monitor's backup stop too (ours; model-based)")
+    centre_line: bool = _opt(False, "constrain the centre line too, as the monitor (ours; model-based)")
+    feasibility_floor: bool = _opt(False, "count only the violation some constant action avoids (ours)")
+    vehicle_barrier: str = _opt(
+        "distance", "h of the vehicle GCBF condition (braking: ours)", choices=("distance", "braking")
+    )
+    alpha: float | None = _opt(None, "GCBF alpha (default 0.1; the paper: 0.3)", metavar="A")
+    shield: bool = _opt(False, "sample behind the runtime monitor and limiter chain (ours; model-based)")
+    intervention_penalty: float = _opt(0.0, "with --shield: reward lost per action the monitor changed", metavar="P")
+    constraint_tolerance: float | None = _opt(
+        None, "mean predicted violation accepted per constraint (default 0)", metavar="D"
+    )
+    violation_share: float | None = _opt(
+        None, "share of a recovery step a violated constraint asks for (default 0.5; the paper: 1)", metavar="K"
+    )
+    init_policy: str | None = _opt(None, "start from an exported policy's network (models/NAME)", metavar="POLICY")
+    critic_warmup: int = _opt(0, "first iterations that fit the critic alone, the policy held", metavar="N")
+    snapshot_every: int = _opt(0, "keep the policy every N interactions in OUT/snapshots/", metavar="N")
+    resume: bool = _opt(False, "continue from OUT/checkpoint.pt")
+
+    def config(self) -> TrainConfig:
+        """The training configuration; ValueError names what is wrong."""
+        from .env import EnvConfig
+        from .gcbf_mbpo import ModelBasedConfig
+        from .train import TrainConfig
+
+        model_based_only = {
+            "--backup-check": self.backup_check,
+            "--centre-line": self.centre_line,
+            "--feasibility-floor": self.feasibility_floor,
+            "--shield": self.shield,
+        }
+        for flag, on in model_based_only.items():
+            if on and self.algo == "cpo":
+                raise ValueError(
+                    f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo)"
+                    + (
+                        ": CPO's likelihood ratios would be of actions the monitor did not let through"
+                        if flag == "--shield"
+                        else ": it constrains the model rollouts"
+                    )
+                )
+        given = {
+            k: v for k in ("alpha", "constraint_tolerance", "violation_share") if (v := getattr(self, k)) is not None
+        }
+        env = EnvConfig(
+            non_yielding=self.non_yielding,
+            conflicts=self.conflicts,
+            slow_leaders=self.slow_leaders,
+            failure_penalty=self.failure_penalty,
+            shield=self.shield,
+            intervention_penalty=self.intervention_penalty,
+            start_v=tuple(self.start_v) if self.start_v else EnvConfig.start_v,
+        )
+        model_based = ModelBasedConfig(
+            backup_check=self.backup_check,
+            centre_line=self.centre_line,
+            feasibility_floor=self.feasibility_floor,
+            vehicle_barrier=self.vehicle_barrier,
+            **given,
+        )
+        return TrainConfig(
+            algo=self.algo,
+            steps=self.steps,
+            seed=self.seed,
+            envs=self.envs,
+            steps_per_iter=self.steps_per_iter,
+            env=env,
+            init_policy=self.init_policy,
+            critic_warmup=self.critic_warmup,
+            snapshot_every=self.snapshot_every,
+            model_based=model_based,
+        )
+
+    @classmethod
+    def from_namespace(cls, ns: argparse.Namespace) -> TrainArgs:
+        return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """One option per TrainArgs field: --name-with-dashes, its type, default and help from the field."""
+    hints = typing.get_type_hints(TrainArgs)
+    for f in dataclasses.fields(TrainArgs):
+        flag, meta, kind = "--" + f.name.replace("_", "-"), dict(f.metadata), hints[f.name]
+        options = {"help": meta.pop("help"), **meta}
+        if kind is bool:
+            parser.add_argument(flag, action="store_true", **options)
+            continue
+        args = typing.get_args(kind)
+        base = next((a for a in args if a is not type(None)), kind) if args and type(None) in args else kind
+        if typing.get_origin(base) is tuple:
+            options |= {"type": typing.get_args(base)[0], "nargs": len(typing.get_args(base))}
+        else:
+            options["type"] = base
+        parser.add_argument(flag, default=f.default if not options.get("required") else None, **options)
