@@ -35,12 +35,14 @@ from collections.abc import Callable, Sequence
 from functools import cache
 from pathlib import Path
 from types import MappingProxyType
+from typing import TypeVar
 
 import torch
 
 from .cache import cache_dir
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 # A single-threaded kernel whatever the builder's thread count: inductor otherwise emits an
@@ -54,6 +56,31 @@ _TOLERANCE = {torch.float64: 1e-9, torch.float32: 1e-5}
 
 class CompiledGraphError(RuntimeError):
     """The package could not be built, loaded, or does not agree with the uncompiled module."""
+
+
+def graph_runner(
+    name: str,
+    module: torch.nn.Module,
+    example: tuple[torch.Tensor, ...],
+    builder: str,
+    numbers: dict,
+    on_build: Callable[[], None] | None = None,
+) -> Callable[..., list[torch.Tensor]]:
+    """What every user of a compiled graph gives: its name (the cache folder), the module and an example input, the
+    module that builds it (`__name__`: its imports key the package) and the numbers the graph bakes in."""
+    return load_or_build(name, module, example, package_key(builder, numbers, example), on_build)
+
+
+def compiled_or(
+    what: str, build: Callable[[], T], fallback_name: str, fallback: Callable[[], T], logger: logging.Logger
+) -> tuple[T, str]:
+    """`build()`, the compiled thing, and "compile"; where that fails (no C++ compiler, a graph the exporter or
+    converter refuses, a package that disagrees), one warning line and `fallback()` with its name."""
+    try:
+        return build(), "compile"
+    except Exception as exc:
+        warn_fallback(logger, what, fallback_name, exc)
+        return fallback(), fallback_name
 
 
 def warn_fallback(logger: logging.Logger, what: str, fallback: str, exc: Exception) -> None:

@@ -189,10 +189,9 @@ def step_kernels(backend: str = "compile", on_build: Callable[[], None] | None =
     """
     traced = _traced_kernels()
     if backend == "compile":
-        try:
-            return _compiled_kernels(traced, on_build)
-        except Exception as exc:  # no C++ compiler, a package that does not agree
-            compiled.warn_fallback(log, "env kernels", "trace", exc)
+        return compiled.compiled_or(
+            "env kernels", lambda: _compiled_kernels(traced, on_build), "trace", lambda: traced, log
+        )[0]
     return traced
 
 
@@ -206,20 +205,10 @@ def _compiled_kernels(traced: StepKernels, on_build: Callable[[], None] | None) 
     padded = torch.tensor([NOBODY] * VEHICLES_COMPILED, dtype=torch.float64)
     advance_example = (state, u)
     assess_example = (state, u, torch.tensor(0), veh8, torch.cat([veh8, padded[N_RELEVANT:]]))
-    advance = compiled.load_or_build(
-        "env_advance",
-        _Advance(),
-        advance_example,
-        compiled.package_key(__name__, {"graph": "advance"}, advance_example),
-        on_build,
+    advance = compiled.graph_runner(
+        "env_advance", _Advance(), advance_example, __name__, {"graph": "advance"}, on_build
     )
-    assess = compiled.load_or_build(
-        "env_assess",
-        _Assess(),
-        assess_example,
-        compiled.package_key(__name__, {"graph": "assess"}, assess_example),
-        on_build,
-    )
+    assess = compiled.graph_runner("env_assess", _Assess(), assess_example, __name__, {"graph": "assess"}, on_build)
 
     def run_assess(state, u, path, veh8, veh_all):
         n = len(veh_all)

@@ -52,10 +52,13 @@ def build_policy_step(
 ) -> tuple[StepFn, str]:
     """The step function for `backend` and the backend it really uses (`torchscript` after a failed compile)."""
     if backend == "compile":
-        try:
-            return _compiled_step(policy, on_build), "compile"
-        except Exception as exc:  # no C++ compiler, a module the converter does not take, a package that disagrees
-            compiled.warn_fallback(log, "policy backend", "torchscript", exc)
+        return compiled.compiled_or(
+            "policy backend",
+            lambda: _compiled_step(policy, on_build),
+            "torchscript",
+            lambda: _torchscript_step(policy),
+            log,
+        )
     return _torchscript_step(policy), "torchscript"
 
 
@@ -93,8 +96,8 @@ def _compiled_step(policy: LoadedPolicy, on_build: Callable[[], None] | None) ->
         exporter_log.setLevel(level)
     module = PolicyStep(network)  # no .eval(): the converted network refuses train(); nothing here depends on the mode
     example = _example()
-    key = compiled.package_key(__name__, {"policy": policy.metadata.raw["weights_sha256"]}, example)  # checked at load
-    run = compiled.load_or_build("policy_step", module, example, key, on_build)
+    numbers = {"policy": policy.metadata.raw["weights_sha256"]}  # checked at load
+    run = compiled.graph_runner("policy_step", module, example, __name__, numbers, on_build)
 
     def step(state: torch.Tensor, path: torch.Tensor, vehicles: torch.Tensor) -> tuple[np.ndarray, float, float, float]:
         obs, tracking, action = run(state, path, vehicles)

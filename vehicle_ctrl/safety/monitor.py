@@ -198,20 +198,17 @@ class GcbfMonitor:
         self._delay_time, self._braking_time = backup.braking_times(self.taus, config.backup_delay)
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self.soft_columns = 2 if config.check_road else 0  # the centre line: the last two constraint columns
-        self.backend = config.backend
-        try:
-            self._build()
-            self.warm_up()
-        except Exception as exc:  # no C++ compiler, an unsupported platform, a package that fails its check
-            if self.backend != "compile":
-                raise
-            compiled.warn_fallback(log, "monitor backend", "trace", exc)
-            self.backend = "trace"
-            self._build()
-            self.warm_up()
+        if config.backend == "compile":
+            _, self.backend = compiled.compiled_or(
+                "monitor backend", lambda: self._build("compile"), "trace", lambda: self._build("trace"), log
+            )
+        else:
+            self._build(config.backend)
 
-    def _build(self) -> None:
-        """Two fixed-shape graphs for the chosen backend: the policy's action alone; the whole grid and the choice."""
+    def _build(self, backend: str) -> None:
+        """Two fixed-shape graphs for the backend, warmed up: the policy's action alone; the whole grid and the
+        choice."""
+        self.backend = backend
         n = self.config.n_vehicles
         ego, veh, rts = example_ego(), example_vehicles(n), torch.zeros(n, 2, dtype=torch.float64)
         self._evaluate_one = self._graph(
@@ -220,6 +217,7 @@ class GcbfMonitor:
         self._evaluate = self._graph(
             "monitor", _Evaluation(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts)
         )
+        self.warm_up()
 
     def _graph(
         self, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]
@@ -233,8 +231,7 @@ class GcbfMonitor:
                 "params": repr(self.params),
                 "graph": name,
             }
-            key = compiled.package_key(__name__, numbers, example)
-            runner = compiled.load_or_build(name, module, example, key, self.on_build)
+            runner = compiled.graph_runner(name, module, example, __name__, numbers, self.on_build)
             return lambda *inputs: runner(*inputs)[0]  # the runner returns its outputs as a list
         with torch.inference_mode(), warnings.catch_warnings():
             # torch 2.13 flags TorchScript as deprecated; the policy files are TorchScript too.
