@@ -13,6 +13,9 @@ import argparse
 import json
 from pathlib import Path
 
+from ._format import met, ms, provenance, spread
+from ._report_soak import soak, soak_cyclictest
+
 REPO = Path(__file__).resolve().parents[1]
 
 INTRO = """# Performance
@@ -38,45 +41,27 @@ def _load(folder: Path, name: str) -> dict | None:
     return json.loads(path.read_text()) if path.exists() and path.stat().st_size else None
 
 
-def _ms(x: float) -> str:
-    return f"{x:.2f} ms"
-
-
-def _spread(s: dict, fmt: str = "{:.2f}") -> str:
-    return f"{fmt.format(s['median'])} ({fmt.format(s['min'])}-{fmt.format(s['max'])}, {s['runs']} runs)"
-
-
-def _met(ok: bool) -> str:
-    return "met" if ok else "**not met**"
-
-
-def _provenance(d: dict) -> str:
-    m = d.get("machine", {})
-    return (
-        f"_Measured {d.get('date', '?')} on {m.get('platform', '?')}, {m.get('cpus', '?')} CPUs, Python "
-        f"{m.get('python', '?')}._\n"
-    )
+DECISION_ROWS = [
+    (
+        "shipped_compiled",
+        'shipped policy + GCBF monitor, both compiled (`[policy]` and `[monitor] backend = "compile"`): the '
+        "hot path as the car config deploys it",
+    ),
+    (
+        "shipped_compiled_replacing",
+        "the same, every decision replaced (a vehicle standing 15 m ahead: the grid pass too)",
+    ),
+    ("shipped_monitor_compile", "shipped policy (TorchScript) + GCBF monitor compiled"),
+    ("shipped_monitor", "shipped policy + GCBF monitor, traced (the embedded default)"),
+    ("shipped_no_monitor", "shipped policy, monitor off"),
+    ("mlp_torchscript_no_monitor", "2x256 MLP as TorchScript, monitor off"),
+    ("mlp_eager_no_monitor", "the same MLP in eager PyTorch, monitor off"),
+    ("baseline_monitor", "rule-based tracker + GCBF monitor"),
+    ("baseline_replacing", "the same, every decision replaced, traced monitor"),
+]
 
 
 def decision(d: dict) -> list[str]:
-    rows = [
-        (
-            "shipped_compiled",
-            'shipped policy + GCBF monitor, both compiled (`[policy]` and `[monitor] backend = "compile"`): the '
-            "hot path as the car config deploys it",
-        ),
-        (
-            "shipped_compiled_replacing",
-            "the same, every decision replaced (a vehicle standing 15 m ahead: the grid pass too)",
-        ),
-        ("shipped_monitor_compile", "shipped policy (TorchScript) + GCBF monitor compiled"),
-        ("shipped_monitor", "shipped policy + GCBF monitor, traced (the embedded default)"),
-        ("shipped_no_monitor", "shipped policy, monitor off"),
-        ("mlp_torchscript_no_monitor", "2x256 MLP as TorchScript, monitor off"),
-        ("mlp_eager_no_monitor", "the same MLP in eager PyTorch, monitor off"),
-        ("baseline_monitor", "rule-based tracker + GCBF monitor"),
-        ("baseline_replacing", "the same, every decision replaced, traced monitor"),
-    ]
     out = [
         "## Decision compute on the hot path",
         "",
@@ -86,14 +71,27 @@ def decision(d: dict) -> list[str]:
         "| variant | p50 | p99 | max | p50 over runs | monitor verdicts |",
         "|---|---|---|---|---|---|",
     ]
-    for key, label in rows:
+    for key, label in DECISION_ROWS:
         if key in d:
             v = d[key]
             out.append(
-                f"| {label} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | {_ms(v['max_ms'])} | "
-                f"{_spread(v['p50_runs'], '{:.3f}')} | "
+                f"| {label} | {ms(v['p50_ms'])} | {ms(v['p99_ms'])} | {ms(v['max_ms'])} | "
+                f"{spread(v['p50_runs'], '{:.3f}')} | "
                 f"{', '.join(f'{k} {n}' for k, n in v.get('verdicts', {}).items())} |"
             )
+    out += _decision_ratios(d)
+    out += [
+        "",
+        "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).",
+        "",
+        provenance(d),
+    ]
+    return out
+
+
+def _decision_ratios(d: dict) -> list[str]:
+    """The targets against the hot path, and the ratios between the variants."""
+    out: list[str] = []
     t = d["target"]
     hot_key = next(k for k in ("shipped_compiled", "shipped_monitor_compile", "shipped_monitor") if k in d)
     hot = d[hot_key]
@@ -105,8 +103,8 @@ def decision(d: dict) -> list[str]:
     out += [
         "",
         f"Target ({hot_label}) p50 <= {t['p50_ms']} ms: "
-        f"{_met(hot['p50_ms'] <= t['p50_ms'])} ({_ms(hot['p50_ms'])}); "
-        f"p99 <= {t['p99_ms']} ms: {_met(hot['p99_ms'] <= t['p99_ms'])} ({_ms(hot['p99_ms'])}). "
+        f"{met(hot['p50_ms'] <= t['p50_ms'])} ({ms(hot['p50_ms'])}); "
+        f"p99 <= {t['p99_ms']} ms: {met(hot['p99_ms'] <= t['p99_ms'])} ({ms(hot['p99_ms'])}). "
         f"The traced monitor is {d['monitor_share_of_p50']:.0%} of the traced path's p50; TorchScript / eager p50 "
         f"ratio for the "
         f"policy network: {d['torchscript_vs_eager_p50_ratio']:.2f}.",
@@ -125,24 +123,18 @@ def decision(d: dict) -> list[str]:
         rep = d["shipped_compiled_replacing"]
         out.append(
             f"A replaced decision (the policy's action fails, the grid is evaluated) takes "
-            f"{d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {_ms(rep['p50_ms'])}, p99 "
-            f"{_ms(rep['p99_ms'])} "
-            f"(p99 <= {t['p99_ms']} ms: {_met(rep['p99_ms'] <= t['p99_ms'])})."
+            f"{d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {ms(rep['p50_ms'])}, p99 "
+            f"{ms(rep['p99_ms'])} "
+            f"(p99 <= {t['p99_ms']} ms: {met(rep['p99_ms'] <= t['p99_ms'])})."
         )
     if "baseline_replacing_first_vs_p50_ratio" in d:
         first = d["baseline_replacing"]["first_ms"]
         out.append(
             f"The first three decisions after start-up, every one replaced (traced monitor): "
-            f"{', '.join(_ms(x) for x in first)}, the slowest {d['baseline_replacing_first_vs_p50_ratio']:.1f} x "
+            f"{', '.join(ms(x) for x in first)}, the slowest {d['baseline_replacing_first_vs_p50_ratio']:.1f} x "
             f"its p50 "
             "(the monitor's warm-up runs the JIT's profiling calls of both its graphs; see docs/decisions/monitor.md)."
         )
-    out += [
-        "",
-        "A max far above its p99 is a scheduling stall of the VM, not compute (see the soak's sleep baseline).",
-        "",
-        _provenance(d),
-    ]
     return out
 
 
@@ -169,8 +161,8 @@ def monitor(d: dict) -> list[str]:
             if key in d:
                 v = d[key]
                 out.append(
-                    f"| {case} | {backend} | {_ms(v['p50_ms'])} | {_ms(v['p99_ms'])} | "
-                    f"{_spread(v['p50_runs'], '{:.3f}')} | {', '.join(v['verdict'])} |"
+                    f"| {case} | {backend} | {ms(v['p50_ms'])} | {ms(v['p99_ms'])} | "
+                    f"{spread(v['p50_runs'], '{:.3f}')} | {', '.join(v['verdict'])} |"
                 )
     ratios = [f"{k.replace('_', ' ')}: {v:.2f}" for k, v in d.items() if "speedup" in k]
     out += ["", "Speed-ups (p50 ratios, same run): " + "; ".join(ratios) + "."]
@@ -184,140 +176,7 @@ def monitor(d: dict) -> list[str]:
             f"Compile backend start-up: {d['compile_start_up_s']:.1f} s, {how}; a build takes 30-50 s here, "
             "and the service extends systemd's start timeout while it builds."
         )
-    return out + ["", _provenance(d)]
-
-
-def _backend_text(backend: str) -> str:
-    return (
-        'compiled (`backend = "compile"`, as in the car config)'
-        if backend == "compile"
-        else "traced (the embedded default)"
-    )
-
-
-def soak(d: dict) -> list[str]:
-    p, s = d["period_ms"], d["machine_sleep_10ms_latency_ms"]
-    slot = d.get("send_offset_s")
-    slot_text = f"{slot * 1000:g} ms" if slot is not None else "the default 10 ms"
-    lines = [
-        f"## Soak: {d['minutes']:g} min, three processes on a real bus",
-        "",
-        f"vehicle-twin (random traffic), ecu-sim and vehicle-ctrl as separate processes, {d['transport']}; "
-        f"the CONTROL_CMD periods come from a `can.logger` process on the bus. Frames leave at the send slot, "
-        f"{slot_text} after each tick; the monitor runs {_backend_text(d.get('monitor_backend', 'trace'))}, "
-        f"the policy step {'compiled' if d.get('policy_backend') == 'compile' else 'as TorchScript'}. "
-        f"`.venv/bin/python -m bench.soak --minutes {d['minutes']:g}"
-        f"{' --monitor-backend compile' if d.get('monitor_backend') == 'compile' else ''}"
-        f"{' --policy-backend compile' if d.get('policy_backend') == 'compile' else ''}`",
-        "",
-        "| figure | value | target |",
-        "|---|---|---|",
-        f"| CONTROL_CMD frames | {d['command_frames']} | |",
-        f"| period p50 / mean | {_ms(p['p50'])} / {_ms(p['mean'])} | 20 ms |",
-        f"| p99 \\|period - 20 ms\\| | {_ms(p['p99_abs_dev'])} | <= 1 ms: {_met(p['p99_abs_dev'] <= 1.0)} |",
-        f"| max period | {_ms(p['max'])} | |",
-        f"| gaps over 2 periods | {d['gaps_over_2_periods']} ({d['gap_share']:.2%}) | none: "
-        f"{_met(d['gaps_over_2_periods'] == 0)} |",
-        *(
-            [
-                f"| of which while the machine stalled (the real-time probe, too, slept over 20 ms) | "
-                f"{d['gaps_during_machine_stalls']} | |"
-            ]
-            if "gaps_during_machine_stalls" in d
-            else []
-        ),
-        *(
-            [
-                f"| of which while or within 100 ms after the machine stalled | "
-                f"{d['gaps_during_or_just_after_machine_stalls']} | |"
-            ]
-            if "gaps_during_or_just_after_machine_stalls" in d
-            else []
-        ),
-        f"| decision deadline misses | {d['deadline_misses']} of {d['decisions']} decisions | counted |",
-        f"| send-slot misses (tick computed after its slot) | {d.get('send_slot_misses', 'n/a')} | counted |",
-        f"| tick lag p50 / p99 | {_ms(d['tick_lag_ms']['p50'])} / {_ms(d['tick_lag_ms']['p99'])} | |",
-        f"| decision compute p50 / p99 (in the loop, beside the twin and the ECU on 2 cores) | "
-        f"{_ms(d['decision_compute_ms']['p50'])} / {_ms(d['decision_compute_ms']['p99'])} | |",
-        f"| age of newest ego state at decision p50 / p99 (loop clock) | {_ms(d['ego_age_ms']['p50'])} / "
-        f"{_ms(d['ego_age_ms']['p99'])} | |",
-        (
-            f"| age of newest ego frame at decision, from its kernel receive stamp, p50 / p99 | "
-            f"{_ms(d['ego_frame_age_ms']['p50'])} / "
-            f"{_ms(d['ego_frame_age_ms']['p99'])} | |"
-            if d.get("ego_frame_age_ms")
-            else "| age of newest ego frame from its receive stamp | not measured | |"
-        ),
-        f"| age of newest twin message at decision p50 / p99 | {_ms(d['traffic_age_ms']['p50'])} / "
-        f"{_ms(d['traffic_age_ms']['p99'])} | |",
-        f"| controller RSS start / end / growth | {d['controller_rss_kib']['start']} / "
-        f"{d['controller_rss_kib']['end']} / "
-        f"{d['controller_rss_kib']['growth']} KiB | |",
-        f"| controller RSS growth over the second half | "
-        f"{d['controller_rss_kib'].get('growth_second_half', 'n/a')} KiB | flat |",
-        *(
-            [
-                f"| cyclictest ({d['cyclictest_ms']['priority']}, {d['cyclictest_ms']['interval_ms']} ms, in the "
-                f"same run) p50 / p99 / max "
-                f"| {_ms(d['cyclictest_ms']['p50'])} / {_ms(d['cyclictest_ms']['p99'])} / "
-                f"{_ms(d['cyclictest_ms']['max'])} | |",
-                f"| p99 \\|period - 20 ms\\| / cyclictest p99 | {d['period_p99_error_to_cyclictest_p99']:.2f} "
-                f"| <= 1.5: {_met(d['period_p99_error_to_cyclictest_p99'] <= 1.5)} |",
-            ]
-            if d.get("period_p99_error_to_cyclictest_p99") is not None
-            else []
-        ),
-        f"| baseline: 10 ms sleep ({s.get('priority', 'normal priority, first minute')}), p50 / p99 / max wake-up"
-        f"{', sleeps over 20 ms' if 'stalls_over_20ms' in s else ''} | {_ms(s['p50'])} / {_ms(s['p99'])} / "
-        f"{_ms(s['max'])}"
-        f"{' / ' + str(s['stalls_over_20ms']) if 'stalls_over_20ms' in s else ''} | |",
-    ]
-    base = d.get("baseline")
-    if base:
-        bp = base["period_ms"]
-        lines += [
-            "",
-            f"Baseline in the same session, frames sent as soon as each tick is computed (`--send-offset 0`, "
-            f"{base['minutes']:g} min): p99 |period - 20 ms| {_ms(bp['p99_abs_dev'])} (send slot: "
-            f"{_ms(p['p99_abs_dev'])}, "
-            f"x{bp['p99_abs_dev'] / max(p['p99_abs_dev'], 1e-9):.1f}), max {_ms(bp['max'])}, "
-            f"{base['gaps_over_2_periods']} gaps over 2 periods.",
-        ]
-    pinned = d.get("pinned")
-    if pinned:
-        pp, ps = pinned["period_ms"], pinned["machine_sleep_10ms_latency_ms"]
-        lines += [
-            "",
-            f"Where the gaps come from: the same soak with the controller and the probe pinned to CPU "
-            f"{pinned['loop_cpu']} "
-            f"and the twin, the ECU and the logger to the other (`--loop-cpu {pinned['loop_cpu']}`, "
-            f"{pinned['minutes']:g} min, "
-            f"{pinned['date']}): {pinned['gaps_over_2_periods']} gaps over 2 periods, "
-            f"{pinned['gaps_during_machine_stalls']} of them while the probe on the loop's own CPU slept over 20 ms "
-            f"(its longest sleep {_ms(ps['max'])}, {ps['stalls_over_20ms']} over 20 ms); p99 |period - 20 ms| "
-            f"{_ms(pp['p99_abs_dev'])}, max {_ms(pp['max'])}, {pinned['send_slot_misses']} send-slot misses, "
-            f"decision compute p99 "
-            f"{_ms(pinned['decision_compute_ms']['p99'])}. Unpinned, the probe sees only the CPU it happens to run on, "
-            "so a gap it does not explain may be the other CPU's stall. Pinned, the whole controller (the loop, the "
-            "recorder and the ZeroMQ threads) shares one of this VM's two vCPUs, which costs it jitter; on the car "
-            "PC the loop gets an isolated core of its own (`[loop] cpu_affinity`, systemd/vehicle-ctrl.toml).",
-        ]
-    lines += [
-        "",
-        "The frame schedule is absolute (no drift), so the mean period is 20 ms whatever the stalls. python-can's "
-        "udp_multicast stamps each frame with the kernel's receive time (SO_TIMESTAMPNS), so the periods are the "
-        "sender's, not the logger's scheduling. Without the send slot, every fifth tick (the one with the decision) "
-        "left late by its compute time and the next one early; with it, what is left is the VM stalling the "
-        "SCHED_FIFO loop (see the sleep baseline: this VM has no real-time kernel). The ego-state age on the loop "
-        "clock "
-        "counts from the tick that drained the frame (the parser takes the loop's time, for deterministic replay), "
-        "so it "
-        "cannot see the wait in the socket; the ego frame's age from its kernel receive stamp (python-can's timestamp, "
-        "wall clock) does. The twin-message age is measured from its receipt.",
-        "",
-        _provenance(d),
-    ]
-    return lines
+    return out + ["", provenance(d)]
 
 
 def twin_lockstep(d: dict) -> list[str]:
@@ -328,11 +187,11 @@ def twin_lockstep(d: dict) -> list[str]:
         f"The twin service in lock-step with {d['vehicles']} vehicles; the client sends the ego pose and waits for the "
         "traffic message (real sockets on loopback). `.venv/bin/python -m bench.twin_lockstep --flow 220`",
         "",
-        f"- steps/s: {_spread(d['steps_per_s_runs'], '{:.0f}')}; target {d['target_steps_per_s']}: "
-        f"{_met(d['steps_per_s'] >= d['target_steps_per_s'])}",
-        f"- round trip over {rt['n']} steps: p50 {_ms(rt['p50_ms'])}, p99 {_ms(rt['p99_ms'])}, max {_ms(rt['max_ms'])}",
+        f"- steps/s: {spread(d['steps_per_s_runs'], '{:.0f}')}; target {d['target_steps_per_s']}: "
+        f"{met(d['steps_per_s'] >= d['target_steps_per_s'])}",
+        f"- round trip over {rt['n']} steps: p50 {ms(rt['p50_ms'])}, p99 {ms(rt['p99_ms'])}, max {ms(rt['max_ms'])}",
         "",
-        _provenance(d),
+        provenance(d),
     ]
 
 
@@ -347,21 +206,21 @@ def env_steps(d: dict) -> list[str]:
         "| workers | Gymnasium AsyncVectorEnv, random actions | rollout workers (the training sampler), policy in "
         "each worker |",
         "|---|---|---|",
-        f"| 1 | {_spread(d['runs_1'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_1'], '{:.0f}')} steps/s |",
-        f"| 2 | {_spread(d['runs_2'], '{:.0f}')} steps/s | {_spread(d['runs_rollout_2'], '{:.0f}')} steps/s |",
+        f"| 1 | {spread(d['runs_1'], '{:.0f}')} steps/s | {spread(d['runs_rollout_1'], '{:.0f}')} steps/s |",
+        f"| 2 | {spread(d['runs_2'], '{:.0f}')} steps/s | {spread(d['runs_rollout_2'], '{:.0f}')} steps/s |",
         "",
         f"2 vs 1 AsyncVectorEnv workers: x{d['speedup_2_vs_1']:.2f}; rollout workers vs AsyncVectorEnv with 2 workers: "
         f"x{d['rollout_vs_vector_2_workers']:.2f}. Target {d['target_2_workers']} steps/s with 2 workers: "
-        f"{_met(best >= d['target_2_workers'])} ({best:.0f}).",
+        f"{met(best >= d['target_2_workers'])} ({best:.0f}).",
         f"SUMO alone in one process (its step and reading every vehicle, no env work), the ceiling of one worker: "
-        f"{_spread(d['runs_sumo_alone'], '{:.0f}')} steps/s; one AsyncVectorEnv worker reaches "
+        f"{spread(d['runs_sumo_alone'], '{:.0f}')} steps/s; one AsyncVectorEnv worker reaches "
         f"{d['env_1_worker_share_of_sumo_alone']:.0%} of it.",
     ]
     if "rollout_traced_kernels_2" in d:
         lines.append(
             f"The env's per-step graphs compiled (AOTInductor, the default) against traced, rollout workers, 2 "
             f"workers, "
-            f"same run: {d['rollout_steps_per_s']['2']:.0f} vs {_spread(d['rollout_traced_kernels_2'], '{:.0f}')} "
+            f"same run: {d['rollout_steps_per_s']['2']:.0f} vs {spread(d['rollout_traced_kernels_2'], '{:.0f}')} "
             f"steps/s, "
             f"x{d['rollout_compiled_vs_traced_kernels_2_workers']:.2f}."
         )
@@ -369,13 +228,13 @@ def env_steps(d: dict) -> list[str]:
         lines.append(
             f"The held-red queues cut behind their heads (`queue_keep_m` 50 m, the default) against kept whole "
             f"(`queue_keep_m = 0`), same run: SUMO alone {d['sumo_alone_steps_per_s']:.0f} vs "
-            f"{_spread(d['runs_sumo_alone_queues_whole'], '{:.0f}')} steps/s, "
+            f"{spread(d['runs_sumo_alone_queues_whole'], '{:.0f}')} steps/s, "
             f"x{d['sumo_alone_trimmed_vs_whole_queues']:.2f}; "
             f"rollout workers, 2 workers, {d['rollout_steps_per_s']['2']:.0f} vs "
-            f"{_spread(d['rollout_queues_whole_2'], '{:.0f}')} steps/s, "
+            f"{spread(d['rollout_queues_whole_2'], '{:.0f}')} steps/s, "
             f"x{d['rollout_trimmed_vs_whole_queues_2_workers']:.2f}."
         )
-    return lines + ["", _provenance(d)]
+    return lines + ["", provenance(d)]
 
 
 def training(d: dict) -> list[str]:
@@ -389,8 +248,8 @@ def training(d: dict) -> list[str]:
         "|---|---|---|",
     ]
     for algo, v in d["algorithms"].items():
-        out.append(f"| {algo} | {v['sampling_steps_per_s']:.0f} | {_spread(v['update_s'])} |")
-    return out + ["", _provenance(d)]
+        out.append(f"| {algo} | {v['sampling_steps_per_s']:.0f} | {spread(v['update_s'])} |")
+    return out + ["", provenance(d)]
 
 
 def case_runs(d: dict) -> list[str]:
@@ -404,37 +263,8 @@ def case_runs(d: dict) -> list[str]:
         "|---|---|---|---|",
     ]
     for name, c in d["cases"].items():
-        out.append(f"| {name} | {c['outcome']} | {c['simulated_s']:.1f} | {_spread(c['sim_s_per_wall_s'], '{:.1f}')} |")
-    return out + ["", f"Median over the cases: {d['median_sim_s_per_wall_s']:.1f} x real time.", "", _provenance(d)]
-
-
-def soak_cyclictest(d: dict) -> list[str]:
-    c, p = d["cyclictest_ms"], d["period_ms"]
-    ratio = d["period_p99_error_to_cyclictest_p99"]
-    return [
-        f"## Soak against cyclictest: {d['minutes']:g} min",
-        "",
-        "The short soak with `cyclictest` (rt-tests) running beside it at the loop's priority and period, so the "
-        "command period's jitter is read against what this machine gives any real-time thread in the same minutes. "
-        f"Monitor {_backend_text(d.get('monitor_backend', 'trace'))}, policy step as TorchScript. "
-        f"`.venv/bin/python -m bench.soak --minutes {d['minutes']:g}`",
-        "",
-        "| figure | value | target |",
-        "|---|---|---|",
-        f"| p99 \\|period - 20 ms\\| (bus) | {_ms(p['p99_abs_dev'])} | |",
-        f"| cyclictest p50 / p99 / max ({c['priority']}, {c['interval_ms']} ms) | {_ms(c['p50'])} / "
-        f"{_ms(c['p99'])} / {_ms(c['max'])} | |",
-        f"| ratio | {ratio:.2f} | <= 1.5: {_met(ratio <= 1.5)} |",
-        "",
-        "The loop's p99 error stays near 0.11 ms from run to run, while cyclictest's p99 moves between 0.035 and "
-        "0.30 ms "
-        "with the machine's load, so the ratio swings (0.35 to 3.1 in 1-2 minute soaks). What is left of the error is "
-        "on the send path (python-can's udp_multicast through the test's network namespace), which cyclictest does not "
-        "see. Without packing the frames ahead of their slot and the 0.3 ms spin at the end of each wait "
-        "(`runtime/realtime.sleep_until`), the same soak measured 0.365 ms.",
-        "",
-        _provenance(d),
-    ]
+        out.append(f"| {name} | {c['outcome']} | {c['simulated_s']:.1f} | {spread(c['sim_s_per_wall_s'], '{:.1f}')} |")
+    return out + ["", f"Median over the cases: {d['median_sim_s_per_wall_s']:.1f} x real time.", "", provenance(d)]
 
 
 SECTIONS = [

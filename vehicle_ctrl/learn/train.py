@@ -97,6 +97,31 @@ def save_snapshot(path: Path, learner, cfg: TrainConfig, iteration: int, steps: 
     )
 
 
+def save_checkpoint(path: Path, learner, cfg: TrainConfig, iteration: int, steps: int, metrics: dict) -> None:
+    """Everything `--resume` needs: the learner, the counters, the random states."""
+    torch.save(
+        {
+            "learner": learner.state_dict(),
+            "iteration": iteration,
+            "steps": steps,
+            "config": dataclasses.asdict(cfg),
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": np.random.get_state(),
+            "metrics": metrics,
+            "wall_s": metrics["wall_s"],
+        },
+        path,
+    )
+
+
+def log_scalars(writer: SummaryWriter, record: dict) -> None:
+    """One update's numbers to TensorBoard: episode figures under charts/, the step's under update/."""
+    for k, v in record.items():
+        if isinstance(v, (int, float)) and k != "iteration":
+            group = "charts" if k.startswith(("ep_", "collision", "success", "left", "step_cost")) else "update"
+            writer.add_scalar(f"{group}/{k}", v, record["env_steps"])
+
+
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
@@ -149,10 +174,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
             }
             metrics.write(json.dumps(last) + "\n")
             metrics.flush()
-            for k, v in last.items():
-                if isinstance(v, (int, float)) and k not in ("iteration",):
-                    group = "charts" if k.startswith(("ep_", "collision", "success", "left", "step_cost")) else "update"
-                    writer.add_scalar(f"{group}/{k}", v, steps_done)
+            log_scalars(writer, last)
             bar.update(cfg.steps_per_iter)
             bar.set_postfix(
                 ret=f"{summary.get('ep_return', float('nan')):.2f}",
@@ -160,19 +182,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
                 case=int(upd["case"]),
             )
             if iteration % cfg.checkpoint_every == 0 or steps_done >= cfg.steps:
-                torch.save(
-                    {
-                        "learner": learner.state_dict(),
-                        "iteration": iteration,
-                        "steps": steps_done,
-                        "config": dataclasses.asdict(cfg),
-                        "torch_rng": torch.get_rng_state(),
-                        "numpy_rng": np.random.get_state(),
-                        "metrics": last,
-                        "wall_s": last["wall_s"],
-                    },
-                    ckpt,
-                )
+                save_checkpoint(ckpt, learner, cfg, iteration, steps_done, last)
             if cfg.snapshot_every and steps_done % cfg.snapshot_every == 0:
                 save_snapshot(out / "snapshots" / f"ckpt_{steps_done}.pt", learner, cfg, iteration, steps_done, last)
         bar.close()

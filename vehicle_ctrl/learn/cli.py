@@ -1,0 +1,229 @@
+"""The learning subcommands of `vehicle-ctrl`: train, evaluate, select, export, compare.
+
+Their heavy imports (torch, libsumo) happen inside each command, so building the parser stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    _add_train(sub)
+    _add_learning_tools(sub)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from ..policy.format import PolicyError
+    from .train import train
+    from .train_args import TrainArgs
+
+    try:
+        cfg = TrainArgs.from_namespace(args).config()
+    except ValueError as exc:
+        print(f"vehicle-ctrl train: {exc}", file=sys.stderr)
+        return 2
+    try:
+        last = train(cfg, Path(args.out), resume=args.resume)
+    except PolicyError as exc:
+        print(f"vehicle-ctrl train: --init-policy: {exc}", file=sys.stderr)
+        return 2
+    print(
+        json.dumps(
+            {
+                k: last.get(k)
+                for k in (
+                    "env_steps",
+                    "ep_return",
+                    "ep_violation",
+                    "ep_cost",
+                    "collision_rate",
+                    "success_rate",
+                    "wall_s",
+                )
+            }
+        )
+    )
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .env import EnvConfig
+    from .evaluate import evaluate, evaluate_suite
+
+    if args.suite:
+        if args.conflicts or args.slow_leaders or args.shield:
+            print(
+                "vehicle-ctrl evaluate: a --suite fixes its own episodes; use --monitor, not --conflicts, "
+                "--slow-leaders "
+                "or --shield",
+                file=sys.stderr,
+            )
+            return 2
+        result = evaluate_suite(args.policy, args.suite, monitor=args.monitor)
+    else:
+        if args.monitor:
+            print("vehicle-ctrl evaluate: --monitor goes with --suite (random episodes take --shield)", file=sys.stderr)
+            return 2
+        try:
+            config = EnvConfig(conflicts=args.conflicts, slow_leaders=args.slow_leaders, shield=args.shield)
+        except ValueError as exc:
+            print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
+            return 2
+        result = evaluate(args.policy, args.episodes, args.seed, config)
+    text = json.dumps(result, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def _cmd_select(args: argparse.Namespace) -> int:
+    from .select import select_snapshot
+
+    try:
+        result = select_snapshot(Path(args.run), jobs=args.jobs, every=args.every)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"vehicle-ctrl select: {exc}", file=sys.stderr)
+        return 2
+    print(
+        json.dumps(
+            {k: result[k] for k in ("chosen", "rule", "suite", "suite_version")}
+            | {"chosen_figures": result["table"][0]},
+            indent=2,
+        )
+    )
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate
+    from .export import export, suite_summaries
+
+    ckpt = Path(args.checkpoint)
+    ckpt = ckpt / "checkpoint.pt" if ckpt.is_dir() else ckpt
+    evaluation = evaluate(ckpt, args.evaluate) if args.evaluate else None
+    suites = (
+        suite_summaries([json.loads(Path(f).read_text()) for f in args.suite_results]) if args.suite_results else None
+    )
+    print(export(ckpt, args.out, evaluation, suites))
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from .compare import write_report
+    from .study import run_study
+
+    study, report = Path(args.runs), Path(args.report)
+    try:
+        if not args.report_only:
+            run_study(
+                args.algos,
+                args.seeds,
+                args.steps,
+                study,
+                Path(args.out),
+                ray_address=args.ray or None,
+                use_ray=args.ray is not None,
+                test_episodes=args.test_episodes,
+            )
+        write_report(study, report)
+    except (ValueError, RuntimeError) as exc:
+        print(f"vehicle-ctrl compare: {exc}", file=sys.stderr)
+        return 2
+    print(f"report: {report}")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    """Training: the options are learn/train_args.py's TrainArgs fields."""
+    from .train_args import add_arguments
+
+    tr = sub.add_parser("train", help="train a policy (GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO)")
+    add_arguments(tr)
+    tr.set_defaults(func=_cmd_train)
+
+
+def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
+    """Evaluating, selecting, exporting and comparing policies."""
+    ev = sub.add_parser("evaluate", help="evaluate an exported policy or a checkpoint on the environment (JSON)")
+    ev.add_argument("policy", metavar="POLICY_OR_CHECKPOINT")
+    ev.add_argument("--episodes", type=int, default=18)
+    ev.add_argument("--seed", type=int, default=1000)
+    ev.add_argument(
+        "--conflicts",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="evaluate with that share of episodes holding a vehicle that cuts across (see train --conflicts)",
+    )
+    ev.add_argument(
+        "--slow-leaders",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="evaluate with that share of episodes holding a slow vehicle ahead (see train --slow-leaders)",
+    )
+    ev.add_argument(
+        "--shield",
+        action="store_true",
+        help="drive behind the runtime GCBF monitor and limiter chain (see train --shield)",
+    )
+    ev.add_argument(
+        "--suite",
+        choices=("validation", "test"),
+        help="drive the fixed suite instead (random traffic, conflicts, slow leaders, stopped queues): "
+        "validation to choose, test to measure",
+    )
+    ev.add_argument("--monitor", action="store_true", help="with --suite: behind the runtime monitor and limiter chain")
+    ev.add_argument("--out", metavar="FILE", help="also write the JSON there")
+    ev.set_defaults(func=_cmd_evaluate)
+    se = sub.add_parser("select", help="choose a run's snapshot on the validation suite (writes RUN/selection.json)")
+    se.add_argument("run", help="a run folder with snapshots/ (train --snapshot-every)")
+    se.add_argument("--jobs", type=int, default=2, help="evaluation processes (default 2)")
+    se.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        metavar="K",
+        help="evaluate every K-th snapshot, and always the last (default 1)",
+    )
+    se.set_defaults(func=_cmd_select)
+    ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
+    ex.add_argument("checkpoint")
+    ex.add_argument("--out", required=True, help="models/NAME (writes NAME.pt and NAME.json)")
+    ex.add_argument("--evaluate", type=int, default=0, metavar="EPISODES", help="also evaluate and store the metrics")
+    ex.add_argument(
+        "--suite-results",
+        nargs="+",
+        metavar="FILE",
+        help="JSON files from evaluate --suite ... --out FILE, stored in the metadata (their failure lists left out)",
+    )
+    ex.set_defaults(func=_cmd_export)
+    cmp_ = sub.add_parser(
+        "compare", help="the paper's comparison: algorithms x seeds, each run's results in a study folder, one report"
+    )
+    cmp_.add_argument("--algos", nargs="+", default=["ada-gcbf", "gcbf", "mbpo", "cpo"], metavar="ALGO")
+    cmp_.add_argument("--steps", type=int, default=2_000_000, help="interactions per run (default: the paper's)")
+    cmp_.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    cmp_.add_argument("--runs", default="docs/study", help="the study folder: each run's small results (committed)")
+    cmp_.add_argument("--out", default="runs/study", help="the run folders, with checkpoints (not committed)")
+    cmp_.add_argument("--report", default="docs/results.md")
+    cmp_.add_argument("--report-only", action="store_true", help="write the report from the study folder alone")
+    cmp_.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        metavar="ADDRESS",
+        help="run each (algorithm, seed) as a Ray task; no address: a local Ray instance",
+    )
+    cmp_.add_argument(
+        "--test-episodes",
+        type=int,
+        metavar="N",
+        help="evaluate on the first N test-suite episodes only (smoke runs; default: all)",
+    )
+    cmp_.set_defaults(func=_cmd_compare)
