@@ -196,15 +196,19 @@ class GcbfMonitor:
         self.soft_columns = 2 if config.check_road else 0  # the centre line: the last two constraint columns
         if config.backend == "compile":
             _, self.backend = compiled.compiled_or(
-                "monitor backend", lambda: self._build("compile"), "trace", lambda: self._build("trace"), log
+                "monitor backend", lambda: self._ready("compile"), "trace", lambda: self._ready("trace"), log
             )
         else:
-            self._build(config.backend)
+            self._ready(config.backend)
 
-    def _build(self, backend: str) -> None:
-        """Two fixed-shape graphs for the backend, warmed up: the policy's action alone; the whole grid and the
-        choice."""
+    def _ready(self, backend: str) -> None:
+        """The graphs for `backend`, built and warmed up."""
         self.backend = backend
+        self._build()
+        self.warm_up()
+
+    def _build(self) -> None:
+        """Two fixed-shape graphs for the chosen backend: the policy's action alone; the whole grid and the choice."""
         n = self.config.n_vehicles
         ego, veh, rts = example_ego(), example_vehicles(n), torch.zeros(n, 2, dtype=torch.float64)
         self._evaluate_one = self._graph(
@@ -213,7 +217,6 @@ class GcbfMonitor:
         self._evaluate = self._graph(
             "monitor", GridEvaluation(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts)
         )
-        self.warm_up()
 
     def _graph(
         self, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]
