@@ -11,7 +11,7 @@ from vehicle_ctrl.core import backup, constraints, dynamics, predictor
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
 from vehicle_ctrl.learn.export import deviations_from_paper
-from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner, exploration_log_std
+from vehicle_ctrl.learn.gcbf_mbpo import FLOOR_CANDIDATES, ModelBasedConfig, ModelBasedLearner, exploration_log_std
 from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.train import TrainConfig
 from vehicle_ctrl.learn.update import TrustRegionConfig, step_targets
@@ -293,3 +293,16 @@ def test_the_metadata_names_the_braking_barrier_and_the_floor_as_departures_and_
     assert not any(
         "braking-stop" in d or "floor" in d for d in deviations_from_paper(dataclasses.asdict(TrainConfig()))
     )
+
+
+def test_the_floor_from_held_states_alone_equals_the_floor_from_full_rollouts(scene_batch):
+    cfg = ModelBasedConfig(feasibility_floor=True, backup_check=True, centre_line=True, vehicle_barrier="braking")
+    learner = ModelBasedLearner(cfg, TrustRegionConfig(), seed=0)
+    ms = scene_batch.flat("model_states").double()
+    full = []
+    for action in FLOOR_CANDIDATES:
+        hold = lambda obs, a=action: a.to(obs.dtype).expand(obs.shape[0], 2)
+        full.append(learner._worst(model.rollout(hold, ms, learner.horizon)))
+    floor = learner.feasibility_floor(ms)
+    assert floor.shape == (ms.shape[0], 4) and bool((floor > 0).any())
+    assert torch.equal(floor, torch.stack(full).amin(dim=0))

@@ -206,11 +206,9 @@ class ModelBasedLearner:
     @torch.no_grad()
     def feasibility_floor(self, ms: torch.Tensor) -> torch.Tensor:
         """The least [max_{i in k} J_i]^+ any constant candidate action reaches, per state and group: [B, K]."""
-        floors = []
-        for action in FLOOR_CANDIDATES:
-            hold = lambda obs, a=action: a.to(obs.dtype).expand(obs.shape[0], 2)
-            floors.append(self._worst(model.rollout(hold, ms, self.horizon)))
-        return torch.stack(floors).amin(dim=0)
+        n, b = len(FLOOR_CANDIDATES), ms.shape[0]
+        held = model.held_rollout(FLOOR_CANDIDATES.repeat_interleave(b, dim=0), ms.repeat(n, 1), self.horizon)
+        return self._worst(held).reshape(n, b, -1).amin(dim=0)  # candidate-major rows: [n, B, K] -> [B, K]
 
     def _constraints(self, r: model.Rollout, floor: torch.Tensor | None = None) -> torch.Tensor:
         """c_k = mean over states of [max_{i in k} J_i]^+ (less the floor, with one) - d: [K]."""

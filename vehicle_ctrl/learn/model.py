@@ -71,6 +71,21 @@ def rollout(policy_mean, model_states: torch.Tensor, horizon: int) -> Rollout:
     return Rollout(torch.stack(rewards, 1), torch.stack(egos, 1), torch.stack(vehs, 1), obs, path, routes)
 
 
+def held_rollout(actions: torch.Tensor, model_states: torch.Tensor, horizon: int) -> Rollout:
+    """Each state's own normalised action [B, 2] held for `horizon` steps: the states alone (no observation, no
+    reward), all the constraints need. Several times cheaper than `rollout`, which tracks the path every step."""
+    ego, path, veh, routes = split_model_state(model_states)
+    egos, vehs = [ego], [veh]
+    for _ in range(horizon):
+        u = STEER_ENVELOPE.apply(SIM_ACTION_SCALING.to_physical(actions.to(ego.dtype)), ego[:, 0])
+        ego = dynamics.step(ego, u)
+        veh = predictor.predict_step(veh, routes)
+        egos.append(ego)
+        vehs.append(veh)
+    empty = torch.zeros(ego.shape[0], 0, dtype=ego.dtype)
+    return Rollout(empty, torch.stack(egos, 1), torch.stack(vehs, 1), empty, path, routes)
+
+
 def constraint_values(r: Rollout, d_safe: float = constraints.D_SAFE_TRAIN) -> torch.Tensor:
     """h_i(s_k) for every step of the rollout: [B, H + 1, 34] (32 vehicle pairs + 2 road)."""
     return constraints.all_constraints(r.egos, r.vehicles, d_safe)
