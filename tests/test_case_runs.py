@@ -119,7 +119,7 @@ def test_a_monitor_stop_released_only_at_standstill_keeps_the_tracker_out_of_the
 def test_any_case_file_runs(tmp_path):
     f = tmp_path / "mine.toml"
     f.write_text(
-        (REPO / "twin" / "cases" / "straight_1.toml")
+        (REPO / "vehicle_ctrl" / "world" / "cases" / "straight_1.toml")
         .read_text()
         .replace('name = "straight_1"', 'name = "mine"')
         .replace("duration = 45.0", "duration = 3.0")
