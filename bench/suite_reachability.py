@@ -82,9 +82,6 @@ def main() -> None:
     env = IntersectionEnv(dataclasses.replace(SUITE_ENV, kernels="trace"))
     episodes, queues = [], []
     try:
-        if args.queues:
-            left = [e for e in suite_episodes(args.suite) if e.route[0] == "left" and e.scenario != "slow_leader"]
-            queues = [queue_reach(env, ep) for ep in left]
         for ep in suite_episodes(args.suite):
             if ep.scenario != "slow_leader":
                 continue
@@ -108,6 +105,9 @@ def main() -> None:
                     "reachable": bool(best >= env.reached_s),
                 }
             )
+        if args.queues:  # after the slow leaders: an env's episodes depend on what it ran before (suites run in order)
+            left = [e for e in suite_episodes(args.suite) if e.route[0] == "left" and e.scenario != "slow_leader"]
+            queues = [queue_reach(env, ep) for ep in left]
     finally:
         env.close()
     with_leader = [e for e in episodes if e["leader"]]
