@@ -1,11 +1,6 @@
 """Training: the Gymnasium environment, trust-region machinery, GCBF-MBPO and its baselines.
 
-Importing this package registers `vehicle_ctrl/Intersection-v0`. Nothing here
-is imported by the runtime on the car.
+Importing `vehicle_ctrl.learn.env` registers `vehicle_ctrl/Intersection-v0` (not this package: the
+command line's parser imports it, and every command, the car's service included, would pay for
+gymnasium). Nothing here is imported by the runtime on the car.
 """
-
-import gymnasium as gym
-
-ENV_ID = "vehicle_ctrl/Intersection-v0"
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="vehicle_ctrl.learn.env:IntersectionEnv")

@@ -465,3 +465,8 @@ def make_vector_env(n: int, config: EnvConfig = EnvConfig()) -> gym.vector.Vecto
         context="spawn",
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
+
+
+ENV_ID = "vehicle_ctrl/Intersection-v0"
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="vehicle_ctrl.learn.env:IntersectionEnv")
