@@ -717,12 +717,7 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(str(f))
     car = load_config(str(REPO / "systemd" / "vehicle-ctrl.toml"))
     assert car.can.channel == "can0" and car.policy.backend == car.monitor.backend == "compile"
-    res = subprocess.run(
-        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(f)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    res = _run_service(f)
     assert res.returncode == 2 and "command_rate_hz" in res.stdout
 
 
@@ -803,6 +798,17 @@ def test_a_module_with_another_output_is_refused(tmp_path, width, value, message
         load_policy(tmp_path / "p")
 
 
+def _run_service(config) -> subprocess.CompletedProcess:
+    """`vehicle-ctrl run --config CONFIG` to its end (a start-up that must stop), output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
+
+
 def _service_config(tmp_path, policy="models/tracker_baseline"):
     cfg = tmp_path / "ctrl.toml"
     cfg.write_text(
@@ -849,13 +855,7 @@ def test_sigterm_sends_inactive_frames_flushes_and_exits_zero(tmp_path):
 
 
 def test_unusable_policy_is_a_fault_exit(tmp_path):
-    res = subprocess.run(
-        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(_service_config(tmp_path, "models/missing"))],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=REPO,
-    )
+    res = _run_service(_service_config(tmp_path, "models/missing"))
     assert res.returncode == 1
     assert "policy unusable" in res.stderr and "missing.pt" in res.stderr
 
@@ -864,13 +864,7 @@ def test_a_recording_folder_that_cannot_be_made_is_a_message_not_a_traceback(tmp
     (tmp_path / "a_file").write_text("")
     cfg = _service_config(tmp_path)
     cfg.write_text(cfg.read_text().replace(str(tmp_path / "rec"), str(tmp_path / "a_file" / "rec")))
-    res = subprocess.run(
-        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=REPO,
-    )
+    res = _run_service(cfg)
     assert res.returncode == 1
     assert "cannot start" in res.stdout and "a_file" in res.stdout and "Traceback" not in res.stderr
 
@@ -880,13 +874,7 @@ def test_a_malformed_endpoint_stops_start_up_naming_the_key(tmp_path):
     cfg.write_text(
         cfg.read_text().replace('traffic_endpoint = "tcp://127.0.0.1:1"', 'traffic_endpoint = "tcp//127.0.0.1:99999"')
     )
-    res = subprocess.run(
-        [sys.executable, "-m", "vehicle_ctrl.cli", "run", "--config", str(cfg)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=REPO,
-    )
+    res = _run_service(cfg)
     assert (
         res.returncode == 2 and "twin: traffic_endpoint: 'tcp//127.0.0.1:99999' is not a ZeroMQ endpoint" in res.stdout
     )

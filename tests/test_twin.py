@@ -357,78 +357,21 @@ def test_service_bad_config_and_case_exit_with_message(tmp_path):
     assert res.returncode == 2 and "no case file" in res.stderr
 
 
-@pytest.mark.parametrize(
-    "payload",
-    [
-        msgpack.packb({"schema": "twin.traffic", "version": 1, "seq": 1}),
-        msgpack.packb([1, 2, 3]),
-        b"\xc1",
-        msgpack.packb(
-            {
-                "schema": "twin.traffic",
-                "version": 1,
-                "seq": 1,
-                "sim_time": 0.0,
-                "stamp": 0.0,
-                "valid": True,
-                "reason": "",
-                "light": {},
-                "vehicles": {
-                    "id": ["a"],
-                    "x": [float("nan")],
-                    "y": [0.0],
-                    "v": [0.0],
-                    "phi": [0.0],
-                    "length": [4.8],
-                    "width": [2.0],
-                    "approach": [0],
-                    "movement": [0],
-                },
-            }
-        ),
-        msgpack.packb(
-            {
-                "schema": "twin.traffic",
-                "version": 1,
-                "seq": 1,
-                "sim_time": 0.0,
-                "stamp": 0.0,
-                "valid": True,
-                "reason": "",
-                "light": {},
-                "vehicles": {
-                    "id": ["a", "b"],
-                    "x": [0.0],
-                    "y": [0.0],
-                    "v": [0.0],
-                    "phi": [0.0],
-                    "length": [4.8],
-                    "width": [2.0],
-                    "approach": [0],
-                    "movement": [0],
-                },
-            }
-        ),
-    ],
-)
-def test_traffic_decoder_rejects_malformed(payload):
-    with pytest.raises(schema.SchemaError):
-        schema.decode_traffic(payload)
+VEHICLE_COLUMNS = {
+    "id": ["a"],
+    "x": [0.0],
+    "y": [0.0],
+    "v": [5.0],
+    "phi": [0.0],
+    "length": [4.8],
+    "width": [2.0],
+    "approach": [0],
+    "movement": [0],
+}
 
 
 def _traffic(version=1, **vehicle):
-    cols = {
-        "id": ["a"],
-        "x": [0.0],
-        "y": [0.0],
-        "v": [5.0],
-        "phi": [0.0],
-        "length": [4.8],
-        "width": [2.0],
-        "approach": [0],
-        "movement": [0],
-    }
-    cols.update(vehicle)
+    """A traffic message with one plausible vehicle, its columns replaced by `vehicle`."""
     return msgpack.packb(
         {
             "schema": "twin.traffic",
@@ -439,9 +382,24 @@ def _traffic(version=1, **vehicle):
             "valid": True,
             "reason": "",
             "light": {},
-            "vehicles": cols,
+            "vehicles": VEHICLE_COLUMNS | vehicle,
         }
     )
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        msgpack.packb({"schema": "twin.traffic", "version": 1, "seq": 1}),
+        msgpack.packb([1, 2, 3]),
+        b"\xc1",
+        _traffic(x=[float("nan")]),
+        _traffic(id=["a", "b"]),  # two ids, one of everything else
+    ],
+)
+def test_traffic_decoder_rejects_malformed(payload):
+    with pytest.raises(schema.SchemaError):
+        schema.decode_traffic(payload)
 
 
 @pytest.mark.parametrize(
@@ -452,26 +410,7 @@ def _traffic(version=1, **vehicle):
         (1, {"v": [1e300]}, "v outside"),
         (1, {"length": [0.0]}, "length outside"),
         (1, {"width": [-1.0]}, "width outside"),
-        (
-            1,
-            {
-                "id": ["a", "a"],
-                **{
-                    c: [v[0]] * 2
-                    for c, v in {
-                        "x": [0.0],
-                        "y": [0.0],
-                        "v": [5.0],
-                        "phi": [0.0],
-                        "length": [4.8],
-                        "width": [2.0],
-                        "approach": [0],
-                        "movement": [0],
-                    }.items()
-                },
-            },
-            "duplicates",
-        ),
+        (1, {c: v * 2 for c, v in VEHICLE_COLUMNS.items()}, "duplicates"),  # the same vehicle twice
         (True, {}, "unsupported version"),
     ],
 )
