@@ -18,7 +18,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from ..policy.format import PolicyError
-    from .train import train
+    from .train import SUMMARY_KEYS, train
     from .train_args import TrainArgs
 
     try:
@@ -31,22 +31,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except PolicyError as exc:
         print(f"vehicle-ctrl train: --init-policy: {exc}", file=sys.stderr)
         return 2
-    print(
-        json.dumps(
-            {
-                k: last.get(k)
-                for k in (
-                    "env_steps",
-                    "ep_return",
-                    "ep_violation",
-                    "ep_cost",
-                    "collision_rate",
-                    "success_rate",
-                    "wall_s",
-                )
-            }
-        )
-    )
+    print(json.dumps({k: last.get(k) for k in SUMMARY_KEYS}))
     return 0
 
 

@@ -17,19 +17,10 @@ from pathlib import Path
 
 from .evaluate import evaluate_suite
 from .export import deviations_from_paper
-from .train import ALGORITHMS, TrainConfig, train
+from .train import ALGORITHMS, SUMMARY_KEYS, TrainConfig, train
 
 # What metrics.jsonl keeps of each update: what the report reads, and the outcome rates behind it.
-METRIC_KEYS = (
-    "iteration",
-    "env_steps",
-    "ep_return",
-    "ep_violation",
-    "ep_cost",
-    "collision_rate",
-    "success_rate",
-    "wall_s",
-)
+METRIC_KEYS = ("iteration", *SUMMARY_KEYS)
 FILES = ("config.json", "metrics.jsonl", "test.json")
 
 

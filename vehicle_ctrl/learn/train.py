@@ -38,6 +38,8 @@ from .sampler import Sampler
 from .update import TrustRegionConfig
 
 ALGORITHMS = ("gcbf", "ada-gcbf", "mbpo", "cpo")
+# What a run's last update record is summed up by (the train command's output, the study's metrics).
+SUMMARY_KEYS = ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")
 
 
 @dataclass(frozen=True)
