@@ -10,7 +10,6 @@ ECU reads commands, twin step (10 Hz), controller tick (50 Hz).
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import time
@@ -28,7 +27,7 @@ from ..policy.format import LoadedPolicy
 from ..runtime.config import ControllerConfig
 from ..runtime.controller import Controller
 from ..runtime.host import ControllerHost
-from ..runtime.recorder import RecordSink
+from ..runtime.recorder import RecordSink, drive_meta
 from ..twin_link import schema
 from .ecu import EcuConfig, SimulatedVehicle
 
@@ -88,16 +87,7 @@ class ClosedLoop:
         self._stall_lag = 0.0
         self.result = LoopResult()
         if recorder:
-            recorder.event(
-                "meta",
-                T0,
-                config=dataclasses.asdict(ctrl_config),
-                policy=str(policy.path),
-                policy_metadata=policy.metadata.raw,
-                dbc=str(self.codec.path),
-                clock="injected",
-                wall_clock=time.time(),
-            )
+            recorder.event("meta", T0, **drive_meta(ctrl_config, policy, self.codec), clock="injected")
 
     @property
     def t(self) -> float:

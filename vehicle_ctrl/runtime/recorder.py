@@ -15,6 +15,7 @@ crash loses at most that much.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -176,6 +177,17 @@ class Recorder:
         self._thread.join(timeout=10)
         self._can.stop()
         self._events.close()
+
+
+def drive_meta(config, policy, codec) -> dict:
+    """The meta record's fields every drive starts with: what a replay needs to rebuild its controller."""
+    return {
+        "config": dataclasses.asdict(config),
+        "policy": str(policy.path),
+        "policy_metadata": policy.metadata.raw,
+        "dbc": str(codec.path),
+        "wall_clock": time.time(),
+    }
 
 
 def prune_drives(base: str | Path, keep_bytes: int) -> list[Path]:

@@ -41,7 +41,7 @@ from .config import ControllerConfig, load_config
 from .controller import Controller, TickOutput
 from .host import ControllerHost
 from .realtime import Ratekeeper, configure_process
-from .recorder import Fanout, Recorder, prune_drives
+from .recorder import Fanout, Recorder, drive_meta, prune_drives
 from .sdnotify import Notifier
 from .state_machine import Reason, State
 
@@ -115,15 +115,7 @@ class Service:
         self.ready = False
         self.last_watchdog = 0.0
         if sinks:
-            sinks.event(
-                "meta",
-                now,
-                config=dataclasses.asdict(cfg),
-                policy=str(policy.path),
-                policy_metadata=policy.metadata.raw,
-                dbc=str(codec.path),
-                wall_clock=time.time(),
-            )
+            sinks.event("meta", now, **drive_meta(cfg, policy, codec))
 
     def _healthy(self, now: float) -> bool:
         """Fresh ego input and deadlines met. Twin outages are handled states, not reasons to restart."""
