@@ -116,6 +116,24 @@ def test_clear_start_removes_only_the_vehicles_in_the_egos_way():
         w.close()
 
 
+def test_a_seeded_reset_gives_the_same_traffic_whatever_ran_before():
+    # The trimming of held queues runs once a simulated second; its phase must restart with SUMO.
+    def traffic(w: SumoWorld) -> list:
+        return sorted((v.id, round(v.x, 3), round(v.y, 3)) for v in w.vehicles())
+
+    w = SumoWorld(WorldConfig(warmup_s=60.0))  # one libsumo per process
+    try:
+        w.reset(seed=5)
+        first = traffic(w)
+        w.reset(seed=4)
+        for _ in range(23):  # an episode whose length is not a whole number of seconds
+            w.step()
+        w.reset(seed=5)
+        assert traffic(w) == first
+    finally:
+        w.close()
+
+
 def _queues_after(keep_m: float, steps: int = 1500) -> tuple[int, dict[tuple[int, int], list[float]], float]:
     """(vehicles, the two queue-head distances from the centre per red (approach, movement), farthest stopped red
     one)."""

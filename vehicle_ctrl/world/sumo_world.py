@@ -186,6 +186,7 @@ class SumoWorld:
         self._codes.clear()
         self._held.clear()
         self._light_index = self._straight_link_index()
+        self._steps = 0  # the queue trimming's once-a-second phase restarts with SUMO: a seed fixes the traffic
         self.time = 0.0
         self.ego_travelled = 0.0
         self._last_ego = None
