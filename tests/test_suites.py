@@ -1,5 +1,6 @@
 """The fixed evaluation suites, the stopped-queue scenario, `evaluate --suite` and snapshot selection on validation."""
 
+import dataclasses
 import json
 from collections import Counter
 from pathlib import Path
@@ -10,7 +11,7 @@ import torch
 
 from vehicle_ctrl.cli import main
 from vehicle_ctrl.learn import evaluate as evaluation
-from vehicle_ctrl.learn import select, suites
+from vehicle_ctrl.learn import reachability, select, suites
 from vehicle_ctrl.learn.env import ROUTES, SCENARIOS, EnvConfig, IntersectionEnv
 from vehicle_ctrl.learn.export import export, suite_summaries
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
@@ -29,6 +30,21 @@ def test_the_suites_are_fixed_disjoint_and_hold_every_scenario_on_every_route():
     assert suites.SUITE_ENV.flow_vph == 800.0 and suites.SUITE_ENV.start_v == (0.0, 8.0)
     with pytest.raises(ValueError, match="suite must be one of"):
         suites.suite_episodes("train")
+
+
+@pytest.mark.parametrize(
+    "index, followed, blocked",
+    [(0, "car_ahead", True), (55, "slow_leader", True), (9, "car_ahead", False), (54, None, False)],
+)
+def test_the_blocked_episodes_are_those_no_follower_can_finish(index, followed, blocked):
+    # A left-turn queue whose head waits for a gap, a slow leader, a straight lane that flows, no leader at all.
+    ep = suites.suite_episodes("validation")[index]
+    env = IntersectionEnv(dataclasses.replace(suites.SUITE_ENV, kernels="trace"))
+    try:
+        record = reachability.episode_reach(env, ep)
+    finally:
+        env.close()
+    assert (record["followed"], record["blocked"]) == (followed, blocked) and ep.blocked == blocked
 
 
 def test_a_suite_episode_starts_the_same_every_time_and_gets_its_scenario():
@@ -88,6 +104,12 @@ def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypat
     assert result["episodes"] == 8 and set(result["by_scenario"]) == set(SCENARIOS)
     assert sum(result[k] for k in ("reached", "collided", "off_road", "red_light", "timeouts", "monitor_stops")) == 8
     assert len(result["failures"]) == 8 - result["reached"] and 0.0 <= result["interventions_per_decision"] <= 1.0
+    blocked = {e.index for e in evaluation.suite_episodes("validation") if e.blocked}
+    assert result["blocked"] == len(blocked) and 0 < len(blocked) < 8
+    assert result["waited"] == sum(f["blocked"] and f["outcome"] == "time_limit" for f in result["failures"])
+    assert all(f["blocked"] == (f["index"] in blocked) for f in result["failures"])
+    free_reached = 8 - len(blocked) - sum(not f["blocked"] for f in result["failures"])
+    assert result["reached_rate_reachable"] == free_reached / (8 - len(blocked))
     assert main(["evaluate", "models/tracker_baseline", "--suite", "test", "--shield"]) == 2
 
 

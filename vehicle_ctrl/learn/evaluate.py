@@ -93,8 +93,10 @@ def evaluate(path: str | Path, episodes: int = 18, seed: int = 1000, config: Env
 
 
 def _counts(runs: list[dict]) -> dict:
+    """Outcome counts and means; `reached_rate_reachable` over the episodes a follower can finish (`suites.BLOCKED`)."""
     outcomes = Counter(r["outcome"] for r in runs)
     n = len(runs)
+    free = [r for r in runs if not r["episode"].blocked]
     return {
         "episodes": n,
         "reached": outcomes["reached"],
@@ -105,6 +107,9 @@ def _counts(runs: list[dict]) -> dict:
         "monitor_stops": outcomes["monitor_fallback"],
         "collision_rate": outcomes["collision"] / n,
         "reached_rate": outcomes["reached"] / n,
+        "blocked": n - len(free),
+        "waited": sum(r["episode"].blocked and r["outcome"] == "time_limit" for r in runs),
+        "reached_rate_reachable": sum(r["outcome"] == "reached" for r in free) / len(free) if free else None,
         "ep_violation": float(np.mean([r["violation"] for r in runs])),
         "ep_return": float(np.mean([r["return"] for r in runs])),
     }
@@ -145,6 +150,7 @@ def evaluate_suite(
             "scenario": r["episode"].scenario,
             "route": "_".join(map(str, r["episode"].route)),
             "outcome": r["outcome"],
+            "blocked": r["episode"].blocked,
             "min_distance": round(r["min_distance"], 2),
         }
         for r in runs

@@ -15,11 +15,17 @@ from itertools import product
 
 from .env import ROUTES, SCENARIOS, EnvConfig
 
-SUITE_VERSION = 1
+SUITE_VERSION = 2
 SUITES = ("validation", "test")
 REPEATS = 3
 _SEED_BASE = {"validation": 1_000_000, "test": 2_000_000}  # training seeds: run seed + 1000 x iteration + 7919 x worker
 SUITE_ENV = EnvConfig(flow_vph=800.0, non_yielding=0.0, conflicts=0.0, slow_leaders=0.0, start_v=(0.0, 8.0))
+# The episodes a car that never overtakes cannot finish in time (`reachability.py`; `python -m
+# bench.suite_reachability --suite NAME --check` recomputes them).
+BLOCKED: dict[str, tuple[int, ...]] = {
+    "validation": (*range(0, 9), *range(27, 36), 55, 56, 63, 64, *range(66, 73), *range(74, 77), *range(78, 90)),
+    "test": (*range(0, 9), *range(27, 36), 58, *range(63, 71), *range(72, 76), 77, *range(79, 90)),
+}
 
 
 @dataclass(frozen=True)
@@ -28,6 +34,7 @@ class SuiteEpisode:
     seed: int
     route: tuple[str, int]
     scenario: str
+    blocked: bool  # no follower reaches the exit in time: a collision-free time limit is this episode's success
 
 
 def suite_episodes(name: str) -> tuple[SuiteEpisode, ...]:
@@ -36,5 +43,6 @@ def suite_episodes(name: str) -> tuple[SuiteEpisode, ...]:
         raise ValueError(f"suite must be one of {', '.join(SUITES)}, got {name!r}")
     combos = product(SCENARIOS, ROUTES, range(REPEATS))
     return tuple(
-        SuiteEpisode(i, _SEED_BASE[name] + i, route, scenario) for i, (scenario, route, _) in enumerate(combos)
+        SuiteEpisode(i, _SEED_BASE[name] + i, route, scenario, i in BLOCKED[name])
+        for i, (scenario, route, _) in enumerate(combos)
     )
