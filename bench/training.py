@@ -1,7 +1,11 @@
-"""Training cost per algorithm: environment steps/s while sampling and seconds per policy update.
+"""Training speed per algorithm: interactions per second end to end, with and without `--overlap` (JSON).
 
 Runs each algorithm for --iters iterations of 1,000 interactions (2 worker
-processes) and reports medians over the iterations with their spread.
+processes) as a run does them, once sampling then updating and once with the
+next batch sampled during the update, side by side, and reports medians over
+the iterations (the first left out: start-up): `interactions_per_s` from the
+wall time between iterations, the wait for a batch (`sample_s`) and the
+update (`update_s`).
 """
 
 from __future__ import annotations
@@ -11,23 +15,39 @@ import json
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from vehicle_ctrl.learn.train import ALGORITHMS, TrainConfig, train
 
 from ._common import emit, median_spread
 
 
+def _measure(algo: str, iters: int, overlap: bool) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        train(
+            TrainConfig(algo=algo, steps=1000 * iters, steps_per_iter=1000, overlap=overlap), Path(tmp), progress=False
+        )
+        rows = [json.loads(line) for line in (Path(tmp) / "metrics.jsonl").read_text().splitlines()]
+    walls = np.diff([r["wall_s"] for r in rows])
+    return {
+        "interactions_per_s": median_spread([1000 / w for w in walls]),
+        "sample_s": median_spread([r["sample_s"] for r in rows[1:]]),
+        "update_s": median_spread([r["update_s"] for r in rows[1:]]),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--iters", type=int, default=4)
+    ap.add_argument("--iters", type=int, default=6)
+    ap.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
     args = ap.parse_args()
     out = {"benchmark": "training", "steps_per_iter": 1000, "workers": 2, "algorithms": {}}
-    for algo in ALGORITHMS:
-        with tempfile.TemporaryDirectory() as tmp:
-            train(TrainConfig(algo=algo, steps=1000 * args.iters, steps_per_iter=1000), Path(tmp), progress=False)
-            rows = [json.loads(l) for l in (Path(tmp) / "metrics.jsonl").read_text().splitlines()][1:] or []
+    for algo in args.algos:
+        plain, overlapped = _measure(algo, args.iters, False), _measure(algo, args.iters, True)
         out["algorithms"][algo] = {
-            "sampling_steps_per_s": median_spread([1000 / r["sample_s"] for r in rows])["median"],
-            "update_s": median_spread([r["update_s"] for r in rows]),
+            "sequential": plain,
+            "overlap": overlapped,
+            "overlap_speedup": overlapped["interactions_per_s"]["median"] / plain["interactions_per_s"]["median"],
         }
     emit(out)
 

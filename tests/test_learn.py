@@ -24,6 +24,7 @@ from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vect
 from vehicle_ctrl.learn.export import export
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, adapt_alpha
 from vehicle_ctrl.learn.networks import GaussianPolicy
+from vehicle_ctrl.learn.rollout import RolloutWorkers
 from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.shield import TrainingShield
 from vehicle_ctrl.learn.train import TrainConfig, train
@@ -541,6 +542,39 @@ def test_each_algorithm_runs_end_to_end_logs_and_resumes(tmp_path, algo, ours):
         assert max(row.get("ep_interventions", 0.0) for row in rows) > 0.0
     resumed = train(dataclasses.replace(cfg, steps=600), tmp_path, resume=True, progress=False)
     assert resumed["env_steps"] == 600 and resumed["iteration"] == 3
+
+
+def _constant_policy(accel: float) -> GaussianPolicy:
+    policy = GaussianPolicy(log_std=-8.0)
+    with torch.no_grad():
+        policy.net[-1].weight.zero_()
+        policy.net[-1].bias.copy_(torch.tensor([0.0, float(np.arctanh(accel))]))
+    return policy
+
+
+def test_a_requested_segment_is_driven_by_the_policy_as_it_was_when_requested():
+    # --overlap updates the policy while the workers sample: the update must not reach the batch in flight.
+    workers = RolloutWorkers(2, FAST, seed=0)
+    try:
+        policy = _constant_policy(0.5)
+        workers.request(policy, 20)
+        with torch.no_grad():
+            policy.load_state_dict(_constant_policy(-0.5).state_dict())
+        buf, _ = workers.gather()
+        assert buf["actions"].shape == (20, 2, 2) and np.allclose(buf["actions"][..., 1], 0.5, atol=1e-3)
+        buf, _ = workers.collect(policy, 5)
+        assert np.allclose(buf["actions"][..., 1], -0.5, atol=1e-3)
+    finally:
+        workers.close()
+
+
+def test_overlapped_training_takes_one_batch_per_update_and_resumes(tmp_path):
+    cfg = TrainConfig(algo="gcbf", steps=600, steps_per_iter=200, env=FAST, overlap=True)
+    last = train(cfg, tmp_path, progress=False)
+    rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rows] == [200, 400, 600] and last["iteration"] == 3
+    resumed = train(dataclasses.replace(cfg, steps=800), tmp_path, resume=True, progress=False)
+    assert resumed["env_steps"] == 800
 
 
 def test_export_then_load_in_the_runtime(tmp_path):

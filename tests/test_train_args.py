@@ -52,6 +52,7 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         "20",
         "--snapshot-every",
         "1000",
+        "--overlap",
     )
     want = train.TrainConfig(
         algo="ada-gcbf",
@@ -60,6 +61,7 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         init_policy="models/gcbf_mbpo",
         critic_warmup=20,
         snapshot_every=1000,
+        overlap=True,
         env=EnvConfig(start_v=(0.0, 8.0), non_yielding=0.3, conflicts=0.5, slow_leaders=0.2, failure_penalty=2.0),
         model_based=ModelBasedConfig(
             backup_check=True,

@@ -60,11 +60,11 @@ class _Segments:
         self.length = 0
 
     @torch.no_grad()
-    def collect(self, state_dict: dict, steps: int) -> tuple[dict[str, np.ndarray], list[Episode]]:
+    def collect(self, state_dict: dict[str, np.ndarray], steps: int) -> tuple[dict[str, np.ndarray], list[Episode]]:
         """One segment. Per step only the mean is evaluated (in numpy, `NumpyMean`), the noise is drawn for the
         whole segment at once, and the log-probabilities come in one batch at the end (a Normal distribution
         object per step cost about a tenth of an env step)."""
-        self.policy.load_state_dict(state_dict)
+        self.policy.load_state_dict({k: torch.from_numpy(v) for k, v in state_dict.items()})
         mean = NumpyMean(self.policy)
         # Seeded per worker
         noise = (self.policy.log_std.exp() * torch.randn((steps, 2), generator=self.generator)).numpy()
@@ -139,9 +139,19 @@ class RolloutWorkers:
         return payload
 
     def collect(self, policy: GaussianPolicy, steps: int) -> tuple[dict[str, np.ndarray], list[Episode]]:
-        state = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
+        self.request(policy, steps)
+        return self.gather()
+
+    def request(self, policy: GaussianPolicy, steps: int) -> None:
+        """Start every worker on a segment with the policy as it is now (sent at once: later updates do not reach
+        it)."""
+        # numpy copies: a tensor would go through torch's shared memory, and the update would change it in flight
+        state = {k: v.detach().numpy().copy() for k, v in policy.state_dict().items()}
         for conn in self.conns:
             conn.send(("collect", (state, steps)))
+
+    def gather(self) -> tuple[dict[str, np.ndarray], list[Episode]]:
+        """Wait for the segments `request` started."""
         parts = [self._receive(conn, "segment") for conn in self.conns]
         buf = {k: np.stack([p[0][k] for p in parts], axis=1) for k, _ in FIELDS}
         return buf, [e for p in parts for e in p[1]]

@@ -67,7 +67,15 @@ class Sampler:
         self.workers = workers
 
     def collect(self, policy: GaussianPolicy, steps: int) -> tuple[Batch, EpisodeStats]:
-        buf, episodes = self.workers.collect(policy, steps)
+        self.start(policy, steps)
+        return self.finish()
+
+    def start(self, policy: GaussianPolicy, steps: int) -> None:
+        """Set the workers sampling with the policy as it is now; `finish` waits for the batch."""
+        self.workers.request(policy, steps)
+
+    def finish(self) -> tuple[Batch, EpisodeStats]:
+        buf, episodes = self.workers.gather()
         stats = EpisodeStats()
         for e in episodes:
             stats.returns.append(e.ret)

@@ -13,6 +13,11 @@ folder or NAME): its mean network, with a new critic and exploration noise.
 The model-based objective leans on the critic's value at s_m, so for the
 first `critic_warmup` iterations only the critic learns, on what the
 imported policy drives, and the policy is held.
+
+With `overlap` the workers sample the next batch while the update runs, with
+the policy from before that update: one iteration of policy lag for the use
+of the cores that otherwise wait (CPO's surrogate weighs the samples by
+their recorded behaviour log-probabilities, so it stays correct).
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ class TrainConfig:
     snapshot_every: int = 0  # interactions between policy snapshots (OUT/snapshots/ckpt_N.pt) to select from; 0: none
     init_policy: str | None = None  # an exported policy to start a fresh run from (export.import_policy)
     critic_warmup: int = 0  # first iterations that fit the critic alone, the policy held (model-based algorithms)
+    overlap: bool = False  # sample the next batch during the update, with the policy before it (one iteration's lag)
     env: EnvConfig = field(default_factory=EnvConfig)
     trust_region: TrustRegionConfig = field(default_factory=TrustRegionConfig)
     model_based: ModelBasedConfig = field(default_factory=ModelBasedConfig)
@@ -149,10 +155,15 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
         sampler = Sampler(workers)
         per_env = cfg.steps_per_iter // cfg.envs
         bar = tqdm(total=cfg.steps, initial=steps_done, unit="step", desc=cfg.algo, disable=not progress)
+        if steps_done < cfg.steps:
+            sampler.start(learner.policy, per_env)
         while steps_done < cfg.steps:
             t0 = time.perf_counter()
-            batch, stats = sampler.collect(learner.policy, per_env)
-            t_sample = time.perf_counter() - t0
+            batch, stats = sampler.finish()
+            t_sample = time.perf_counter() - t0  # with overlap: the wait for a batch sampled during the last update
+            more = steps_done + cfg.steps_per_iter < cfg.steps
+            if more and cfg.overlap:
+                sampler.start(learner.policy, per_env)
             summary = stats.summary()
             frac = steps_done / cfg.steps
             t1 = time.perf_counter()
@@ -161,6 +172,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
             else:
                 upd = learner.update(batch, frac, actor=iteration >= cfg.critic_warmup)
             t_update = time.perf_counter() - t1
+            if more and not cfg.overlap:
+                sampler.start(learner.policy, per_env)
             steps_done += cfg.steps_per_iter
             iteration += 1
             step_cost = float(batch.costs.mean())

@@ -58,6 +58,7 @@ class TrainArgs:
     init_policy: str | None = _opt(None, "start from an exported policy's network (models/NAME)", metavar="POLICY")
     critic_warmup: int = _opt(0, "first iterations that fit the critic alone, the policy held", metavar="N")
     snapshot_every: int = _opt(0, "keep the policy every N interactions in OUT/snapshots/", metavar="N")
+    overlap: bool = _opt(False, "sample the next batch during each update, with the policy before it (ours: faster)")
     resume: bool = _opt(False, "continue from OUT/checkpoint.pt")
 
     def config(self) -> TrainConfig:
@@ -111,6 +112,7 @@ class TrainArgs:
             init_policy=self.init_policy,
             critic_warmup=self.critic_warmup,
             snapshot_every=self.snapshot_every,
+            overlap=self.overlap,
             model_based=model_based,
         )
 
