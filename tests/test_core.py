@@ -152,6 +152,19 @@ def test_tracker_errors_batched_across_routes():
     assert s.tolist() == pytest.approx([15.0, 15.0], abs=1e-6)
 
 
+def test_the_coarse_to_fine_search_finds_the_nearest_path_sample_of_every_point_on_the_road():
+    tracker = paths.PathTracker(torch.float64)
+    g = torch.Generator().manual_seed(0)
+    route = torch.randint(0, 9, (20000,), generator=g)
+    along = torch.randint(0, tracker.n, (20000,), generator=g)
+    on_path = tracker.points[route, along]
+    x, y = (on_path + (torch.rand(20000, 2, generator=g, dtype=torch.float64) - 0.5) * 24.0).unbind(-1)  # +-12 m
+    d2 = (x[:, None] - tracker.points[route][..., 0]) ** 2 + (y[:, None] - tracker.points[route][..., 1]) ** 2
+    nearest = tracker.nearest_index(x, y, route)
+    # The same distance as the search over every sample (the padded end repeats one point, so indices may differ).
+    torch.testing.assert_close(d2.gather(-1, nearest), d2.min(dim=-1, keepdim=True).values, rtol=0.0, atol=1e-9)
+
+
 def test_geometry_road_edges():
     d = geometry.road_edge_distance(torch.tensor([0.0, 11.25, 12.0, 0.0]), torch.tensor([-60.0, -60.0, -60.0, 0.0]))
     assert d.tolist() == pytest.approx([11.25, 0.0, -0.75, 36.25 / math.sqrt(2)])

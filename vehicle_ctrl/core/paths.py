@@ -108,8 +108,14 @@ class PathTracker:
     """Batched tracking errors against the 9 paths (torch, differentiable in x, y, phi).
 
     Paths are stacked and padded with their last sample so one gather serves a
-    batch whose elements follow different routes.
+    batch whose elements follow different routes. The nearest sample is found
+    coarse to fine: the nearest of every `COARSE`-th sample, then the nearest
+    within `COARSE` samples of it either way. That is the global nearest for
+    any point closer to its path than the path's tightest radius (15.6 m, the
+    right turn), which every point on the road is, at a tenth of the work.
     """
+
+    COARSE = 16
 
     def __init__(self, dtype: torch.dtype = torch.float32) -> None:
         paths = reference_paths()
@@ -118,23 +124,32 @@ class PathTracker:
         def pad(a: np.ndarray) -> np.ndarray:
             return np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
 
+        self.n = n
         self.points = torch.tensor(np.stack([pad(p.points) for p in paths]), dtype=dtype)
         self.heading = torch.tensor(np.stack([pad(p.heading) for p in paths]), dtype=dtype)
         self.s = torch.tensor(np.stack([pad(p.s) for p in paths]), dtype=dtype)
         self.length = torch.tensor([p.length for p in paths], dtype=dtype)
+        self._coarse = self.points[:, :: self.COARSE].contiguous()  # [9, n / COARSE, 2]
+        self._window = torch.arange(-self.COARSE, self.COARSE + 1)
+
+    def nearest_index(self, x: torch.Tensor, y: torch.Tensor, path: torch.Tensor) -> torch.Tensor:
+        """Index of the nearest path sample: [..., 1] (`path` broadcast to x's shape, long)."""
+        coarse = self._coarse[path]  # [..., n / COARSE, 2]
+        d2 = (x.unsqueeze(-1) - coarse[..., 0]) ** 2 + (y.unsqueeze(-1) - coarse[..., 1]) ** 2
+        window = (d2.argmin(dim=-1, keepdim=True) * self.COARSE + self._window).clamp(0, self.n - 1)  # [..., W]
+        pts = self.points.reshape(-1, 2)[path.unsqueeze(-1) * self.n + window]  # [..., W, 2]
+        d2 = (x.unsqueeze(-1) - pts[..., 0]) ** 2 + (y.unsqueeze(-1) - pts[..., 1]) ** 2
+        return window.gather(-1, d2.argmin(dim=-1, keepdim=True))
 
     def track(self, x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor, path: torch.Tensor | int):
         """Lateral error (m, positive left of the path), heading error (rad), arc length s (m)."""
         # A traced input stays an input
         path = (path if isinstance(path, torch.Tensor) else torch.tensor(path)).long().expand(x.shape)
-        pts = self.points[path]  # [..., N, 2]
-        dx = x.unsqueeze(-1) - pts[..., 0]
-        dy = y.unsqueeze(-1) - pts[..., 1]
-        nearest = (dx * dx + dy * dy).argmin(dim=-1, keepdim=True)
-        ex = dx.gather(-1, nearest).squeeze(-1)
-        ey = dy.gather(-1, nearest).squeeze(-1)
-        th = self.heading[path].gather(-1, nearest).squeeze(-1)
+        flat = path.unsqueeze(-1) * self.n + self.nearest_index(x, y, path)  # [..., 1]
+        ex = x - self.points.reshape(-1, 2)[..., 0][flat].squeeze(-1)
+        ey = y - self.points.reshape(-1, 2)[..., 1][flat].squeeze(-1)
+        th = self.heading.reshape(-1)[flat].squeeze(-1)
         lateral = torch.cos(th) * ey - torch.sin(th) * ex
         along = torch.cos(th) * ex + torch.sin(th) * ey
-        s = self.s[path].gather(-1, nearest).squeeze(-1) + along
+        s = self.s.reshape(-1)[flat].squeeze(-1) + along
         return lateral, wrap_angle(phi - th), s
