@@ -170,3 +170,37 @@ def test_several_constraint_step_stays_finite_when_the_estimated_s_is_singular_o
         assert np.abs(step.nu).max() < 1e6 and math.isfinite(step.lam) and abs(step.B) < 1e6
         x = tr.multi_direction(torch.ones(5, dtype=torch.float64), torch.ones(5, 3, dtype=torch.float64), step)
         assert torch.isfinite(x).all()
+
+
+def test_the_fisher_matrix_comes_from_every_kth_state_and_the_step_keeps_the_kl_on_all(monkeypatch):
+    from vehicle_ctrl.learn import update
+
+    policy = GaussianPolicy()
+    obs = torch.randn(1000, 41, generator=torch.Generator().manual_seed(0))
+    rows_seen = []
+    real_fvp = tr.fisher_vector_product
+
+    def spy(kl_fn, params, damping):
+        real_mean = policy.mean
+        policy.mean = lambda o: rows_seen.append(o.shape[0]) or real_mean(o)
+        try:
+            return real_fvp(kl_fn, params, damping)
+        finally:
+            del policy.mean
+
+    monkeypatch.setattr(update.tr, "fisher_vector_product", spy)
+
+    def evaluate():
+        a = policy.mean(obs)
+        return -a[:, 1].mean(), (a[:, 0] ** 2).mean().reshape(1) - 1.0  # a feasible constraint
+
+    cfg = update.TrustRegionConfig(target_kl=0.01, fvp_subsample=5)
+    with torch.no_grad():
+        before = policy.mean(obs).clone()
+    log = update.constrained_update(policy, obs, evaluate, cfg)
+    assert rows_seen == [200] and log["accepted"]
+    with torch.no_grad():
+        kl = gaussian_kl(before, policy.log_std.detach(), policy.mean(obs), policy.log_std.detach())
+    assert 0.0 < float(kl) <= 0.01 * 1.0001
+    with pytest.raises(ValueError, match="fvp_subsample"):
+        update.TrustRegionConfig(fvp_subsample=0)

@@ -61,6 +61,10 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     ):
         if mb.get(key):
             out.append(what)
+    if cfg["trust_region"].get("fvp_subsample", 1) > 1:
+        out.append(f"Fisher-vector products on every {cfg['trust_region']['fvp_subsample']}th state (the KL on all)")
+    if cfg.get("overlap"):
+        out.append("each batch sampled during the update before it, with that update's starting policy")
     if env["flow_vph"] != PAPER["flow_vph"]:
         out.append(f"random traffic {env['flow_vph']} veh/h (paper 800)")
     for key, what in (

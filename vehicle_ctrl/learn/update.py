@@ -30,6 +30,11 @@ class TrustRegionConfig:
     cg_iters: int = 10
     backtrack: float = 0.8  # paper
     backtrack_iters: int = 10  # paper
+    fvp_subsample: int = 5  # every k-th state in the Fisher-vector products (ours, as OpenAI baselines' TRPO)
+
+    def __post_init__(self) -> None:
+        if self.fvp_subsample < 1:
+            raise ValueError(f"fvp_subsample must be >= 1, got {self.fvp_subsample}")
 
 
 def _single_step(
@@ -119,8 +124,8 @@ def constrained_update(
     with torch.no_grad():
         mu_old, ls_old = policy.mean(kl_obs), policy.log_std.detach().clone()
 
-    def kl() -> torch.Tensor:
-        return gaussian_kl(mu_old, ls_old, policy.mean(kl_obs), policy.log_std)
+    def kl(rows: slice = slice(None)) -> torch.Tensor:
+        return gaussian_kl(mu_old[rows], ls_old, policy.mean(kl_obs[rows]), policy.log_std)
 
     loss, cval = evaluate()
     cval = cval.reshape(-1)
@@ -130,7 +135,8 @@ def constrained_update(
         tr.flat_grad(cval[k], params, retain_graph=k < K - 1) if cval.requires_grad else torch.zeros_like(g)
         for k in range(K)
     ]
-    fvp = tr.fisher_vector_product(kl, params, cfg.damping)
+    # The Fisher matrix from a subsample (most of the step's cost); the line search checks the KL on every state
+    fvp = tr.fisher_vector_product(lambda: kl(slice(None, None, cfg.fvp_subsample)), params, cfg.damping)
     v = tr.conjugate_gradient(fvp, g, cfg.cg_iters)
     ws = [
         tr.conjugate_gradient(fvp, b, cfg.cg_iters) if float(b @ b) > NO_GRADIENT else torch.zeros_like(b) for b in bs
