@@ -180,6 +180,12 @@ def test_the_braking_barrier_is_the_vehicle_constraint_it_names(scene_batch):
     r = learner._rollout(scene_batch.flat("model_states"))
     assert learner.constraint_groups == ("vehicles", "road")
     assert torch.equal(learner._constraint_terms(r)[0], model.braking_gcbf_constraints(r, 0.3, 3))
+    # h_B at the sampled states, computed once per update, is the one each rollout would compute.
+    ms = scene_batch.flat("model_states")
+    h_now = model.braking_barrier_now(ms)
+    assert torch.equal(model.braking_gcbf_constraints(r, 0.3, 3, h_now), model.braking_gcbf_constraints(r, 0.3, 3))
+    learner.cfg = dataclasses.replace(learner.cfg, feasibility_floor=True)
+    assert torch.equal(learner.feasibility_floor(ms, h_now), learner.feasibility_floor(ms))
     with pytest.raises(ValueError, match="gcbf or ada-gcbf"):
         ModelBasedConfig(variant="mbpo", vehicle_barrier="braking")
     with pytest.raises(ValueError, match="alpha"):

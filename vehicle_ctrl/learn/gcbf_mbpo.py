@@ -180,15 +180,15 @@ class ModelBasedLearner:
     def _rollout(self, ms: torch.Tensor) -> model.Rollout:
         return model.rollout(self.policy.mean, ms, self.horizon)
 
-    def _constraint_terms(self, r: model.Rollout) -> list[torch.Tensor]:
-        """J per state for each group of `constraint_groups`: [B, n_k] each."""
+    def _constraint_terms(self, r: model.Rollout, h_now: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """J per state for each group of `constraint_groups`: [B, n_k] each (`h_now`: the braking barrier at s_t)."""
         j = (
             model.pointwise_constraints(r)
             if self.cfg.variant == "mbpo"
             else model.gcbf_constraints(r, self.alpha, self.cfg.m)
         )
         vehicles = (
-            model.braking_gcbf_constraints(r, self.alpha, self.cfg.m)
+            model.braking_gcbf_constraints(r, self.alpha, self.cfg.m, h_now)
             if self.cfg.vehicle_barrier == "braking"
             else j[:, : model.N_VEHICLE_CONSTRAINTS]
         )
@@ -199,20 +199,27 @@ class ModelBasedLearner:
             terms.append(model.centre_line_constraints(r, self.cfg.m))
         return terms
 
-    def _worst(self, r: model.Rollout) -> torch.Tensor:
+    def _worst(self, r: model.Rollout, h_now: torch.Tensor | None = None) -> torch.Tensor:
         """[max_{i in k} J_i]^+ per state and group: [B, K]."""
-        return torch.stack([torch.relu(t.amax(dim=-1)) for t in self._constraint_terms(r)], dim=-1)
+        return torch.stack([torch.relu(t.amax(dim=-1)) for t in self._constraint_terms(r, h_now)], dim=-1)
+
+    def _barrier_now(self, ms: torch.Tensor) -> torch.Tensor | None:
+        with torch.no_grad():
+            return model.braking_barrier_now(ms) if self.cfg.vehicle_barrier == "braking" else None
 
     @torch.no_grad()
-    def feasibility_floor(self, ms: torch.Tensor) -> torch.Tensor:
+    def feasibility_floor(self, ms: torch.Tensor, h_now: torch.Tensor | None = None) -> torch.Tensor:
         """The least [max_{i in k} J_i]^+ any constant candidate action reaches, per state and group: [B, K]."""
         n, b = len(FLOOR_CANDIDATES), ms.shape[0]
         held = model.held_rollout(FLOOR_CANDIDATES.repeat_interleave(b, dim=0), ms.repeat(n, 1), self.horizon)
-        return self._worst(held).reshape(n, b, -1).amin(dim=0)  # candidate-major rows: [n, B, K] -> [B, K]
+        h_held = None if h_now is None else h_now.repeat(n, 1)
+        return self._worst(held, h_held).reshape(n, b, -1).amin(dim=0)  # candidate-major rows: [n, B, K] -> [B, K]
 
-    def _constraints(self, r: model.Rollout, floor: torch.Tensor | None = None) -> torch.Tensor:
+    def _constraints(
+        self, r: model.Rollout, floor: torch.Tensor | None = None, h_now: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """c_k = mean over states of [max_{i in k} J_i]^+ (less the floor, with one) - d: [K]."""
-        worst = self._worst(r)
+        worst = self._worst(r, h_now)
         excess = worst if floor is None else torch.relu(worst - floor)
         return excess.mean(dim=0) - self.cfg.constraint_tolerance
 
@@ -229,21 +236,22 @@ class ModelBasedLearner:
         ms = batch.flat("model_states")
         obs = batch.flat("obs")
         log = HELD_POLICY_LOG
-        floor = self.feasibility_floor(ms) if cfg.feasibility_floor else None
+        h_now = self._barrier_now(ms)
+        floor = self.feasibility_floor(ms, h_now) if cfg.feasibility_floor else None
         if actor:
             for p in self.critic.parameters():
                 p.requires_grad_(False)
 
             def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
                 r = self._rollout(ms)
-                return -self._objective(r).mean(), self._constraints(r, floor)
+                return -self._objective(r).mean(), self._constraints(r, floor, h_now)
 
             log = constrained_update(self.policy, obs, evaluate, self.tr_cfg, cfg.violation_share)
             for p in self.critic.parameters():
                 p.requires_grad_(True)
         with torch.no_grad():
             r = self._rollout(ms)
-            terms = self._constraint_terms(r)
+            terms = self._constraint_terms(r, h_now)
             worst = torch.stack([t.amax(-1) for t in terms], dim=-1)  # [B, K]
             xi = float(torch.relu(torch.cat(terms, dim=-1)).sum(-1).mean())
             violating = {

@@ -160,14 +160,20 @@ def braking_barrier(
     return braking_tail_clearance(ego, vehicles, routes, taus, check, others_decel=OTHERS_DECEL)
 
 
-def braking_gcbf_constraints(r: Rollout, alpha: float, m: int) -> torch.Tensor:
-    """J_i = h_B,i(s_{t+m}) - (1 - alpha)^m h_B,i(s_t) per state and pair: [B, 32].
+def braking_barrier_now(model_states: torch.Tensor) -> torch.Tensor:
+    """h_B at the sampled states themselves, [B, 32]: no policy in it, so an update computes it once."""
+    ego, _, veh, routes = split_model_state(model_states)
+    return braking_barrier(ego, veh, routes)
+
+
+def braking_gcbf_constraints(r: Rollout, alpha: float, m: int, h_now: torch.Tensor | None = None) -> torch.Tensor:
+    """J_i = h_B,i(s_{t+m}) - (1 - alpha)^m h_B,i(s_t) per state and pair: [B, 32] (`h_now`: h_B(s_t) if known).
 
     Followers at s_t (behind the ego, heading its way) count as kept (J = -1):
     braking cannot be blamed for them, as in the monitor's backup check.
     """
     j = constraints.gcbf_value(
-        braking_barrier(r.egos[:, 0], r.vehicles[:, 0], r.routes),
+        braking_barrier(r.egos[:, 0], r.vehicles[:, 0], r.routes) if h_now is None else h_now,
         braking_barrier(r.egos[:, m], r.vehicles[:, m], r.routes),
         alpha,
         m,
