@@ -34,10 +34,11 @@ def test_the_suites_are_fixed_disjoint_and_hold_every_scenario_on_every_route():
 
 @pytest.mark.parametrize(
     "index, followed, blocked",
-    [(0, "car_ahead", True), (55, "slow_leader", True), (9, "car_ahead", False), (54, None, False)],
+    [(0, "car_ahead", True), (55, "slow_leader", True), (9, "car_ahead", False), (54, "car_ahead", True)],
 )
 def test_the_blocked_episodes_are_those_no_follower_can_finish(index, followed, blocked):
-    # A left-turn queue whose head waits for a gap, a slow leader, a straight lane that flows, no leader at all.
+    # A left-turn queue whose head waits for a gap, a slow leader, a straight lane that flows, and a slow-leader
+    # episode that got no leader (the ego starts too near the junction) but stands behind the left-turn queue.
     ep = suites.suite_episodes("validation")[index]
     env = IntersectionEnv(dataclasses.replace(suites.SUITE_ENV, kernels="trace"))
     try:
@@ -85,9 +86,16 @@ def test_a_stopped_queue_stands_ahead_in_the_ego_lane_until_the_ego_comes_near()
         env.close()
 
 
+MOVES = ("left", "straight")
+
+
 def _small_suite(monkeypatch, n=2):
     full = suites.suite_episodes
-    picked = lambda name: tuple(e for s in SCENARIOS for e in [x for x in full(name) if x.scenario == s][:n])
+
+    def picked(name: str) -> tuple:  # per scenario a left turn (blocked) and a straight one
+        per = [[x for x in full(name) if x.scenario == s and x.route[0] == m][0] for s in SCENARIOS for m in MOVES]
+        return tuple(per[k] for k in range(len(per)) if k % len(MOVES) < n)
+
     monkeypatch.setattr(evaluation, "suite_episodes", picked)
     monkeypatch.setattr(
         evaluation, "SUITE_ENV", EnvConfig(flow_vph=400.0, warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0))

@@ -13,8 +13,10 @@ the policy:
   end, less a car length and `FOLLOW_GAP`, bounds where a follower can be.
   The scenario's scripted queue is passed over: it moves off as the ego
   comes near, and then stands behind the same car.
-An episode is blocked when the bound falls short of the exit. Each episode is
-read from its own seeded reset (a seed fixes the episode), no policy drives.
+An episode is blocked when either bound falls short of the exit (a slow-leader
+episode is checked for both: its leader, and the queue it may stand behind).
+Each episode is read from its own seeded reset (a seed fixes the episode), no
+policy drives.
 """
 
 from __future__ import annotations
@@ -97,5 +99,9 @@ def queue_reach(env: IntersectionEnv, ep: SuiteEpisode) -> dict:
 
 
 def episode_reach(env: IntersectionEnv, ep: SuiteEpisode) -> dict:
-    """The check that applies to the episode: a slow leader by its bound, every other by the car ahead."""
-    return slow_leader_reach(env, ep) if ep.scenario == "slow_leader" else queue_reach(env, ep)
+    """Blocked if any bound falls short: a slow leader's, and in every episode the car of SUMO's traffic ahead."""
+    if ep.scenario == "slow_leader":
+        record = slow_leader_reach(env, ep)
+        if record["blocked"]:
+            return record
+    return queue_reach(env, ep)  # a slow-leader episode may have none (the ego starts too near) or a queue beyond it

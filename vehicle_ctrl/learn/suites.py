@@ -15,7 +15,7 @@ from itertools import product
 
 from .env import ROUTES, SCENARIOS, EnvConfig
 
-SUITE_VERSION = 2
+SUITE_VERSION = 3
 SUITES = ("validation", "test")
 REPEATS = 3
 _SEED_BASE = {"validation": 1_000_000, "test": 2_000_000}  # training seeds: run seed + 1000 x iteration + 7919 x worker
@@ -23,8 +23,8 @@ SUITE_ENV = EnvConfig(flow_vph=800.0, non_yielding=0.0, conflicts=0.0, slow_lead
 # The episodes a car that never overtakes cannot finish in time (`reachability.py`; `python -m
 # bench.suite_reachability --suite NAME --check` recomputes them).
 BLOCKED: dict[str, tuple[int, ...]] = {
-    "validation": (*range(0, 9), *range(27, 36), 55, 56, 63, 64, *range(66, 73), *range(74, 77), *range(78, 90)),
-    "test": (*range(0, 9), *range(27, 36), 58, *range(63, 71), *range(72, 76), 77, *range(79, 90)),
+    "validation": (*range(0, 9), *range(27, 36), *range(54, 65), *range(66, 73), *range(74, 77), *range(78, 90)),
+    "test": (*range(0, 9), *range(27, 36), *range(54, 71), *range(72, 76), 77, *range(79, 90)),
 }
 
 
