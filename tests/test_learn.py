@@ -577,6 +577,26 @@ def test_overlapped_training_takes_one_batch_per_update_and_resumes(tmp_path):
     assert resumed["env_steps"] == 800
 
 
+def test_snapshots_hold_the_policy_average_which_resumes_with_the_run(tmp_path):
+    cfg = TrainConfig(algo="gcbf", steps=400, steps_per_iter=200, env=FAST, snapshot_every=200, policy_average=0.5)
+    train(cfg, tmp_path, progress=False)
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    first = torch.load(tmp_path / "snapshots" / "ckpt_200.pt", weights_only=False)["learner"]["policy"]
+    last = torch.load(tmp_path / "snapshots" / "ckpt_400.pt", weights_only=False)["learner"]["policy"]
+    policy, average = ckpt["learner"]["policy"], ckpt["policy_average"]
+    for k in policy:
+        torch.testing.assert_close(last[k], average[k])
+    assert not torch.equal(last["net.0.weight"], policy["net.0.weight"])
+    # Two updates from p0: a2 = (a1 + p2) / 2 with a1 the first snapshot.
+    torch.testing.assert_close(last["net.0.weight"], 0.5 * first["net.0.weight"] + 0.5 * policy["net.0.weight"])
+    train(dataclasses.replace(cfg, steps=600), tmp_path, resume=True, progress=False)
+    after = torch.load(tmp_path / "snapshots" / "ckpt_600.pt", weights_only=False)["learner"]["policy"]
+    now = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["learner"]["policy"]
+    torch.testing.assert_close(after["net.0.weight"], 0.5 * last["net.0.weight"] + 0.5 * now["net.0.weight"])
+    with pytest.raises(ValueError, match="policy_average"):
+        TrainConfig(policy_average=1.0)
+
+
 def test_export_then_load_in_the_runtime(tmp_path):
     train(TrainConfig(algo="gcbf", steps=200, steps_per_iter=200, env=FAST), tmp_path / "run", progress=False)
     pt = export(tmp_path / "run" / "checkpoint.pt", tmp_path / "models" / "gcbf_test")

@@ -53,6 +53,8 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         "--snapshot-every",
         "1000",
         "--overlap",
+        "--policy-average",
+        "0.05",
     )
     want = train.TrainConfig(
         algo="ada-gcbf",
@@ -62,6 +64,7 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         critic_warmup=20,
         snapshot_every=1000,
         overlap=True,
+        policy_average=0.05,
         env=EnvConfig(start_v=(0.0, 8.0), non_yielding=0.3, conflicts=0.5, slow_leaders=0.2, failure_penalty=2.0),
         model_based=ModelBasedConfig(
             backup_check=True,

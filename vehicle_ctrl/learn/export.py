@@ -63,6 +63,8 @@ def deviations_from_paper(cfg: dict) -> list[str]:
             out.append(what)
     if cfg["trust_region"].get("fvp_subsample", 1) > 1:
         out.append(f"Fisher-vector products on every {cfg['trust_region']['fvp_subsample']}th state (the KL on all)")
+    if cfg.get("policy_average"):
+        out.append(f"the policy an exponential average of the run's, weight {cfg['policy_average']} per update")
     if cfg.get("overlap"):
         out.append("each batch sampled during the update before it, with that update's starting policy")
     if env["flow_vph"] != PAPER["flow_vph"]:

@@ -14,6 +14,12 @@ The model-based objective leans on the critic's value at s_m, so for the
 first `critic_warmup` iterations only the critic learns, on what the
 imported policy drives, and the policy is held.
 
+With `policy_average` the snapshots hold an exponential moving average of the
+policy's weights instead of the policy itself (ours): consecutive updates
+swing the policy between more and less cautious, and a validation choice
+among snapshots is a choice among those swings; the average is what the
+run has converged to. Training itself goes on with the policy.
+
 With `overlap` the workers sample the next batch while the update runs, with
 the policy from before that update: one iteration of policy lag for the use
 of the cores that otherwise wait (CPO's surrogate weighs the samples by
@@ -59,6 +65,7 @@ class TrainConfig:
     init_policy: str | None = None  # an exported policy to start a fresh run from (export.import_policy)
     critic_warmup: int = 0  # first iterations that fit the critic alone, the policy held (model-based algorithms)
     overlap: bool = False  # sample the next batch during the update, with the policy before it (one iteration's lag)
+    policy_average: float = 0.0  # snapshots hold an exponential average of the policy, this weight on each update's
     env: EnvConfig = field(default_factory=EnvConfig)
     trust_region: TrustRegionConfig = field(default_factory=TrustRegionConfig)
     model_based: ModelBasedConfig = field(default_factory=ModelBasedConfig)
@@ -73,6 +80,8 @@ class TrainConfig:
             raise ValueError("snapshot_every must be a non-negative multiple of steps_per_iter")
         if self.critic_warmup < 0:
             raise ValueError("critic_warmup must be >= 0")
+        if not 0.0 <= self.policy_average < 1.0:
+            raise ValueError("policy_average must be in [0, 1)")
         if self.critic_warmup and self.algo == "cpo":
             raise ValueError("critic_warmup needs a model-based algorithm (gcbf, ada-gcbf, mbpo)")
 
@@ -89,10 +98,27 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def save_snapshot(path: Path, learner, cfg: TrainConfig, iteration: int, steps: int, metrics: dict) -> None:
-    """The policy alone at this point of the run, loadable wherever a checkpoint is (evaluate, export)."""
+def average_into(average: dict[str, torch.Tensor], policy: torch.nn.Module, rate: float) -> None:
+    """average <- (1 - rate) average + rate policy, tensor by tensor."""
+    with torch.no_grad():
+        for k, v in policy.state_dict().items():
+            average[k].mul_(1.0 - rate).add_(v, alpha=rate)
+
+
+def save_snapshot(
+    path: Path,
+    learner,
+    cfg: TrainConfig,
+    iteration: int,
+    steps: int,
+    metrics: dict,
+    policy_state: dict[str, torch.Tensor] | None = None,
+) -> None:
+    """The policy alone at this point of the run (or `policy_state`: its average), loadable wherever a checkpoint is
+    (evaluate, export)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    policy = {"policy": learner.policy.state_dict(), **({"alpha": learner.alpha} if hasattr(learner, "alpha") else {})}
+    weights = learner.policy.state_dict() if policy_state is None else policy_state
+    policy = {"policy": weights, **({"alpha": learner.alpha} if hasattr(learner, "alpha") else {})}
     torch.save(
         {
             "learner": policy,
@@ -105,11 +131,20 @@ def save_snapshot(path: Path, learner, cfg: TrainConfig, iteration: int, steps: 
     )
 
 
-def save_checkpoint(path: Path, learner, cfg: TrainConfig, iteration: int, steps: int, metrics: dict) -> None:
-    """Everything `--resume` needs: the learner, the counters, the random states."""
+def save_checkpoint(
+    path: Path,
+    learner,
+    cfg: TrainConfig,
+    iteration: int,
+    steps: int,
+    metrics: dict,
+    average: dict[str, torch.Tensor] | None = None,
+) -> None:
+    """Everything `--resume` needs: the learner, the policy average, the counters, the random states."""
     torch.save(
         {
             "learner": learner.state_dict(),
+            "policy_average": average,
             "iteration": iteration,
             "steps": steps,
             "config": dataclasses.asdict(cfg),
@@ -130,22 +165,31 @@ def log_scalars(writer: SummaryWriter, record: dict) -> None:
             writer.add_scalar(f"{group}/{k}", v, record["env_steps"])
 
 
+def _starting_point(cfg: TrainConfig, learner, ckpt: Path | None) -> tuple[int, int, float, dict | None]:
+    """(iteration, interactions, wall s, policy average) to go on from: the checkpoint's, else a fresh start."""
+    state = torch.load(ckpt, weights_only=False) if ckpt is not None and ckpt.exists() else None
+    if state is not None:
+        learner.load_state_dict(state["learner"])
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+    elif cfg.init_policy:
+        import_policy(cfg.init_policy, learner.policy)
+    average = (state or {}).get("policy_average")
+    if cfg.policy_average and average is None:
+        average = {k: v.detach().clone() for k, v in learner.policy.state_dict().items()}
+    if state is None:
+        return 0, 0, 0.0, average
+    return state["iteration"], state["steps"], state.get("wall_s", 0.0), average if cfg.policy_average else None
+
+
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     seed_everything(cfg.seed)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
     learner = make_learner(cfg)
-    iteration, steps_done, wall_before = 0, 0, 0.0
     ckpt = out / "checkpoint.pt"
-    if resume and ckpt.exists():
-        state = torch.load(ckpt, weights_only=False)
-        learner.load_state_dict(state["learner"])
-        iteration, steps_done, wall_before = state["iteration"], state["steps"], state.get("wall_s", 0.0)
-        torch.set_rng_state(state["torch_rng"])
-        np.random.set_state(state["numpy_rng"])
-    elif cfg.init_policy:
-        import_policy(cfg.init_policy, learner.policy)
+    iteration, steps_done, wall_before, average = _starting_point(cfg, learner, ckpt if resume else None)
     workers = RolloutWorkers(cfg.envs, cfg.env, cfg.seed + iteration * 1000)
     writer = SummaryWriter(str(out / "tb"))
     metrics = open(out / "metrics.jsonl", "a" if resume else "w")
@@ -172,6 +216,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
             else:
                 upd = learner.update(batch, frac, actor=iteration >= cfg.critic_warmup)
             t_update = time.perf_counter() - t1
+            if average is not None:
+                average_into(average, learner.policy, cfg.policy_average)
             if more and not cfg.overlap:
                 sampler.start(learner.policy, per_env)
             steps_done += cfg.steps_per_iter
@@ -197,9 +243,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
                 case=int(upd["case"]),
             )
             if iteration % cfg.checkpoint_every == 0 or steps_done >= cfg.steps:
-                save_checkpoint(ckpt, learner, cfg, iteration, steps_done, last)
+                save_checkpoint(ckpt, learner, cfg, iteration, steps_done, last, average)
             if cfg.snapshot_every and steps_done % cfg.snapshot_every == 0:
-                save_snapshot(out / "snapshots" / f"ckpt_{steps_done}.pt", learner, cfg, iteration, steps_done, last)
+                snapshot = out / "snapshots" / f"ckpt_{steps_done}.pt"
+                save_snapshot(snapshot, learner, cfg, iteration, steps_done, last, average)
         bar.close()
     finally:
         metrics.close()

@@ -58,6 +58,9 @@ class TrainArgs:
     init_policy: str | None = _opt(None, "start from an exported policy's network (models/NAME)", metavar="POLICY")
     critic_warmup: int = _opt(0, "first iterations that fit the critic alone, the policy held", metavar="N")
     snapshot_every: int = _opt(0, "keep the policy every N interactions in OUT/snapshots/", metavar="N")
+    policy_average: float = _opt(
+        0.0, "snapshots hold an exponential average of the policy, weight W on each update (ours)", metavar="W"
+    )
     overlap: bool = _opt(False, "sample the next batch during each update, with the policy before it (ours: faster)")
     resume: bool = _opt(False, "continue from OUT/checkpoint.pt")
 
@@ -113,6 +116,7 @@ class TrainArgs:
             critic_warmup=self.critic_warmup,
             snapshot_every=self.snapshot_every,
             overlap=self.overlap,
+            policy_average=self.policy_average,
             model_based=model_based,
         )
 
