@@ -14,7 +14,7 @@ run monitor
 run twin_lockstep --flow 220
 run env_steps
 run case_runs
-run training --iters 4
+run training
 run soak --minutes "${SOAK_MINUTES:-10}" --monitor-backend compile --policy-backend compile  # the car config's backends
 echo "bench: soak_send_at_once" >&2  # the baseline: frames sent as soon as each tick is computed
 "$PY" -m bench.soak --minutes 2 --send-offset 0 --monitor-backend compile --policy-backend compile > "$OUT/soak_send_at_once.json.tmp" && mv "$OUT/soak_send_at_once.json.tmp" "$OUT/soak_send_at_once.json"

@@ -239,17 +239,23 @@ def env_steps(d: dict) -> list[str]:
 
 def training(d: dict) -> list[str]:
     out = [
-        "## Training: sampling and update cost per algorithm",
+        "## Training speed per algorithm",
         "",
-        f"{d['steps_per_iter']} environment steps per iteration over {d['workers']} workers. `.venv/bin/python "
-        f"-m bench.training --iters 4`",
+        f"{d['steps_per_iter']} interactions per iteration over {d['workers']} workers, end to end as a run does them, "
+        "sampling then updating (sequential) and with the next batch sampled during the update (`--overlap`), side "
+        "by side. `.venv/bin/python -m bench.training`",
         "",
-        "| algorithm | sampling steps/s | seconds per update |",
-        "|---|---|---|",
+        "| algorithm | interactions/s, sequential | interactions/s, overlap | overlap speed-up | update s | "
+        "wait for a batch s (overlap) |",
+        "|---|---|---|---|---|---|",
     ]
     for algo, v in d["algorithms"].items():
-        out.append(f"| {algo} | {v['sampling_steps_per_s']:.0f} | {spread(v['update_s'])} |")
-    return out + ["", provenance(d)]
+        seq, ovl = v["sequential"], v["overlap"]
+        out.append(
+            f"| {algo} | {spread(seq['interactions_per_s'], '{:.0f}')} | {spread(ovl['interactions_per_s'], '{:.0f}')} "
+            f"| x{v['overlap_speedup']:.2f} | {spread(seq['update_s'])} | {spread(ovl['sample_s'])} |"
+        )
+    return out + ["", "Target: >= 1000 interactions/s for every algorithm.", "", provenance(d)]
 
 
 def case_runs(d: dict) -> list[str]:
