@@ -23,7 +23,7 @@ from vehicle_ctrl.twin_link.client import TrafficSubscriber
 from vehicle_ctrl.twin_link.sequence import ACCEPTED, OUT_OF_ORDER, RESYNC, SequenceGate
 from vehicle_ctrl.world import cases as case_mod
 from vehicle_ctrl.world.network import build_network
-from vehicle_ctrl.world.sumo_world import SumoWorld, WorldConfig, frame_to_sumo, sumo_to_frame
+from vehicle_ctrl.world.sumo_world import SumoWorld, WorldConfig, frame_to_sumo, is_flow_vehicle, sumo_to_frame
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -76,6 +76,8 @@ def test_random_traffic_moves_and_is_seeded(world):
     assert moved
     for v in world.vehicles():
         assert v.approach in ("south", "east", "north", "west") and v.movement in ("left", "straight", "right")
+        assert is_flow_vehicle(v.id)
+    assert not is_flow_vehicle("queue.3") and not is_flow_vehicle("leader.1")
     world.reset(seed=3)
     again = {v.id: (v.x, v.y) for v in world.vehicles()}
     assert again == first

@@ -21,30 +21,33 @@ policy drives.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from ..core.constraints import VEHICLE_LENGTH
 from ..core.paths import get_path
+from ..world.sumo_world import is_flow_vehicle
 from .env import IntersectionEnv
 from .suites import SuiteEpisode
 
 FOLLOW_GAP = 2.0  # m between the follower's front and the leader's rear
 STAND = np.array([0.0, -1.0])  # full braking: the ego stands where it starts
-_SUMO_TRAFFIC = "f_"  # SUMO's flows; the scripted vehicles are conflict.N, leader.N, queue.N
 
 
 def _arc(path, x: float, y: float) -> float:
     return float(path.s[np.argmin(np.hypot(path.points[:, 0] - x, path.points[:, 1] - y))])
 
 
-def _ahead_in_lane(env: IntersectionEnv, prefix: str) -> list[tuple[float, str]]:
-    """(distance ahead along the ego's heading, id) of the vehicles within 1.5 m of the ego's lane centre."""
+def _ahead_in_lane(env: IntersectionEnv, keep: Callable[[str], bool]) -> list[tuple[float, str]]:
+    """(distance ahead along the ego's heading, id) of the vehicles `keep` takes within 1.5 m of the ego's lane
+    centre."""
     x, y, phi = (float(env.state[k]) for k in (3, 4, 5))
     out = []
     for v in env.world.vehicles():
         along = (v.x - x) * np.cos(phi) + (v.y - y) * np.sin(phi)
         across = -(v.x - x) * np.sin(phi) + (v.y - y) * np.cos(phi)
-        if v.id.startswith(prefix) and along > 0 and abs(across) < 1.5:
+        if keep(v.id) and along > 0 and abs(across) < 1.5:
             out.append((float(along), v.id))
     return sorted(out)
 
@@ -52,7 +55,7 @@ def _ahead_in_lane(env: IntersectionEnv, prefix: str) -> list[tuple[float, str]]
 def slow_leader_reach(env: IntersectionEnv, ep: SuiteEpisode) -> dict:
     """The follower's bound behind the episode's slow leader (none where the ego starts too near for one)."""
     _, info = env.reset(seed=ep.seed, options={"route": ep.route, "scenario": ep.scenario})
-    leaders = _ahead_in_lane(env, "leader.")
+    leaders = _ahead_in_lane(env, lambda vid: vid.startswith("leader."))
     record = {"index": ep.index, "scenario": ep.scenario, "route": "_".join(map(str, ep.route))}
     if info["slow_leader"] is None or not leaders:
         return record | {"followed": None, "blocked": False}
@@ -73,7 +76,7 @@ def queue_reach(env: IntersectionEnv, ep: SuiteEpisode) -> dict:
     """The follower's bound behind the nearest car of SUMO's traffic ahead, followed while the ego stands."""
     env.reset(seed=ep.seed, options={"route": ep.route, "scenario": ep.scenario})
     record = {"index": ep.index, "scenario": ep.scenario, "route": "_".join(map(str, ep.route))}
-    ahead = _ahead_in_lane(env, _SUMO_TRAFFIC)
+    ahead = _ahead_in_lane(env, is_flow_vehicle)
     if not ahead:
         return record | {"followed": None, "blocked": False}
     path = get_path(*ep.route)

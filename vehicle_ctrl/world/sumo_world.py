@@ -89,6 +89,14 @@ class WorldConfig:
             )
 
 
+FLOW_PREFIXES = ("f_", "n_")  # SUMO's own traffic (rule-keeping, non-yielding); scripted ids are their own
+
+
+def is_flow_vehicle(vid: str) -> bool:
+    """Whether a vehicle is of the random flows rather than scripted (a case's, a scenario's) or the ego."""
+    return vid.startswith(FLOW_PREFIXES)
+
+
 def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) -> str:
     car = (
         f'length="{VEHICLE_LENGTH}" width="{VEHICLE_WIDTH}" accel="2.6" decel="4.5" sigma="0.5" tau="1" '
@@ -108,7 +116,7 @@ def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) ->
             lines.append(f'  <route id="{a}_{m}" edges="{a}_in {exit_arm(a, m)}_out"/>')
     if flow_vph > 0:
         p = min(flow_vph / 3600.0, 1.0)
-        shares = (("f", "car", 1.0 - non_yielding), ("n", "non_yielding", non_yielding))
+        shares = (("f", "car", 1.0 - non_yielding), ("n", "non_yielding", non_yielding))  # FLOW_PREFIXES
         for a in APPROACHES:
             for m in MOVEMENTS:
                 for prefix, vtype, share in shares:
