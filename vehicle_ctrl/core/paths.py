@@ -130,6 +130,8 @@ class PathTracker:
         self.s = torch.tensor(np.stack([pad(p.s) for p in paths]), dtype=dtype)
         self.length = torch.tensor([p.length for p in paths], dtype=dtype)
         self._coarse = self.points[:, :: self.COARSE].contiguous()  # [9, n / COARSE, 2]
+        self._flat_points = self.points.reshape(-1, 2)  # sample k of path p at p * n + k
+        self._flat_heading, self._flat_s = self.heading.reshape(-1), self.s.reshape(-1)
         self._window = torch.arange(-self.COARSE, self.COARSE + 1)
 
     def nearest_index(self, x: torch.Tensor, y: torch.Tensor, path: torch.Tensor) -> torch.Tensor:
@@ -137,7 +139,7 @@ class PathTracker:
         coarse = self._coarse[path]  # [..., n / COARSE, 2]
         d2 = (x.unsqueeze(-1) - coarse[..., 0]) ** 2 + (y.unsqueeze(-1) - coarse[..., 1]) ** 2
         window = (d2.argmin(dim=-1, keepdim=True) * self.COARSE + self._window).clamp(0, self.n - 1)  # [..., W]
-        pts = self.points.reshape(-1, 2)[path.unsqueeze(-1) * self.n + window]  # [..., W, 2]
+        pts = self._flat_points[path.unsqueeze(-1) * self.n + window]  # [..., W, 2]
         d2 = (x.unsqueeze(-1) - pts[..., 0]) ** 2 + (y.unsqueeze(-1) - pts[..., 1]) ** 2
         return window.gather(-1, d2.argmin(dim=-1, keepdim=True))
 
@@ -145,11 +147,11 @@ class PathTracker:
         """Lateral error (m, positive left of the path), heading error (rad), arc length s (m)."""
         # A traced input stays an input
         path = (path if isinstance(path, torch.Tensor) else torch.tensor(path)).long().expand(x.shape)
-        flat = path.unsqueeze(-1) * self.n + self.nearest_index(x, y, path)  # [..., 1]
-        ex = x - self.points.reshape(-1, 2)[..., 0][flat].squeeze(-1)
-        ey = y - self.points.reshape(-1, 2)[..., 1][flat].squeeze(-1)
-        th = self.heading.reshape(-1)[flat].squeeze(-1)
+        flat = (path.unsqueeze(-1) * self.n + self.nearest_index(x, y, path)).squeeze(-1)
+        nearest = self._flat_points[flat]  # [..., 2]
+        ex, ey = x - nearest[..., 0], y - nearest[..., 1]
+        th = self._flat_heading[flat]
         lateral = torch.cos(th) * ey - torch.sin(th) * ex
         along = torch.cos(th) * ex + torch.sin(th) * ey
-        s = self.s.reshape(-1)[flat].squeeze(-1) + along
+        s = self._flat_s[flat] + along
         return lateral, wrap_angle(phi - th), s
