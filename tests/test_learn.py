@@ -98,6 +98,30 @@ def test_start_speed_range_configurable_and_checked(env):
         EnvConfig(non_yielding=-0.1)
 
 
+def test_a_flow_range_loads_new_traffic_every_few_episodes_and_an_option_sets_it(env):
+    e = IntersectionEnv(dataclasses.replace(FAST, flow_range=(0.0, 600.0), flow_redraw_every=2, warmup_s=10.0))
+    try:
+        flows, times = [], []
+        for k in range(6):
+            _, info = e.reset(seed=4 if k == 0 else None)
+            flows.append(info["flow_vph"])
+            times.append(e.world.time)
+        assert flows[0] == flows[1] and flows[2] == flows[3] and flows[4] == flows[5]
+        assert len(set(flows)) == 3 and all(0.0 <= f <= 600.0 for f in flows)
+        assert times[1] > times[0] and times[2] < times[1]  # the third episode starts in freshly loaded traffic
+        _, info = e.reset(seed=4, options={"flow_vph": 0.0})
+        assert info["flow_vph"] == 0.0 and len(e.world.traffic_arrays()) == 0
+        _, info = e.reset(seed=4, options={"flow_vph": 600.0})
+        assert len(e.world.traffic_arrays()) > 0
+    finally:
+        e.close()
+    _, info = env.reset(seed=4)  # without a range: the config's flow, in continued traffic
+    assert info["flow_vph"] == FAST.flow_vph
+    for bad in ((400.0, 100.0), (-1.0, 100.0), (0.0, 5000.0)):
+        with pytest.raises(ValueError, match="flow"):
+            EnvConfig(flow_range=bad)
+
+
 def test_constructed_collision_costs_and_ends_the_episode(env):
     env.reset(seed=2, options={"route": ("straight", 1)})
     y = float(env.state[4])

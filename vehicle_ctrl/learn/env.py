@@ -24,6 +24,9 @@ cuts across the ego's path without yielding, as in the typical cases
 (`conflicts.py`); `info["conflict"]` at reset names its stream. With
 `slow_leaders` > 0, that share gets a slow vehicle just ahead in the ego's
 lane, as three of the cases do; `info["slow_leader"]` at reset is its speed.
+With `flow_range`, every `flow_redraw_every` episodes SUMO is loaded anew
+with traffic drawn from that range; `reset(options={"flow_vph": ...})` loads
+it with the given traffic; `info["flow_vph"]` at reset is the episode's.
 `reset(options={"scenario": ...})` (one of `SCENARIOS`) sets what an episode
 gets instead of the shares: random traffic alone, a conflict, a slow leader,
 or a stopped queue ahead that moves off as the ego comes near (the fixed
@@ -72,6 +75,9 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class EnvConfig:
     flow_vph: float = 800.0  # random traffic per O-D pair, as the authors'
+    # ours: the traffic instead drawn uniformly from this range (veh/h), anew every `flow_redraw_every` episodes
+    flow_range: tuple[float, float] | None = None
+    flow_redraw_every: int = 10
     # Share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
     non_yielding: float = 0.0
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
@@ -106,7 +112,14 @@ class EnvConfig:
             raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
         if not 0.0 <= self.slow_leaders <= 1.0:
             raise ValueError(f"slow_leaders must be a share of episodes in [0, 1], got {self.slow_leaders}")
-        self.world_config()  # the world's own checks (non_yielding, queue_keep_m)
+        if self.flow_range is not None:
+            lo, hi = self.flow_range
+            if not 0.0 <= lo <= hi:
+                raise ValueError(f"flow_range must satisfy 0 <= lo <= hi veh/h, got {self.flow_range}")
+            WorldConfig(flow_vph=hi)  # the world's bound on a flow
+        if self.flow_redraw_every < 1:
+            raise ValueError(f"flow_redraw_every must be at least 1 episode, got {self.flow_redraw_every}")
+        self.world_config()  # the world's own checks (flow_vph, non_yielding, queue_keep_m)
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be trace or compile, got {self.kernels!r}")
 
@@ -246,6 +259,8 @@ class IntersectionEnv(gym.Env):
         kernels = step_kernels(config.kernels)
         self._advance, self._assess, self.kernels = kernels.advance, kernels.assess, kernels.backend
         self._seeded_world = False
+        self._episodes_in_traffic = 0  # episodes since SUMO was last loaded
+        self.flow_vph = config.flow_vph
         self._scripted_added = 0
         self.conflict: str | None = None
         self.slow_leader: float | None = None
@@ -276,11 +291,16 @@ class IntersectionEnv(gym.Env):
     # -- gym API --------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        if seed is not None or not self._seeded_world:
-            # A seed restarts SUMO with it (same seed, same episode); later resets continue the traffic.
-            self.world.reset(seed=int(self.np_random.integers(2**31 - 1)))
-            self._seeded_world = True
         options = options or {}
+        redraw = self.config.flow_range is not None and self._episodes_in_traffic >= self.config.flow_redraw_every
+        if seed is not None or not self._seeded_world or redraw or "flow_vph" in options:
+            # A seed restarts SUMO with it (same seed, same episode); later resets continue the traffic.
+            world_seed = int(self.np_random.integers(2**31 - 1))
+            self.flow_vph = float(options.get("flow_vph", self._draw_flow()))
+            self.world.reset(seed=world_seed, flow_vph=self.flow_vph)
+            self._seeded_world = True
+            self._episodes_in_traffic = 0
+        self._episodes_in_traffic += 1
         route = options.get("route") or self.fixed_route
         self.route = tuple(route) if route else ROUTES[int(self.np_random.integers(len(ROUTES)))]
         self.path_idx = path_index(*self.route)
@@ -313,7 +333,14 @@ class IntersectionEnv(gym.Env):
             "conflict": self.conflict,
             "slow_leader": self.slow_leader,
             "queue": self.queue,
+            "flow_vph": self.flow_vph,
         }
+
+    def _draw_flow(self) -> float:
+        """The random traffic of a new SUMO load: the config's, or a draw from its range."""
+        if self.config.flow_range is None:
+            return self.config.flow_vph
+        return float(self.np_random.uniform(*self.config.flow_range))
 
     def _wanted(self, share: float, forced: bool | None) -> bool:
         """Whether this episode gets a scripted vehicle: as the reset's scenario says, else with probability `share`."""

@@ -67,7 +67,10 @@ def deviations_from_paper(cfg: dict) -> list[str]:
         out.append(f"the policy an exponential average of the run's, weight {cfg['policy_average']} per update")
     if cfg.get("overlap"):
         out.append("each batch sampled during the update before it, with that update's starting policy")
-    if env["flow_vph"] != PAPER["flow_vph"]:
+    if env.get("flow_range"):
+        lo, hi = env["flow_range"]
+        out.append(f"random traffic drawn in {lo:g}-{hi:g} veh/h every {env['flow_redraw_every']} episodes (paper 800)")
+    elif env["flow_vph"] != PAPER["flow_vph"]:
         out.append(f"random traffic {env['flow_vph']} veh/h (paper 800)")
     for key, what in (
         ("non_yielding", "of the traffic ignores right of way"),

@@ -32,6 +32,9 @@ class TrainArgs:
     envs: int = _opt(2, "environment worker processes")
     steps_per_iter: int = _opt(1000, "interactions per policy update (all workers)")
     start_v: tuple[float, float] | None = _opt(None, "ego start speed range in m/s (default 2 8)", metavar=("LO", "HI"))
+    flow_range: tuple[float, float] | None = _opt(
+        None, "random traffic drawn in LO-HI veh/h per O-D pair every 10 episodes (default: 800)", metavar=("LO", "HI")
+    )
     non_yielding: float = _opt(0.0, "share of random traffic that ignores right of way", metavar="SHARE")
     conflicts: float = _opt(
         0.0, "share of episodes with a vehicle timed to cut across without yielding", metavar="SHARE"
@@ -90,6 +93,7 @@ class TrainArgs:
             k: v for k in ("alpha", "constraint_tolerance", "violation_share") if (v := getattr(self, k)) is not None
         }
         env = EnvConfig(
+            flow_range=tuple(self.flow_range) if self.flow_range else None,
             non_yielding=self.non_yielding,
             conflicts=self.conflicts,
             slow_leaders=self.slow_leaders,

@@ -79,6 +79,7 @@ class WorldConfig:
     queue_keep_m: float = 50.0
 
     def __post_init__(self) -> None:
+        _checked_flow(self.flow_vph)
         if not 0.0 <= self.non_yielding <= 1.0:
             raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
         if self.queue_keep_m != 0.0 and self.queue_keep_m <= JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:
@@ -87,6 +88,15 @@ class WorldConfig:
                 f"{JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:g} m), "
                 f"got {self.queue_keep_m}"
             )
+
+
+MAX_FLOW_VPH = 3600.0  # one vehicle a second per origin-destination pair: SUMO's insertion probability 1
+
+
+def _checked_flow(flow_vph: float) -> float:
+    if not 0.0 <= flow_vph <= MAX_FLOW_VPH:
+        raise ValueError(f"flow_vph must be in [0, {MAX_FLOW_VPH:g}] vehicles/hour, got {flow_vph}")
+    return float(flow_vph)
 
 
 FLOW_PREFIXES = ("f_", "n_")  # SUMO's own traffic (rule-keeping, non-yielding); scripted ids are their own
@@ -115,7 +125,7 @@ def _routes_xml(flow_vph: float, max_speed: float, non_yielding: float = 0.0) ->
         for m in MOVEMENTS:
             lines.append(f'  <route id="{a}_{m}" edges="{a}_in {exit_arm(a, m)}_out"/>')
     if flow_vph > 0:
-        p = min(flow_vph / 3600.0, 1.0)
+        p = flow_vph / MAX_FLOW_VPH
         shares = (("f", "car", 1.0 - non_yielding), ("n", "non_yielding", non_yielding))  # FLOW_PREFIXES
         for a in APPROACHES:
             for m in MOVEMENTS:
@@ -205,10 +215,13 @@ class SumoWorld:
             self._started = False
         self._tmp.cleanup()
 
-    def reset(self, seed: int = 0, case: Case | None = None) -> None:
-        """Restart SUMO: a scripted case, or random traffic warmed up for `warmup_s`."""
+    def reset(self, seed: int = 0, case: Case | None = None, flow_vph: float | None = None) -> None:
+        """Restart SUMO: a scripted case, or random traffic (`flow_vph`, else the config's) warmed up for `warmup_s`."""
         self._case = case
-        flow = case.background_flow if case else self.config.flow_vph
+        if case:
+            flow = case.background_flow
+        else:
+            flow = self.config.flow_vph if flow_vph is None else _checked_flow(flow_vph)
         self._load(seed if case is None else case.seed, flow)
         self._apply_light(case.light if case else self.config.light)
         held = case is None and self.config.light == "green" and self.config.queue_keep_m > 0.0
