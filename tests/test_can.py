@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from vehicle_ctrl.can.codec import CanCodec, DbcError, FrameError, crc8
 from vehicle_ctrl.can.parser import BAD_FRAME_BUDGET, CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, CanParser, EgoStateReader
-from vehicle_ctrl.can.tools import check_log, encode_frame
+from vehicle_ctrl.can.tools import check_log, encode_frame, log_writer
 from vehicle_ctrl.can.tx import GuardedSender, Packer, TxGuard, TxRefused
 
 
@@ -389,3 +389,15 @@ def test_the_controllers_frames_are_built_from_the_matrixs_own_names(codec):
         False,
     )
     assert status[1]["LOOP_LAG"] == 25.5 and vehicle.is_enabled_command(vehicle.control_cmd(0.0, 0.0, True))
+
+
+@pytest.mark.parametrize("millisecond", [0, 28, 280])
+def test_an_asc_log_reads_back_on_the_wall_clock_it_was_written_on(tmp_path, millisecond):
+    # python-can's own writer puts 28 ms as ".28" in the start time: read back 252 ms late
+    stamp = 1797599235.0 + millisecond / 1000.0 + 0.0003
+    out = tmp_path / "drive.asc"
+    with log_writer(out) as writer:
+        for k in range(3):
+            writer.on_message_received(can.Message(timestamp=stamp + 0.01 * k, arbitration_id=0x100, data=bytes(8)))
+    frames = list(can.LogReader(str(out), relative_timestamp=False))
+    assert [round(f.timestamp - stamp, 3) for f in frames] == [-0.0, 0.01, 0.02]

@@ -4,11 +4,26 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 
 import can
 
 from .codec import COUNTER, CanCodec, FrameError
+
+
+class _AscWriter(can.ASCWriter):
+    """python-can 4.6 writes 28 ms as ".28" in the .asc start time, which reads back as 280 ms: zero-padded here."""
+
+    def _format_header_datetime(self, dt: datetime) -> str:
+        return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000:03d}"))
+
+
+def log_writer(out: str | Path) -> can.Listener:
+    """A writer of the log format `out`'s suffix names (as `can.Logger`), .asc stamped to the millisecond."""
+    if Path(out).suffix.lower() == ".asc":
+        return _AscWriter(str(out))
+    return can.Logger(str(out))
 
 
 def encode_frame(codec: CanCodec, message: str, assignments: list[str], counter: int = 0) -> str:

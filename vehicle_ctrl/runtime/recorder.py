@@ -32,6 +32,8 @@ from typing import Protocol
 
 import can
 
+from ..can.tools import log_writer
+
 _STOP = object()
 
 
@@ -274,7 +276,7 @@ def export_can(folder: str | Path, out: str | Path) -> int:
     """The recording's CAN frames on the wall clock, in the format `out`'s suffix names (.asc, .blf, .log, .csv...)."""
     offset, _ = wall_clock_offset(folder)
     n = 0
-    with can.Logger(str(out)) as writer:
+    with log_writer(out) as writer:
         for msg in read_can(folder):
             msg.timestamp += offset
             writer.on_message_received(msg)
