@@ -24,21 +24,37 @@ def test_the_suites_are_fixed_disjoint_and_hold_every_scenario_on_every_route():
     assert val == suites.suite_episodes("validation")  # the same list every time
     assert not {e.seed for e in val} & {e.seed for e in test}
     for episodes in (val, test):
-        assert Counter((e.scenario, e.route) for e in episodes) == {
-            (s, r): suites.REPEATS for s in SCENARIOS for r in ROUTES
+        assert Counter((e.scenario, e.route, e.flow_vph) for e in episodes) == {
+            (s, r, f): suites.REPEATS if f == suites.DENSE_FLOW else 1
+            for s in SCENARIOS
+            for r in ROUTES
+            for f in (suites.DENSE_FLOW, *suites.LIGHT_FLOWS)
         }
+        dense = len(SCENARIOS) * len(ROUTES) * suites.REPEATS
+        assert all(e.flow_vph == suites.DENSE_FLOW for e in episodes[:dense])  # the dense block first, as before
+        assert [e.index for e in episodes] == list(range(len(episodes)))
+        assert episodes[-1].options == {"route": ROUTES[-1], "scenario": SCENARIOS[-1], "flow_vph": 200.0}
     assert suites.SUITE_ENV.flow_vph == 800.0 and suites.SUITE_ENV.start_v == (0.0, 8.0)
+    assert suites.LIGHT_FLOWS == (0.0, 200.0)
     with pytest.raises(ValueError, match="suite must be one of"):
         suites.suite_episodes("train")
 
 
 @pytest.mark.parametrize(
     "index, followed, blocked",
-    [(0, "car_ahead", True), (55, "slow_leader", True), (9, "car_ahead", False), (54, "car_ahead", True)],
+    [
+        (0, "car_ahead", True),
+        (55, "slow_leader", True),
+        (9, "car_ahead", False),
+        (54, "car_ahead", True),
+        (108, None, False),
+        (144, "slow_leader", True),
+    ],
 )
 def test_the_blocked_episodes_are_those_no_follower_can_finish(index, followed, blocked):
-    # A left-turn queue whose head waits for a gap, a slow leader, a straight lane that flows, and a slow-leader
-    # episode that got no leader (the ego starts too near the junction) but stands behind the left-turn queue.
+    # A left-turn queue whose head waits for a gap, a slow leader, a straight lane that flows, a slow-leader
+    # episode that got no leader (the ego starts too near the junction) but stands behind the left-turn queue;
+    # on an empty road a left turn with nobody ahead, and a slow leader.
     ep = suites.suite_episodes("validation")[index]
     env = IntersectionEnv(dataclasses.replace(suites.SUITE_ENV, kernels="trace"))
     try:
@@ -94,11 +110,11 @@ def _small_suite(monkeypatch, n=2):
 
     def picked(name: str) -> tuple:  # per scenario a left turn (blocked) and a straight one
         per = [[x for x in full(name) if x.scenario == s and x.route[0] == m][0] for s in SCENARIOS for m in MOVES]
-        return tuple(per[k] for k in range(len(per)) if k % len(MOVES) < n)
+        return tuple(dataclasses.replace(per[k], flow_vph=400.0) for k in range(len(per)) if k % len(MOVES) < n)
 
     monkeypatch.setattr(evaluation, "suite_episodes", picked)
     monkeypatch.setattr(
-        evaluation, "SUITE_ENV", EnvConfig(flow_vph=400.0, warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0))
+        evaluation, "SUITE_ENV", EnvConfig(warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0))
     )
 
 
@@ -110,6 +126,8 @@ def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypat
     assert result == json.loads(out.read_text())
     assert result["suite"] == "validation" and result["suite_version"] == suites.SUITE_VERSION and result["monitor"]
     assert result["episodes"] == 8 and set(result["by_scenario"]) == set(SCENARIOS)
+    assert list(result["by_traffic"]) == ["400"] and result["by_traffic"]["400"]["episodes"] == 8
+    assert {f["flow_vph"] for f in result["failures"]} <= {400.0}
     assert sum(result[k] for k in ("reached", "collided", "off_road", "red_light", "timeouts", "monitor_stops")) == 8
     assert len(result["failures"]) == 8 - result["reached"] and 0.0 <= result["interventions_per_decision"] <= 1.0
     blocked = {e.index for e in evaluation.suite_episodes("validation") if e.blocked}

@@ -296,7 +296,7 @@ class IntersectionEnv(gym.Env):
         if seed is not None or not self._seeded_world or redraw or "flow_vph" in options:
             # A seed restarts SUMO with it (same seed, same episode); later resets continue the traffic.
             world_seed = int(self.np_random.integers(2**31 - 1))
-            self.flow_vph = float(options.get("flow_vph", self._draw_flow()))
+            self.flow_vph = float(options["flow_vph"]) if "flow_vph" in options else self._draw_flow()
             self.world.reset(seed=world_seed, flow_vph=self.flow_vph)
             self._seeded_world = True
             self._episodes_in_traffic = 0

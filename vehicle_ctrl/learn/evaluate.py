@@ -128,7 +128,7 @@ def evaluate_suite(
     runs = []
     try:
         for ep in tqdm(episodes, desc=f"{suite} suite", unit="episode", disable=not progress):
-            runs.append({**run_episode(env, act, ep.seed, {"route": ep.route, "scenario": ep.scenario}), "episode": ep})
+            runs.append({**run_episode(env, act, ep.seed, ep.options), "episode": ep})
     finally:
         env.close()
     out = {
@@ -141,6 +141,10 @@ def evaluate_suite(
             s: _counts([r for r in runs if r["episode"].scenario == s])
             for s in dict.fromkeys(e.scenario for e in episodes)
         },
+        "by_traffic": {
+            f"{f:g}": _counts([r for r in runs if r["episode"].flow_vph == f])
+            for f in dict.fromkeys(e.flow_vph for e in episodes)
+        },
     }
     if monitor:
         out["interventions_per_decision"] = sum(r["interventions"] for r in runs) / sum(r["length"] for r in runs)
@@ -149,6 +153,7 @@ def evaluate_suite(
             "index": r["episode"].index,
             "scenario": r["episode"].scenario,
             "route": "_".join(map(str, r["episode"].route)),
+            "flow_vph": r["episode"].flow_vph,
             "outcome": r["outcome"],
             "blocked": r["episode"].blocked,
             "min_distance": round(r["min_distance"], 2),

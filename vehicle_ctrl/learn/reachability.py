@@ -52,11 +52,15 @@ def _ahead_in_lane(env: IntersectionEnv, keep: Callable[[str], bool]) -> list[tu
     return sorted(out)
 
 
+def _record(ep: SuiteEpisode) -> dict:
+    return {"index": ep.index, "scenario": ep.scenario, "route": "_".join(map(str, ep.route)), "flow_vph": ep.flow_vph}
+
+
 def slow_leader_reach(env: IntersectionEnv, ep: SuiteEpisode) -> dict:
     """The follower's bound behind the episode's slow leader (none where the ego starts too near for one)."""
-    _, info = env.reset(seed=ep.seed, options={"route": ep.route, "scenario": ep.scenario})
+    _, info = env.reset(seed=ep.seed, options=ep.options)
     leaders = _ahead_in_lane(env, lambda vid: vid.startswith("leader."))
-    record = {"index": ep.index, "scenario": ep.scenario, "route": "_".join(map(str, ep.route))}
+    record = _record(ep)
     if info["slow_leader"] is None or not leaders:
         return record | {"followed": None, "blocked": False}
     path = get_path(*ep.route)
@@ -74,8 +78,8 @@ def slow_leader_reach(env: IntersectionEnv, ep: SuiteEpisode) -> dict:
 
 def queue_reach(env: IntersectionEnv, ep: SuiteEpisode) -> dict:
     """The follower's bound behind the nearest car of SUMO's traffic ahead, followed while the ego stands."""
-    env.reset(seed=ep.seed, options={"route": ep.route, "scenario": ep.scenario})
-    record = {"index": ep.index, "scenario": ep.scenario, "route": "_".join(map(str, ep.route))}
+    env.reset(seed=ep.seed, options=ep.options)
+    record = _record(ep)
     ahead = _ahead_in_lane(env, is_flow_vehicle)
     if not ahead:
         return record | {"followed": None, "blocked": False}
