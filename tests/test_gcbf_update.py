@@ -172,7 +172,9 @@ def test_a_gcbf_update_lowers_the_predicted_violation_on_a_batch_of_violating_st
     assert before > 0.0
     log = learner.update(scene_batch, progress=0.0)
     assert log["accepted"] and log["case"] in (0, 1)
-    assert _vehicle_constraint(learner, scene_batch) < before
+    after = _vehicle_constraint(learner, scene_batch)
+    assert after < before
+    assert log["c"][0] == pytest.approx(before, rel=1e-5) and log["c_after"][0] == pytest.approx(after, rel=1e-5)
 
 
 def test_the_braking_barrier_is_the_vehicle_constraint_it_names(scene_batch):

@@ -164,6 +164,9 @@ def constrained_update(
         **dual,
         "c": float(c_now[0]) if K == 1 else c_now.tolist(),
         "c_target": c.tolist(),
+        "c_after": np.atleast_1d(search.constraint).astype(float).tolist()
+        if K > 1
+        else float(np.atleast_1d(search.constraint)[0]),
         "kl": search.kl,
         "step_fraction": search.fraction,
         "accepted": search.accepted,
