@@ -177,6 +177,34 @@ def test_a_gcbf_update_lowers_the_predicted_violation_on_a_batch_of_violating_st
     assert log["c"][0] == pytest.approx(before, rel=1e-5) and log["c_after"][0] == pytest.approx(after, rel=1e-5)
 
 
+def _without_vehicles(batch: Batch) -> Batch:
+    """The same ego states with nobody near: no state violates anything."""
+    ms = batch.flat("model_states").double().clone()
+    ms[:, 7:39] = torch.tensor(NO_VEHICLE, dtype=torch.float64).repeat(8)
+    ego, path, veh, _ = model.split_model_state(ms)
+    obs = model._observe(ego, path, veh)[0].float()[None]
+    return dataclasses.replace(batch, obs=obs, next_obs=obs, model_states=ms.float()[None])
+
+
+def test_remembered_violating_states_stay_in_the_next_steps_constraints(scene_batch):
+    safe = _without_vehicles(scene_batch)
+    logs = {}
+    for memory in (0, 200):
+        torch.manual_seed(0)
+        learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, constraint_memory=memory), TrustRegionConfig(), 0)
+        with torch.no_grad():  # a policy that keeps accelerating into the standing car
+            learner.policy.net[-1].bias.copy_(torch.tensor([0.0, 2.0]))
+        learner.update(scene_batch, progress=0.0)
+        between = _vehicle_constraint(learner, scene_batch)
+        logs[memory] = learner.update(safe, progress=0.0)
+        logs[memory]["scene_after"] = _vehicle_constraint(learner, scene_batch) - between
+    assert logs[0]["c"][0] == 0.0 and "memory_states" not in logs[0]
+    assert 0 < logs[200]["memory_states"] <= len(scene_batch.flat("obs")) and logs[200]["c"][0] > 0.0
+    assert logs[200]["scene_after"] < 0.0  # the second step, on safe states, still lowered the scene's violation
+    with pytest.raises(ValueError, match="constraint_memory"):
+        ModelBasedConfig(variant="mbpo", constraint_memory=10)
+
+
 def test_the_braking_barrier_is_the_vehicle_constraint_it_names(scene_batch):
     learner = ModelBasedLearner(ModelBasedConfig(vehicle_barrier="braking", alpha=0.3), TrustRegionConfig(), seed=0)
     r = learner._rollout(scene_batch.flat("model_states"))

@@ -49,6 +49,8 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         "0.03",
         "--violation-share",
         "0.4",
+        "--constraint-memory",
+        "1000",
         "--init-policy",
         "models/gcbf_mbpo",
         "--critic-warmup",
@@ -83,6 +85,7 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
             alpha=0.3,
             constraint_tolerance=0.03,
             violation_share=0.4,
+            constraint_memory=1000,
         ),
     )
     assert dataclasses.asdict(cfg) == dataclasses.asdict(want)

@@ -61,6 +61,8 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     ):
         if mb.get(key):
             out.append(what)
+    if mb and mb.get("constraint_memory"):
+        out.append(f"the constraints also over the latest {mb['constraint_memory']} sampled states that violated them")
     if cfg["trust_region"].get("fvp_subsample", 1) > 1:
         out.append(f"Fisher-vector products on every {cfg['trust_region']['fvp_subsample']}th state (the KL on all)")
     if cfg.get("policy_average"):

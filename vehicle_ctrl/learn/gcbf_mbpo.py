@@ -44,7 +44,9 @@ from dataclasses import dataclass
 
 import torch
 
+from ..core.observation import OBS_DIM
 from . import model
+from .env import MODEL_STATE_DIM
 from .networks import GaussianPolicy, mlp
 from .update import TrustRegionConfig, constrained_update
 
@@ -80,6 +82,8 @@ class ModelBasedConfig:
     feasibility_floor: bool = False
     # distance: the paper's h = d_safe - centre distance | braking: h_B, what a braking stop leaves (ours)
     vehicle_barrier: str = "distance"
+    # Ours: the constraints also over this many of the latest sampled states that violated them (0: off)
+    constraint_memory: int = 0
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -96,6 +100,10 @@ class ModelBasedConfig:
             raise ValueError(f"vehicle_barrier must be distance or braking, got {self.vehicle_barrier!r}")
         if self.vehicle_barrier == "braking" and self.variant == "mbpo":
             raise ValueError("vehicle_barrier braking is a GCBF barrier: it needs gcbf or ada-gcbf, not mbpo")
+        if not 0 <= self.constraint_memory <= 100_000:
+            raise ValueError(f"constraint_memory must be 0 to 100000 states, got {self.constraint_memory}")
+        if self.constraint_memory and self.variant == "mbpo":
+            raise ValueError("constraint_memory keeps GCBF violations: it needs gcbf or ada-gcbf, not mbpo")
         if not 0.0 <= self.constraint_tolerance < 10.0:
             raise ValueError(f"constraint_tolerance must be in [0, 10), got {self.constraint_tolerance}")
 
@@ -158,6 +166,34 @@ def exploration_log_std(bounds: tuple[float, float], progress: float) -> float:
     return start + (end - start) * min(max(progress, 0.0), 1.0)
 
 
+class ViolationMemory:
+    """The latest sampled states that violated a constraint after their update, first in, first out.
+
+    One batch holds a few episodes, so a step that fixes a dangerous state
+    has moved on to other states by the next batch; kept here, the states stay
+    in every later step's constraints (not its return) until newer ones push
+    them out.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.model_states = torch.zeros(0, MODEL_STATE_DIM)
+        self.obs = torch.zeros(0, OBS_DIM)
+
+    def __len__(self) -> int:
+        return len(self.model_states)
+
+    def add(self, model_states: torch.Tensor, obs: torch.Tensor) -> None:
+        self.model_states = torch.cat([self.model_states, model_states])[-self.capacity :]
+        self.obs = torch.cat([self.obs, obs])[-self.capacity :]
+
+    def state_dict(self) -> dict:
+        return {"model_states": self.model_states, "obs": self.obs}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model_states, self.obs = state["model_states"], state["obs"]
+
+
 class ModelBasedLearner:
     def __init__(self, cfg: ModelBasedConfig, tr_cfg: TrustRegionConfig, seed: int) -> None:
         torch.manual_seed(seed)
@@ -167,6 +203,7 @@ class ModelBasedLearner:
         self.critic = mlp(41, 1)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr_start)
         self.alpha = cfg.alpha_init if cfg.variant == "ada-gcbf" else cfg.alpha
+        self.memory = ViolationMemory(cfg.constraint_memory)
 
     @property
     def horizon(self) -> int:
@@ -235,18 +272,23 @@ class ModelBasedLearner:
         cfg = self.cfg
         ms = batch.flat("model_states")
         obs = batch.flat("obs")
+        n = len(ms)
+        # The constraints (and the trust region) also over the remembered states; the return over the batch only
+        ms_all, obs_all = torch.cat([ms, self.memory.model_states]), torch.cat([obs, self.memory.obs])
         log = HELD_POLICY_LOG
-        h_now = self._barrier_now(ms)
-        floor = self.feasibility_floor(ms, h_now) if cfg.feasibility_floor else None
+        h_now_all = self._barrier_now(ms_all)
+        floor_all = self.feasibility_floor(ms_all, h_now_all) if cfg.feasibility_floor else None
+        h_now = None if h_now_all is None else h_now_all[:n]
+        floor = None if floor_all is None else floor_all[:n]
         if actor:
             for p in self.critic.parameters():
                 p.requires_grad_(False)
 
             def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
-                r = self._rollout(ms)
-                return -self._objective(r).mean(), self._constraints(r, floor, h_now)
+                r = self._rollout(ms_all)
+                return -self._objective(r)[:n].mean(), self._constraints(r, floor_all, h_now_all)
 
-            log = constrained_update(self.policy, obs, evaluate, self.tr_cfg, cfg.violation_share)
+            log = constrained_update(self.policy, obs_all, evaluate, self.tr_cfg, cfg.violation_share)
             for p in self.critic.parameters():
                 p.requires_grad_(True)
         with torch.no_grad():
@@ -264,6 +306,10 @@ class ModelBasedLearner:
                     for k, name in enumerate(self.constraint_groups)
                 }
             targets = self._objective(r) if cfg.critic_target == "model" else self._sampled_returns(batch)
+            if cfg.constraint_memory:
+                excess = torch.relu(worst) if floor is None else torch.relu(torch.relu(worst) - floor)
+                still = (excess > 0).any(-1)
+                self.memory.add(ms[still], obs[still])
         if cfg.variant == "ada-gcbf":
             self.alpha = adapt_alpha(self.alpha, xi, cfg.xi_tolerance, cfg.alpha_lr)
         lr = cfg.critic_lr_start + (cfg.critic_lr_end - cfg.critic_lr_start) * min(max(progress, 0.0), 1.0)
@@ -279,6 +325,7 @@ class ModelBasedLearner:
             "critic_loss": critic_loss,
             "critic_lr": lr,
             "log_std": float(self.policy.log_std[0]),
+            **({"memory_states": len(self.memory)} if cfg.constraint_memory else {}),
         }
 
     def _sampled_returns(self, batch) -> torch.Tensor:
@@ -293,6 +340,7 @@ class ModelBasedLearner:
             "critic": self.critic.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
             "alpha": self.alpha,
+            "memory": self.memory.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -300,3 +348,5 @@ class ModelBasedLearner:
         self.critic.load_state_dict(state["critic"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.alpha = state["alpha"]
+        if "memory" in state:  # checkpoints from before the memory have none
+            self.memory.load_state_dict(state["memory"])

@@ -58,6 +58,9 @@ class TrainArgs:
     violation_share: float | None = _opt(
         None, "share of a recovery step a violated constraint asks for (default 0.5; the paper: 1)", metavar="K"
     )
+    constraint_memory: int = _opt(
+        0, "the constraints also over the latest N sampled states that violated them (ours)", metavar="N"
+    )
     init_policy: str | None = _opt(None, "start from an exported policy's network (models/NAME)", metavar="POLICY")
     critic_warmup: int = _opt(0, "first iterations that fit the critic alone, the policy held", metavar="N")
     snapshot_every: int = _opt(0, "keep the policy every N interactions in OUT/snapshots/", metavar="N")
@@ -79,6 +82,7 @@ class TrainArgs:
             "--feasibility-floor": self.feasibility_floor,
             "--shield": self.shield,
         }
+        model_based_only["--constraint-memory"] = bool(self.constraint_memory)
         for flag, on in model_based_only.items():
             if on and self.algo == "cpo":
                 raise ValueError(
@@ -107,6 +111,7 @@ class TrainArgs:
             centre_line=self.centre_line,
             feasibility_floor=self.feasibility_floor,
             vehicle_barrier=self.vehicle_barrier,
+            constraint_memory=self.constraint_memory,
             **given,
         )
         return TrainConfig(
