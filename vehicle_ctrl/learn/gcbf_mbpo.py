@@ -33,6 +33,9 @@ action's reach no longer asks every update for more braking everywhere.
 J_i are the GCBF condition on h_B, the deepest a straight-line braking stop
 from the state comes inside d_safe (`model.braking_barrier`), instead of on
 the centre distance itself.
+`constraint_memory` (ours, `--constraint-memory N`): the constraints and the
+trust region also cover the latest N sampled states that still violated them
+after their update (`ViolationMemory`); the return stays the batch's.
 The objective is the same m-step return for all three, so the comparison
 isolates the constraint. Where and why this departs from the paper:
 docs/decisions/gcbf-update.md.
