@@ -113,9 +113,7 @@ def _small_suite(monkeypatch, n=2):
         return tuple(dataclasses.replace(per[k], flow_vph=400.0) for k in range(len(per)) if k % len(MOVES) < n)
 
     monkeypatch.setattr(evaluation, "suite_episodes", picked)
-    monkeypatch.setattr(
-        evaluation, "SUITE_ENV", EnvConfig(warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0))
-    )
+    monkeypatch.setattr(evaluation, "SUITE_ENV", EnvConfig(warmup_s=20.0, kernels="trace", start_v=(0.0, 8.0)))
 
 
 def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypatch, capsys, tmp_path):
