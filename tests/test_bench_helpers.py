@@ -89,3 +89,14 @@ def test_every_benchmark_runs_as_a_module_of_the_bench_package(name):
         timeout=120,
     )
     assert res.returncode == 0 and "usage:" in res.stdout, res.stderr[-2000:]
+
+
+def test_the_empty_road_diagnosis_moves_the_padding_only_while_it_drives():
+    from bench.empty_road import drive_empty_road
+    from vehicle_ctrl.core import observation
+
+    built = observation._selection("straight").pad_vehicles.copy()
+    drives = drive_empty_road(str(Path(__file__).resolve().parents[1] / "models" / "tracker_baseline"), 300.0)
+    assert len(drives) == 9 and {d["outcome"] for d in drives} <= {"reached", "time_limit", "left_road"}
+    assert observation.PAD_DISTANCE == 80.0
+    assert np.array_equal(observation._selection("straight").pad_vehicles, built)
