@@ -81,8 +81,8 @@ class TrainArgs:
             "--centre-line": self.centre_line,
             "--feasibility-floor": self.feasibility_floor,
             "--shield": self.shield,
+            "--constraint-memory": bool(self.constraint_memory),
         }
-        model_based_only["--constraint-memory"] = bool(self.constraint_memory)
         for flag, on in model_based_only.items():
             if on and self.algo == "cpo":
                 raise ValueError(

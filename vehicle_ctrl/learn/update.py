@@ -159,14 +159,13 @@ def constrained_update(
             return float(loss_new), c_new.reshape(-1).numpy().astype(float), float(kl())
 
     search = tr.line_search(apply, loss_old, c_now, c, cfg.target_kl, case, cfg.backtrack, cfg.backtrack_iters)
+    c_after = np.atleast_1d(search.constraint).astype(float)
     return {
         "case": case,
         **dual,
         "c": float(c_now[0]) if K == 1 else c_now.tolist(),
         "c_target": c.tolist(),
-        "c_after": np.atleast_1d(search.constraint).astype(float).tolist()
-        if K > 1
-        else float(np.atleast_1d(search.constraint)[0]),
+        "c_after": float(c_after[0]) if K == 1 else c_after.tolist(),
         "kl": search.kl,
         "step_fraction": search.fraction,
         "accepted": search.accepted,
