@@ -342,3 +342,46 @@ def test_the_floor_from_held_states_alone_equals_the_floor_from_full_rollouts(sc
     floor = learner.feasibility_floor(ms)
     assert floor.shape == (ms.shape[0], 4) and bool((floor > 0).any())
     assert torch.equal(floor, torch.stack(full).amin(dim=0))
+
+
+def _slow_on_an_empty_road(batch: Batch, speed: float) -> Batch:
+    empty = _without_vehicles(batch)
+    ms = empty.flat("model_states").double().clone()
+    ms[:, 0] = speed
+    ego, path, veh, _ = model.split_model_state(ms)
+    obs = model._observe(ego, path, veh)[0].float()[None]
+    return dataclasses.replace(empty, obs=obs, next_obs=obs, model_states=ms.float()[None])
+
+
+def test_a_longer_return_horizon_sees_more_of_the_speed_error_and_keeps_the_constraints(scene_batch):
+    ms = scene_batch.flat("model_states")
+    paper = ModelBasedLearner(ModelBasedConfig(), TrustRegionConfig(), seed=0)
+    longer = ModelBasedLearner(ModelBasedConfig(return_horizon=20), TrustRegionConfig(), seed=0)
+    r = longer._rollout(ms)
+    assert r.rewards.shape[1] == longer.rollout_horizon == 20 and longer.horizon == 3
+    with torch.no_grad():
+        by_hand = model.discounted_return(r, longer.critic(r.final_obs).squeeze(-1), 0.99)
+        assert torch.allclose(longer._objective(r), by_hand)
+        assert torch.allclose(longer._constraints(r), paper._constraints(paper._rollout(ms)))
+
+    def pull_to_accelerate(learner: ModelBasedLearner, batch: Batch) -> float:
+        """d mean G / d (the acceleration output's bias): how hard the return asks for speed."""
+        bias = learner.policy.net[-1].bias
+        learner.policy.zero_grad()
+        learner._objective(learner._rollout(batch.flat("model_states"))).mean().backward()
+        return float(bias.grad[1])
+
+    slow = _slow_on_an_empty_road(scene_batch, speed=3.0)
+    for learner in (paper, longer):  # V = 0: the pull is the model return's alone; the policy holds its speed
+        torch.nn.init.zeros_(learner.critic[-1].weight)
+        torch.nn.init.zeros_(learner.critic[-1].bias)
+        with torch.no_grad():
+            learner.policy.net[-1].weight.zero_()
+            learner.policy.net[-1].bias.copy_(torch.atanh(FLOOR_CANDIDATES[4]))  # straight on, 0 m/s^2
+    assert pull_to_accelerate(longer, slow) > 10 * pull_to_accelerate(paper, slow) > 0.0
+    assert any(
+        "over 20 steps" in d for d in deviations_from_paper(dataclasses.asdict(TrainConfig(model_based=longer.cfg)))
+    )
+    assert not any("over 3 steps" in d for d in deviations_from_paper(dataclasses.asdict(TrainConfig())))
+    with pytest.raises(ValueError, match="return_horizon"):
+        ModelBasedConfig(return_horizon=0)

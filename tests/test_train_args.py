@@ -51,6 +51,8 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         "0.4",
         "--constraint-memory",
         "1000",
+        "--return-horizon",
+        "20",
         "--init-policy",
         "models/gcbf_mbpo",
         "--critic-warmup",
@@ -86,6 +88,7 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
             constraint_tolerance=0.03,
             violation_share=0.4,
             constraint_memory=1000,
+            return_horizon=20,
         ),
     )
     assert dataclasses.asdict(cfg) == dataclasses.asdict(want)

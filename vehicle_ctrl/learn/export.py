@@ -61,6 +61,10 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     ):
         if mb.get(key):
             out.append(what)
+    if mb and mb.get("return_horizon", mb["m"]) != mb["m"]:
+        out.append(
+            f"the objective's model return over {mb['return_horizon']} steps before the critic (paper: m = {mb['m']})"
+        )
     if mb and mb.get("constraint_memory"):
         out.append(f"the constraints also over the latest {mb['constraint_memory']} sampled states that violated them")
     if cfg["trust_region"].get("fvp_subsample", 1) > 1:

@@ -36,7 +36,10 @@ the centre distance itself.
 `constraint_memory` (ours, `--constraint-memory N`): the constraints and the
 trust region also cover the latest N sampled states that still violated them
 after their update (`ViolationMemory`); the return stays the batch's.
-The objective is the same m-step return for all three, so the comparison
+`return_horizon` (ours, `--return-horizon H`): the objective (and the critic's
+target) is the H-step model return plus gamma^H V(s_H) instead of the m-step
+one; the constraints stay on the first m steps of the same rollout.
+The objective is the same return for all three, so the comparison
 isolates the constraint. Where and why this departs from the paper:
 docs/decisions/gcbf-update.md.
 """
@@ -87,6 +90,8 @@ class ModelBasedConfig:
     vehicle_barrier: str = "distance"
     # Ours: the constraints also over this many of the latest sampled states that violated them (0: off)
     constraint_memory: int = 0
+    # Steps of model return in the objective before the critic takes over (the paper: m, 0.3 s; ours: more)
+    return_horizon: int = 3
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -107,6 +112,8 @@ class ModelBasedConfig:
             raise ValueError(f"constraint_memory must be 0 to 100000 states, got {self.constraint_memory}")
         if self.constraint_memory and self.variant == "mbpo":
             raise ValueError("constraint_memory keeps GCBF violations: it needs gcbf or ada-gcbf, not mbpo")
+        if not 1 <= self.return_horizon <= 50:
+            raise ValueError(f"return_horizon must be 1 to 50 steps, got {self.return_horizon}")
         if not 0.0 <= self.constraint_tolerance < 10.0:
             raise ValueError(f"constraint_tolerance must be in [0, 10), got {self.constraint_tolerance}")
 
@@ -210,7 +217,13 @@ class ModelBasedLearner:
 
     @property
     def horizon(self) -> int:
+        """Steps the constraints need."""
         return self.cfg.mbpo_horizon if self.cfg.variant == "mbpo" else self.cfg.m
+
+    @property
+    def rollout_horizon(self) -> int:
+        """Steps a policy rollout takes: enough for the constraints and for the return."""
+        return max(self.horizon, self.cfg.return_horizon)
 
     @property
     def constraint_groups(self) -> tuple[str, ...]:
@@ -218,7 +231,7 @@ class ModelBasedLearner:
         return ("vehicles", "road") + ("backup",) * self.cfg.backup_check + ("centre_line",) * self.cfg.centre_line
 
     def _rollout(self, ms: torch.Tensor) -> model.Rollout:
-        return model.rollout(self.policy.mean, ms, self.horizon)
+        return model.rollout(self.policy.mean, ms, self.rollout_horizon)
 
     def _constraint_terms(self, r: model.Rollout, h_now: torch.Tensor | None = None) -> list[torch.Tensor]:
         """J per state for each group of `constraint_groups`: [B, n_k] each (`h_now`: the braking barrier at s_t)."""
@@ -264,10 +277,10 @@ class ModelBasedLearner:
         return excess.mean(dim=0) - self.cfg.constraint_tolerance
 
     def _objective(self, r: model.Rollout) -> torch.Tensor:
-        """m-step model return plus the discounted critic value at s_m (mbpo's longer rollout is cut at m)."""
-        m = self.cfg.m
-        final_obs = r.final_obs if r.rewards.shape[1] == m else r.observation_at(m)
-        head = model.Rollout(r.rewards[:, :m], r.egos[:, : m + 1], r.vehicles[:, : m + 1], final_obs, r.path, r.routes)
+        """H-step model return plus the discounted critic value at s_H (a longer rollout is cut at H)."""
+        h = self.cfg.return_horizon
+        final_obs = r.final_obs if r.rewards.shape[1] == h else r.observation_at(h)
+        head = model.Rollout(r.rewards[:, :h], r.egos[:, : h + 1], r.vehicles[:, : h + 1], final_obs, r.path, r.routes)
         return model.discounted_return(head, self.critic(final_obs).squeeze(-1), self.cfg.gamma)
 
     def update(self, batch, progress: float, actor: bool = True) -> dict:

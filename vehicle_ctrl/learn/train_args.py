@@ -61,6 +61,9 @@ class TrainArgs:
     constraint_memory: int = _opt(
         0, "the constraints also over the latest N sampled states that violated them (ours)", metavar="N"
     )
+    return_horizon: int | None = _opt(
+        None, "model steps of return before the critic's value (default 3, the paper's m; ours: more)", metavar="H"
+    )
     init_policy: str | None = _opt(None, "start from an exported policy's network (models/NAME)", metavar="POLICY")
     critic_warmup: int = _opt(0, "first iterations that fit the critic alone, the policy held", metavar="N")
     snapshot_every: int = _opt(0, "keep the policy every N interactions in OUT/snapshots/", metavar="N")
@@ -82,6 +85,7 @@ class TrainArgs:
             "--feasibility-floor": self.feasibility_floor,
             "--shield": self.shield,
             "--constraint-memory": bool(self.constraint_memory),
+            "--return-horizon": self.return_horizon is not None,
         }
         for flag, on in model_based_only.items():
             if on and self.algo == "cpo":
@@ -94,7 +98,9 @@ class TrainArgs:
                     )
                 )
         given = {
-            k: v for k in ("alpha", "constraint_tolerance", "violation_share") if (v := getattr(self, k)) is not None
+            k: v
+            for k in ("alpha", "constraint_tolerance", "violation_share", "return_horizon")
+            if (v := getattr(self, k)) is not None
         }
         env = EnvConfig(
             flow_range=tuple(self.flow_range) if self.flow_range else None,
