@@ -13,6 +13,7 @@ from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
 from vehicle_ctrl.learn.export import deviations_from_paper
 from vehicle_ctrl.learn.gcbf_mbpo import FLOOR_CANDIDATES, ModelBasedConfig, ModelBasedLearner, exploration_log_std
 from vehicle_ctrl.learn.sampler import Batch
+from vehicle_ctrl.learn.thinning import padding_of
 from vehicle_ctrl.learn.train import TrainConfig
 from vehicle_ctrl.learn.update import TrustRegionConfig, step_targets
 
@@ -385,3 +386,22 @@ def test_a_longer_return_horizon_sees_more_of_the_speed_error_and_keeps_the_cons
     assert not any("over 3 steps" in d for d in deviations_from_paper(dataclasses.asdict(TrainConfig())))
     with pytest.raises(ValueError, match="return_horizon"):
         ModelBasedConfig(return_horizon=0)
+
+
+def test_thinned_copies_keep_the_policy_driving_where_the_traffic_is_gone(scene_batch):
+    ms = scene_batch.flat("model_states").double().clone()
+    pad_veh, pad_routes = padding_of(ms)
+    ms[:, 7:] = torch.cat([pad_veh.reshape(len(ms), -1), pad_routes.reshape(len(ms), -1)], -1)
+    empty_obs = model.observe(ms).float()  # the same egos on an empty road, as the env pads it
+    accel = {}
+    for share in (0.0, 1.0):
+        learner = ModelBasedLearner(ModelBasedConfig(critic_epochs=1, thinned_share=share), TrustRegionConfig(), 0)
+        for _ in range(6):  # every step asks for braking: the standing car ahead of most states is too close
+            learner.update(scene_batch, progress=0.0)
+        with torch.no_grad():
+            accel[share] = float(learner.policy.mean(empty_obs)[:, 1].mean())
+    assert accel[1.0] > accel[0.0]
+    deviations = deviations_from_paper(dataclasses.asdict(TrainConfig(model_based=learner.cfg)))
+    assert any("traffic removed" in d for d in deviations)
+    with pytest.raises(ValueError, match="thinned_share needs critic_target model"):
+        ModelBasedConfig(thinned_share=0.5, critic_target="returns")

@@ -53,6 +53,8 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         "1000",
         "--return-horizon",
         "20",
+        "--thinned-share",
+        "0.25",
         "--init-policy",
         "models/gcbf_mbpo",
         "--critic-warmup",
@@ -89,6 +91,7 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
             violation_share=0.4,
             constraint_memory=1000,
             return_horizon=20,
+            thinned_share=0.25,
         ),
     )
     assert dataclasses.asdict(cfg) == dataclasses.asdict(want)

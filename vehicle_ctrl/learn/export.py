@@ -65,6 +65,10 @@ def deviations_from_paper(cfg: dict) -> list[str]:
         out.append(
             f"the objective's model return over {mb['return_horizon']} steps before the critic (paper: m = {mb['m']})"
         )
+    if mb and mb.get("thinned_share"):
+        out.append(
+            f"a share {mb['thinned_share']} of the sampled states also updated on with part of their traffic removed"
+        )
     if mb and mb.get("constraint_memory"):
         out.append(f"the constraints also over the latest {mb['constraint_memory']} sampled states that violated them")
     if cfg["trust_region"].get("fvp_subsample", 1) > 1:

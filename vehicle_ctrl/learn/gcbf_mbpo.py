@@ -39,6 +39,10 @@ after their update (`ViolationMemory`); the return stays the batch's.
 `return_horizon` (ours, `--return-horizon H`): the objective (and the critic's
 target) is the H-step model return plus gamma^H V(s_H) instead of the m-step
 one; the constraints stay on the first m steps of the same rollout.
+`thinned_share` (ours, `--thinned-share S`): a share S of the sampled states
+also enters the update as a copy with a random part of its traffic removed
+(`thinning.thinned`), in the return, the constraints, the trust region and
+the critic alike: the light and empty roads the dense samples rarely show.
 The objective is the same return for all three, so the comparison
 isolates the constraint. Where and why this departs from the paper:
 docs/decisions/gcbf-update.md.
@@ -51,7 +55,7 @@ from dataclasses import dataclass
 import torch
 
 from ..core.observation import OBS_DIM
-from . import model
+from . import model, thinning
 from .env import MODEL_STATE_DIM
 from .networks import GaussianPolicy, mlp
 from .update import TrustRegionConfig, constrained_update
@@ -92,6 +96,8 @@ class ModelBasedConfig:
     constraint_memory: int = 0
     # Steps of model return in the objective before the critic takes over (the paper: m, 0.3 s; ours: more)
     return_horizon: int = 3
+    # Ours: this share of the sampled states also enters each update with part of its traffic removed
+    thinned_share: float = 0.0
 
     def __post_init__(self) -> None:
         if self.variant not in ("gcbf", "ada-gcbf", "mbpo"):
@@ -112,6 +118,10 @@ class ModelBasedConfig:
             raise ValueError(f"constraint_memory must be 0 to 100000 states, got {self.constraint_memory}")
         if self.constraint_memory and self.variant == "mbpo":
             raise ValueError("constraint_memory keeps GCBF violations: it needs gcbf or ada-gcbf, not mbpo")
+        if not 0.0 <= self.thinned_share <= 1.0:
+            raise ValueError(f"thinned_share must be in [0, 1], got {self.thinned_share}")
+        if self.thinned_share and self.critic_target != "model":
+            raise ValueError("thinned_share needs critic_target model: a thinned copy has no sampled return")
         if not 1 <= self.return_horizon <= 50:
             raise ValueError(f"return_horizon must be 1 to 50 steps, got {self.return_horizon}")
         if not 0.0 <= self.constraint_tolerance < 10.0:
@@ -214,6 +224,7 @@ class ModelBasedLearner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr_start)
         self.alpha = cfg.alpha_init if cfg.variant == "ada-gcbf" else cfg.alpha
         self.memory = ViolationMemory(cfg.constraint_memory)
+        self.generator = torch.Generator().manual_seed(seed)  # which states are thinned, and how
 
     @property
     def horizon(self) -> int:
@@ -286,8 +297,7 @@ class ModelBasedLearner:
     def update(self, batch, progress: float, actor: bool = True) -> dict:
         """One iteration: the constrained policy step (unless `actor` is False: critic warm-up), then the critic."""
         cfg = self.cfg
-        ms = batch.flat("model_states")
-        obs = batch.flat("obs")
+        ms, obs = self._states(batch)
         n = len(ms)
         # The constraints (and the trust region) also over the remembered states; the return over the batch only
         ms_all, obs_all = torch.cat([ms, self.memory.model_states]), torch.cat([obs, self.memory.obs])
@@ -344,6 +354,16 @@ class ModelBasedLearner:
             **({"memory_states": len(self.memory)} if cfg.constraint_memory else {}),
         }
 
+    def _states(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The update's states and observations: the sampled ones, then their thinned copies (with a share)."""
+        ms, obs = batch.flat("model_states"), batch.flat("obs")
+        k = round(self.cfg.thinned_share * len(ms))
+        if not k:
+            return ms, obs
+        pick = torch.randperm(len(ms), generator=self.generator)[:k]
+        copies = thinning.thinned(ms[pick], self.generator)
+        return torch.cat([ms, copies]), torch.cat([obs, model.observe(copies).to(obs.dtype)])
+
     def _sampled_returns(self, batch) -> torch.Tensor:
         """Discounted returns of the sampled trajectories, bootstrapped with V at cuts: [T * N]."""
         T, N = batch.rewards.shape
@@ -357,6 +377,7 @@ class ModelBasedLearner:
             "critic_opt": self.critic_opt.state_dict(),
             "alpha": self.alpha,
             "memory": self.memory.state_dict(),
+            "generator": self.generator.get_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -366,3 +387,5 @@ class ModelBasedLearner:
         self.alpha = state["alpha"]
         if "memory" in state:  # checkpoints from before the memory have none
             self.memory.load_state_dict(state["memory"])
+        if "generator" in state:
+            self.generator.set_state(state["generator"])

@@ -55,6 +55,12 @@ def _observe(
     return build_observation(ego, torch.stack([lat, head, speed_error(ego[:, 0])], dim=-1), veh), lat, head
 
 
+def observe(model_states: torch.Tensor) -> torch.Tensor:
+    """The policy observation [B, 41] of each model state, as the env builds it."""
+    ego, path, veh, _ = split_model_state(model_states)
+    return _observe(ego, path, veh)[0]
+
+
 def rollout(policy_mean, model_states: torch.Tensor, horizon: int) -> Rollout:
     """The reward of a step is taken on the state it leads to, with the action applied, as the env's."""
     ego, path, veh, routes = split_model_state(model_states)

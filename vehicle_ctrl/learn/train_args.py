@@ -64,6 +64,9 @@ class TrainArgs:
     return_horizon: int | None = _opt(
         None, "model steps of return before the critic's value (default 3, the paper's m; ours: more)", metavar="H"
     )
+    thinned_share: float | None = _opt(
+        None, "share of sampled states also updated on with part of their traffic removed (ours)", metavar="S"
+    )
     init_policy: str | None = _opt(None, "start from an exported policy's network (models/NAME)", metavar="POLICY")
     critic_warmup: int = _opt(0, "first iterations that fit the critic alone, the policy held", metavar="N")
     snapshot_every: int = _opt(0, "keep the policy every N interactions in OUT/snapshots/", metavar="N")
@@ -86,6 +89,7 @@ class TrainArgs:
             "--shield": self.shield,
             "--constraint-memory": bool(self.constraint_memory),
             "--return-horizon": self.return_horizon is not None,
+            "--thinned-share": self.thinned_share is not None,
         }
         for flag, on in model_based_only.items():
             if on and self.algo == "cpo":
@@ -99,7 +103,7 @@ class TrainArgs:
                 )
         given = {
             k: v
-            for k in ("alpha", "constraint_tolerance", "violation_share", "return_horizon")
+            for k in ("alpha", "constraint_tolerance", "violation_share", "return_horizon", "thinned_share")
             if (v := getattr(self, k)) is not None
         }
         env = EnvConfig(
