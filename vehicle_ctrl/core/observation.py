@@ -187,6 +187,12 @@ def _selection(ego_movement: str) -> _Selection:
     return _Selection(group_of, pad_vehicles, pad_routes)
 
 
+def padding(ego_movement: str) -> tuple[np.ndarray, np.ndarray]:
+    """What the 8 slots hold with no vehicle observed: padding vehicles [8, 4] and their routes [8, 2]."""
+    sel = _selection(ego_movement)
+    return sel.pad_vehicles.copy(), sel.pad_routes.copy()
+
+
 def all_vehicles(traffic: TrafficArrays) -> tuple[np.ndarray, np.ndarray]:
     """Every vehicle [N, 4] (x, y, v, phi) and its predictor route descriptor [N, 2]: the monitor's input.
 

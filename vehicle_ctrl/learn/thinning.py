@@ -16,17 +16,16 @@ from functools import cache
 import numpy as np
 import torch
 
-from ..core.observation import MOVEMENTS, N_RELEVANT, SLOTS_PER_GROUP, _selection
+from ..core.observation import N_RELEVANT, SLOTS_PER_GROUP, padding
+from ..core.paths import reference_paths
 from .env import split_model_state
 
 
 @cache
 def _padding() -> tuple[torch.Tensor, torch.Tensor]:
-    """The padding vehicles [9, 8, 4] and their routes [9, 8, 2] of each reference path (path index order)."""
-    selections = [_selection(movement) for movement in MOVEMENTS for _ in range(3)]
-    vehicles = torch.from_numpy(np.stack([s.pad_vehicles for s in selections]))
-    routes = torch.from_numpy(np.stack([s.pad_routes for s in selections]))
-    return vehicles, routes
+    """The padding vehicles [9, 8, 4] and their routes [9, 8, 2] of each reference path, by path index."""
+    vehicles, routes = zip(*(padding(path.movement) for path in reference_paths()))
+    return torch.from_numpy(np.stack(vehicles)), torch.from_numpy(np.stack(routes))
 
 
 def padding_of(model_states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
