@@ -57,7 +57,7 @@ from ..core.observation import N_RELEVANT, OBS_DIM, Observer, select_relevant
 from ..core.paths import STRAIGHT_LENGTH, get_path, path_index, reference_paths
 from ..core.reward import reward as tracking_reward
 from ..safety.monitor import FALLBACK
-from ..world.sumo_world import SumoWorld, WorldConfig
+from ..world.sumo_world import SumoWorld, WorldConfig, checked_flow
 from .conflicts import draw_conflict, draw_slow_leader, draw_stopped_queue
 from .shield import INTERVENTIONS, TrainingShield
 
@@ -116,7 +116,7 @@ class EnvConfig:
             lo, hi = self.flow_range
             if not 0.0 <= lo <= hi:
                 raise ValueError(f"flow_range must satisfy 0 <= lo <= hi veh/h, got {self.flow_range}")
-            WorldConfig(flow_vph=hi)  # the world's bound on a flow
+            checked_flow(hi)
         if self.flow_redraw_every < 1:
             raise ValueError(f"flow_redraw_every must be at least 1 episode, got {self.flow_redraw_every}")
         self.world_config()  # the world's own checks (flow_vph, non_yielding, queue_keep_m)

@@ -299,7 +299,7 @@ class ModelBasedLearner:
         cfg = self.cfg
         ms, obs = self._states(batch)
         n = len(ms)
-        # The constraints (and the trust region) also over the remembered states; the return over the batch only
+        # The constraints (and the trust region) also over the remembered states; the return over the first n only
         ms_all, obs_all = torch.cat([ms, self.memory.model_states]), torch.cat([obs, self.memory.obs])
         log = HELD_POLICY_LOG
         h_now_all = self._barrier_now(ms_all)

@@ -45,8 +45,8 @@ def thinned(model_states: torch.Tensor, generator: torch.Generator) -> torch.Ten
     keep = real & (torch.rand(n, N_RELEVANT, generator=generator, dtype=model_states.dtype) >= drop_p)
     # Within each group the kept vehicles move to the front (they are nearest first already), padding after.
     groups = N_RELEVANT // SLOTS_PER_GROUP
-    rank = (~keep).reshape(n, groups, SLOTS_PER_GROUP).to(torch.int8).argsort(dim=-1, stable=True)
-    source = (rank + torch.arange(groups).unsqueeze(-1) * SLOTS_PER_GROUP).reshape(n, N_RELEVANT)
+    order = (~keep).reshape(n, groups, SLOTS_PER_GROUP).to(torch.int8).argsort(dim=-1, stable=True)
+    source = (order + torch.arange(groups).unsqueeze(-1) * SLOTS_PER_GROUP).reshape(n, N_RELEVANT)
     moved_keep = keep.gather(1, source)
     new_veh = torch.where(moved_keep.unsqueeze(-1), veh.gather(1, source.unsqueeze(-1).expand(-1, -1, 4)), pad_veh)
     new_routes = torch.where(

@@ -79,7 +79,7 @@ class WorldConfig:
     queue_keep_m: float = 50.0
 
     def __post_init__(self) -> None:
-        _checked_flow(self.flow_vph)
+        checked_flow(self.flow_vph)
         if not 0.0 <= self.non_yielding <= 1.0:
             raise ValueError(f"non_yielding must be a share in [0, 1], got {self.non_yielding}")
         if self.queue_keep_m != 0.0 and self.queue_keep_m <= JUNCTION_HALF + 2.0 * VEHICLE_LENGTH:
@@ -93,7 +93,8 @@ class WorldConfig:
 MAX_FLOW_VPH = 3600.0  # one vehicle a second per origin-destination pair: SUMO's insertion probability 1
 
 
-def _checked_flow(flow_vph: float) -> float:
+def checked_flow(flow_vph: float) -> float:
+    """`flow_vph` as a float, or ValueError where SUMO cannot insert that much traffic."""
     if not 0.0 <= flow_vph <= MAX_FLOW_VPH:
         raise ValueError(f"flow_vph must be in [0, {MAX_FLOW_VPH:g}] vehicles/hour, got {flow_vph}")
     return float(flow_vph)
@@ -221,7 +222,7 @@ class SumoWorld:
         if case:
             flow = case.background_flow
         else:
-            flow = self.config.flow_vph if flow_vph is None else _checked_flow(flow_vph)
+            flow = self.config.flow_vph if flow_vph is None else checked_flow(flow_vph)
         self._load(seed if case is None else case.seed, flow)
         self._apply_light(case.light if case else self.config.light)
         held = case is None and self.config.light == "green" and self.config.queue_keep_m > 0.0
