@@ -9,6 +9,7 @@ from vehicle_ctrl.learn import train
 from vehicle_ctrl.learn.env import EnvConfig
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig
 from vehicle_ctrl.learn.train_args import ALGORITHMS, TrainArgs
+from vehicle_ctrl.learn.update import TrustRegionConfig
 
 
 def _config(*argv: str) -> train.TrainConfig:
@@ -55,6 +56,8 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         "20",
         "--thinned-share",
         "0.25",
+        "--target-kl",
+        "0.03",
         "--init-policy",
         "models/gcbf_mbpo",
         "--critic-warmup",
@@ -74,6 +77,7 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         snapshot_every=1000,
         overlap=True,
         policy_average=0.05,
+        trust_region=TrustRegionConfig(target_kl=0.03),
         env=EnvConfig(
             start_v=(0.0, 8.0),
             flow_range=(0.0, 800.0),
@@ -106,3 +110,9 @@ def test_model_based_options_are_refused_for_cpo_and_the_algorithms_are_the_trai
     assert ALGORITHMS == train.ALGORITHMS
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train"])  # --out is required
+
+
+@pytest.mark.parametrize("kl", ["0", "-0.01", "0.5"])
+def test_a_kl_radius_outside_its_range_is_refused(kl):
+    with pytest.raises(ValueError, match="target_kl must be in"):
+        _config("--out", "r", "--target-kl", kl)

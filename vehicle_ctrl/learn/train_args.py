@@ -67,6 +67,9 @@ class TrainArgs:
     thinned_share: float | None = _opt(
         None, "share of sampled states also updated on with part of their traffic removed (ours)", metavar="S"
     )
+    target_kl: float | None = _opt(
+        None, "KL radius of each policy step (default 0.01; the paper: not given)", metavar="D"
+    )
     init_policy: str | None = _opt(None, "start from an exported policy's network (models/NAME)", metavar="POLICY")
     critic_warmup: int = _opt(0, "first iterations that fit the critic alone, the policy held", metavar="N")
     snapshot_every: int = _opt(0, "keep the policy every N interactions in OUT/snapshots/", metavar="N")
@@ -81,6 +84,7 @@ class TrainArgs:
         from .env import EnvConfig
         from .gcbf_mbpo import ModelBasedConfig
         from .train import TrainConfig
+        from .update import TrustRegionConfig
 
         model_based_only = {
             "--backup-check": self.backup_check,
@@ -136,6 +140,7 @@ class TrainArgs:
             snapshot_every=self.snapshot_every,
             overlap=self.overlap,
             policy_average=self.policy_average,
+            trust_region=TrustRegionConfig() if self.target_kl is None else TrustRegionConfig(target_kl=self.target_kl),
             model_based=model_based,
         )
 

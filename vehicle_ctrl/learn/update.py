@@ -33,6 +33,8 @@ class TrustRegionConfig:
     fvp_subsample: int = 5  # every k-th state in the Fisher-vector products (ours, as OpenAI baselines' TRPO)
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.target_kl <= 0.1:
+            raise ValueError(f"target_kl must be in (0, 0.1], got {self.target_kl}")
         if self.fvp_subsample < 1:
             raise ValueError(f"fvp_subsample must be >= 1, got {self.fvp_subsample}")
 
