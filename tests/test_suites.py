@@ -160,8 +160,9 @@ def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monk
         [json.loads((run / "validation" / f"{Path(chosen['chosen']).stem}.json").read_text())]
     )
     assert set(chosen_suites) == {"validation"} and "failures" not in chosen_suites["validation"]
-    pt = export(chosen["chosen"], tmp_path / "models" / "chosen", suites=chosen_suites)
+    pt = export(chosen["chosen"], tmp_path / "models" / "chosen", suites=chosen_suites, made_from="run r1 to 1,000")
     meta = json.loads(pt.with_suffix(".json").read_text())
+    assert meta["config"]["made_from"] == "run r1 to 1,000"
     assert meta["metrics"]["suites"] == chosen_suites and meta["metrics"]["env_steps"] == chosen["table"][0]["steps"]
     deviations = meta["config"]["deviations_from_paper"]
     assert any(d.startswith("alpha 0.1") for d in deviations) and any("0.5 of a recovery step" in d for d in deviations)

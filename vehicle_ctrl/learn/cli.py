@@ -94,7 +94,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     suites = (
         suite_summaries([json.loads(Path(f).read_text()) for f in args.suite_results]) if args.suite_results else None
     )
-    print(export(ckpt, args.out, evaluation, suites))
+    print(export(ckpt, args.out, evaluation, suites, args.made_from))
     return 0
 
 
@@ -186,6 +186,11 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         metavar="FILE",
         help="JSON files from evaluate --suite ... --out FILE, stored in the metadata (their failure lists left out)",
+    )
+    ex.add_argument(
+        "--made-from",
+        metavar="TEXT",
+        help="the runs before this checkpoint's (resumed with other settings, fine-tuned from), for the metadata",
     )
     ex.set_defaults(func=_cmd_export)
     cmp_ = sub.add_parser(

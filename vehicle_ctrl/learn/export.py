@@ -110,8 +110,15 @@ def suite_summaries(results: list[dict]) -> dict:
     }
 
 
-def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = None, suites: dict | None = None) -> Path:
-    """`suites` (from `suite_summaries`) go into the metadata beside the training metrics."""
+def export(
+    checkpoint: str | Path,
+    out: str | Path,
+    evaluation: dict | None = None,
+    suites: dict | None = None,
+    made_from: str | None = None,
+) -> Path:
+    """`suites` (from `suite_summaries`) go into the metadata beside the training metrics; `made_from` names the runs
+    before this checkpoint's, which its configuration cannot (a run resumed with other settings, a fine-tuned start)."""
     state = torch.load(checkpoint, weights_only=False)
     cfg = state["config"]
     pol = GaussianPolicy()
@@ -131,7 +138,11 @@ def export(checkpoint: str | Path, out: str | Path, evaluation: dict | None = No
         m=int(cfg["model_based"]["m"]),
         scaling=SIM_ACTION_SCALING,
         model_step=0.1,
-        config={**cfg, "deviations_from_paper": deviations_from_paper(cfg)},
+        config={
+            **cfg,
+            "deviations_from_paper": deviations_from_paper(cfg),
+            **({"made_from": made_from} if made_from else {}),
+        },
         metrics=metrics,
     )
 
