@@ -336,6 +336,35 @@ def test_backup_check_sees_a_crossing_vehicle_the_short_horizon_misses():
     assert verdict.verdict in (REPLACED, FALLBACK) and verdict.action[1] < 0.0  # it brakes now
 
 
+def _follow_a_leader_that_brakes(mon, speed, gap, lead_speed, brake_at, delay_steps=3, steps=80):
+    """Closest pair distance: a policy that always asks +1.7 m/s^2 behind a leader that brakes at 4.5 m/s^2 to a
+    stop at `brake_at` s; the monitor's action through the limiter chain and `delay_steps` decisions of lag."""
+    ego, lead = _ego(speed, y=-60.0), [5.625, -60.0 + gap, lead_speed, NORTH]
+    limiter, last, queue, closest = LimiterChain(), (0.0, 0.0), [(0.0, 0.0)] * delay_steps, math.inf
+    for k in range(steps):
+        verdict = mon.check(ego, (0.0, 1.7), np.array([lead]), np.array([STRAIGHT_N]))
+        limited = limiter.apply(*verdict.action, *last, ego[0], 0.1)
+        last = (limited.steer, limited.accel)
+        queue.append(last)
+        s = dynamics.step(torch.tensor(ego, dtype=torch.float64), torch.tensor(queue.pop(0), dtype=torch.float64))
+        ego = s.tolist()
+        if (k + 1) * 0.1 > brake_at:
+            lead[2] = max(0.0, lead[2] - 4.5 * 0.1)
+        lead[1] += lead[2] * 0.1
+        closest = min(closest, float(constraints.pair_distances(s, torch.tensor([lead], dtype=torch.float64)).min()))
+    return closest
+
+
+@pytest.mark.parametrize("speed, gap, lead_speed", [(3.5, 12.0, 2.5), (8.0, 25.0, 8.0), (10.0, 30.0, 10.0)])
+def test_the_backup_stop_leaves_room_behind_a_leader_that_brakes(speed, gap, lead_speed):
+    # right_2 from 4 m/s (bench/case_variants.py), a policy that follows the slow leader closely: the leader
+    # stopped at the junction at 4.5 m/s^2, the monitor's stop, checked against a leader keeping its speed, came
+    # too late (1.91 m). Checked against it braking too, the car keeps the room to stop behind it.
+    keeping_speed = GcbfMonitor(MonitorConfig(backup_others_decel=0.0))
+    assert _follow_a_leader_that_brakes(keeping_speed, speed, gap, lead_speed, 2.0) < constraints.D_COLLISION
+    assert _follow_a_leader_that_brakes(GcbfMonitor(), speed, gap, lead_speed, 2.0) > constraints.D_SAFE_COUNT
+
+
 def test_monitor_checks_vehicles_beyond_the_policy_eight(monitor):
     # Twenty far vehicles and one close one: the close one is what must count.
     far = np.array([[200.0 + i, 200.0, 0.0, 0.0] for i in range(20)])
@@ -426,6 +455,8 @@ def test_bad_monitor_config_refused():
         MonitorConfig(alpha=0.0)
     with pytest.raises(ValueError, match="m must"):
         MonitorConfig(m=0)
+    with pytest.raises(ValueError, match="backup_others_decel"):
+        MonitorConfig(backup_others_decel=-1.0)
 
 
 # -- limiter chain -------------------------------------------------------------

@@ -21,6 +21,7 @@ class BackupStop:
     points: int = 6
     decel: float = 4.0  # m/s^2
     delay: float = 0.3  # s before the braking acts (actuator lag and transport delay of the car)
+    others_decel: float = 4.5  # m/s^2: how hard another vehicle may brake meanwhile (their SUMO vType's decel)
 
 
 def instants(horizon: float, points: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:

@@ -94,6 +94,6 @@ def predict_braking(vehicles: torch.Tensor, route: torch.Tensor, taus: torch.Ten
     braking = torch.minimum(tau, v / decel)
     travelled = v * braking - 0.5 * decel * braking * braking
     mean_speed = torch.where(tau > 0, travelled / tau.clamp(min=1e-9), v)  # [..., T, N]
-    moving = vehicles.unsqueeze(-3).expand(*vehicles.shape[:-2], len(taus), *vehicles.shape[-2:])
+    moving = vehicles.unsqueeze(-3).expand(*vehicles.shape[:-2], taus.shape[0], *vehicles.shape[-2:])
     moving = torch.cat([moving[..., :2], mean_speed.unsqueeze(-1), moving[..., 3:]], dim=-1)
     return predict_closed_form(moving, route.unsqueeze(-3), taus)

@@ -22,7 +22,7 @@ from .env import split_model_state
 
 # The centre-pair constraints come first in `constraint_values`, then the 2 road ones.
 N_VEHICLE_CONSTRAINTS = 4 * N_RELEVANT
-OTHERS_DECEL = 4.5  # m/s^2: the surrounding vehicles' braking in the braking barrier (their SUMO vType's decel)
+OTHERS_DECEL = backup.BackupStop.others_decel  # m/s^2: the surrounding vehicles' braking in the braking barrier
 
 
 @dataclass

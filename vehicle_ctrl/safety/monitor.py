@@ -54,7 +54,10 @@ Backup-braking check (ours, on top of the paper's condition): a candidate
 also needs a full stop to remain possible after it: from s_{t+m}, braking
 at `backup_decel` in a straight line, the vehicle constraints must hold
 (the path term: h <= 0, or no deeper than now) at `backup_points` instants
-up to `backup_horizon`, against the closed-form predictor, and so must the
+up to `backup_horizon`, against the closed-form predictor with every vehicle
+keeping its speed and, with `backup_others_decel`, also braking at that rate
+from now (a leader that stops at the junction must find the car able to stop
+behind it: right_2 from 4 m/s, docs/decisions/monitor.md), and so must the
 road edge (with `check_road`): a car heading for the edge at speed passed
 the 0.3 s check until its stop could no longer stay on the road (left_2 with
 a fine-tuned policy, bench/case_variants.py; docs/decisions/monitor.md). The GCBF
@@ -122,6 +125,8 @@ class MonitorConfig:
     backup_decel: float = backup.BackupStop.decel  # m/s^2
     # s before the braking acts (actuator lag and transport delay of the car)
     backup_delay: float = backup.BackupStop.delay
+    # m/s^2: the stop must also stay clear of vehicles braking this hard from now (0: keeping their speed only)
+    backup_others_decel: float = backup.BackupStop.others_decel
     # trace | compile (AOTInductor package, see vehicle_ctrl/compiled.py: about 5x faster, needs g++) | eager
     backend: str = "trace"
 
@@ -130,6 +135,8 @@ class MonitorConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not 1 <= self.m <= 20:
             raise ValueError(f"m must be in 1..20, got {self.m}")
+        if not 0.0 <= self.backup_others_decel <= 10.0:
+            raise ValueError(f"backup_others_decel must be in [0, 10] m/s^2, got {self.backup_others_decel}")
         if self.backend not in MONITOR_BACKENDS:
             raise ValueError(f"backend must be trace, compile or eager, got {self.backend!r}")
 
@@ -307,8 +314,11 @@ class GcbfMonitor:
         poses, veh = [traj[..., 3], traj[..., 4], traj[..., 5]], torch.cat([vehicles.unsqueeze(0), future_veh])
         if c.backup_horizon > 0:
             tail = backup.braking_poses(traj[:, -1], self._delay_time, self._braking_time, c.backup_decel)  # 3 x [K, T]
-            poses = [torch.cat([p, q], dim=1) for p, q in zip(poses, tail)]
-            veh = torch.cat([veh, predictor.predict_closed_form(future_veh[-1], routes, self.taus)])
+            tails = [predictor.predict_closed_form(future_veh[-1], routes, self.taus)]
+            if c.backup_others_decel > 0:  # and stopping behind a leader that brakes: from now, the m steps included
+                tails.append(predictor.predict_braking(vehicles, routes, c.m * c.dt + self.taus, c.backup_others_decel))
+            poses = [torch.cat([p, *[q] * len(tails)], dim=1) for p, q in zip(poses, tail)]
+            veh = torch.cat([veh, *tails])
         h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
         worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
