@@ -100,3 +100,22 @@ def test_the_empty_road_diagnosis_moves_the_padding_only_while_it_drives():
     assert len(drives) == 9 and {d["outcome"] for d in drives} <= {"reached", "time_limit", "left_road"}
     assert observation.PAD_DISTANCE == 80.0
     assert np.array_equal(observation._selection("straight").pad_vehicles, built)
+
+
+def test_rare_states_reads_a_run_back_and_steps_from_one_learner_twice(tmp_path):
+    # A one-update run (SUMO workers, real checkpoint), then one step on its traffic alone and one with a batch of
+    # slow leaders on an empty road beside it: both arms start from the same measure, and the config read back from
+    # config.json is the one the run was written from.
+    from bench import rare_states
+    from vehicle_ctrl.learn.env import EnvConfig
+    from vehicle_ctrl.learn.train import TrainConfig, train
+
+    cfg = TrainConfig(steps=200, steps_per_iter=200, env=EnvConfig(kernels="trace"))
+    train(cfg, tmp_path, progress=False)
+    assert rare_states.train_config(json.loads((tmp_path / "config.json").read_text())) == cfg
+    scenario = EnvConfig(kernels="trace", flow_vph=0.0, slow_leaders=1.0)
+    out = rare_states.compare_steps(tmp_path, 1, scenario, steps=200)
+    own, beside = out["after_each_step"]["own_batches"], out["after_each_step"]["with_scenario"]
+    assert len(own) == len(beside) == 2 and own[0] == beside[0]
+    assert all(0.0 <= r["violating_share"] <= 1.0 and r["excess"] >= 0.0 for r in own + beside)
+    assert -4.0 <= beside[-1]["accel"] <= 2.0 and out["scenario_episodes"]["episodes"] >= 0
