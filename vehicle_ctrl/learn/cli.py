@@ -132,6 +132,26 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr.set_defaults(func=_cmd_train)
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    """`export`: a checkpoint as the controller's TorchScript policy and its metadata."""
+    ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
+    ex.add_argument("checkpoint")
+    ex.add_argument("--out", required=True, help="models/NAME (writes NAME.pt and NAME.json)")
+    ex.add_argument("--evaluate", type=int, default=0, metavar="EPISODES", help="also evaluate and store the metrics")
+    ex.add_argument(
+        "--suite-results",
+        nargs="+",
+        metavar="FILE",
+        help="JSON files from evaluate --suite ... --out FILE, stored in the metadata (their failure lists left out)",
+    )
+    ex.add_argument(
+        "--made-from",
+        metavar="TEXT",
+        help="the runs before this checkpoint's (resumed with other settings, fine-tuned from), for the metadata",
+    )
+    ex.set_defaults(func=_cmd_export)
+
+
 def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
     """Evaluating, selecting, exporting and comparing policies."""
     ev = sub.add_parser("evaluate", help="evaluate an exported policy or a checkpoint on the environment (JSON)")
@@ -177,22 +197,7 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
         help="evaluate every K-th snapshot, and always the last (default 1)",
     )
     se.set_defaults(func=_cmd_select)
-    ex = sub.add_parser("export", help="export a checkpoint as TorchScript + metadata for the controller")
-    ex.add_argument("checkpoint")
-    ex.add_argument("--out", required=True, help="models/NAME (writes NAME.pt and NAME.json)")
-    ex.add_argument("--evaluate", type=int, default=0, metavar="EPISODES", help="also evaluate and store the metrics")
-    ex.add_argument(
-        "--suite-results",
-        nargs="+",
-        metavar="FILE",
-        help="JSON files from evaluate --suite ... --out FILE, stored in the metadata (their failure lists left out)",
-    )
-    ex.add_argument(
-        "--made-from",
-        metavar="TEXT",
-        help="the runs before this checkpoint's (resumed with other settings, fine-tuned from), for the metadata",
-    )
-    ex.set_defaults(func=_cmd_export)
+    _add_export(sub)
     cmp_ = sub.add_parser(
         "compare", help="the paper's comparison: algorithms x seeds, each run's results in a study folder, one report"
     )
