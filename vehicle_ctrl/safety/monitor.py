@@ -199,6 +199,7 @@ class GcbfMonitor:
         self.taus = backup.instants(config.backup_horizon, config.backup_points)
         # The braking tail's time split, fixed per monitor: before the brakes act, and braking [1, T].
         self._delay_time, self._braking_time = backup.braking_times(self.taus, config.backup_delay)
+        self._taus_from_now = config.m * config.dt + self.taus  # the tail's instants counted from the check's start
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self.soft_columns = 2 if config.check_road else 0  # the centre line: the last two constraint columns
         if config.backend == "compile":
@@ -316,7 +317,7 @@ class GcbfMonitor:
             tail = backup.braking_poses(traj[:, -1], self._delay_time, self._braking_time, c.backup_decel)  # 3 x [K, T]
             tails = [predictor.predict_closed_form(future_veh[-1], routes, self.taus)]
             if c.backup_others_decel > 0:  # and stopping behind a leader that brakes: from now, the m steps included
-                tails.append(predictor.predict_braking(vehicles, routes, c.m * c.dt + self.taus, c.backup_others_decel))
+                tails.append(predictor.predict_braking(vehicles, routes, self._taus_from_now, c.backup_others_decel))
             poses = [torch.cat([p, *[q] * len(tails)], dim=1) for p, q in zip(poses, tail)]
             veh = torch.cat([veh, *tails])
         h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
