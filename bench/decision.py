@@ -6,9 +6,12 @@ the GCBF monitor; with the monitor compiled, and with the monitor and the
 policy step both compiled (the car config's; --no-compile skips both); an untrained
 MLP of the same shape as TorchScript and eager (the TorchScript ratio); the
 rule-based baseline. In that scene the policy's action passes the monitor
-(the common case: one small graph); `shipped_compiled_replacing` puts a
+(the common case: one small graph); the `*_replacing` variants put a
 vehicle standing 15 m ahead, so that every decision is replaced (the grid
-graph too), as does `baseline_replacing` with the traced monitor.
+graph too). They drive the rule-based tracker, whose speed keeping asks for
+more than the monitor passes there: the trained policy already brakes.
+Each variant names the verdict its scene must get; the benchmark stops with
+an error when a variant gets another (its figures would measure another path).
 Each variant reports the monitor verdicts it got, and `first_ms`: its
 first three decisions right after start-up (the monitor's warm-up must
 have run its graphs' JIT optimisation by then, not the loop's first
@@ -23,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 import tempfile
 import time
 from collections import Counter
@@ -150,20 +154,21 @@ def main() -> None:
         eager.module = DeployedPolicy(GaussianPolicy()).eval()
         shipped = load_policy(REPO / "models" / "gcbf_mbpo")
         baseline = load_policy(REPO / "models" / "tracker_baseline")
-        variants = {  # policy, monitor on, monitor backend, policy backend, a vehicle standing ahead
-            "shipped_monitor": (shipped, True, "trace", "torchscript", False),
-            "shipped_no_monitor": (shipped, False, "trace", "torchscript", False),
-            "mlp_torchscript_no_monitor": (scripted, False, "trace", "torchscript", False),
-            "mlp_eager_no_monitor": (eager, False, "trace", "torchscript", False),
-            "baseline_monitor": (baseline, True, "trace", "torchscript", False),
-            "baseline_replacing": (baseline, True, "trace", "torchscript", True),
+        variants = {  # policy, monitor on, monitor backend, policy backend, a vehicle standing ahead, verdict
+            "shipped_monitor": (shipped, True, "trace", "torchscript", False, "passed"),
+            "shipped_no_monitor": (shipped, False, "trace", "torchscript", False, "none"),
+            "mlp_torchscript_no_monitor": (scripted, False, "trace", "torchscript", False, "none"),
+            "mlp_eager_no_monitor": (eager, False, "trace", "torchscript", False, "none"),
+            "baseline_monitor": (baseline, True, "trace", "torchscript", False, "passed"),
+            "baseline_replacing": (baseline, True, "trace", "torchscript", True, "replaced"),
         }
         if not args.no_compile:
-            variants["shipped_monitor_compile"] = (shipped, True, "compile", "torchscript", False)
-            variants["shipped_compiled"] = (shipped, True, "compile", "compile", False)
-            variants["shipped_compiled_replacing"] = (shipped, True, "compile", "compile", True)
+            variants["shipped_monitor_compile"] = (shipped, True, "compile", "torchscript", False, "passed")
+            variants["shipped_compiled"] = (shipped, True, "compile", "compile", False, "passed")
+            variants["baseline_compiled"] = (baseline, True, "compile", "compile", False, "passed")
+            variants["baseline_compiled_replacing"] = (baseline, True, "compile", "compile", True, "replaced")
         out: dict = {"benchmark": "decision", "vehicles_in_traffic": 20, "target": {"p50_ms": 0.3, "p99_ms": 1.0}}
-        for name, (pol, mon, backend, policy_backend, blocker) in variants.items():
+        for name, (pol, mon, backend, policy_backend, blocker, expected) in variants.items():
             c, t = make_controller(pol, mon, backend, policy_backend, blocker)
             first = [run(c, t, 1)["max_ms"] for _ in range(3)]
             run(c, t, 100)  # warm-up
@@ -172,6 +177,10 @@ def main() -> None:
             out[name] = {k: median_spread([r[k] for r in res])["median"] for k in ("p50_ms", "p99_ms", "max_ms")}
             out[name]["p50_runs"] = median_spread([r["p50_ms"] for r in res])
             out[name]["verdicts"] = dict(verdicts)
+            if set(verdicts) != {expected}:
+                sys.exit(
+                    f"bench.decision: {name} got the verdicts {dict(verdicts)}, its scene is for {expected!r} only"
+                )
             out[name]["first_ms"] = first
         out["monitor_share_of_p50"] = 1 - out["shipped_no_monitor"]["p50_ms"] / out["shipped_monitor"]["p50_ms"]
         out["baseline_replacing_first_vs_p50_ratio"] = (
@@ -188,7 +197,7 @@ def main() -> None:
                 out["shipped_compiled"]["p50_ms"] / out["shipped_monitor_compile"]["p50_ms"]
             )
             out["replacing_vs_passing_p50_ratio"] = (
-                out["shipped_compiled_replacing"]["p50_ms"] / out["shipped_compiled"]["p50_ms"]
+                out["baseline_compiled_replacing"]["p50_ms"] / out["baseline_compiled"]["p50_ms"]
             )
     emit(out)
 

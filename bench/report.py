@@ -47,17 +47,15 @@ DECISION_ROWS = [
         'shipped policy + GCBF monitor, both compiled (`[policy]` and `[monitor] backend = "compile"`): the '
         "hot path as the car config deploys it",
     ),
-    (
-        "shipped_compiled_replacing",
-        "the same, every decision replaced (a vehicle standing 15 m ahead: the grid pass too)",
-    ),
     ("shipped_monitor_compile", "shipped policy (TorchScript) + GCBF monitor compiled"),
     ("shipped_monitor", "shipped policy + GCBF monitor, traced (the embedded default)"),
     ("shipped_no_monitor", "shipped policy, monitor off"),
     ("mlp_torchscript_no_monitor", "2x256 MLP as TorchScript, monitor off"),
     ("mlp_eager_no_monitor", "the same MLP in eager PyTorch, monitor off"),
     ("baseline_monitor", "rule-based tracker + GCBF monitor"),
-    ("baseline_replacing", "the same, every decision replaced, traced monitor"),
+    ("baseline_replacing", "the same, every decision replaced (a vehicle standing 15 m ahead: the grid pass too)"),
+    ("baseline_compiled", "rule-based tracker + GCBF monitor, both compiled"),
+    ("baseline_compiled_replacing", "the same, every decision replaced"),
 ]
 
 
@@ -87,6 +85,11 @@ def decision(d: dict) -> list[str]:
         provenance(d),
     ]
     return out
+
+
+def _replacing_extra_ms(d: dict) -> float:
+    """What the grid pass adds to a decision's p50: the tracker replaced against the tracker passing."""
+    return d["baseline_compiled_replacing"]["p50_ms"] - d["baseline_compiled"]["p50_ms"]
 
 
 def _decision_ratios(d: dict) -> list[str]:
@@ -119,13 +122,14 @@ def _decision_ratios(d: dict) -> list[str]:
             f"Compiling the policy step too (observation and network in one graph) takes it to a further "
             f"{d['policy_step_compile_vs_torchscript_p50_ratio']:.2f}."
         )
-    if "shipped_compiled_replacing" in d:
-        rep = d["shipped_compiled_replacing"]
+    if "baseline_compiled_replacing" in d:
+        rep, extra = d["baseline_compiled_replacing"], _replacing_extra_ms(d)
+        car = hot["p50_ms"] + extra
         out.append(
-            f"A replaced decision (the policy's action fails, the grid is evaluated) takes "
-            f"{d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {ms(rep['p50_ms'])}, p99 "
-            f"{ms(rep['p99_ms'])} "
-            f"(p99 <= {t['p99_ms']} ms: {met(rep['p99_ms'] <= t['p99_ms'])})."
+            f"A replaced decision (the policy's action fails, the grid is evaluated; the tracker, both compiled) "
+            f"takes {d['replacing_vs_passing_p50_ratio']:.2f} x a passing one: p50 {ms(rep['p50_ms'])} "
+            f"(+{ms(extra)}), p99 {ms(rep['p99_ms'])} (p99 <= {t['p99_ms']} ms: {met(rep['p99_ms'] <= t['p99_ms'])}). "
+            f"On {hot_label} that puts a replaced decision near p50 {ms(car)}."
         )
     if "baseline_replacing_first_vs_p50_ratio" in d:
         first = d["baseline_replacing"]["first_ms"]

@@ -119,3 +119,19 @@ def test_rare_states_reads_a_run_back_and_steps_from_one_learner_twice(tmp_path)
     assert len(own) == len(beside) == 2 and own[0] == beside[0]
     assert all(0.0 <= r["violating_share"] <= 1.0 and r["excess"] >= 0.0 for r in own + beside)
     assert -4.0 <= beside[-1]["accel"] <= 2.0 and out["scenario_episodes"]["episodes"] >= 0
+
+
+def test_the_decision_benchmark_scenes_get_the_verdicts_their_variants_name():
+    # bench.decision's replacing variants measure the grid pass only if every decision there is replaced: the tracker
+    # behind a car standing 15 m ahead is, and passes on the open scene (the trained policy brakes by itself there).
+    from collections import Counter
+
+    from bench import decision
+    from vehicle_ctrl.policy.format import load_policy
+
+    tracker = load_policy(decision.REPO / "models" / "tracker_baseline")
+    for blocker, expected in ((False, "passed"), (True, "replaced")):
+        controller, t = decision.make_controller(tracker, True, "trace", "torchscript", blocker)
+        verdicts: Counter = Counter()
+        decision.run(controller, t, 3, verdicts)
+        assert dict(verdicts) == {expected: 3}
