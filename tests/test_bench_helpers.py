@@ -121,6 +121,28 @@ def test_rare_states_reads_a_run_back_and_steps_from_one_learner_twice(tmp_path)
     assert -4.0 <= beside[-1]["accel"] <= 2.0 and out["scenario_episodes"]["episodes"] >= 0
 
 
+def test_objective_slope_reads_a_run_back_and_sweeps_the_accelerations_at_a_drive_state(tmp_path):
+    # A one-update run (SUMO workers, real checkpoint), then one validation episode driven by its learner: every
+    # acceleration of the grid gets the update's objective and each group's worst J, from the same state.
+    import dataclasses
+
+    from bench import objective_slope
+    from vehicle_ctrl.learn.env import EnvConfig
+    from vehicle_ctrl.learn.suites import SUITE_ENV
+    from vehicle_ctrl.learn.train import TrainConfig, train
+
+    train(TrainConfig(steps=200, steps_per_iter=200, env=EnvConfig(kernels="trace")), tmp_path, progress=False)
+    learner = objective_slope.load_learner(tmp_path)
+    states = objective_slope.drive_states(learner, 90, [0, 3], dataclasses.replace(SUITE_ENV, kernels="trace"))
+    assert sorted(states) == [0, 3]
+    out = objective_slope.sweep(learner, states[3])
+    assert [r["accel"] for r in out["per_accel"]] == pytest.approx(list(objective_slope.ACCELS))
+    assert all(set(r["worst_j"]) == set(learner.constraint_groups) for r in out["per_accel"])
+    assert all(np.isfinite(r["objective"]) for r in out["per_accel"]) and -4.0 <= out["policy_accel"] <= 2.0
+    held = {r["accel"]: r["objective"] for r in out["per_accel"]}
+    assert held[-4.0] != held[2.0]  # the held acceleration reaches the objective
+
+
 def test_the_decision_benchmark_scenes_get_the_verdicts_their_variants_name():
     # bench.decision's replacing variants measure the grid pass only if every decision there is replaced: the tracker
     # behind a car standing 15 m ahead is, and passes on the open scene (the trained policy brakes by itself there).
