@@ -12,7 +12,6 @@ J of each constraint group (<= 0: met), the feasibility floor, and the accelerat
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -23,18 +22,11 @@ from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.env import EnvConfig, IntersectionEnv
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedLearner
 from vehicle_ctrl.learn.suites import SUITE_ENV, suite_episodes
-from vehicle_ctrl.learn.train import make_learner
 
 from ._common import emit
-from .rare_states import train_config
+from .rare_states import load_learner
 
-ACCELS = np.linspace(-4.0, 2.0, 9)  # m/s^2, the action range
-
-
-def load_learner(run: Path) -> ModelBasedLearner:
-    learner = make_learner(train_config(json.loads((run / "config.json").read_text())))
-    learner.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["learner"])
-    return learner
+ACCELS = np.linspace(*SIM_ACTION_SCALING.accel_range, 9)  # m/s^2
 
 
 @torch.no_grad()
@@ -64,10 +56,10 @@ def sweep(learner: ModelBasedLearner, ms: torch.Tensor) -> dict:
     """G and the worst J per group for each acceleration of `ACCELS`, the policy's steering kept."""
     h_now = learner._barrier_now(ms)
     rows = []
-    for accel in ACCELS:
-        a1 = (accel - SIM_ACTION_SCALING.accel_offset) / SIM_ACTION_SCALING.accel_scale
+    normalised = SIM_ACTION_SCALING.to_normalised(torch.tensor([[0.0, a] for a in ACCELS]))[:, 1].tolist()
+    for accel, a1 in zip(ACCELS, normalised):
 
-        def held_accel(obs: torch.Tensor, a1: float = float(a1)) -> torch.Tensor:
+        def held_accel(obs: torch.Tensor, a1: float = a1) -> torch.Tensor:
             mean = learner.policy.mean(obs)
             return torch.stack([mean[:, 0], torch.full_like(mean[:, 1], a1)], dim=-1)
 
@@ -95,7 +87,7 @@ def main() -> None:
     ap.add_argument("--episode", type=int, required=True, help="validation suite episode index")
     ap.add_argument("--steps", type=int, nargs="+", default=[20, 100], help="the drive's steps to look at")
     args = ap.parse_args()
-    learner = load_learner(Path(args.run))
+    _, learner, _ = load_learner(Path(args.run))
     states = drive_states(learner, args.episode, args.steps, SUITE_ENV)
     emit(
         {

@@ -70,13 +70,19 @@ def scenario_measures(learner: ModelBasedLearner, batch: Batch) -> dict:
     }
 
 
-def compare_steps(run: Path, updates: int, scenario: EnvConfig, steps: int = 1000) -> dict:
+def load_learner(run: Path) -> tuple[TrainConfig, ModelBasedLearner, int]:
+    """A run's config, its learner as checkpoint.pt holds it, and the interactions it had then."""
     cfg = train_config(json.loads((run / "config.json").read_text()))
     state = torch.load(run / "checkpoint.pt", weights_only=False)
+    learner = make_learner(cfg)
+    learner.load_state_dict(state["learner"])
+    return cfg, learner, state["steps"]
+
+
+def compare_steps(run: Path, updates: int, scenario: EnvConfig, steps: int = 1000) -> dict:
     torch.set_num_threads(1)
-    base = make_learner(cfg)
-    base.load_state_dict(state["learner"])
-    progress = state["steps"] / cfg.steps
+    cfg, base, done = load_learner(run)
+    progress = done / cfg.steps
     rare, rare_stats = sample(base, scenario, 4242, steps)
     own = [sample(base, cfg.env, 5000 + 17 * k, steps)[0] for k in range(updates)]
     arms = {}
@@ -87,7 +93,7 @@ def compare_steps(run: Path, updates: int, scenario: EnvConfig, steps: int = 100
             learner.update(side_by_side(batch, rare) if with_rare else batch, progress)
             rows.append(scenario_measures(learner, rare))
         arms[name] = rows
-    return {"run": str(run), "steps": state["steps"], "scenario_episodes": rare_stats, "after_each_step": arms}
+    return {"run": str(run), "steps": done, "scenario_episodes": rare_stats, "after_each_step": arms}
 
 
 def main() -> None:

@@ -132,7 +132,7 @@ def test_objective_slope_reads_a_run_back_and_sweeps_the_accelerations_at_a_driv
     from vehicle_ctrl.learn.train import TrainConfig, train
 
     train(TrainConfig(steps=200, steps_per_iter=200, env=EnvConfig(kernels="trace")), tmp_path, progress=False)
-    learner = objective_slope.load_learner(tmp_path)
+    _, learner, _ = objective_slope.load_learner(tmp_path)
     states = objective_slope.drive_states(learner, 90, [0, 3], dataclasses.replace(SUITE_ENV, kernels="trace"))
     assert sorted(states) == [0, 3]
     out = objective_slope.sweep(learner, states[3])

@@ -17,8 +17,8 @@ from vehicle_ctrl.runtime.replay import RecordingError, replay
 from vehicle_ctrl.world.cases import load_case
 
 REPO = Path(__file__).resolve().parents[1]
-# The default policy until 2026-12-24: it pulls out beside right_2's slow leader, the scene the monitor-stop tests
-# below need (a later default need not drive into it).
+# A policy that pulls out beside right_2's slow leader: the scene the monitor-stop tests below need (the default
+# policy need not drive into it).
 STOP_SCENE_POLICY = REPO / "tests" / "fixtures" / "policy_1910k" / "gcbf_mbpo"
 CLI = [sys.executable, "-m", "vehicle_ctrl.cli"]
 SUMMARY_KEYS = {
@@ -73,7 +73,7 @@ def test_monitor_prevents_the_collision_the_policy_alone_makes(tmp_path, baselin
 
 
 def test_a_latched_stop_steers_where_the_monitor_finds_braking_clear_not_into_a_slow_leader(tmp_path):
-    # right_2 started at 4 m/s, 3 m further on, the policy of 2026-12-15: it pulls out beside the slow leader and
+    # right_2 started at 4 m/s, 3 m further on, the fixture policy: it pulls out beside the slow leader and
     # asks to cut back; the monitor's fallback latches level with it. Holding the steering of that last
     # decision turned the car into the slow leader (a collision at 1.89 m); the stop now steers, decision
     # by decision, by the monitor's choice among the braking candidates, and stops clear.
@@ -89,7 +89,7 @@ def test_a_latched_stop_steers_where_the_monitor_finds_braking_clear_not_into_a_
 
 
 def test_a_monitor_stop_ends_at_standstill_once_the_policy_passes_again(tmp_path):
-    # right_2, the policy of 2026-12-15: it pulls out beside the slow leader, the monitor finds no safe action and
+    # right_2, the fixture policy: it pulls out beside the slow leader, the monitor finds no safe action and
     # stops the car. Latched, that stop ends the drive; with the release the car stops, goes on once the
     # policy's own action has passed the monitor 5 decisions in a row at standstill, and reaches the exit.
     policy = load_policy(STOP_SCENE_POLICY)
