@@ -157,3 +157,28 @@ def test_the_decision_benchmark_scenes_get_the_verdicts_their_variants_name():
         verdicts: Counter = Counter()
         decision.run(controller, t, 3, verdicts)
         assert dict(verdicts) == {expected: 3}
+
+
+def test_the_gap_response_slope_has_the_sign_of_a_follower_that_brakes_nearer_and_none_without_the_gap():
+    import torch
+
+    from bench import gap_response
+    from vehicle_ctrl.core.observation import OBS_LAYOUT
+    from vehicle_ctrl.safety.monitor import GcbfMonitor
+
+    dy = [f.name for f in OBS_LAYOUT].index("veh0_dy")
+    ms = gap_response.scene()
+    monitor = GcbfMonitor()
+
+    def follower(obs: torch.Tensor) -> torch.Tensor:  # brakes harder the nearer the leader: 0 at 30 m, -1 at 0 m
+        return torch.stack([torch.zeros(len(obs)), obs[:, dy].clamp(0, 1) - 1.0], dim=-1)
+
+    def blind(obs: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(len(obs), 2)
+
+    near_brakes = gap_response.response(follower, ms, monitor, speeds=(5.0,))["5"]
+    assert near_brakes["slope_per_m"] > 0.05
+    accels = [s["policy_accel"] for s in near_brakes["scenes"]]
+    assert accels == sorted(accels)  # the gaps rise, so does the acceleration
+    assert near_brakes["scenes"][0]["monitor"] != "passed"  # 4 m behind a 2.2 m/s leader at 5 m/s with -1.4 m/s^2
+    assert abs(gap_response.response(blind, ms, monitor, speeds=(5.0,))["5"]["slope_per_m"]) < 1e-9
