@@ -1,4 +1,4 @@
-"""The learning subcommands of `vehicle-ctrl`: train, evaluate, select, export, compare.
+"""The learning subcommands of `vehicle-ctrl`: train, distill, evaluate, select, export, compare.
 
 Their heavy imports (torch, libsumo) happen inside each command, so building the parser stays fast.
 """
@@ -98,6 +98,33 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+# `distill`'s options that are DistillConfig fields; left out, the field's default holds.
+DISTILL_OPTIONS = (
+    "rounds",
+    "steps_per_round",
+    "epochs",
+    "intervention_weight",
+    "seed",
+    "label_backup_decel",
+    "label_d_safe",
+)
+
+
+def _cmd_distill(args: argparse.Namespace) -> int:
+    from ..policy.format import PolicyError
+    from .distill import DistillConfig, distill, env_config_of, teacher_training_config
+
+    try:
+        env = env_config_of(teacher_training_config(args.teacher))
+        given = {k: getattr(args, k) for k in DISTILL_OPTIONS if getattr(args, k) is not None}
+        cfg = DistillConfig(teacher=args.teacher, env=env, **given)
+    except (PolicyError, ValueError) as exc:
+        print(f"vehicle-ctrl distill: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(distill(cfg, Path(args.out))[-1]))
+    return 0
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from .compare import write_report
     from .study import run_study
@@ -130,6 +157,29 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser("train", help="train a policy (GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO)")
     add_arguments(tr)
     tr.set_defaults(func=_cmd_train)
+    di = sub.add_parser(
+        "distill", help="distil a policy behind the runtime monitor into one that drives alone (DAgger)"
+    )
+    di.add_argument("teacher", help="an exported policy (models/NAME): the teacher and the student's start")
+    di.add_argument("--out", required=True, help="run folder: config.json, rounds.jsonl, snapshots/")
+    di.add_argument("--rounds", type=int, help="DAgger rounds (default 4)")
+    di.add_argument("--steps-per-round", type=int, help="the student's interactions per round (default 15,000)")
+    di.add_argument("--epochs", type=int, help="passes over all the data after each round (default 60)")
+    di.add_argument("--intervention-weight", type=float, help="weight of a label the monitor changed (default 1)")
+    di.add_argument("--seed", type=int, help="default 0")
+    di.add_argument(
+        "--label-backup-decel",
+        type=float,
+        metavar="A",
+        help="m/s^2: the braking the labelling monitor's backup stop assumes (default: the runtime monitor's, 4)",
+    )
+    di.add_argument(
+        "--label-d-safe",
+        type=float,
+        metavar="D",
+        help="m: the labelling monitor's centre distance (default: the runtime monitor's, 3.5)",
+    )
+    di.set_defaults(func=_cmd_distill)
 
 
 def _add_export(sub: argparse._SubParsersAction) -> None:

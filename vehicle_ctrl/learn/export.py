@@ -97,6 +97,12 @@ def deviations_from_paper(cfg: dict) -> list[str]:
         out.append("sampled behind the runtime monitor and limiter chain")
     if cfg.get("init_policy"):
         out.append(f"started from {cfg['init_policy']} (critic warm-up {cfg['critic_warmup']} iterations)")
+    if cfg.get("distill"):
+        d = cfg["distill"]
+        out.append(
+            f"then distilled from {d['teacher']} behind the runtime monitor: {d['rounds']} DAgger rounds of "
+            f"{d['steps_per_round']} interactions (docs/decisions/distillation.md)"
+        )
     return out
 
 
@@ -133,7 +139,7 @@ def export(
         DeployedPolicy(pol),
         out,
         name=Path(out).name,
-        algorithm=ALGORITHM_NAMES[cfg["algo"]],
+        algorithm=ALGORITHM_NAMES[cfg["algo"]] + (", distilled behind the monitor" if cfg.get("distill") else ""),
         alpha=min(max(alpha, 0.01), 1.0),
         m=int(cfg["model_based"]["m"]),
         scaling=SIM_ACTION_SCALING,

@@ -1,0 +1,86 @@
+"""Distillation behind the monitor (learn/distill.py): labels, the weighted fit, and a run on real SUMO."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from vehicle_ctrl.cli import main
+from vehicle_ctrl.core import predictor
+from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+from vehicle_ctrl.learn.distill import Labelled, fit, monitor_label
+from vehicle_ctrl.learn.networks import GaussianPolicy
+from vehicle_ctrl.policy.format import load_policy
+from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig
+
+NORTH = math.pi / 2
+STRAIGHT_N = np.array([predictor.route_descriptor("south", "straight")])
+EGO_AT_8 = torch.tensor([8.0, 0.0, 0.0, 5.625, -40.0, NORTH], dtype=torch.float64)
+FULL_THROTTLE = SIM_ACTION_SCALING.to_normalised(torch.tensor([0.0, 2.0], dtype=torch.float64))
+
+
+@pytest.fixture(scope="module")
+def monitor() -> GcbfMonitor:
+    return GcbfMonitor(MonitorConfig(backend="trace"), scaling=SIM_ACTION_SCALING)
+
+
+def test_the_label_is_the_monitors_brake_before_a_standing_car_and_the_teachers_action_on_an_open_road(monitor):
+    standing = np.array([[5.625, -28.0, 0.0, NORTH]])  # 12 m ahead in the ego's lane
+    label, changed = monitor_label(monitor, EGO_AT_8, FULL_THROTTLE, standing, STRAIGHT_N)
+    assert changed and SIM_ACTION_SCALING.to_physical(label)[1] < 0.0
+    far_ahead = np.array([[5.625, 30.0, 8.0, NORTH]])
+    label, changed = monitor_label(monitor, EGO_AT_8, FULL_THROTTLE, far_ahead, STRAIGHT_N)
+    assert not changed and torch.allclose(label, FULL_THROTTLE.clamp(-1, 1), atol=1e-6)
+
+
+def test_the_fit_weighs_a_changed_label_by_the_intervention_weight():
+    # One observation, labelled 0.5 where the monitor changed it and -0.5 where it passed: the weighted mean of the
+    # squared error is least at (w * 0.5 - 0.5) / (w + 1).
+    torch.manual_seed(0)
+    obs = np.zeros((64, 41), dtype=np.float32)
+    labels = np.where(np.arange(64)[:, None] % 2 == 0, 0.5, -0.5).astype(np.float32).repeat(2, axis=1)
+    data = Labelled(obs, labels, np.arange(64) % 2 == 0)
+    for weight in (1.0, 3.0):
+        student = GaussianPolicy()
+        fit(student, data, epochs=300, weight=weight, lr=1e-3, batch=64, gen=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            mean = student.mean(torch.zeros(1, 41))[0]
+        assert torch.allclose(mean, torch.full((2,), (weight * 0.5 - 0.5) / (weight + 1)), atol=0.02)
+
+
+def test_a_distillation_run_writes_snapshots_that_export_names_as_distilled(tmp_path):
+    out = tmp_path / "run"
+    code = main(
+        ["distill", "models/gcbf_mbpo", "--out", str(out), "--rounds", "2", "--steps-per-round", "60", "--epochs", "1"]
+    )
+    assert code == 0
+    rounds = [json.loads(line) for line in (out / "rounds.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rounds] == [60, 120]
+    assert all(0.0 <= r["changed_share"] <= 1.0 and math.isfinite(r["loss"]) for r in rounds)
+    assert sorted(p.name for p in (out / "snapshots").iterdir()) == ["ckpt_120.pt", "ckpt_60.pt"]
+    assert json.loads((out / "config.json").read_text())["distill"]["teacher"] == "models/gcbf_mbpo"
+    assert main(["export", str(out / "snapshots" / "ckpt_120.pt"), "--out", str(tmp_path / "student")]) == 0
+    meta = load_policy(tmp_path / "student").metadata
+    assert meta.algorithm == "GCBF-MBPO, distilled behind the monitor"
+    assert any("distilled from models/gcbf_mbpo" in line for line in meta.raw["config"]["deviations_from_paper"])
+
+
+def test_a_teacher_without_a_training_configuration_stops_with_a_message(tmp_path, capsys):
+    shutil.copy("models/gcbf_mbpo.pt", tmp_path / "bare.pt")
+    meta = json.loads(open("models/gcbf_mbpo.json").read())
+    del meta["config"]
+    (tmp_path / "bare.json").write_text(json.dumps(meta))
+    assert main(["distill", str(tmp_path / "bare"), "--out", str(tmp_path / "run")]) == 2
+    assert "no training configuration" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_bad_setting_stops_with_a_message_naming_it(tmp_path, capsys):
+    assert main(["distill", "models/gcbf_mbpo", "--out", str(tmp_path / "run"), "--rounds", "0"]) == 2
+    assert "rounds" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -1,0 +1,213 @@
+"""Distil a policy driven behind the runtime monitor into a policy that drives alone (DAgger, the monitor's choices).
+
+The shipped policy with the monitor collides in none of the suites; alone it
+collides in a third of them, and what it lacks is exactly what the monitor
+changes. So the teacher here is the system that ships, the teacher policy
+behind the monitor, and the student learns to be it without the monitor:
+the student drives alone (its own states, DAgger's point: the states a
+policy that only imitates on the teacher's states never learns to leave),
+and at every state the monitor's verdict on the *teacher's* action is the
+label, the teacher's action where it passes and the monitor's replacement
+where it does not. Each round adds its states to the data and refits the
+student on all of it; `intervention_weight` weighs the labels the monitor
+changed. The method and its figures: docs/decisions/distillation.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..core import backup, constraints
+from ..core.action import SIM_ACTION_SCALING
+from ..core.observation import all_vehicles
+from ..policy.format import load_policy
+from ..safety.monitor import PASSED, GcbfMonitor, MonitorConfig
+from .env import EnvConfig, IntersectionEnv
+from .export import import_policy
+from .networks import GaussianPolicy
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    teacher: str  # an exported policy (models/NAME): the teacher, and the student's start
+    rounds: int = 4
+    steps_per_round: int = 15_000  # the student's environment interactions per round
+    epochs: int = 60  # passes over all the data so far after each round: fewer blur the gap response
+    intervention_weight: float = 1.0  # weight of a label the monitor changed (a passed one weighs 1)
+    lr: float = 3e-4
+    batch: int = 256
+    seed: int = 0
+    # The labelling monitor's margins (the runtime monitor's by default): a gentler assumed stop or a wider distance
+    # makes the labels brake earlier than the runtime monitor would, a margin for the student's fit.
+    label_backup_decel: float = backup.BackupStop.decel  # m/s^2
+    label_d_safe: float = constraints.D_SAFE_TRAIN  # m
+    env: EnvConfig = field(default_factory=EnvConfig)
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or self.steps_per_round < 1 or self.epochs < 1 or self.batch < 1:
+            raise ValueError("rounds, steps_per_round, epochs and batch must be >= 1")
+        if self.intervention_weight <= 0.0 or self.lr <= 0.0:
+            raise ValueError("intervention_weight and lr must be > 0")
+        if not 0.5 <= self.label_backup_decel <= 10.0 or not 2.0 <= self.label_d_safe <= 10.0:
+            raise ValueError("label_backup_decel must be in [0.5, 10] m/s^2 and label_d_safe in [2, 10] m")
+        if self.env.shield:
+            raise ValueError("the student drives alone: the env must not have shield")
+
+
+@dataclass
+class Labelled:
+    """States the student drove, with the teacher-behind-the-monitor's action for each (normalised)."""
+
+    obs: np.ndarray  # [N, 41] float32
+    labels: np.ndarray  # [N, 2] float32
+    changed: np.ndarray  # [N] bool: the monitor did not pass the teacher's action
+
+    @staticmethod
+    def join(parts: list[Labelled]) -> Labelled:
+        return Labelled(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Labelled)))
+
+
+def monitor_label(
+    monitor: GcbfMonitor, state: torch.Tensor, teacher_action: torch.Tensor, vehicles, routes
+) -> tuple[torch.Tensor, bool]:
+    """The normalised action the monitor lets through for the teacher's (normalised) action, and whether it changed."""
+    scaling = SIM_ACTION_SCALING
+    verdict = monitor.check(state.tolist(), scaling.to_physical(teacher_action).tolist(), vehicles, routes)
+    chosen = scaling.to_normalised(torch.tensor(verdict.action, dtype=torch.float64)).clamp(-1.0, 1.0)
+    return chosen, verdict.verdict != PASSED
+
+
+@torch.no_grad()
+def collect(
+    student: GaussianPolicy,
+    teacher: GaussianPolicy,
+    env: IntersectionEnv,
+    monitor: GcbfMonitor,
+    steps: int,
+    rng: np.random.Generator,
+) -> tuple[Labelled, dict[str, int]]:
+    """`steps` states of the student's mean policy driving alone, labelled; the outcomes of its episodes."""
+    obs_rows, labels, changed, outcomes = [], [], [], {}
+    obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    for _ in range(steps):
+        o = torch.from_numpy(obs).unsqueeze(0)
+        label, was_changed = monitor_label(monitor, env.state, teacher.mean(o)[0].double(), *all_vehicles(env.traffic))
+        obs_rows.append(obs)
+        labels.append(label.numpy())
+        changed.append(was_changed)
+        obs, _, terminated, truncated, info = env.step(student.mean(o)[0].double().numpy())
+        if terminated or truncated:
+            outcomes[info["outcome"]] = outcomes.get(info["outcome"], 0) + 1
+            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    data = Labelled(
+        np.asarray(obs_rows, dtype=np.float32), np.asarray(labels, dtype=np.float32), np.asarray(changed, dtype=bool)
+    )
+    return data, outcomes
+
+
+def fit(
+    student: GaussianPolicy, data: Labelled, epochs: int, weight: float, lr: float, batch: int, gen: torch.Generator
+) -> float:
+    """Regress the student's mean on the labels (squared error, changed labels weighted); the last epoch's loss."""
+    opt = torch.optim.Adam(student.net.parameters(), lr=lr)
+    obs, labels = torch.from_numpy(data.obs), torch.from_numpy(data.labels)
+    w = torch.where(torch.from_numpy(data.changed), weight, 1.0)
+    loss_sum = 0.0
+    for _ in range(epochs):
+        loss_sum = 0.0
+        for idx in torch.randperm(len(obs), generator=gen).split(batch):
+            err = (student.mean(obs[idx]) - labels[idx]).pow(2).sum(-1)
+            loss = (w[idx] * err).sum() / w[idx].sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            loss_sum += float(loss.detach()) * len(idx)
+    return loss_sum / len(obs)
+
+
+def teacher_training_config(teacher: str) -> dict:
+    """The teacher's training configuration from its metadata (what export wrote), without export's own keys."""
+    config = dict(load_policy(teacher).metadata.raw.get("config", {}))
+    for key in ("deviations_from_paper", "made_from"):
+        config.pop(key, None)
+    if "algo" not in config or "model_based" not in config:
+        raise ValueError(f"{teacher}: its metadata holds no training configuration to distil under")
+    return config
+
+
+def env_config_of(training_config: dict) -> EnvConfig:
+    """The teacher's training env as an EnvConfig (JSON lists back to tuples), with the traced kernels: one process
+    needs no compiled build."""
+    raw = {k: tuple(v) if isinstance(v, list) else v for k, v in training_config.get("env", {}).items()}
+    known = {f.name for f in dataclasses.fields(EnvConfig)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ValueError(f"the teacher's training env has keys this build does not know: {', '.join(unknown)}")
+    return dataclasses.replace(EnvConfig(**raw), kernels="trace")
+
+
+def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
+    """The rounds; writes OUT/config.json, OUT/rounds.jsonl and OUT/snapshots/ckpt_N.pt (N: student interactions),
+    each loadable by evaluate, select and export."""
+    torch.set_num_threads(1)  # one env loop of single-state calls: more threads only contend (4x slower beside a run)
+    torch.manual_seed(cfg.seed)
+    rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
+    teacher, student = GaussianPolicy(), GaussianPolicy()
+    import_policy(cfg.teacher, teacher)
+    import_policy(cfg.teacher, student)
+    saved_config = {**teacher_training_config(cfg.teacher), "distill": dataclasses.asdict(cfg)}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(saved_config, indent=2) + "\n")
+    (out / "rounds.jsonl").write_text("")  # a second run into OUT starts its record afresh
+    monitor = GcbfMonitor(
+        MonitorConfig(backend="trace", backup_decel=cfg.label_backup_decel, d_safe=cfg.label_d_safe),
+        scaling=SIM_ACTION_SCALING,
+    )
+    env = IntersectionEnv(cfg.env)
+    parts: list[Labelled] = []
+    records: list[dict] = []
+    try:
+        for r in tqdm(range(cfg.rounds), desc="distil", unit="round", disable=not progress):
+            t0 = time.perf_counter()
+            part, outcomes = collect(student, teacher, env, monitor, cfg.steps_per_round, rng)
+            parts.append(part)
+            loss = fit(student, Labelled.join(parts), cfg.epochs, cfg.intervention_weight, cfg.lr, cfg.batch, gen)
+            steps = (r + 1) * cfg.steps_per_round
+            record = {
+                "round": r,
+                "env_steps": steps,
+                "changed_share": float(part.changed.mean()),
+                "outcomes": outcomes,
+                "loss": loss,
+                "wall_s": time.perf_counter() - t0,
+            }
+            records.append(record)
+            with (out / "rounds.jsonl").open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            _save_snapshot(out / "snapshots" / f"ckpt_{steps}.pt", student, saved_config, r + 1, steps, record)
+    finally:
+        env.close()
+    return records
+
+
+def _save_snapshot(path: Path, student: GaussianPolicy, config: dict, rounds: int, steps: int, record: dict) -> None:
+    """As train's snapshots are, so that evaluate, select and export take it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {
+            "learner": {"policy": student.state_dict()},
+            "config": config,
+            "iteration": rounds,
+            "steps": steps,
+            "metrics": record,
+        },
+        path,
+    )
