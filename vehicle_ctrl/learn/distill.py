@@ -1,16 +1,10 @@
-"""Distil a policy driven behind the runtime monitor into a policy that drives alone (DAgger, the monitor's choices).
+"""Distil a policy driven behind the runtime monitor into one that drives alone (DAgger on the monitor's choices).
 
-The shipped policy with the monitor collides in none of the suites; alone it
-collides in a third of them, and what it lacks is exactly what the monitor
-changes. So the teacher here is the system that ships, the teacher policy
-behind the monitor, and the student learns to be it without the monitor:
-the student drives alone (its own states, DAgger's point: the states a
-policy that only imitates on the teacher's states never learns to leave),
-and at every state the monitor's verdict on the *teacher's* action is the
-label, the teacher's action where it passes and the monitor's replacement
-where it does not. Each round adds its states to the data and refits the
-student on all of it; `intervention_weight` weighs the labels the monitor
-changed. The method and its figures: docs/decisions/distillation.md.
+What a policy lacks alone is what the monitor changes, so the teacher is the
+system that ships, the teacher policy behind the monitor: the student drives
+alone (in its own states, as DAgger asks) and each state is labelled with the
+monitor's verdict on the teacher's action there. Each round refits the student
+on all states so far. Method and figures: docs/decisions/distillation.md.
 """
 
 from __future__ import annotations
@@ -157,7 +151,7 @@ def env_config_of(training_config: dict) -> EnvConfig:
 def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
     """The rounds; writes OUT/config.json, OUT/rounds.jsonl and OUT/snapshots/ckpt_N.pt (N: student interactions),
     each loadable by evaluate, select and export."""
-    torch.set_num_threads(1)  # one env loop of single-state calls: more threads only contend (4x slower beside a run)
+    torch.set_num_threads(1)  # one env loop of single-state calls: more threads only contend
     torch.manual_seed(cfg.seed)
     rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
     teacher, student = GaussianPolicy(), GaussianPolicy()
