@@ -13,6 +13,7 @@ from pathlib import Path
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     _add_train(sub)
+    _add_distill(sub)
     _add_learning_tools(sub)
 
 
@@ -157,6 +158,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser("train", help="train a policy (GCBF-MBPO, adaptive-alpha GCBF-MBPO, MBPO, CPO)")
     add_arguments(tr)
     tr.set_defaults(func=_cmd_train)
+
+
+def _add_distill(sub: argparse._SubParsersAction) -> None:
+    """`distill`: DistillConfig's fields; an option left out keeps the field's default."""
     di = sub.add_parser(
         "distill", help="distil a policy behind the runtime monitor into one that drives alone (DAgger)"
     )
