@@ -22,24 +22,12 @@ import torch
 
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
 from vehicle_ctrl.learn.env import EnvConfig
-from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
+from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedLearner
 from vehicle_ctrl.learn.rollout import RolloutWorkers
 from vehicle_ctrl.learn.sampler import Batch, Sampler
-from vehicle_ctrl.learn.train import TrainConfig, make_learner
-from vehicle_ctrl.learn.update import TrustRegionConfig
+from vehicle_ctrl.learn.train import TrainConfig, make_learner, train_config
 
 from ._common import emit
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
-def train_config(raw: dict) -> TrainConfig:
-    """A run's config.json as the TrainConfig it was written from."""
-    nested = {"env": EnvConfig, "model_based": ModelBasedConfig, "trust_region": TrustRegionConfig}
-    top = {k: v for k, v in raw.items() if k not in (*nested, "cpo")}
-    return TrainConfig(**_tuples(top), **{k: cls(**_tuples(raw[k])) for k, cls in nested.items()})
 
 
 def sample(learner: ModelBasedLearner, env: EnvConfig, seed: int, steps: int) -> tuple[Batch, dict]:

@@ -108,11 +108,11 @@ def test_rare_states_reads_a_run_back_and_steps_from_one_learner_twice(tmp_path)
     # config.json is the one the run was written from.
     from bench import rare_states
     from vehicle_ctrl.learn.env import EnvConfig
-    from vehicle_ctrl.learn.train import TrainConfig, train
+    from vehicle_ctrl.learn.train import TrainConfig, train, train_config
 
     cfg = TrainConfig(steps=200, steps_per_iter=200, env=EnvConfig(kernels="trace"))
     train(cfg, tmp_path, progress=False)
-    assert rare_states.train_config(json.loads((tmp_path / "config.json").read_text())) == cfg
+    assert train_config(json.loads((tmp_path / "config.json").read_text())) == cfg
     scenario = EnvConfig(kernels="trace", flow_vph=0.0, slow_leaders=1.0)
     out = rare_states.compare_steps(tmp_path, 1, scenario, steps=200)
     own, beside = out["after_each_step"]["own_batches"], out["after_each_step"]["with_scenario"]

@@ -27,6 +27,7 @@ from ..safety.monitor import PASSED, GcbfMonitor, MonitorConfig
 from .env import EnvConfig, IntersectionEnv
 from .export import import_policy
 from .networks import GaussianPolicy
+from .train import train_config, write_snapshot
 
 
 @dataclass(frozen=True)
@@ -138,14 +139,9 @@ def teacher_training_config(teacher: str) -> dict:
 
 
 def env_config_of(training_config: dict) -> EnvConfig:
-    """The teacher's training env as an EnvConfig (JSON lists back to tuples), with the traced kernels: one process
-    needs no compiled build."""
-    raw = {k: tuple(v) if isinstance(v, list) else v for k, v in training_config.get("env", {}).items()}
-    known = {f.name for f in dataclasses.fields(EnvConfig)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"the teacher's training env has keys this build does not know: {', '.join(unknown)}")
-    return dataclasses.replace(EnvConfig(**raw), kernels="trace")
+    """The teacher's training env, with the traced kernels: one process needs no compiled build."""
+    known = {k: v for k, v in training_config.items() if k != "distill"}  # a distilled teacher's own settings
+    return dataclasses.replace(train_config(known).env, kernels="trace")
 
 
 def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
@@ -186,22 +182,9 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
             records.append(record)
             with (out / "rounds.jsonl").open("a") as f:
                 f.write(json.dumps(record) + "\n")
-            _save_snapshot(out / "snapshots" / f"ckpt_{steps}.pt", student, saved_config, r + 1, steps, record)
+            write_snapshot(
+                out / "snapshots" / f"ckpt_{steps}.pt", student.state_dict(), saved_config, r + 1, steps, record
+            )
     finally:
         env.close()
     return records
-
-
-def _save_snapshot(path: Path, student: GaussianPolicy, config: dict, rounds: int, steps: int, record: dict) -> None:
-    """As train's snapshots are, so that evaluate, select and export take it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(
-        {
-            "learner": {"policy": student.state_dict()},
-            "config": config,
-            "iteration": rounds,
-            "steps": steps,
-            "metrics": record,
-        },
-        path,
-    )

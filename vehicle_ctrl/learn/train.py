@@ -86,6 +86,21 @@ class TrainConfig:
             raise ValueError("critic_warmup needs a model-based algorithm (gcbf, ada-gcbf, mbpo)")
 
 
+def _tuples(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def train_config(raw: dict) -> TrainConfig:
+    """A run's config.json (or an exported policy's training configuration) as the TrainConfig it was written from,
+    or ValueError naming the keys this build does not know."""
+    nested = {"env": EnvConfig, "model_based": ModelBasedConfig, "trust_region": TrustRegionConfig, "cpo": CpoConfig}
+    try:
+        top = {k: v for k, v in raw.items() if k not in nested}
+        return TrainConfig(**_tuples(top), **{k: cls(**_tuples(raw[k])) for k, cls in nested.items() if k in raw})
+    except TypeError as exc:
+        raise ValueError(f"not a training configuration of this build: {exc}") from None
+
+
 def make_learner(cfg: TrainConfig):
     if cfg.algo == "cpo":
         return CpoLearner(cfg.cpo, cfg.trust_region, cfg.seed)
@@ -116,19 +131,24 @@ def save_snapshot(
 ) -> None:
     """The policy alone at this point of the run (or `policy_state`: its average), loadable wherever a checkpoint is
     (evaluate, export)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     weights = learner.policy.state_dict() if policy_state is None else policy_state
-    policy = {"policy": weights, **({"alpha": learner.alpha} if hasattr(learner, "alpha") else {})}
-    torch.save(
-        {
-            "learner": policy,
-            "config": dataclasses.asdict(cfg),
-            "iteration": iteration,
-            "steps": steps,
-            "metrics": metrics,
-        },
-        path,
-    )
+    alpha = learner.alpha if hasattr(learner, "alpha") else None
+    write_snapshot(path, weights, dataclasses.asdict(cfg), iteration, steps, metrics, alpha)
+
+
+def write_snapshot(
+    path: Path,
+    policy_weights: dict[str, torch.Tensor],
+    config: dict,
+    iteration: int,
+    steps: int,
+    metrics: dict,
+    alpha: float | None = None,
+) -> None:
+    """A snapshot file from its parts: what evaluate, select and export read (also `distill`'s)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    policy = {"policy": policy_weights, **({"alpha": alpha} if alpha is not None else {})}
+    torch.save({"learner": policy, "config": config, "iteration": iteration, "steps": steps, "metrics": metrics}, path)
 
 
 def save_checkpoint(
