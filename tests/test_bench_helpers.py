@@ -182,3 +182,26 @@ def test_the_gap_response_slope_has_the_sign_of_a_follower_that_brakes_nearer_an
     assert accels == sorted(accels)  # the gaps rise, so does the acceleration
     assert near_brakes["scenes"][0]["monitor"] != "passed"  # 4 m behind a 2.2 m/s leader at 5 m/s with -1.4 m/s^2
     assert abs(gap_response.response(blind, ms, monitor, speeds=(5.0,))["5"]["slope_per_m"]) < 1e-9
+
+
+def test_monitor_stops_finds_the_stop_a_start_leaves_no_way_out_of_and_names_each_kind():
+    import torch
+
+    from bench import monitor_stops
+
+    def full_throttle(obs: torch.Tensor) -> torch.Tensor:
+        return torch.tensor([[0.0, 1.0]]).expand(len(obs), 2)
+
+    # Validation 64 starts 8.8 m behind a leader at 3.5 m/s at 5.6 m/s: no braking candidate stays clear, whatever
+    # the policy asks, so the monitor stops at the first decision.
+    (stop,) = monitor_stops.stops(full_throttle, [64])
+    assert (stop["index"], stop["step"], stop["kind"]) == (64, 1, "start")
+    assert stop["best_clearance_m"] > 0.0 and stop["other_ahead_m"] > 0.0 and abs(stop["other_left_m"]) < 0.5
+
+    def kind(**scene) -> str:
+        base = {"step": 40, "worst": "veh0/pair2", "other_left_m": -3.3, "other_ahead_m": -2.0, "other_heading_deg": 4}
+        return monitor_stops.stop_kind(base | scene)
+
+    assert kind() == "next lane"
+    assert kind(other_ahead_m=6.0) == kind(other_left_m=0.5) == kind(other_heading_deg=-150) == "turning or crossing"
+    assert kind(worst="road/front") == "road" and kind(step=1) == "start"

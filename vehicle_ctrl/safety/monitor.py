@@ -369,7 +369,7 @@ class GcbfMonitor:
         with torch.inference_mode():
             return self._check(ego_state, proposed, vehicles, routes, t0, otherwise)
 
-    def _inputs(self, ego_state, vehicles, routes) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def scene_inputs(self, ego_state, vehicles, routes) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The graphs' scene inputs: ego [6], the n nearest vehicles [n, 4] and their routes [n, 2]."""
         veh, rts = self._nearest(
             float(ego_state[3]),
@@ -385,7 +385,7 @@ class GcbfMonitor:
         return min(max(steer, -scale), scale) if math.isfinite(steer) else 0.0
 
     def _check(self, ego_state, proposed, vehicles, routes, t0: float, otherwise: Verdict | None) -> Verdict:
-        ego, veh, rts = self._inputs(ego_state, vehicles, routes)
+        ego, veh, rts = self.scene_inputs(ego_state, vehicles, routes)
         steer, accel = (float(v) for v in proposed)
         lo, hi = self.scaling.accel_range
         valid = (
@@ -436,7 +436,7 @@ class GcbfMonitor:
         t0 = time.perf_counter()
         lo = self.scaling.accel_range[0]
         with torch.inference_mode():
-            ego, veh, rts = self._inputs(ego_state, vehicles, routes)
+            ego, veh, rts = self.scene_inputs(ego_state, vehicles, routes)
             target = torch.tensor([[self._clamped_steer(float(steer)), lo]], dtype=torch.float64)
             g = GridChoice.of(self._evaluate(ego, target, veh, rts))
         verdict, (k, margin, worst) = (YIELDED, g.yielding) if g.yield_margin <= 0.0 else (FALLBACK, g.fallback)
