@@ -13,10 +13,11 @@ import torch
 from vehicle_ctrl.cli import main
 from vehicle_ctrl.core import predictor
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
-from vehicle_ctrl.learn.distill import Labelled, fit, monitor_label
+from vehicle_ctrl.learn.distill import Labelled, collect, env_config_of, fit, monitor_label, teacher_training_config
+from vehicle_ctrl.learn.env import IntersectionEnv
 from vehicle_ctrl.learn.networks import GaussianPolicy
 from vehicle_ctrl.policy.format import load_policy
-from vehicle_ctrl.safety.monitor import GcbfMonitor, MonitorConfig
+from vehicle_ctrl.safety.monitor import PASSED, GcbfMonitor, MonitorConfig
 
 NORTH = math.pi / 2
 STRAIGHT_N = np.array([predictor.route_descriptor("south", "straight")])
@@ -31,11 +32,11 @@ def monitor() -> GcbfMonitor:
 
 def test_the_label_is_the_monitors_brake_before_a_standing_car_and_the_teachers_action_on_an_open_road(monitor):
     standing = np.array([[5.625, -28.0, 0.0, NORTH]])  # 12 m ahead in the ego's lane
-    label, changed = monitor_label(monitor, EGO_AT_8, FULL_THROTTLE, standing, STRAIGHT_N)
-    assert changed and SIM_ACTION_SCALING.to_physical(label)[1] < 0.0
+    label, verdict = monitor_label(monitor, EGO_AT_8, FULL_THROTTLE, standing, STRAIGHT_N)
+    assert verdict != PASSED and SIM_ACTION_SCALING.to_physical(label)[1] < 0.0
     far_ahead = np.array([[5.625, 30.0, 8.0, NORTH]])
-    label, changed = monitor_label(monitor, EGO_AT_8, FULL_THROTTLE, far_ahead, STRAIGHT_N)
-    assert not changed and torch.allclose(label, FULL_THROTTLE.clamp(-1, 1), atol=1e-6)
+    label, verdict = monitor_label(monitor, EGO_AT_8, FULL_THROTTLE, far_ahead, STRAIGHT_N)
+    assert verdict == PASSED and torch.allclose(label, FULL_THROTTLE.clamp(-1, 1), atol=1e-6)
 
 
 def test_the_fit_weighs_a_changed_label_by_the_intervention_weight():
@@ -84,3 +85,29 @@ def test_a_bad_setting_stops_with_a_message_naming_it(tmp_path, capsys):
     assert main(["distill", "models/gcbf_mbpo", "--out", str(tmp_path / "run"), "--rounds", "0"]) == 2
     assert "rounds" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+class _FullThrottle:
+    """A student that asks full throttle straight ahead everywhere (collect calls `mean` alone)."""
+
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        return FULL_THROTTLE.float().expand(len(obs), 2)
+
+
+def test_guarded_episodes_drive_behind_the_monitor_and_keep_the_teachers_labels(monitor):
+    # The same seeded episodes, a full-throttle student alone and behind the monitor: the labels (the teacher's
+    # action through the monitor) are the same at the shared first state; behind the monitor no episode collides.
+    env = IntersectionEnv(env_config_of(teacher_training_config("models/gcbf_mbpo")))
+    teacher = GaussianPolicy()
+    try:
+        runs = {
+            share: collect(_FullThrottle(), teacher, env, monitor, 400, np.random.default_rng(3), share)
+            for share in (0.0, 1.0)
+        }
+    finally:
+        env.close()
+    (alone, alone_outcomes), (guarded, guarded_outcomes) = runs[0.0], runs[1.0]
+    assert "collision" in alone_outcomes and not any(k.startswith("guarded") for k in alone_outcomes)
+    assert guarded_outcomes and all(k.startswith("guarded ") for k in guarded_outcomes)
+    assert "guarded collision" not in guarded_outcomes and "guarded left_road" not in guarded_outcomes
+    assert np.array_equal(alone.obs[0], guarded.obs[0]) and np.array_equal(alone.labels[0], guarded.labels[0])

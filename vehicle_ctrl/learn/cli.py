@@ -105,6 +105,7 @@ DISTILL_OPTIONS = (
     "steps_per_round",
     "epochs",
     "intervention_weight",
+    "guarded_share",
     "seed",
     "label_backup_decel",
     "label_d_safe",
@@ -171,6 +172,12 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
     di.add_argument("--steps-per-round", type=int, help="the student's interactions per round (default 15,000)")
     di.add_argument("--epochs", type=int, help="passes over all the data after each round (default 60)")
     di.add_argument("--intervention-weight", type=float, help="weight of a label the monitor changed (default 1)")
+    di.add_argument(
+        "--guarded-share",
+        type=float,
+        metavar="P",
+        help="share of the student's episodes driven behind the monitor, its stop ending one (default 0.5; 0: alone)",
+    )
     di.add_argument("--seed", type=int, help="default 0")
     di.add_argument(
         "--label-backup-decel",

@@ -2,9 +2,11 @@
 
 What a policy lacks alone is what the monitor changes, so the teacher is the
 system that ships, the teacher policy behind the monitor: the student drives
-alone (in its own states, as DAgger asks) and each state is labelled with the
-monitor's verdict on the teacher's action there. Each round refits the student
-on all states so far. Method and figures: docs/decisions/distillation.md.
+(alone, in its own states, as DAgger asks, and in a share of its episodes
+behind the monitor, in the states of the system that ships) and each state is
+labelled with the monitor's verdict on the teacher's action there. Each round
+refits the student on all states so far. Method and figures:
+docs/decisions/distillation.md.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from ..core import backup, constraints
 from ..core.action import SIM_ACTION_SCALING
 from ..core.observation import all_vehicles
 from ..policy.format import load_policy
-from ..safety.monitor import PASSED, GcbfMonitor, MonitorConfig
+from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
 from .env import EnvConfig, IntersectionEnv
 from .export import import_policy
 from .networks import GaussianPolicy
@@ -37,6 +39,9 @@ class DistillConfig:
     steps_per_round: int = 15_000  # the student's environment interactions per round
     epochs: int = 60  # passes over all the data so far after each round: fewer blur the gap response
     intervention_weight: float = 1.0  # weight of a label the monitor changed (a passed one weighs 1)
+    # share of the student's episodes driven behind the monitor (its stop ends one): the states of the system that
+    # ships, beside the student's own
+    guarded_share: float = 0.5
     lr: float = 3e-4
     batch: int = 256
     seed: int = 0
@@ -51,10 +56,12 @@ class DistillConfig:
             raise ValueError("rounds, steps_per_round, epochs and batch must be >= 1")
         if self.intervention_weight <= 0.0 or self.lr <= 0.0:
             raise ValueError("intervention_weight and lr must be > 0")
+        if not 0.0 <= self.guarded_share <= 1.0:
+            raise ValueError(f"guarded_share must be in [0, 1], got {self.guarded_share}")
         if not 0.5 <= self.label_backup_decel <= 10.0 or not 2.0 <= self.label_d_safe <= 10.0:
             raise ValueError("label_backup_decel must be in [0.5, 10] m/s^2 and label_d_safe in [2, 10] m")
         if self.env.shield:
-            raise ValueError("the student drives alone: the env must not have shield")
+            raise ValueError("the env must not have shield: guarded_share puts the student behind the monitor")
 
 
 @dataclass
@@ -71,13 +78,13 @@ class Labelled:
 
 
 def monitor_label(
-    monitor: GcbfMonitor, state: torch.Tensor, teacher_action: torch.Tensor, vehicles, routes
-) -> tuple[torch.Tensor, bool]:
-    """The normalised action the monitor lets through for the teacher's (normalised) action, and whether it changed."""
+    monitor: GcbfMonitor, state: torch.Tensor, action: torch.Tensor, vehicles, routes
+) -> tuple[torch.Tensor, str]:
+    """The normalised action the monitor lets through for a (normalised) action, and its verdict."""
     scaling = SIM_ACTION_SCALING
-    verdict = monitor.check(state.tolist(), scaling.to_physical(teacher_action).tolist(), vehicles, routes)
+    verdict = monitor.check(state.tolist(), scaling.to_physical(action).tolist(), vehicles, routes)
     chosen = scaling.to_normalised(torch.tensor(verdict.action, dtype=torch.float64)).clamp(-1.0, 1.0)
-    return chosen, verdict.verdict != PASSED
+    return chosen, verdict.verdict
 
 
 @torch.no_grad()
@@ -88,20 +95,32 @@ def collect(
     monitor: GcbfMonitor,
     steps: int,
     rng: np.random.Generator,
+    guarded_share: float = 0.0,
 ) -> tuple[Labelled, dict[str, int]]:
-    """`steps` states of the student's mean policy driving alone, labelled; the outcomes of its episodes."""
+    """`steps` states of the student's mean policy driving (alone, or in a share of the episodes behind the
+    monitor), labelled; the outcomes of its episodes."""
     obs_rows, labels, changed, outcomes = [], [], [], {}
     obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    guarded = rng.random() < guarded_share
     for _ in range(steps):
         o = torch.from_numpy(obs).unsqueeze(0)
-        label, was_changed = monitor_label(monitor, env.state, teacher.mean(o)[0].double(), *all_vehicles(env.traffic))
+        scene = all_vehicles(env.traffic)
+        label, verdict = monitor_label(monitor, env.state, teacher.mean(o)[0].double(), *scene)
         obs_rows.append(obs)
         labels.append(label.numpy())
-        changed.append(was_changed)
-        obs, _, terminated, truncated, info = env.step(student.mean(o)[0].double().numpy())
+        changed.append(verdict != PASSED)
+        action = student.mean(o)[0].double()
+        if guarded:
+            action, verdict = monitor_label(monitor, env.state, action, *scene)
+        if guarded and verdict == FALLBACK:
+            terminated, truncated, info = True, False, {"outcome": "monitor_fallback"}
+        else:
+            obs, _, terminated, truncated, info = env.step(action.numpy())
         if terminated or truncated:
-            outcomes[info["outcome"]] = outcomes.get(info["outcome"], 0) + 1
+            outcome = ("guarded " if guarded else "") + info["outcome"]
+            outcomes[outcome] = outcomes.get(outcome, 0) + 1
             obs, _ = env.reset(seed=int(rng.integers(2**31)))
+            guarded = rng.random() < guarded_share
     data = Labelled(
         np.asarray(obs_rows, dtype=np.float32), np.asarray(labels, dtype=np.float32), np.asarray(changed, dtype=bool)
     )
@@ -167,7 +186,7 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
     try:
         for r in tqdm(range(cfg.rounds), desc="distil", unit="round", disable=not progress):
             t0 = time.perf_counter()
-            part, outcomes = collect(student, teacher, env, monitor, cfg.steps_per_round, rng)
+            part, outcomes = collect(student, teacher, env, monitor, cfg.steps_per_round, rng, cfg.guarded_share)
             parts.append(part)
             loss = fit(student, Labelled.join(parts), cfg.epochs, cfg.intervention_weight, cfg.lr, cfg.batch, gen)
             steps = (r + 1) * cfg.steps_per_round
