@@ -39,8 +39,8 @@ class DistillConfig:
     steps_per_round: int = 15_000  # the student's environment interactions per round
     epochs: int = 60  # passes over all the data so far after each round: fewer blur the gap response
     intervention_weight: float = 1.0  # weight of a label the monitor changed (a passed one weighs 1)
-    # share of the student's episodes driven behind the monitor (its stop ends one): the states of the system that
-    # ships, beside the student's own
+    # share of the student's episodes driven behind the labelling monitor (its choice applied as is, no limiter chain;
+    # its stop ends the episode): the states of the system that ships, beside the student's own
     guarded_share: float = 0.5
     lr: float = 3e-4
     batch: int = 256
