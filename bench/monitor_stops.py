@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterable
 import torch
 
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+from vehicle_ctrl.core.geometry import rotate_xy
 from vehicle_ctrl.core.observation import all_vehicles
 from vehicle_ctrl.learn.env import IntersectionEnv
 from vehicle_ctrl.learn.evaluate import policy_from
@@ -66,12 +67,12 @@ def scene_at_stop(monitor: GcbfMonitor, short: GcbfMonitor, ego: list[float], ac
     if worst.startswith("veh"):
         j = int(worst[3:].split("/")[0])
         other = veh[j]
-        dx, dy = float(other[0]) - ego[3], float(other[1]) - ego[4]
+        ahead, left = rotate_xy(float(other[0]) - ego[3], float(other[1]) - ego[4], -ego[5])
         heading = math.degrees(math.remainder(float(other[3]) - ego[5], 2 * math.pi))
         out.update(
             other_v=round(float(other[2]), 2),
-            other_ahead_m=round(dx * math.cos(ego[5]) + dy * math.sin(ego[5]), 1),
-            other_left_m=round(dy * math.cos(ego[5]) - dx * math.sin(ego[5]), 1),
+            other_ahead_m=round(ahead, 1),
+            other_left_m=round(left, 1),
             other_heading_deg=round(heading),
         )
     return out
