@@ -38,8 +38,6 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
         "0.5",
         "--slow-leaders",
         "0.2",
-        "--failure-penalty",
-        "2",
         "--backup-check",
         "--feasibility-floor",
         "--vehicle-barrier",
@@ -84,7 +82,6 @@ def test_every_flag_reaches_its_place_in_the_training_configuration():
             non_yielding=0.3,
             conflicts=0.5,
             slow_leaders=0.2,
-            failure_penalty=2.0,
         ),
         model_based=ModelBasedConfig(
             backup_check=True,
@@ -110,6 +107,17 @@ def test_model_based_options_are_refused_for_cpo_and_the_algorithms_are_the_trai
     assert ALGORITHMS == train.ALGORITHMS
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train"])  # --out is required
+
+
+def test_reward_penalties_are_refused_where_the_update_never_sees_the_sampled_reward():
+    for flags in (("--failure-penalty", "2"), ("--shield", "--intervention-penalty", "0.02")):
+        with pytest.raises(ValueError, match=f"{flags[-2]} only change the sampled reward"):
+            _config("--out", "r", "--algo", "gcbf", *flags)
+    cfg = _config("--out", "r", "--shield", "--intervention-penalty", "0.02", "--critic-target", "returns")
+    assert (cfg.env.intervention_penalty, cfg.model_based.critic_target) == (0.02, "returns")
+    assert _config("--out", "r", "--algo", "cpo", "--failure-penalty", "2").env.failure_penalty == 2.0
+    with pytest.raises(ValueError, match="--critic-target needs a model-based algorithm"):
+        _config("--out", "r", "--algo", "cpo", "--critic-target", "returns")
 
 
 @pytest.mark.parametrize("kl", ["0", "-0.01", "0.5"])

@@ -42,7 +42,11 @@ class TrainArgs:
     slow_leaders: float = _opt(
         0.0, "share of episodes with a car at 2-4 m/s just ahead in the ego's lane", metavar="SHARE"
     )
-    failure_penalty: float = _opt(0.0, "reward lost by a step that ends in a failure (the paper: 0)", metavar="P")
+    failure_penalty: float = _opt(
+        0.0,
+        "reward lost by a step that ends in a failure (the paper: 0; model-based: with --critic-target returns)",
+        metavar="P",
+    )
     backup_check: bool = _opt(False, "constrain the monitor's backup stop too (ours; model-based)")
     centre_line: bool = _opt(False, "constrain the centre line too, as the monitor (ours; model-based)")
     feasibility_floor: bool = _opt(False, "count only the violation some constant action avoids (ours)")
@@ -51,7 +55,9 @@ class TrainArgs:
     )
     alpha: float | None = _opt(None, "GCBF alpha (default 0.1; the paper: 0.3)", metavar="A")
     shield: bool = _opt(False, "sample behind the runtime monitor and limiter chain (ours; model-based)")
-    intervention_penalty: float = _opt(0.0, "with --shield: reward lost per action the monitor changed", metavar="P")
+    intervention_penalty: float = _opt(
+        0.0, "with --shield and --critic-target returns: reward lost per action the monitor changed", metavar="P"
+    )
     constraint_tolerance: float | None = _opt(
         None, "mean predicted violation accepted per constraint (default 0)", metavar="D"
     )
@@ -66,6 +72,11 @@ class TrainArgs:
     )
     thinned_share: float | None = _opt(
         None, "share of sampled states also updated on with part of their traffic removed (ours)", metavar="S"
+    )
+    critic_target: str | None = _opt(
+        None,
+        "what the critic regresses on: model (the paper's model return, the default) or returns (sampled returns)",
+        choices=("model", "returns"),
     )
     target_kl: float | None = _opt(
         None, "KL radius of each policy step (default 0.01; the paper: not given)", metavar="D"
@@ -94,20 +105,38 @@ class TrainArgs:
             "--constraint-memory": bool(self.constraint_memory),
             "--return-horizon": self.return_horizon is not None,
             "--thinned-share": self.thinned_share is not None,
+            "--critic-target": self.critic_target is not None,
         }
         for flag, on in model_based_only.items():
             if on and self.algo == "cpo":
-                raise ValueError(
-                    f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo)"
-                    + (
-                        ": CPO's likelihood ratios would be of actions the monitor did not let through"
-                        if flag == "--shield"
-                        else ": it constrains the model rollouts"
-                    )
-                )
+                why = {
+                    "--shield": "CPO's likelihood ratios would be of actions the monitor did not let through",
+                    "--critic-target": "CPO's critic always learns from sampled returns",
+                }.get(flag, "it constrains the model rollouts")
+                raise ValueError(f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): {why}")
+        penalties = [
+            flag
+            for flag, p in (
+                ("--failure-penalty", self.failure_penalty),
+                ("--intervention-penalty", self.intervention_penalty),
+            )
+            if p
+        ]
+        if penalties and self.algo != "cpo" and self.critic_target != "returns":
+            raise ValueError(
+                f"{' and '.join(penalties)} only change the sampled reward, and the model-based update learns from "
+                "the model's return alone: add --critic-target returns for a critic on sampled returns"
+            )
         given = {
             k: v
-            for k in ("alpha", "constraint_tolerance", "violation_share", "return_horizon", "thinned_share")
+            for k in (
+                "alpha",
+                "constraint_tolerance",
+                "violation_share",
+                "return_horizon",
+                "thinned_share",
+                "critic_target",
+            )
             if (v := getattr(self, k)) is not None
         }
         env = EnvConfig(
