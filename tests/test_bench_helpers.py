@@ -205,3 +205,29 @@ def test_monitor_stops_finds_the_stop_a_start_leaves_no_way_out_of_and_names_eac
     assert kind() == "next lane"
     assert kind(other_ahead_m=6.0) == kind(other_left_m=0.5) == kind(other_heading_deg=-150) == "turning or crossing"
     assert kind(worst="road/front") == "road" and kind(step=1) == "start"
+
+
+def test_turn_entry_reads_the_speed_a_policy_enters_with_and_its_hardest_braking_after():
+    import torch
+
+    from bench import turn_entry
+    from vehicle_ctrl.core.observation import OBS_LAYOUT
+    from vehicle_ctrl.learn.suites import suite_episodes
+
+    y = [f.name for f in OBS_LAYOUT].index("ego_y")
+    empty_right = [
+        e for e in suite_episodes("validation") if e.route[0] == "right" and e.flow_vph == 0 and e.scenario == "random"
+    ][:1]
+
+    def gentle(obs: torch.Tensor) -> torch.Tensor:  # +0.5 m/s^2 all the way (the scaling maps [-1, 1] to [-4, 2])
+        return torch.tensor([[0.0, 0.5]]).expand(len(obs), 2)
+
+    def throttle_then_brake_inside(obs: torch.Tensor) -> torch.Tensor:
+        inside = obs[:, y] / OBS_LAYOUT[y].scale >= -25.0
+        return torch.stack([torch.zeros(len(obs)), 1.0 - 2.0 * inside.float()], dim=-1)
+
+    (steady,) = turn_entry.entries(gentle, empty_right)
+    (braking,) = turn_entry.entries(throttle_then_brake_inside, empty_right)
+    assert steady["hardest_accel"] == 0.0 and braking["hardest_accel"] < -3.0
+    assert braking["entry_v"] > steady["entry_v"] + 1.0
+    assert turn_entry.summary([steady, braking])["braked_harder_than_2"] == 1
