@@ -111,7 +111,7 @@ def test_model_based_options_are_refused_for_cpo_and_the_algorithms_are_the_trai
 
 def test_reward_penalties_are_refused_where_the_update_never_sees_the_sampled_reward():
     for flags in (("--failure-penalty", "2"), ("--shield", "--intervention-penalty", "0.02")):
-        with pytest.raises(ValueError, match=f"{flags[-2]} only change the sampled reward"):
+        with pytest.raises(ValueError, match=f"{flags[-2]} only changes the sampled reward"):
             _config("--out", "r", "--algo", "gcbf", *flags)
     cfg = _config("--out", "r", "--shield", "--intervention-penalty", "0.02", "--critic-target", "returns")
     assert (cfg.env.intervention_penalty, cfg.model_based.critic_target) == (0.02, "returns")

@@ -123,8 +123,9 @@ class TrainArgs:
             if p
         ]
         if penalties and self.algo != "cpo" and self.critic_target != "returns":
+            verb = "changes" if len(penalties) == 1 else "change"
             raise ValueError(
-                f"{' and '.join(penalties)} only change the sampled reward, and the model-based update learns from "
+                f"{' and '.join(penalties)} only {verb} the sampled reward, and the model-based update learns from "
                 "the model's return alone: add --critic-target returns for a critic on sampled returns"
             )
         given = {
