@@ -39,3 +39,12 @@ def test_an_unknown_algorithm_is_refused_before_anything_runs(tmp_path):
     with pytest.raises(ValueError, match="unknown algorithm sac"):
         run_study(["gcbf", "sac"], [0], 1000, tmp_path / "s", tmp_path / "w")
     assert not (tmp_path / "s").exists()
+
+
+def test_the_curves_are_smoothed_over_a_fortieth_of_the_shortest_run_and_never_fewer_than_5_updates():
+    def run(updates: int) -> dict:
+        return {"metrics": [{"env_steps": 1000 * (i + 1), "ep_return": -1.0} for i in range(updates)]}
+
+    assert compare.plot_window({"gcbf": [run(2000), run(2000)], "mbpo": [run(2000)]}) == 50
+    assert compare.plot_window({"gcbf": [run(2000)], "cpo": [run(400)]}) == 10
+    assert compare.plot_window({"gcbf": [run(100)]}) == 5

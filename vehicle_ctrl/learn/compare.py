@@ -80,13 +80,20 @@ def _mean_std(values: list[float], fmt: str = "{:.3f}") -> str:
     return fmt.format(np.mean(values)) + (" ± " + fmt.format(np.std(values)) if len(values) > 1 else "")
 
 
+def plot_window(study: dict[str, list[dict]]) -> int:
+    """Updates each plotted curve is averaged over: a 40th of the shortest run, so that a 2 M run's curve is legible."""
+    return max(5, min(len(curves(runs, "ep_return")[0]) for runs in study.values()) // 40)
+
+
 def _plot(study: dict[str, list[dict]], key: str, ylabel: str, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
+    k = plot_window(study)
     for algo, runs in study.items():
         x, ys = curves(runs, key)
-        ax.plot(x, _smooth(ys.mean(0)), label=f"{ALGORITHM_NAMES[algo]} ({len(runs)} seeds)")
+        seeds = f"{len(runs)} seed{'s' if len(runs) > 1 else ''}"
+        ax.plot(x, _smooth(ys.mean(0), k), label=f"{ALGORITHM_NAMES[algo]} ({seeds})")
         if len(runs) > 1:
-            ax.fill_between(x, _smooth(ys.min(0)), _smooth(ys.max(0)), alpha=0.2)
+            ax.fill_between(x, _smooth(ys.min(0), k), _smooth(ys.max(0), k), alpha=0.2)
     ax.set_xlabel("environment interactions")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
@@ -171,6 +178,8 @@ def report_lines(study: dict[str, list[dict]], figures: str) -> list[str]:
     lines += [
         "",
         "## Curves",
+        "",
+        f"The mean over seeds, smoothed over {plot_window(study)} updates; the band: the lowest to the highest seed.",
         "",
         f"![violation]({figures}/study_violation.png)",
         "",
