@@ -7,6 +7,7 @@ import pytest
 from vehicle_ctrl.cli import build_parser
 from vehicle_ctrl.learn import train
 from vehicle_ctrl.learn.env import EnvConfig
+from vehicle_ctrl.learn.export import deviations_from_paper
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig
 from vehicle_ctrl.learn.train_args import ALGORITHMS, TrainArgs
 from vehicle_ctrl.learn.update import TrustRegionConfig
@@ -115,6 +116,9 @@ def test_reward_penalties_are_refused_where_the_update_never_sees_the_sampled_re
             _config("--out", "r", "--algo", "gcbf", *flags)
     cfg = _config("--out", "r", "--shield", "--intervention-penalty", "0.02", "--critic-target", "returns")
     assert (cfg.env.intervention_penalty, cfg.model_based.critic_target) == (0.02, "returns")
+    named = deviations_from_paper(dataclasses.asdict(cfg))
+    assert "each action the monitor changed costs 0.02 in the env reward" in named
+    assert any("critic regressed on sampled returns" in d for d in named)
     assert _config("--out", "r", "--algo", "cpo", "--failure-penalty", "2").env.failure_penalty == 2.0
     with pytest.raises(ValueError, match="--critic-target needs a model-based algorithm"):
         _config("--out", "r", "--algo", "cpo", "--critic-target", "returns")

@@ -95,6 +95,8 @@ def deviations_from_paper(cfg: dict) -> list[str]:
         out.append(f"failure penalty {env['failure_penalty']:g} in the env reward")
     if env["shield"]:
         out.append("sampled behind the runtime monitor and limiter chain")
+    if env.get("intervention_penalty"):
+        out.append(f"each action the monitor changed costs {env['intervention_penalty']:g} in the env reward")
     if cfg.get("init_policy"):
         out.append(f"started from {cfg['init_policy']} (critic warm-up {cfg['critic_warmup']} iterations)")
     if cfg.get("distill"):
