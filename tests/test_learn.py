@@ -26,13 +26,13 @@ from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, adapt_alpha
 from vehicle_ctrl.learn.networks import GaussianPolicy
 from vehicle_ctrl.learn.rollout import RolloutWorkers
 from vehicle_ctrl.learn.sampler import Batch
-from vehicle_ctrl.learn.shield import TrainingShield
+from vehicle_ctrl.learn.shield import STOPPING, TrainingShield
 from vehicle_ctrl.learn.train import TrainConfig, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.policy.format import load_policy, weights_digest
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
 from vehicle_ctrl.world.cases import CaseVehicle
-from vehicle_ctrl.world.sumo_world import traffic_arrays
+from vehicle_ctrl.world.sumo_world import Vehicle, traffic_arrays
 
 # Traced per-step graphs: no 4-s package load in each worker process of the many short runs here. The compiled
 # ones (the default) are checked against eager mode and, in rollout workers, against the traced ones below.
@@ -143,13 +143,18 @@ def test_constructed_collision_costs_and_ends_the_episode(env):
 
 
 def _blocker_scene(
-    gap_m: float, intervention_penalty: float = 0.0
+    gap_m: float, intervention_penalty: float = 0.0, release_after: int = 0
 ) -> tuple[list[tuple[str, float, float]], dict, float, bool, float]:
     """Full throttle at a stopped car `gap_m` ahead (the scene above), behind the shield:
     (verdict, distance, reward) per step, the last info, reward and `terminated`, the final speed."""
     env = IntersectionEnv(
         dataclasses.replace(
-            FAST, shield=True, start_v=(6.0, 6.0), failure_penalty=2.0, intervention_penalty=intervention_penalty
+            FAST,
+            shield=True,
+            start_v=(6.0, 6.0),
+            failure_penalty=2.0,
+            intervention_penalty=intervention_penalty,
+            shield_release_after=release_after,
         )
     )
     try:
@@ -191,6 +196,38 @@ def test_intervention_penalty_costs_exactly_the_steps_the_monitor_changed():
     assert [r0 - r1 for (_, _, r0), (_, _, r1) in zip(plain, punished)] == pytest.approx([0.5 * c for c in changed])
     with pytest.raises(ValueError, match="needs shield"):
         EnvConfig(intervention_penalty=0.1)
+
+
+def test_a_released_stop_brakes_to_standstill_and_hands_back_after_the_policy_passes_five_times():
+    # As the controller: the fallback latches a stop instead of ending the drive; the stop brakes while the car
+    # moves, holds at standstill, and hands back once the policy's own action has passed at 5 decisions in a row.
+    shield = TrainingShield(release_after=5)
+    blocker = Vehicle("b", 1.875, -34.0, 0.0, math.pi / 2, 4.8, 1.8, "south", "straight")
+    moving = torch.tensor([8.0, 0.0, 0.0, 1.875, -40.0, math.pi / 2], dtype=torch.float64)
+    throttle = torch.tensor([0.0, 1.0], dtype=torch.float64)
+    a, verdict = shield.guard(moving, throttle, traffic_arrays([blocker]))
+    assert verdict == FALLBACK and float(SIM_ACTION_SCALING.to_physical(a)[1]) < 0.0
+    a, verdict = shield.guard(moving, throttle, traffic_arrays([blocker]))
+    assert verdict == STOPPING and float(SIM_ACTION_SCALING.to_physical(a)[1]) < 0.0
+    standing = moving.clone()
+    standing[0] = 0.0
+    verdicts = [shield.guard(standing, throttle, traffic_arrays([blocker]))[1] for _ in range(8)]
+    assert verdicts == [STOPPING] * 8  # full throttle at the blocker never passes
+    verdicts = [shield.guard(standing, throttle, traffic_arrays([]))[1] for _ in range(6)]
+    assert verdicts == [STOPPING] * 4 + ["passed"] * 2  # the road clear: the fifth pass releases
+    with pytest.raises(ValueError, match="needs shield"):
+        EnvConfig(shield_release_after=5)
+
+
+def test_behind_a_releasing_shield_the_fallback_no_longer_ends_the_episode():
+    # The 20 m scene of the test above: from the fallback on the stop brakes the car (16 m/s then) at -4 m/s^2
+    # through the 80 steps, and the episode goes on.
+    seen, info, _, term, speed = _blocker_scene(20.0, release_after=5)
+    verdicts = [v for v, _, _ in seen]
+    latched = verdicts.index(FALLBACK)
+    assert 20 <= latched < 70 and set(verdicts[latched + 1 :]) == {STOPPING}
+    assert all(d > 2.5 for _, d, _ in seen) and not term and info["outcome"] == "running"
+    assert speed < 16.0 - 0.35 * (len(verdicts) - latched - 10)  # braking at ~4 m/s^2 after the jerk-limited onset
 
 
 def test_shield_applies_the_limiter_chain_after_the_monitor():

@@ -137,6 +137,17 @@ def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypat
     assert main(["evaluate", "models/tracker_baseline", "--suite", "test", "--shield"]) == 2
 
 
+def test_behind_a_releasing_monitor_no_episode_ends_in_a_stop(monkeypatch, capsys):
+    _small_suite(monkeypatch)
+    argv = ["evaluate", "models/tracker_baseline", "--suite", "validation", "--monitor"]
+    assert main([*argv, "--release-after", "5"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["monitor_release_after"] == 5 and result["episodes"] == 8
+    assert sum(result[k] for k in ("reached", "collided", "off_road", "red_light", "timeouts")) == 8
+    assert all(f["outcome"] != "monitor_fallback" for f in result["failures"])
+    assert main(["evaluate", "models/tracker_baseline", "--suite", "validation", "--release-after", "5"]) == 2
+
+
 def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monkeypatch, tmp_path):
     _small_suite(monkeypatch, n=1)
     run = tmp_path / "run"

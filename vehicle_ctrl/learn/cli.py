@@ -49,7 +49,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
-        result = evaluate_suite(args.policy, args.suite, monitor=args.monitor)
+        if args.release_after and not args.monitor:
+            print("vehicle-ctrl evaluate: --release-after goes with --monitor", file=sys.stderr)
+            return 2
+        result = evaluate_suite(args.policy, args.suite, monitor=args.monitor, release_after=args.release_after)
     else:
         if args.monitor:
             print("vehicle-ctrl evaluate: --monitor goes with --suite (random episodes take --shield)", file=sys.stderr)
@@ -246,6 +249,14 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
         "validation to choose, test to measure",
     )
     ev.add_argument("--monitor", action="store_true", help="with --suite: behind the runtime monitor and limiter chain")
+    ev.add_argument(
+        "--release-after",
+        type=int,
+        default=0,
+        metavar="N",
+        help="with --monitor: a monitor stop ends at standstill after N passing decisions, as the controller's "
+        "[monitor] release_after (default 0: the stop ends the episode, as the suites count it)",
+    )
     ev.add_argument("--out", metavar="FILE", help="also write the JSON there")
     ev.set_defaults(func=_cmd_evaluate)
     se = sub.add_parser("select", help="choose a run's snapshot on the validation suite (writes RUN/selection.json)")

@@ -16,9 +16,10 @@ import torch
 from tqdm import tqdm
 
 from ..policy.format import load_policy
+from ..safety.monitor import FALLBACK
 from .env import ROUTES, EnvConfig, IntersectionEnv
 from .networks import GaussianPolicy
-from .shield import INTERVENTIONS
+from .shield import INTERVENTIONS, STOPPING
 from .suites import SUITE_ENV, SUITE_VERSION, suite_episodes
 
 
@@ -40,13 +41,14 @@ def policy_from(path: str | Path):
 def run_episode(env: IntersectionEnv, act, seed: int | None, options: dict) -> dict:
     """One episode with the deterministic policy: its sums, length, closest approach and outcome."""
     obs, _ = env.reset(seed=seed, options=options)
-    ret = cost = viol = changed = 0.0
+    ret = cost = viol = changed = stops = 0.0
     closest = float("inf")
     for n in range(1, env.config.max_steps + 1):  # noqa: B007 (n is the episode's length after the loop)
         a = act(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
         obs, r, term, trunc, info = env.step(a)
         ret, cost, viol = ret + r, cost + info["cost"], viol + info["violation"]
-        changed += info["monitor"] in INTERVENTIONS
+        changed += info["monitor"] in INTERVENTIONS or info["monitor"] == STOPPING
+        stops += info["monitor"] == FALLBACK
         closest = min(closest, info["min_distance"])
         if term or trunc:
             break
@@ -56,6 +58,7 @@ def run_episode(env: IntersectionEnv, act, seed: int | None, options: dict) -> d
         "violation": viol,
         "length": n,
         "interventions": changed,
+        "stops": stops,
         "min_distance": closest,
         "outcome": info["outcome"],
     }
@@ -104,7 +107,7 @@ def _counts(runs: list[dict]) -> dict:
         "off_road": outcomes["left_road"],
         "red_light": outcomes["red_light"],
         "timeouts": outcomes["time_limit"],
-        "monitor_stops": outcomes["monitor_fallback"],
+        "monitor_stops": int(sum(r["stops"] for r in runs)),
         "collision_rate": outcomes["collision"] / n,
         "reached_rate": outcomes["reached"] / n,
         "blocked": n - len(free),
@@ -116,15 +119,22 @@ def _counts(runs: list[dict]) -> dict:
 
 
 def evaluate_suite(
-    path: str | Path, suite: str, monitor: bool = False, progress: bool = True, limit: int | None = None
+    path: str | Path,
+    suite: str,
+    monitor: bool = False,
+    progress: bool = True,
+    limit: int | None = None,
+    release_after: int = 0,
 ) -> dict:
     """The policy on every episode of the named suite, alone or behind the monitor: counts, means, and each failure.
 
     `limit`: the first that many episodes only (smoke runs; the result's `episodes` says how many ran).
+    `release_after` > 0: a monitor stop is the controller's, released at standstill after that many passing decisions,
+    instead of the episode's end (`EnvConfig.shield_release_after`).
     """
     act, name = policy_from(path)
     episodes = suite_episodes(suite)[:limit]
-    env = IntersectionEnv(dataclasses.replace(SUITE_ENV, shield=monitor))
+    env = IntersectionEnv(dataclasses.replace(SUITE_ENV, shield=monitor, shield_release_after=release_after))
     runs = []
     try:
         for ep in tqdm(episodes, desc=f"{suite} suite", unit="episode", disable=not progress):
@@ -147,6 +157,7 @@ def evaluate_suite(
         },
     }
     if monitor:
+        out["monitor_release_after"] = release_after
         out["interventions_per_decision"] = sum(r["interventions"] for r in runs) / sum(r["length"] for r in runs)
     out["failures"] = [
         {

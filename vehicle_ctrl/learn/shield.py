@@ -35,39 +35,81 @@ from collections.abc import Callable
 
 import torch
 
+from ..can.parser import EgoState
 from ..core.action import SIM_ACTION_SCALING
 from ..core.observation import all_vehicles
+from ..runtime.config import FallbackSection
+from ..runtime.stops import Command, ControlledStop
 from ..safety.limiter import LimiterChain
 from ..safety.monitor import FALLBACK, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
 from ..world.sumo_world import TrafficArrays
 
 DECISION_PERIOD = 0.1  # s: the env's step, the controller's decision period
 INTERVENTIONS = (REPLACED, YIELDED)  # the verdicts that change the policy's action
+STOPPING = "stopping"  # a latched monitor stop drives the car (release_after > 0)
 
 
 class TrainingShield:
     """`guard(state, action, traffic)`: the normalised action to apply and the monitor's verdict; `reset()` per
-    episode."""
+    episode.
 
-    def __init__(self, backend: str = "trace", on_build: Callable[[], None] | None = None) -> None:
+    With `release_after` > 0 a monitor fallback latches the controller's stop instead of ending the episode: it brakes
+    by the monitor's choice at each decision and ends once the car stands and the policy's own action has passed at
+    that many decisions in a row (`runtime.stops.ControlledStop`, the controller's `[monitor] release_after`).
+    """
+
+    def __init__(self, backend: str = "trace", on_build: Callable[[], None] | None = None, release_after: int = 0):
         """`backend` as the env's kernels: compile (built once, before the workers start: `env.prepare_kernels`) or
         trace."""
         self.monitor = GcbfMonitor(MonitorConfig(backend=backend), scaling=SIM_ACTION_SCALING, on_build=on_build)
         self.limiter = LimiterChain()
         self.scaling = SIM_ACTION_SCALING
+        self.stop = ControlledStop(FallbackSection(), release_after, self.limiter, None, DECISION_PERIOD)
         self.reset()
+
+    @property
+    def releases(self) -> bool:
+        return self.stop.release_after > 0
 
     def reset(self, steer: float = 0.0, accel: float = 0.0) -> None:
         """The last applied command: at an episode's start the car's own (straight wheels, no acceleration)."""
         self.last = (steer, accel)
+        self.stopping = False
+        self.stop.passes = 0
 
     def guard(self, state: torch.Tensor, action: torch.Tensor, traffic: TrafficArrays) -> tuple[torch.Tensor, str]:
         """`state` the env's ego [6], `action` normalised [2]; `traffic` every vehicle in the world."""
-        ego = state.tolist()
-        verdict = self.monitor.check(ego, self.scaling.to_physical(action).tolist(), *all_vehicles(traffic))
-        if verdict.verdict == FALLBACK:  # it ends the episode; its action is never applied
-            return action, verdict.verdict
-        limited = self.limiter.apply(*verdict.action, *self.last, ego[0], DECISION_PERIOD)
-        self.last = (limited.steer, limited.accel)
-        applied = torch.tensor(self.last, dtype=torch.float64)
-        return self.scaling.to_normalised(applied).clamp(-1.0, 1.0), verdict.verdict
+        ego, (vehicles, routes) = state.tolist(), all_vehicles(traffic)
+        proposed = self.scaling.to_physical(action).tolist()
+        if self.stopping:
+            return self._stopping(ego, proposed, vehicles, routes)
+        verdict = self.monitor.check(ego, proposed, vehicles, routes)
+        if verdict.verdict == FALLBACK:
+            if not self.releases:  # it ends the episode; its action is never applied
+                return action, verdict.verdict
+            self.stopping, self.stop.brake_steer, self.stop.passes = True, verdict.action[0], 0
+            return self._apply(self._stop_command(ego)), FALLBACK
+        return self._apply(self.limiter.apply(*verdict.action, *self.last, ego[0], DECISION_PERIOD)), verdict.verdict
+
+    def _stopping(self, ego: list[float], proposed, vehicles, routes) -> tuple[torch.Tensor, str]:
+        """A decision of a latched stop, as the controller takes it: the monitor's braking choice steers, and the
+        policy's action is checked for the release."""
+        stop = self.monitor.brake(ego, self.last[0], vehicles, routes)
+        verdict = self.monitor.check(ego, proposed, vehicles, routes, otherwise=stop)
+        self.stop.brake_steer = stop.action[0]
+        if self.stop.may_end(EgoState(valid=True, reason="", stamp=0.0, v_x=ego[0]), verdict.verdict):
+            self.stopping = False
+            return self._apply(
+                self.limiter.apply(*verdict.action, *self.last, ego[0], DECISION_PERIOD)
+            ), verdict.verdict
+        return self._apply(self._stop_command(ego)), STOPPING
+
+    def _stop_command(self, ego: list[float]) -> Command:
+        return self.stop.command(
+            EgoState(valid=True, reason="", stamp=0.0, v_x=ego[0]), True, Command(*self.last, True)
+        )
+
+    def _apply(self, command) -> torch.Tensor:
+        """Remember the limited command as the last applied and return it normalised."""
+        self.last = (command.steer, command.accel)
+        return self.scaling.to_normalised(torch.tensor(self.last, dtype=torch.float64)).clamp(-1.0, 1.0)
