@@ -194,7 +194,7 @@ def test_intervention_penalty_costs_exactly_the_steps_the_monitor_changed():
     changed = [v in ("replaced", "yielded") for v, _, _ in plain]
     assert sum(changed) >= 20
     assert [r0 - r1 for (_, _, r0), (_, _, r1) in zip(plain, punished)] == pytest.approx([0.5 * c for c in changed])
-    with pytest.raises(ValueError, match="needs shield"):
+    with pytest.raises(ValueError, match="need shield"):
         EnvConfig(intervention_penalty=0.1)
 
 
@@ -215,7 +215,7 @@ def test_a_released_stop_brakes_to_standstill_and_hands_back_after_the_policy_pa
     assert verdicts == [STOPPING] * 8  # full throttle at the blocker never passes
     verdicts = [shield.guard(standing, throttle, traffic_arrays([]))[1] for _ in range(6)]
     assert verdicts == [STOPPING] * 4 + ["passed"] * 2  # the road clear: the fifth pass releases
-    with pytest.raises(ValueError, match="needs shield"):
+    with pytest.raises(ValueError, match="need shield"):
         EnvConfig(shield_release_after=5)
 
 

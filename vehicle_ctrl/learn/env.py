@@ -89,9 +89,7 @@ class EnvConfig:
     shield: bool = False
     # Ours, with shield: subtracted from the reward of a step whose action the monitor changed
     intervention_penalty: float = 0.0
-    # With shield: a monitor fallback latches the controller's stop, released after this many passing decisions at
-    # standstill (the controller's [monitor] release_after); 0: it ends the episode (training, the suites)
-    shield_release_after: int = 0
+    shield_release_after: int = 0  # with shield: release stops as the controller (shield.py); 0: a stop ends it
     # The held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
     queue_keep_m: float = 50.0
     warmup_s: float = 60.0
@@ -109,12 +107,8 @@ class EnvConfig:
             raise ValueError(f"failure_penalty must be in [0, 100], got {self.failure_penalty}")
         if not 0.0 <= self.intervention_penalty <= 10.0:
             raise ValueError(f"intervention_penalty must be in [0, 10], got {self.intervention_penalty}")
-        if self.intervention_penalty and not self.shield:
-            raise ValueError("intervention_penalty needs shield: without it the monitor never steps in")
-        if not 0 <= self.shield_release_after <= 100 or (self.shield_release_after and not self.shield):
-            raise ValueError(
-                f"shield_release_after must be in 0..100 and needs shield, got {self.shield_release_after}"
-            )
+        if (self.intervention_penalty or self.shield_release_after) and not self.shield:
+            raise ValueError("intervention_penalty and shield_release_after need shield: else no monitor steps in")
         if not 0.0 <= self.conflicts <= 1.0:
             raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
         if not 0.0 <= self.slow_leaders <= 1.0:
@@ -274,9 +268,7 @@ class IntersectionEnv(gym.Env):
         self.queue = 0
         self.route = ROUTES[0]
         self.state = torch.zeros(6, dtype=torch.float64)
-        self.shield = (
-            TrainingShield(config.kernels, release_after=config.shield_release_after) if config.shield else None
-        )
+        self.shield = TrainingShield(config.kernels, config.shield_release_after) if config.shield else None
 
     def close(self) -> None:
         self.world.close()

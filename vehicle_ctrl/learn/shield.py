@@ -35,13 +35,11 @@ from collections.abc import Callable
 
 import torch
 
-from ..can.parser import EgoState
 from ..core.action import SIM_ACTION_SCALING
 from ..core.observation import all_vehicles
-from ..runtime.config import FallbackSection
-from ..runtime.stops import Command, ControlledStop
 from ..safety.limiter import LimiterChain
-from ..safety.monitor import FALLBACK, REPLACED, YIELDED, GcbfMonitor, MonitorConfig
+from ..safety.monitor import FALLBACK, REPLACED, YIELDED, GcbfMonitor, MonitorConfig, Verdict
+from ..safety.monitor_stop import STOPPED_SPEED, StopRelease
 from ..world.sumo_world import TrafficArrays
 
 DECISION_PERIOD = 0.1  # s: the env's step, the controller's decision period
@@ -53,63 +51,60 @@ class TrainingShield:
     """`guard(state, action, traffic)`: the normalised action to apply and the monitor's verdict; `reset()` per
     episode.
 
-    With `release_after` > 0 a monitor fallback latches the controller's stop instead of ending the episode: it brakes
-    by the monitor's choice at each decision and ends once the car stands and the policy's own action has passed at
-    that many decisions in a row (`runtime.stops.ControlledStop`, the controller's `[monitor] release_after`).
+    With `release_after` > 0 a monitor fallback latches a stop instead of ending the episode, as in the controller
+    (`runtime.stops`): at each decision the monitor's braking choice (`GcbfMonitor.brake`) drives the car, its
+    steering held once the car stands, and the stop ends once the policy's own action has passed at that many
+    decisions in a row (`StopRelease`, the controller's `[monitor] release_after`). Standing, it holds with the
+    monitor's full braking where the controller eases to its `stop_hold`: the car stands either way.
     """
 
-    def __init__(self, backend: str = "trace", on_build: Callable[[], None] | None = None, release_after: int = 0):
+    def __init__(self, backend: str = "trace", release_after: int = 0, on_build: Callable[[], None] | None = None):
         """`backend` as the env's kernels: compile (built once, before the workers start: `env.prepare_kernels`) or
         trace."""
+        if not 0 <= release_after <= 100:
+            raise ValueError(f"release_after must be in 0..100 decisions, got {release_after}")
         self.monitor = GcbfMonitor(MonitorConfig(backend=backend), scaling=SIM_ACTION_SCALING, on_build=on_build)
         self.limiter = LimiterChain()
         self.scaling = SIM_ACTION_SCALING
-        self.stop = ControlledStop(FallbackSection(), release_after, self.limiter, None, DECISION_PERIOD)
+        self.release = StopRelease(release_after)
         self.reset()
 
     @property
     def releases(self) -> bool:
-        return self.stop.release_after > 0
+        return self.release.release_after > 0
 
     def reset(self, steer: float = 0.0, accel: float = 0.0) -> None:
         """The last applied command: at an episode's start the car's own (straight wheels, no acceleration)."""
         self.last = (steer, accel)
         self.stopping = False
-        self.stop.passes = 0
+        self.release.passes = 0
 
     def guard(self, state: torch.Tensor, action: torch.Tensor, traffic: TrafficArrays) -> tuple[torch.Tensor, str]:
         """`state` the env's ego [6], `action` normalised [2]; `traffic` every vehicle in the world."""
         ego, (vehicles, routes) = state.tolist(), all_vehicles(traffic)
         proposed = self.scaling.to_physical(action).tolist()
         if self.stopping:
-            return self._stopping(ego, proposed, vehicles, routes)
-        verdict = self.monitor.check(ego, proposed, vehicles, routes)
-        if verdict.verdict == FALLBACK:
-            if not self.releases:  # it ends the episode; its action is never applied
-                return action, verdict.verdict
-            self.stopping, self.stop.brake_steer, self.stop.passes = True, verdict.action[0], 0
-            return self._apply(self._stop_command(ego)), FALLBACK
-        return self._apply(self.limiter.apply(*verdict.action, *self.last, ego[0], DECISION_PERIOD)), verdict.verdict
-
-    def _stopping(self, ego: list[float], proposed, vehicles, routes) -> tuple[torch.Tensor, str]:
-        """A decision of a latched stop, as the controller takes it: the monitor's braking choice steers, and the
-        policy's action is checked for the release."""
-        stop = self.monitor.brake(ego, self.last[0], vehicles, routes)
-        verdict = self.monitor.check(ego, proposed, vehicles, routes, otherwise=stop)
-        self.stop.brake_steer = stop.action[0]
-        if self.stop.may_end(EgoState(valid=True, reason="", stamp=0.0, v_x=ego[0]), verdict.verdict):
+            stop = self.monitor.brake(ego, self.last[0], vehicles, routes)
+            verdict = self.monitor.check(ego, proposed, vehicles, routes, otherwise=stop)
+            if not self.release.release_due(ego[0], verdict.verdict):
+                return self._stop_step(ego, stop), STOPPING
             self.stopping = False
-            return self._apply(
-                self.limiter.apply(*verdict.action, *self.last, ego[0], DECISION_PERIOD)
-            ), verdict.verdict
-        return self._apply(self._stop_command(ego)), STOPPING
+        else:
+            verdict = self.monitor.check(ego, proposed, vehicles, routes)
+            if verdict.verdict == FALLBACK:
+                if not self.releases:  # it ends the episode; its action is never applied
+                    return action, verdict.verdict
+                self.stopping, self.release.passes = True, 0
+                return self._stop_step(ego, verdict), FALLBACK
+        return self._apply(*verdict.action, ego[0]), verdict.verdict
 
-    def _stop_command(self, ego: list[float]) -> Command:
-        return self.stop.command(
-            EgoState(valid=True, reason="", stamp=0.0, v_x=ego[0]), True, Command(*self.last, True)
-        )
+    def _stop_step(self, ego: list[float], choice: Verdict) -> torch.Tensor:
+        """The stop's command: the monitor's braking choice, the steering held once the car stands."""
+        steer = self.last[0] if ego[0] < STOPPED_SPEED else choice.action[0]
+        return self._apply(steer, choice.action[1], ego[0])
 
-    def _apply(self, command) -> torch.Tensor:
-        """Remember the limited command as the last applied and return it normalised."""
-        self.last = (command.steer, command.accel)
+    def _apply(self, steer: float, accel: float, speed: float) -> torch.Tensor:
+        """Through the limiter chain against the last applied command; remembered, and returned normalised."""
+        limited = self.limiter.apply(steer, accel, *self.last, speed, DECISION_PERIOD)
+        self.last = (limited.steer, limited.accel)
         return self.scaling.to_normalised(torch.tensor(self.last, dtype=torch.float64)).clamp(-1.0, 1.0)

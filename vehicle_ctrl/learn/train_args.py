@@ -114,14 +114,8 @@ class TrainArgs:
                     "--critic-target": "CPO's critic always learns from sampled returns",
                 }.get(flag, "it constrains the model rollouts")
                 raise ValueError(f"{flag} needs a model-based algorithm (gcbf, ada-gcbf, mbpo): {why}")
-        penalties = [
-            flag
-            for flag, p in (
-                ("--failure-penalty", self.failure_penalty),
-                ("--intervention-penalty", self.intervention_penalty),
-            )
-            if p
-        ]
+        named = {"--failure-penalty": self.failure_penalty, "--intervention-penalty": self.intervention_penalty}
+        penalties = [flag for flag, p in named.items() if p]
         if penalties and self.algo != "cpo" and self.critic_target != "returns":
             verb = "changes" if len(penalties) == 1 else "change"
             raise ValueError(

@@ -7,10 +7,8 @@ from dataclasses import dataclass
 from ..can.parser import EgoState
 from ..safety.lane_keep import LaneKeepingSteer
 from ..safety.limiter import LimiterChain
-from ..safety.monitor import PASSED
+from ..safety.monitor_stop import STOPPED_SPEED, StopRelease
 from .config import FallbackSection
-
-STOPPED_SPEED = 0.1  # m/s: below this the car counts as stopped (hold braking; a monitor stop may end)
 
 
 @dataclass
@@ -20,7 +18,7 @@ class Command:
     enable: bool = False
 
 
-class ControlledStop:
+class ControlledStop(StopRelease):
     def __init__(
         self,
         config: FallbackSection,
@@ -29,22 +27,13 @@ class ControlledStop:
         lane_keep: LaneKeepingSteer | None,
         tick_period: float,
     ) -> None:
-        self.config, self.release_after, self.limiter = config, release_after, limiter
+        super().__init__(release_after)
+        self.config, self.limiter = config, limiter
         self.lane_keep, self.tick_period = lane_keep, tick_period
         self.brake_steer = 0.0  # rad: the steering of the monitor's braking choice, for a stop its fallback latched
-        self.passes = 0  # decisions in a row, during a monitor stop, at which the policy's own action passed
 
     def may_end(self, ego: EgoState, verdict: str) -> bool:
-        """Whether a monitor stop may end: stopped, and the policy's own action passed at `release_after` decisions
-        in a row.
-
-        The stop completes first: a car released while still braking can roll on into the junction and stop again in
-        an oncoming lane (the evidence: docs/decisions/stops-and-links.md). A driver sees stop, then go, never a brake
-        pulse.
-        """
-        ok = self.release_after > 0 and ego.v_x < STOPPED_SPEED and verdict == PASSED
-        self.passes = self.passes + 1 if ok else 0
-        return ok and self.passes >= self.release_after
+        return self.release_due(ego.v_x, verdict)
 
     def command(self, ego: EgoState, monitor_stop: bool, sent: Command) -> Command:
         """This tick's stop command: deceleration built up through the jerk limit, steering by cause.
