@@ -146,6 +146,7 @@ def test_behind_a_releasing_monitor_no_episode_ends_in_a_stop(monkeypatch, capsy
     assert sum(result[k] for k in ("reached", "collided", "off_road", "red_light", "timeouts")) == 8
     assert all(f["outcome"] != "monitor_fallback" for f in result["failures"])
     assert main(["evaluate", "models/tracker_baseline", "--suite", "validation", "--release-after", "5"]) == 2
+    assert main([*argv, "--release-after", "-1"]) == 2
 
 
 def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monkeypatch, tmp_path):

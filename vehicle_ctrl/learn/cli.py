@@ -49,8 +49,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
-        if args.release_after and not args.monitor:
-            print("vehicle-ctrl evaluate: --release-after goes with --monitor", file=sys.stderr)
+        if (args.release_after and not args.monitor) or not 0 <= args.release_after <= 100:
+            print(
+                "vehicle-ctrl evaluate: --release-after takes 0-100 decisions and goes with --monitor", file=sys.stderr
+            )
             return 2
         result = evaluate_suite(args.policy, args.suite, monitor=args.monitor, release_after=args.release_after)
     else:
