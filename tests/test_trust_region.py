@@ -204,3 +204,26 @@ def test_the_fisher_matrix_comes_from_every_kth_state_and_the_step_keeps_the_kl_
     assert 0.0 < float(kl) <= 0.01 * 1.0001
     with pytest.raises(ValueError, match="fvp_subsample"):
         update.TrustRegionConfig(fvp_subsample=0)
+
+
+def test_a_step_that_leaves_no_noise_is_rejected_by_the_line_search_not_raised(monkeypatch):
+    # CPO died at 1,383,000 interactions of the study: a step sent log_std where exp() is 0, and building the
+    # policy's Normal raised. The solve is forced here to return such a direction.
+    from vehicle_ctrl.learn import update
+
+    policy = GaussianPolicy()
+    obs = torch.randn(200, 41, generator=torch.Generator().manual_seed(0))
+    act = torch.zeros(200, 2)
+
+    def evaluate():
+        logp = policy.log_prob(obs, act)
+        return -logp.mean(), (logp.mean() * 0.0).reshape(1) - 1.0
+
+    n = sum(p.numel() for p in policy.parameters())
+    monkeypatch.setattr(update.tr, "conjugate_gradient", lambda fvp, b, iters: torch.full((n,), 1e4))
+    before = [p.detach().clone() for p in policy.parameters()]
+    log = update.constrained_update(policy, obs, evaluate, update.TrustRegionConfig())
+    assert not log["accepted"] and all(torch.equal(a, b) for a, b in zip(before, policy.parameters()))
+    with torch.no_grad():
+        policy.log_std.fill_(-200.0)
+    assert not update.usable(policy)

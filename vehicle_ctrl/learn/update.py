@@ -11,6 +11,7 @@ field logs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -110,6 +111,14 @@ def step_targets(c: np.ndarray, s: np.ndarray, delta: float, share: float) -> np
     return np.where(c > 0, np.minimum(c, share * np.sqrt(2 * delta * np.maximum(s, 0.0))), c)
 
 
+def usable(policy: GaussianPolicy) -> bool:
+    """Finite weights and a noise scale that is neither 0 nor infinite: a step the quadratic KL model misjudged can
+    leave log_std where exp() under- or overflows, and the policy's distribution cannot be built there."""
+    scale = policy.log_std.detach().exp()
+    finite = all(bool(torch.isfinite(p).all()) for p in policy.parameters())
+    return finite and bool(((scale > 0) & torch.isfinite(scale)).all())
+
+
 def constrained_update(
     policy: GaussianPolicy,
     kl_obs: torch.Tensor,
@@ -156,6 +165,8 @@ def constrained_update(
 
     def apply(frac: float) -> tuple[float, np.ndarray, float]:
         tr.set_flat(params, flat0 - frac * x if frac else flat0)
+        if not usable(policy):  # the line search rejects it as it rejects a KL too large
+            return math.inf, np.full(K, math.inf), math.inf
         with torch.no_grad():
             loss_new, c_new = evaluate()
             return float(loss_new), c_new.reshape(-1).numpy().astype(float), float(kl())
