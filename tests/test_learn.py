@@ -27,7 +27,7 @@ from vehicle_ctrl.learn.networks import GaussianPolicy
 from vehicle_ctrl.learn.rollout import RolloutWorkers
 from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.shield import STOPPING, TrainingShield
-from vehicle_ctrl.learn.train import TrainConfig, train
+from vehicle_ctrl.learn.train import TrainConfig, open_metrics, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.policy.format import load_policy, weights_digest
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
@@ -707,3 +707,15 @@ def test_a_fresh_run_starts_from_an_exported_policy_and_holds_it_while_the_criti
     (tmp_path / "bad.json").write_text(json.dumps(meta))
     code = main(["train", "--steps", "200", "--init-policy", str(tmp_path / "bad"), "--out", str(tmp_path / "run2")])
     assert code == 2 and "bad.pt: not a loadable TorchScript file" in capsys.readouterr().err
+
+
+def test_a_resumed_run_drops_the_rows_logged_after_its_checkpoint(tmp_path):
+    # A run stopped between checkpoints (every 10 updates) logged updates the resumed run logs again.
+    path = tmp_path / "metrics.jsonl"
+    path.write_text("".join(json.dumps({"iteration": i, "env_steps": 1000 * i}) + "\n" for i in range(1, 14)) + '{"it')
+    with open_metrics(path, resume=True, iteration=10) as f:
+        f.write(json.dumps({"iteration": 11, "env_steps": 11000}) + "\n")
+    assert [json.loads(line)["iteration"] for line in path.read_text().splitlines()] == [*range(1, 11), 11]
+    with open_metrics(path, resume=False, iteration=0):
+        pass
+    assert path.read_text() == ""

@@ -202,6 +202,21 @@ def _starting_point(cfg: TrainConfig, learner, ckpt: Path | None) -> tuple[int, 
     return state["iteration"], state["steps"], state.get("wall_s", 0.0), average if cfg.policy_average else None
 
 
+def open_metrics(path: Path, resume: bool, iteration: int):
+    """metrics.jsonl to log to. On resume, without the rows of updates after the checkpoint: a run stopped between
+    checkpoints logged them, and the resumed run logs those updates again."""
+    if resume and path.exists():
+        kept = []
+        for line in path.read_text().splitlines():
+            try:
+                if json.loads(line)["iteration"] <= iteration:
+                    kept.append(line + "\n")
+            except (ValueError, KeyError):  # a line cut short by the stop
+                continue
+        path.write_text("".join(kept))
+    return open(path, "a" if resume else "w")
+
+
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
@@ -212,7 +227,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = Tr
     iteration, steps_done, wall_before, average = _starting_point(cfg, learner, ckpt if resume else None)
     workers = RolloutWorkers(cfg.envs, cfg.env, cfg.seed + iteration * 1000)
     writer = SummaryWriter(str(out / "tb"))
-    metrics = open(out / "metrics.jsonl", "a" if resume else "w")
+    metrics = open_metrics(out / "metrics.jsonl", resume, iteration)
     start = time.perf_counter()
     last: dict = {}
     try:
