@@ -49,12 +49,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
-        if (args.release_after and not args.monitor) or not 0 <= args.release_after <= 100:
-            print(
-                "vehicle-ctrl evaluate: --release-after takes 0-100 decisions and goes with --monitor", file=sys.stderr
-            )
+        if args.release_after and not args.monitor:
+            print("vehicle-ctrl evaluate: --release-after goes with --monitor", file=sys.stderr)
             return 2
-        result = evaluate_suite(args.policy, args.suite, monitor=args.monitor, release_after=args.release_after)
+        try:
+            result = evaluate_suite(args.policy, args.suite, monitor=args.monitor, release_after=args.release_after)
+        except ValueError as exc:  # the shield's own check of release_after
+            print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
+            return 2
     else:
         if args.monitor:
             print("vehicle-ctrl evaluate: --monitor goes with --suite (random episodes take --shield)", file=sys.stderr)

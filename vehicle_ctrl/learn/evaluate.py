@@ -47,7 +47,7 @@ def run_episode(env: IntersectionEnv, act, seed: int | None, options: dict) -> d
         a = act(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
         obs, r, term, trunc, info = env.step(a)
         ret, cost, viol = ret + r, cost + info["cost"], viol + info["violation"]
-        changed += info["monitor"] in INTERVENTIONS or info["monitor"] == STOPPING
+        changed += info["monitor"] in (*INTERVENTIONS, STOPPING)
         stops += info["monitor"] == FALLBACK
         closest = min(closest, info["min_distance"])
         if term or trunc:
