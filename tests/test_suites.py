@@ -17,6 +17,7 @@ from vehicle_ctrl.learn.export import export, suite_summaries
 from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner
 from vehicle_ctrl.learn.train import TrainConfig, save_snapshot
 from vehicle_ctrl.learn.update import TrustRegionConfig
+from vehicle_ctrl.runtime.config import MonitorSection
 
 
 def test_the_suites_are_fixed_disjoint_and_hold_every_scenario_on_every_route():
@@ -119,10 +120,12 @@ def _small_suite(monkeypatch, n=2):
 def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypatch, capsys, tmp_path):
     _small_suite(monkeypatch)
     out = tmp_path / "val.json"
-    assert main(["evaluate", "models/tracker_baseline", "--suite", "validation", "--monitor", "--out", str(out)]) == 0
+    argv = ["evaluate", "models/tracker_baseline", "--suite", "validation", "--monitor", "--release-after", "0"]
+    assert main([*argv, "--out", str(out)]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result == json.loads(out.read_text())
     assert result["suite"] == "validation" and result["suite_version"] == suites.SUITE_VERSION and result["monitor"]
+    assert result["monitor_release_after"] == 0  # a stop ends the episode: it counts among the outcomes
     assert result["episodes"] == 8 and set(result["by_scenario"]) == set(SCENARIOS)
     assert list(result["by_traffic"]) == ["400"] and result["by_traffic"]["400"]["episodes"] == 8
     assert {f["flow_vph"] for f in result["failures"]} <= {400.0}
@@ -137,12 +140,12 @@ def test_evaluate_suite_prints_the_counts_by_scenario_and_each_failure(monkeypat
     assert main(["evaluate", "models/tracker_baseline", "--suite", "test", "--shield"]) == 2
 
 
-def test_behind_a_releasing_monitor_no_episode_ends_in_a_stop(monkeypatch, capsys):
+def test_behind_the_monitor_a_stop_is_released_as_the_controller_releases_it(monkeypatch, capsys):
     _small_suite(monkeypatch)
     argv = ["evaluate", "models/tracker_baseline", "--suite", "validation", "--monitor"]
-    assert main([*argv, "--release-after", "5"]) == 0
+    assert main(argv) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result["monitor_release_after"] == 5 and result["episodes"] == 8
+    assert result["monitor_release_after"] == MonitorSection().release_after > 0 and result["episodes"] == 8
     assert sum(result[k] for k in ("reached", "collided", "off_road", "red_light", "timeouts")) == 8
     assert all(f["outcome"] != "monitor_fallback" for f in result["failures"])
     assert main(["evaluate", "models/tracker_baseline", "--suite", "validation", "--release-after", "5"]) == 2

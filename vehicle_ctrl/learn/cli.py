@@ -37,6 +37,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from ..safety.monitor_stop import CONTROLLER_RELEASE_AFTER
     from .env import EnvConfig
     from .evaluate import evaluate, evaluate_suite
 
@@ -49,11 +50,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
-        if args.release_after and not args.monitor:
+        if args.release_after is not None and not args.monitor:
             print("vehicle-ctrl evaluate: --release-after goes with --monitor", file=sys.stderr)
             return 2
+        release_after = CONTROLLER_RELEASE_AFTER if args.release_after is None else args.release_after
         try:
-            result = evaluate_suite(args.policy, args.suite, monitor=args.monitor, release_after=args.release_after)
+            result = evaluate_suite(args.policy, args.suite, monitor=args.monitor, release_after=release_after)
         except ValueError as exc:  # the shield's own check of release_after
             print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
             return 2
@@ -256,10 +258,9 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
     ev.add_argument(
         "--release-after",
         type=int,
-        default=0,
         metavar="N",
-        help="with --monitor: a monitor stop ends at standstill after N passing decisions, as the controller's "
-        "[monitor] release_after (default 0: the stop ends the episode, as the suites count it)",
+        help="with --monitor: a monitor stop ends at standstill after N passing decisions in a row, as the "
+        "controller's [monitor] release_after (default: the controller's default); 0: the stop ends the episode",
     )
     ev.add_argument("--out", metavar="FILE", help="also write the JSON there")
     ev.set_defaults(func=_cmd_evaluate)

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from ..policy.format import load_policy
 from ..safety.monitor import FALLBACK
+from ..safety.monitor_stop import CONTROLLER_RELEASE_AFTER
 from .env import ROUTES, EnvConfig, IntersectionEnv
 from .networks import GaussianPolicy
 from .shield import INTERVENTIONS, STOPPING
@@ -124,17 +125,19 @@ def evaluate_suite(
     monitor: bool = False,
     progress: bool = True,
     limit: int | None = None,
-    release_after: int = 0,
+    release_after: int = CONTROLLER_RELEASE_AFTER,
 ) -> dict:
     """The policy on every episode of the named suite, alone or behind the monitor: counts, means, and each failure.
 
     `limit`: the first that many episodes only (smoke runs; the result's `episodes` says how many ran).
-    `release_after` > 0: a monitor stop is the controller's, released at standstill after that many passing decisions,
-    instead of the episode's end (`EnvConfig.shield_release_after`).
+    Behind the monitor a stop is driven as the controller drives it, released at standstill after `release_after`
+    passing decisions (`EnvConfig.shield_release_after`); `release_after` 0: the stop ends the episode.
     """
     act, name = policy_from(path)
     episodes = suite_episodes(suite)[:limit]
-    env = IntersectionEnv(dataclasses.replace(SUITE_ENV, shield=monitor, shield_release_after=release_after))
+    env = IntersectionEnv(
+        dataclasses.replace(SUITE_ENV, shield=monitor, shield_release_after=release_after if monitor else 0)
+    )
     runs = []
     try:
         for ep in tqdm(episodes, desc=f"{suite} suite", unit="episode", disable=not progress):

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from ..core.geometry import MOVEMENTS
 from ..safety import MONITOR_BACKENDS
 from ..safety.limiter import LimiterConfig
+from ..safety.monitor_stop import CONTROLLER_RELEASE_AFTER
 from ..tomlconfig import load
 from ..twin_link.endpoint import check_endpoint, is_loopback
 
@@ -75,7 +76,7 @@ class MonitorSection:
     # trace | compile (AOTInductor: about 5x faster checks, needs g++, builds once in 30-50 s) | eager
     backend: str = "trace"
     # Decisions at standstill in a row the policy's own action must pass to end a monitor stop; 0: latched
-    release_after: int = 5
+    release_after: int = CONTROLLER_RELEASE_AFTER
 
     def __post_init__(self) -> None:
         if not (

@@ -5,6 +5,7 @@ from __future__ import annotations
 from .monitor import PASSED
 
 STOPPED_SPEED = 0.1  # m/s: below this the car counts as stopped (hold braking; a monitor stop may end)
+CONTROLLER_RELEASE_AFTER = 5  # the controller's default [monitor] release_after: passing decisions that end a stop
 
 
 class StopRelease:
