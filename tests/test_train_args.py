@@ -128,3 +128,21 @@ def test_reward_penalties_are_refused_where_the_update_never_sees_the_sampled_re
 def test_a_kl_radius_outside_its_range_is_refused(kl):
     with pytest.raises(ValueError, match="target_kl must be in"):
         _config("--out", "r", "--target-kl", kl)
+
+
+def test_shielded_training_can_release_its_stops_as_the_controller():
+    cfg = _config("--out", "r", "--shield", "--shield-release-after", "5")
+    assert cfg.env.shield_release_after == 5
+    named = deviations_from_paper(dataclasses.asdict(cfg))
+    assert (
+        "sampled behind the runtime monitor and limiter chain, a monitor stop released after 5 passing decisions"
+        in (named)
+    )
+    assert any(
+        d.endswith("a monitor stop ending the episode")
+        for d in deviations_from_paper(dataclasses.asdict(_config("--out", "r", "--shield")))
+    )
+    with pytest.raises(ValueError, match="need shield"):
+        _config("--out", "r", "--shield-release-after", "5")
+    with pytest.raises(ValueError, match="0..100 decisions"):
+        _config("--out", "r", "--shield", "--shield-release-after", "-1")

@@ -56,7 +56,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         release_after = CONTROLLER_RELEASE_AFTER if args.release_after is None else args.release_after
         try:
             result = evaluate_suite(args.policy, args.suite, monitor=args.monitor, release_after=release_after)
-        except ValueError as exc:  # the shield's own check of release_after
+        except ValueError as exc:  # EnvConfig's check of release_after
             print(f"vehicle-ctrl evaluate: {exc}", file=sys.stderr)
             return 2
     else:

@@ -32,8 +32,9 @@ gets instead of the shares: random traffic alone, a conflict, a slow leader,
 or a stopped queue ahead that moves off as the ego comes near (the fixed
 evaluation suites, `suites.py`); `info["queue"]` is its length.
 With `shield` (ours), every action goes through the runtime GCBF monitor and
-limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict,
-a monitor fallback ends the episode as the failure `monitor_fallback`, and
+limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict, a
+monitor stop ends the episode as the failure `monitor_fallback` (or is driven
+and released as the controller's: `shield_release_after`), and
 `intervention_penalty` is taken off each step whose action the monitor changed.
 """
 
@@ -84,12 +85,9 @@ class EnvConfig:
     slow_leaders: float = 0.0  # share of episodes with a slow vehicle just ahead in the ego's lane (learn/conflicts.py)
     # Subtracted from the reward of a step that ends in a failure (FAILURES; ours, the paper: 0)
     failure_penalty: float = 0.0
-    # ours: every action through the runtime GCBF monitor and limiter chain first (shield.py); a monitor fallback ends
-    # the episode
-    shield: bool = False
-    # Ours, with shield: subtracted from the reward of a step whose action the monitor changed
-    intervention_penalty: float = 0.0
-    shield_release_after: int = 0  # with shield: release stops as the controller (shield.py); 0: a stop ends it
+    shield: bool = False  # ours: every action through the runtime monitor and limiter chain first (shield.py)
+    intervention_penalty: float = 0.0  # ours, with shield: reward lost by a step whose action the monitor changed
+    shield_release_after: int = 0
     # The held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
     queue_keep_m: float = 50.0
     warmup_s: float = 60.0
@@ -107,6 +105,8 @@ class EnvConfig:
             raise ValueError(f"failure_penalty must be in [0, 100], got {self.failure_penalty}")
         if not 0.0 <= self.intervention_penalty <= 10.0:
             raise ValueError(f"intervention_penalty must be in [0, 10], got {self.intervention_penalty}")
+        if not 0 <= self.shield_release_after <= 100:
+            raise ValueError(f"shield_release_after must be in 0..100 decisions, got {self.shield_release_after}")
         if (self.intervention_penalty or self.shield_release_after) and not self.shield:
             raise ValueError("intervention_penalty and shield_release_after need shield: else no monitor steps in")
         if not 0.0 <= self.conflicts <= 1.0:

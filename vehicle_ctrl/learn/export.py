@@ -94,7 +94,9 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     if env["failure_penalty"]:
         out.append(f"failure penalty {env['failure_penalty']:g} in the env reward")
     if env["shield"]:
-        out.append("sampled behind the runtime monitor and limiter chain")
+        release = env.get("shield_release_after", 0)
+        stop = f"released after {release} passing decisions" if release else "ending the episode"
+        out.append(f"sampled behind the runtime monitor and limiter chain, a monitor stop {stop}")
     if env.get("intervention_penalty"):
         out.append(f"each action the monitor changed costs {env['intervention_penalty']:g} in the env reward")
     if cfg.get("init_policy"):

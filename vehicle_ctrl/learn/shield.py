@@ -61,8 +61,6 @@ class TrainingShield:
     def __init__(self, backend: str = "trace", release_after: int = 0, on_build: Callable[[], None] | None = None):
         """`backend` as the env's kernels: compile (built once, before the workers start: `env.prepare_kernels`) or
         trace."""
-        if not 0 <= release_after <= 100:
-            raise ValueError(f"release_after must be in 0..100 decisions, got {release_after}")
         self.monitor = GcbfMonitor(MonitorConfig(backend=backend), scaling=SIM_ACTION_SCALING, on_build=on_build)
         self.limiter = LimiterChain()
         self.scaling = SIM_ACTION_SCALING

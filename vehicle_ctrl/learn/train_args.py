@@ -58,6 +58,11 @@ class TrainArgs:
     intervention_penalty: float = _opt(
         0.0, "with --shield and --critic-target returns: reward lost per action the monitor changed", metavar="P"
     )
+    shield_release_after: int = _opt(
+        0,
+        "with --shield: a monitor stop is released at standstill after N passing decisions (0: it ends the episode)",
+        metavar="N",
+    )
     constraint_tolerance: float | None = _opt(
         None, "mean predicted violation accepted per constraint (default 0)", metavar="D"
     )
@@ -142,6 +147,7 @@ class TrainArgs:
             failure_penalty=self.failure_penalty,
             shield=self.shield,
             intervention_penalty=self.intervention_penalty,
+            shield_release_after=self.shield_release_after,
             start_v=tuple(self.start_v) if self.start_v else EnvConfig.start_v,
         )
         model_based = ModelBasedConfig(
