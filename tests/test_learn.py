@@ -198,6 +198,16 @@ def test_intervention_penalty_costs_exactly_the_steps_the_monitor_changed():
         EnvConfig(intervention_penalty=0.1)
 
 
+def test_intervention_penalty_costs_each_step_of_a_released_stop_too():
+    # The 20 m scene, its stop driven as the controller's: every step the stop drives the car is a changed action.
+    plain, _, _, _, _ = _blocker_scene(20.0, release_after=5)
+    punished, _, _, _, _ = _blocker_scene(20.0, intervention_penalty=0.5, release_after=5)
+    assert [(v, d) for v, d, _ in punished] == [(v, d) for v, d, _ in plain]
+    changed = [v in ("replaced", "yielded", FALLBACK, STOPPING) for v, _, _ in plain]
+    assert [v for v, _, _ in plain].count(STOPPING) >= 20
+    assert [r0 - r1 for (_, _, r0), (_, _, r1) in zip(plain, punished)] == pytest.approx([0.5 * c for c in changed])
+
+
 def test_a_released_stop_brakes_to_standstill_and_hands_back_after_the_policy_passes_five_times():
     # As the controller: the fallback latches a stop instead of ending the drive; the stop brakes while the car
     # moves, holds at standstill, and hands back once the policy's own action has passed at 5 decisions in a row.

@@ -60,7 +60,7 @@ from ..core.reward import reward as tracking_reward
 from ..safety.monitor import FALLBACK
 from ..world.sumo_world import SumoWorld, WorldConfig, checked_flow
 from .conflicts import draw_conflict, draw_slow_leader, draw_stopped_queue
-from .shield import INTERVENTIONS, TrainingShield
+from .shield import CHANGED, TrainingShield
 
 ROUTES = tuple((p.movement, p.exit_lane) for p in reference_paths())
 MODEL_STATE_DIM = 6 + 1 + N_RELEVANT * 4 + N_RELEVANT * 2
@@ -409,7 +409,7 @@ class IntersectionEnv(gym.Env):
         terminated = outcome != "running"
         if outcome in FAILURES:
             r -= self.config.failure_penalty
-        if verdict in INTERVENTIONS:
+        if verdict in CHANGED:
             r -= self.config.intervention_penalty
         truncated = not terminated and self.steps >= self.config.max_steps
         if truncated:

@@ -45,6 +45,7 @@ from ..world.sumo_world import TrafficArrays
 DECISION_PERIOD = 0.1  # s: the env's step, the controller's decision period
 INTERVENTIONS = (REPLACED, YIELDED)  # the verdicts that change the policy's action
 STOPPING = "stopping"  # a latched monitor stop drives the car (release_after > 0)
+CHANGED = (*INTERVENTIONS, FALLBACK, STOPPING)  # the verdicts whose applied action is not the policy's
 
 
 class TrainingShield:
