@@ -182,3 +182,21 @@ def test_select_ranks_snapshots_on_validation_only_and_reuses_their_results(monk
     deviations = meta["config"]["deviations_from_paper"]
     assert any(d.startswith("alpha 0.1") for d in deviations) and any("0.5 of a recovery step" in d for d in deviations)
     assert not any("veh/h" in d for d in deviations)  # the paper's traffic
+
+
+def test_ship_check_evaluates_the_candidate_alone_and_behind_the_car_monitor(monkeypatch, capsys, tmp_path):
+    _small_suite(monkeypatch)
+    given = []
+    for monitor in (False, True):  # a default that any policy beats on every part
+        result = {"policy": "worst", "suite": "validation", "suite_version": suites.SUITE_VERSION, "monitor": monitor}
+        result |= {"collided": 100, "off_road": 0, "red_light": 0, "reached_rate_reachable": 0.0, "by_traffic": {}}
+        given.append(tmp_path / f"{monitor}.json")
+        given[-1].write_text(
+            json.dumps(result | ({"monitor_release_after": MonitorSection().release_after} if monitor else {}))
+        )
+    argv = ["ship-check", "models/tracker_baseline", "--default-results", *map(str, given)]
+    assert main(argv) == 0
+    parts = json.loads(capsys.readouterr().out)["parts"]
+    assert 0 <= parts["fewer_failures_alone"]["candidate"] <= 8 and 0 <= parts["failures_behind_monitor"]["candidate"]
+    assert parts["light_traffic_reached_alone"]["candidate"] == [0, 0]  # the cut-down suite has no light traffic
+    assert 0.0 <= parts["reached_rate_reachable_behind_monitor"]["candidate"] <= 1.0

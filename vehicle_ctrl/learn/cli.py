@@ -94,6 +94,33 @@ def _cmd_select(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_results(paths: list[str] | None, flag: str) -> tuple[dict, dict] | None:
+    if paths is None:
+        return None
+    try:
+        alone, monitor = (json.loads(Path(p).read_text()) for p in paths)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{flag}: {exc}") from exc
+    return alone, monitor
+
+
+def _cmd_ship_check(args: argparse.Namespace) -> int:
+    from .shipping import judge, measured
+
+    try:
+        candidate = measured(args.candidate, _read_results(args.candidate_results, "--candidate-results"), True)
+        default = measured(args.default, _read_results(args.default_results, "--default-results"), True)
+        verdict = judge(candidate, default)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"vehicle-ctrl ship-check: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(verdict, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0 if verdict["ships_on_validation"] else 1
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
     from .export import export, suite_summaries
@@ -275,6 +302,21 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
         help="evaluate every K-th snapshot, and always the last (default 1)",
     )
     se.set_defaults(func=_cmd_select)
+    sc = sub.add_parser(
+        "ship-check",
+        help="may a policy replace the default? the shipping criterion on the validation suite (JSON; exit 0: yes)",
+    )
+    sc.add_argument("candidate", metavar="POLICY_OR_CHECKPOINT")
+    sc.add_argument("--default", default="models/gcbf_mbpo", help="the policy it would replace (default: the default)")
+    for who in ("candidate", "default"):
+        sc.add_argument(
+            f"--{who}-results",
+            nargs=2,
+            metavar=("ALONE", "MONITOR"),
+            help=f"the {who}'s evaluate --suite validation results, alone and --monitor, instead of evaluating now",
+        )
+    sc.add_argument("--out", metavar="FILE", help="also write the JSON there")
+    sc.set_defaults(func=_cmd_ship_check)
     _add_export(sub)
     cmp_ = sub.add_parser(
         "compare", help="the paper's comparison: algorithms x seeds, each run's results in a study folder, one report"
