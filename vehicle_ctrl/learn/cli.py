@@ -250,6 +250,24 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     ex.set_defaults(func=_cmd_export)
 
 
+def _add_ship_check(sub: argparse._SubParsersAction) -> None:
+    sc = sub.add_parser(
+        "ship-check",
+        help="may a policy replace the default? the shipping criterion on the validation suite (JSON; exit 0: yes)",
+    )
+    sc.add_argument("candidate", metavar="POLICY_OR_CHECKPOINT")
+    sc.add_argument("--default", default="models/gcbf_mbpo", help="the policy it would replace (default: the default)")
+    for who in ("candidate", "default"):
+        sc.add_argument(
+            f"--{who}-results",
+            nargs=2,
+            metavar=("ALONE", "MONITOR"),
+            help=f"the {who}'s evaluate --suite validation results, alone and --monitor, instead of evaluating now",
+        )
+    sc.add_argument("--out", metavar="FILE", help="also write the JSON there")
+    sc.set_defaults(func=_cmd_ship_check)
+
+
 def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
     """Evaluating, selecting, exporting and comparing policies."""
     ev = sub.add_parser("evaluate", help="evaluate an exported policy or a checkpoint on the environment (JSON)")
@@ -302,21 +320,7 @@ def _add_learning_tools(sub: argparse._SubParsersAction) -> None:
         help="evaluate every K-th snapshot, and always the last (default 1)",
     )
     se.set_defaults(func=_cmd_select)
-    sc = sub.add_parser(
-        "ship-check",
-        help="may a policy replace the default? the shipping criterion on the validation suite (JSON; exit 0: yes)",
-    )
-    sc.add_argument("candidate", metavar="POLICY_OR_CHECKPOINT")
-    sc.add_argument("--default", default="models/gcbf_mbpo", help="the policy it would replace (default: the default)")
-    for who in ("candidate", "default"):
-        sc.add_argument(
-            f"--{who}-results",
-            nargs=2,
-            metavar=("ALONE", "MONITOR"),
-            help=f"the {who}'s evaluate --suite validation results, alone and --monitor, instead of evaluating now",
-        )
-    sc.add_argument("--out", metavar="FILE", help="also write the JSON there")
-    sc.set_defaults(func=_cmd_ship_check)
+    _add_ship_check(sub)
     _add_export(sub)
     cmp_ = sub.add_parser(
         "compare", help="the paper's comparison: algorithms x seeds, each run's results in a study folder, one report"
