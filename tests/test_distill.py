@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -13,7 +14,15 @@ import torch
 from vehicle_ctrl.cli import main
 from vehicle_ctrl.core import predictor
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING
-from vehicle_ctrl.learn.distill import Labelled, collect, env_config_of, fit, monitor_label, teacher_training_config
+from vehicle_ctrl.learn.distill import (
+    DistillConfig,
+    Labelled,
+    collect,
+    env_config_of,
+    fit,
+    monitor_label,
+    teacher_training_config,
+)
 from vehicle_ctrl.learn.env import IntersectionEnv
 from vehicle_ctrl.learn.networks import GaussianPolicy
 from vehicle_ctrl.policy.format import load_policy
@@ -111,3 +120,15 @@ def test_guarded_episodes_drive_behind_the_monitor_and_keep_the_teachers_labels(
     assert guarded_outcomes and all(k.startswith("guarded ") for k in guarded_outcomes)
     assert "guarded collision" not in guarded_outcomes and "guarded left_road" not in guarded_outcomes
     assert np.array_equal(alone.obs[0], guarded.obs[0]) and np.array_equal(alone.labels[0], guarded.labels[0])
+
+
+def test_a_teacher_trained_behind_the_shield_is_distilled_in_its_traffic_without_the_shield():
+    config = teacher_training_config("models/gcbf_mbpo")
+    shielded = {**config, "env": {**config["env"], "shield": True, "intervention_penalty": 0.02}}
+    shielded["env"]["shield_release_after"] = 5
+    env = env_config_of(shielded)
+    assert (env.shield, env.intervention_penalty, env.shield_release_after) == (False, 0.0, 0)
+    assert dataclasses.replace(env, kernels="compile") == dataclasses.replace(
+        env_config_of(config), kernels="compile"
+    )  # the same traffic and scenarios as the teacher's
+    DistillConfig(teacher="models/gcbf_mbpo", env=env)  # accepted: guarded_share alone puts the student behind the monitor
