@@ -131,4 +131,4 @@ def test_a_teacher_trained_behind_the_shield_is_distilled_in_its_traffic_without
     assert dataclasses.replace(env, kernels="compile") == dataclasses.replace(
         env_config_of(config), kernels="compile"
     )  # the same traffic and scenarios as the teacher's
-    DistillConfig(teacher="models/gcbf_mbpo", env=env)  # accepted: guarded_share alone puts the student behind the monitor
+    DistillConfig(teacher="models/gcbf_mbpo", env=env)  # accepted: guarded_share puts the student behind the monitor

@@ -96,6 +96,11 @@ def evaluate(path: str | Path, episodes: int = 18, seed: int = 1000, config: Env
     }
 
 
+def suite_failures(result: dict) -> int:
+    """The episodes of an `evaluate_suite` result that ended in a failure: a collision, off road or a red light."""
+    return result["collided"] + result["off_road"] + result["red_light"]
+
+
 def _counts(runs: list[dict]) -> dict:
     """Outcome counts and means; `reached_rate_reachable` over the episodes a follower can finish (`suites.BLOCKED`)."""
     outcomes = Counter(r["outcome"] for r in runs)

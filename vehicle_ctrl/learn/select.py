@@ -15,7 +15,7 @@ import multiprocessing as mp
 import re
 from pathlib import Path
 
-from .evaluate import evaluate_suite
+from .evaluate import evaluate_suite, suite_failures
 from .suites import SUITE_VERSION
 
 SUITE = "validation"
@@ -23,7 +23,7 @@ RULE = "fewest collisions + off-road + red-light episodes, then most reached, th
 
 
 def rank_key(result: dict) -> tuple:
-    return (result["collided"] + result["off_road"] + result["red_light"], -result["reached"], result["ep_violation"])
+    return (suite_failures(result), -result["reached"], result["ep_violation"])
 
 
 def _steps(path: Path) -> int:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..safety.monitor_stop import CONTROLLER_RELEASE_AFTER
-from .evaluate import evaluate_suite
+from .evaluate import evaluate_suite, suite_failures
 from .suites import LIGHT_FLOWS, SUITE_VERSION
 
 SUITE = "validation"
@@ -17,10 +17,6 @@ VETO = (
     "measured afterwards behind the monitor on the test suite, the nine cases and their 81 starts, a candidate that "
     "collides where the default does not is not shipped"
 )
-
-
-def failures(result: dict) -> int:
-    return result["collided"] + result["off_road"] + result["red_light"]
 
 
 def light_reached(result: dict) -> tuple[int, int]:
@@ -53,9 +49,9 @@ def judge(candidate: tuple[dict, dict], default: tuple[dict, dict]) -> dict:
     c_light, d_light = light_reached(c_alone), light_reached(d_alone)
     parts = {
         "fewer_failures_alone": {
-            "candidate": failures(c_alone),
-            "default": failures(d_alone),
-            "passed": failures(c_alone) < failures(d_alone),
+            "candidate": suite_failures(c_alone),
+            "default": suite_failures(d_alone),
+            "passed": suite_failures(c_alone) < suite_failures(d_alone),
         },
         "light_traffic_reached_alone": {
             "candidate": list(c_light),
@@ -68,9 +64,9 @@ def judge(candidate: tuple[dict, dict], default: tuple[dict, dict]) -> dict:
             "passed": c_mon["reached_rate_reachable"] >= d_mon["reached_rate_reachable"],
         },
         "failures_behind_monitor": {
-            "candidate": failures(c_mon),
-            "default": failures(d_mon),
-            "passed": failures(c_mon) <= failures(d_mon),
+            "candidate": suite_failures(c_mon),
+            "default": suite_failures(d_mon),
+            "passed": suite_failures(c_mon) <= suite_failures(d_mon),
         },
     }
     return {
