@@ -729,3 +729,22 @@ def test_a_resumed_run_drops_the_rows_logged_after_its_checkpoint(tmp_path):
     with open_metrics(path, resume=False, iteration=0):
         pass
     assert path.read_text() == ""
+
+
+def test_a_shield_share_drives_that_share_of_the_episodes_behind_the_monitor_and_the_rest_alone():
+    env = IntersectionEnv(dataclasses.replace(FAST, shield=True, shield_share=0.5))
+    try:
+        env.reset(seed=5)
+        seen = []
+        for _ in range(12):
+            _, _, _, _, info = env.step(np.array([0.0, 0.0], dtype=np.float32))
+            seen.append(info["monitor"] != "off")
+            env.reset()
+    finally:
+        env.close()
+    assert 2 <= sum(seen) <= 10  # both kinds, as drawn at each reset
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="shield_share"):
+            EnvConfig(shield=True, shield_share=bad)
+    with pytest.raises(ValueError, match="need shield"):
+        EnvConfig(shield_share=0.5)

@@ -146,3 +146,9 @@ def test_shielded_training_can_release_its_stops_as_the_controller():
         _config("--out", "r", "--shield-release-after", "5")
     with pytest.raises(ValueError, match="0..100 decisions"):
         _config("--out", "r", "--shield", "--shield-release-after", "-1")
+
+
+def test_a_shield_share_reaches_the_env_and_the_deviations():
+    cfg = _config("--out", "r", "--shield", "--shield-share", "0.5")
+    assert cfg.env.shield_share == 0.5
+    assert any("limiter chain in 0.5 of the episodes" in d for d in deviations_from_paper(dataclasses.asdict(cfg)))

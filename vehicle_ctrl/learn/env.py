@@ -1,41 +1,30 @@
 """Gymnasium environment of the paper's intersection task on the twin's SUMO world (in-process libsumo).
 
-Observation: the core's 41-number layout. Action: [-1, 1]^2, scaled as the
-paper (0.4 rad steering, 3 a - 1 m/s^2), the steering then clamped to the
-car's envelope at the current speed (`core.action.SteerEnvelope`, the limiter
-chain's angle and lateral-acceleration limits). The ego is integrated with the
-core bicycle model (simulation parameters) and placed in SUMO every step, so
-the random traffic reacts to it. Reward: -0.01 x the paper's tracking cost.
-`info` carries the safety-gymnasium `cost` (1 on a step with any violation),
-the paper's `violation` distance, the constraint values `h`, the `outcome`,
-and `model_state`: what the model-based learners need to roll the
-differentiable model out from this state (ego, route, relevant vehicles
-and their predictor routes).
+Observation: the core's 41-number layout. Action: [-1, 1]^2, scaled as the paper (0.4 rad steering, 3 a - 1 m/s^2),
+the steering then clamped to the car's envelope at the current speed (`core.action.SteerEnvelope`, the limiter
+chain's angle and lateral-acceleration limits). The ego is integrated with the core bicycle model (simulation
+parameters) and placed in SUMO every step, so the random traffic reacts to it. Reward: -0.01 x the paper's tracking
+cost. `info` carries the safety-gymnasium `cost` (1 on a step with any violation), the paper's `violation` distance,
+the constraint values `h`, the `outcome`, and `model_state`: what the model-based learners need to roll the
+differentiable model out from this state (ego, route, relevant vehicles and their predictor routes).
 
-Episodes end on collision, leaving the road, running a red light, reaching
-the exit (25 m past the junction), or after `max_steps` (200) steps. Each
-starts with the ego's lane cleared around its start point
-(`SumoWorld.clear_start`): no episode begins in a collision it cannot avoid.
-The reward is negative at every step, so an episode that ends early, in
-a collision too, loses less of it than one that drives on:
-`failure_penalty` (ours, 0 as in the paper) takes that incentive away.
-With `conflicts` > 0, that share of the episodes also gets one vehicle that
-cuts across the ego's path without yielding, as in the typical cases
-(`conflicts.py`); `info["conflict"]` at reset names its stream. With
-`slow_leaders` > 0, that share gets a slow vehicle just ahead in the ego's
-lane, as three of the cases do; `info["slow_leader"]` at reset is its speed.
-With `flow_range`, every `flow_redraw_every` episodes SUMO is loaded anew
-with traffic drawn from that range; `reset(options={"flow_vph": ...})` loads
-it with the given traffic; `info["flow_vph"]` at reset is the episode's.
-`reset(options={"scenario": ...})` (one of `SCENARIOS`) sets what an episode
-gets instead of the shares: random traffic alone, a conflict, a slow leader,
-or a stopped queue ahead that moves off as the ego comes near (the fixed
-evaluation suites, `suites.py`); `info["queue"]` is its length.
-With `shield` (ours), every action goes through the runtime GCBF monitor and
-limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict, a
-monitor stop ends the episode as the failure `monitor_fallback` (or is driven
-and released as the controller's: `shield_release_after`), and
-`intervention_penalty` is taken off each step whose action the monitor changed.
+Episodes end on collision, leaving the road, running a red light, reaching the exit (25 m past the junction), or
+after `max_steps` (200) steps. Each starts with the ego's lane cleared around its start point
+(`SumoWorld.clear_start`): no episode begins in a collision it cannot avoid. The reward is negative at every step,
+so an episode that ends early, in a collision too, loses less of it than one that drives on: `failure_penalty`
+(ours, 0 as in the paper) takes that incentive away. With `conflicts` > 0, that share of the episodes also gets one
+vehicle that cuts across the ego's path without yielding, as in the typical cases (`conflicts.py`);
+`info["conflict"]` at reset names its stream. With `slow_leaders` > 0, that share gets a slow vehicle just ahead in
+the ego's lane, as three of the cases do; `info["slow_leader"]` at reset is its speed. With `flow_range`, every
+`flow_redraw_every` episodes SUMO is loaded anew with traffic drawn from that range; `reset(options={"flow_vph":
+...})` loads it with the given traffic; `info["flow_vph"]` at reset is the episode's. `reset(options={"scenario":
+...})` (one of `SCENARIOS`) sets what an episode gets instead of the shares: random traffic alone, a conflict, a
+slow leader, or a stopped queue ahead that moves off as the ego comes near (the fixed evaluation suites,
+`suites.py`); `info["queue"]` is its length. With `shield` (ours), every action goes through the runtime GCBF
+monitor and limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict, a monitor stop ends the
+episode as the failure `monitor_fallback` (or is driven and released as the controller's: `shield_release_after`),
+and `intervention_penalty` is taken off each step whose action the monitor changed; with `shield_share` < 1 only that
+share of the episodes is driven behind it (`info["monitor"]` is "off" in the others).
 """
 
 from __future__ import annotations
@@ -88,6 +77,7 @@ class EnvConfig:
     shield: bool = False  # ours: every action through the runtime monitor and limiter chain first (shield.py)
     intervention_penalty: float = 0.0  # ours, with shield: reward lost by a step whose action the monitor changed
     shield_release_after: int = 0
+    shield_share: float = 1.0  # with shield: the share of episodes behind it, the others alone (ours)
     # The held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
     queue_keep_m: float = 50.0
     warmup_s: float = 60.0
@@ -107,8 +97,10 @@ class EnvConfig:
             raise ValueError(f"intervention_penalty must be in [0, 10], got {self.intervention_penalty}")
         if not 0 <= self.shield_release_after <= 100:
             raise ValueError(f"shield_release_after must be in 0..100 decisions, got {self.shield_release_after}")
-        if (self.intervention_penalty or self.shield_release_after) and not self.shield:
-            raise ValueError("intervention_penalty and shield_release_after need shield: else no monitor steps in")
+        if not 0.0 <= self.shield_share <= 1.0:
+            raise ValueError(f"shield_share must be a share of episodes in [0, 1], got {self.shield_share}")
+        if (self.intervention_penalty or self.shield_release_after or self.shield_share < 1.0) and not self.shield:
+            raise ValueError("intervention_penalty, shield_release_after and shield_share need shield")
         if not 0.0 <= self.conflicts <= 1.0:
             raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
         if not 0.0 <= self.slow_leaders <= 1.0:
@@ -315,7 +307,9 @@ class IntersectionEnv(gym.Env):
         self.reached_s = path.length - STRAIGHT_LENGTH + 25.0
         self.steps = 0
         self.world.add_ego(*self.route)
-        if self.shield is not None:
+        share = self.config.shield_share  # drawn only below 1: the suites' episodes keep their draws
+        self.shielded = self.shield is not None and (share >= 1.0 or self._wanted(share, None))
+        if self.shielded:
             self.shield.reset()
         self.world.clear_start(x, y, phi, float(self.state[0]))
         scenario = options.get("scenario")
@@ -384,7 +378,7 @@ class IntersectionEnv(gym.Env):
     def step(self, action):
         a = torch.from_numpy(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
         verdict = "off"
-        if self.shield is not None:
+        if self.shielded:
             a, verdict = self.shield.guard(self.state, a, self.traffic)
             if verdict == FALLBACK and not self.shield.releases:
                 return self._monitor_stop()

@@ -96,7 +96,9 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     if env["shield"]:
         release = env.get("shield_release_after", 0)
         stop = f"released after {release} passing decisions" if release else "ending the episode"
-        out.append(f"sampled behind the runtime monitor and limiter chain, a monitor stop {stop}")
+        share = env.get("shield_share", 1.0)
+        where = "" if share >= 1.0 else f" in {share:g} of the episodes"
+        out.append(f"sampled behind the runtime monitor and limiter chain{where}, a monitor stop {stop}")
     if env.get("intervention_penalty"):
         out.append(f"each action the monitor changed costs {env['intervention_penalty']:g} in the env reward")
     if cfg.get("init_policy"):

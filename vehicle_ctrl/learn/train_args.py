@@ -63,6 +63,9 @@ class TrainArgs:
         "with --shield: a monitor stop is released at standstill after N passing decisions (0: it ends the episode)",
         metavar="N",
     )
+    shield_share: float = _opt(
+        1.0, "with --shield: the share of episodes sampled behind it, the others alone", metavar="S"
+    )
     constraint_tolerance: float | None = _opt(
         None, "mean predicted violation accepted per constraint (default 0)", metavar="D"
     )
@@ -148,6 +151,7 @@ class TrainArgs:
             shield=self.shield,
             intervention_penalty=self.intervention_penalty,
             shield_release_after=self.shield_release_after,
+            shield_share=self.shield_share,
             start_v=tuple(self.start_v) if self.start_v else EnvConfig.start_v,
         )
         model_based = ModelBasedConfig(
