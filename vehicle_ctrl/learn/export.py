@@ -29,6 +29,14 @@ PAPER = {
 }
 
 
+def _shield_deviation(env: dict) -> str:
+    release = env.get("shield_release_after", 0)
+    stop = f"released after {release} passing decisions" if release else "ending the episode"
+    share = env.get("shield_share", 1.0)
+    where = "" if share >= 1.0 else f" in {share:g} of the episodes"
+    return f"sampled behind the runtime monitor and limiter chain{where}, a monitor stop {stop}"
+
+
 def deviations_from_paper(cfg: dict) -> list[str]:
     """What a run's configuration (TrainConfig as a dict) does that the paper does not, one line each."""
     mb, env, out = cfg["model_based"], cfg["env"], []
@@ -94,11 +102,7 @@ def deviations_from_paper(cfg: dict) -> list[str]:
     if env["failure_penalty"]:
         out.append(f"failure penalty {env['failure_penalty']:g} in the env reward")
     if env["shield"]:
-        release = env.get("shield_release_after", 0)
-        stop = f"released after {release} passing decisions" if release else "ending the episode"
-        share = env.get("shield_share", 1.0)
-        where = "" if share >= 1.0 else f" in {share:g} of the episodes"
-        out.append(f"sampled behind the runtime monitor and limiter chain{where}, a monitor stop {stop}")
+        out.append(_shield_deviation(env))
     if env.get("intervention_penalty"):
         out.append(f"each action the monitor changed costs {env['intervention_penalty']:g} in the env reward")
     if cfg.get("init_policy"):
