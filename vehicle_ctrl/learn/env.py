@@ -76,6 +76,8 @@ class EnvConfig:
     failure_penalty: float = 0.0
     shield: bool = False  # ours: every action through the runtime monitor and limiter chain first (shield.py)
     intervention_penalty: float = 0.0  # ours, with shield: reward lost by a step whose action the monitor changed
+    # With shield: a monitor stop driven and released after N passing decisions, as the controller's; 0: it ends the
+    # episode, as in distillation's guarded episodes
     shield_release_after: int = 0
     shield_share: float = 1.0  # with shield: the share of episodes behind it, the others alone (ours)
     # The held-red queues are cut behind their heads (vehicle_ctrl.world.sumo_world.WorldConfig; 0: never)
