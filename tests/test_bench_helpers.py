@@ -231,3 +231,31 @@ def test_turn_entry_reads_the_speed_a_policy_enters_with_and_its_hardest_braking
     assert steady["hardest_accel"] == 0.0 and braking["hardest_accel"] < -3.0
     assert braking["entry_v"] > steady["entry_v"] + 1.0
     assert turn_entry.summary([steady, braking])["braked_harder_than_2"] == 1
+
+
+def test_candidates_pairs_released_monitor_results_with_their_snapshot_and_skips_the_rest(tmp_path):
+    from bench import candidates
+    from vehicle_ctrl.learn.shipping import judge
+
+    alone, monitor = (json.loads(p.read_text()) for p in candidates.DEFAULT_RESULTS)
+    ended = dict(monitor, monitor_release_after=0)  # a stop ended the episode: not today's part 3
+    run = tmp_path / "2026-12-24-ftX"
+    run.mkdir()
+    (run / "validation.json").write_text(json.dumps({"snapshots": {"ckpt_50000": alone, "ckpt_25000": alone}}))
+    (run / "validation_monitor_50000.json").write_text(json.dumps(monitor))
+    (run / "validation_monitor_25000.json").write_text(json.dumps(ended))
+    (run / "validation_monitor_75000.json").write_text(json.dumps(monitor))  # no alone result of 75,000
+    student = tmp_path / "2026-12-24-distill" / "dgX"
+    student.mkdir(parents=True)
+    (student / "validation.json").write_text(json.dumps(dict(alone, suite_version=3)))  # another suite version
+    (student / "validation_monitor_released.json").write_text(json.dumps(monitor))
+    pairs = candidates.candidate_pairs(tmp_path)
+    assert [name for name, _, _ in pairs] == ["ftX at 50,000"]
+    row = candidates.verdict_row("ftX at 50,000", judge(pairs[0][1:], (alone, monitor)))
+    # the default against itself: not fewer failures alone, every other part met
+    assert row["parts_passed"] == [
+        "light_traffic_reached_alone",
+        "reached_rate_reachable_behind_monitor",
+        "failures_behind_monitor",
+    ]
+    assert not row["ships_on_validation"]
