@@ -21,6 +21,7 @@ from vehicle_ctrl.learn.distill import (
     env_config_of,
     fit,
     monitor_label,
+    state_label,
     teacher_training_config,
 )
 from vehicle_ctrl.learn.env import IntersectionEnv
@@ -46,6 +47,21 @@ def test_the_label_is_the_monitors_brake_before_a_standing_car_and_the_teachers_
     far_ahead = np.array([[5.625, 30.0, 8.0, NORTH]])
     label, verdict = monitor_label(monitor, EGO_AT_8, FULL_THROTTLE, far_ahead, STRAIGHT_N)
     assert verdict == PASSED and torch.allclose(label, FULL_THROTTLE.clamp(-1, 1), atol=1e-6)
+
+
+def test_junction_labels_teacher_keeps_the_teachers_action_in_the_junction_and_the_monitors_on_the_approach(monitor):
+    # The same standing car 12 m ahead, once on the approach and once inside the junction square.
+    for ego_y, junction in ((-40.0, False), (-10.0, True)):
+        ego = EGO_AT_8.clone()
+        ego[4] = ego_y
+        standing = np.array([[5.625, ego_y + 12.0, 0.0, NORTH]])
+        braked, verdict = state_label(monitor, ego, FULL_THROTTLE, standing, STRAIGHT_N, "monitor")
+        assert verdict != PASSED and SIM_ACTION_SCALING.to_physical(braked)[1] < 0.0
+        label, verdict = state_label(monitor, ego, FULL_THROTTLE, standing, STRAIGHT_N, "teacher")
+        if junction:
+            assert verdict == PASSED and torch.allclose(label, FULL_THROTTLE.clamp(-1, 1))
+        else:
+            assert verdict != PASSED and torch.equal(label, braked)
 
 
 def test_the_fit_weighs_a_changed_label_by_the_intervention_weight():

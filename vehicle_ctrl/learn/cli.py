@@ -145,6 +145,7 @@ DISTILL_OPTIONS = (
     "seed",
     "label_backup_decel",
     "label_d_safe",
+    "junction_labels",
 )
 
 
@@ -226,6 +227,12 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
         type=float,
         metavar="D",
         help="m: the labelling monitor's centre distance (default: the runtime monitor's, 3.5)",
+    )
+    di.add_argument(
+        "--junction-labels",
+        choices=("monitor", "teacher"),
+        help="inside the junction the label is the monitor's verdict on the teacher's action (default) or the "
+        "teacher's own action: the monitor's braking taught on the approach only",
     )
     di.set_defaults(func=_cmd_distill)
 

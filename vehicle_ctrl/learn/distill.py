@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from ..core import backup, constraints
 from ..core.action import SIM_ACTION_SCALING
+from ..core.geometry import in_junction
 from ..core.observation import all_vehicles
 from ..policy.format import load_policy
 from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
@@ -30,6 +31,8 @@ from .env import EnvConfig, IntersectionEnv
 from .export import import_policy
 from .networks import GaussianPolicy
 from .train import train_config, write_snapshot
+
+JUNCTION_LABELS = ("monitor", "teacher")
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,9 @@ class DistillConfig:
     # makes the labels brake earlier than the runtime monitor would, a margin for the student's fit.
     label_backup_decel: float = backup.BackupStop.decel  # m/s^2
     label_d_safe: float = constraints.D_SAFE_TRAIN  # m
+    # Inside the junction square the label is the monitor's verdict on the teacher's action ("monitor") or the
+    # teacher's own action ("teacher"): the student then learns the monitor's braking on the approach only.
+    junction_labels: str = "monitor"
     env: EnvConfig = field(default_factory=EnvConfig)
 
     def __post_init__(self) -> None:
@@ -60,6 +66,8 @@ class DistillConfig:
             raise ValueError(f"guarded_share must be in [0, 1], got {self.guarded_share}")
         if not 0.5 <= self.label_backup_decel <= 10.0 or not 2.0 <= self.label_d_safe <= 10.0:
             raise ValueError("label_backup_decel must be in [0.5, 10] m/s^2 and label_d_safe in [2, 10] m")
+        if self.junction_labels not in JUNCTION_LABELS:
+            raise ValueError(f"junction_labels must be one of {JUNCTION_LABELS}, got {self.junction_labels!r}")
         if self.env.shield:
             raise ValueError("the env must not have shield: guarded_share puts the student behind the monitor")
 
@@ -87,6 +95,16 @@ def monitor_label(
     return chosen, verdict.verdict
 
 
+def state_label(
+    monitor: GcbfMonitor, state: torch.Tensor, taught: torch.Tensor, vehicles, routes, junction_labels: str = "monitor"
+) -> tuple[torch.Tensor, str]:
+    """One state's label and verdict: the monitor's on the teacher's action, or in the junction with
+    `junction_labels` "teacher" the teacher's own action (counted as passed)."""
+    if junction_labels == "teacher" and bool(in_junction(state[3], state[4])):
+        return taught.clamp(-1.0, 1.0), PASSED
+    return monitor_label(monitor, state, taught, vehicles, routes)
+
+
 @torch.no_grad()
 def collect(
     student: GaussianPolicy,
@@ -96,16 +114,17 @@ def collect(
     steps: int,
     rng: np.random.Generator,
     guarded_share: float = 0.0,
+    junction_labels: str = "monitor",
 ) -> tuple[Labelled, dict[str, int]]:
     """`steps` states of the student's mean policy driving (alone, or in a share of the episodes behind the
-    monitor), labelled; the outcomes of its episodes."""
+    monitor), labelled (in the junction by `junction_labels`); the outcomes of its episodes."""
     obs_rows, labels, changed, outcomes = [], [], [], {}
     obs, _ = env.reset(seed=int(rng.integers(2**31)))
     guarded = rng.random() < guarded_share
     for _ in range(steps):
         o = torch.from_numpy(obs).unsqueeze(0)
         scene = all_vehicles(env.traffic)
-        label, verdict = monitor_label(monitor, env.state, teacher.mean(o)[0].double(), *scene)
+        label, verdict = state_label(monitor, env.state, teacher.mean(o)[0].double(), *scene, junction_labels)
         obs_rows.append(obs)
         labels.append(label.numpy())
         changed.append(verdict != PASSED)
@@ -188,7 +207,9 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
     try:
         for r in tqdm(range(cfg.rounds), desc="distil", unit="round", disable=not progress):
             t0 = time.perf_counter()
-            part, outcomes = collect(student, teacher, env, monitor, cfg.steps_per_round, rng, cfg.guarded_share)
+            part, outcomes = collect(
+                student, teacher, env, monitor, cfg.steps_per_round, rng, cfg.guarded_share, cfg.junction_labels
+            )
             parts.append(part)
             loss = fit(student, Labelled.join(parts), cfg.epochs, cfg.intervention_weight, cfg.lr, cfg.batch, gen)
             steps = (r + 1) * cfg.steps_per_round
