@@ -79,6 +79,26 @@ def test_the_fit_weighs_a_changed_label_by_the_intervention_weight():
         assert torch.allclose(mean, torch.full((2,), (weight * 0.5 - 0.5) / (weight + 1)), atol=0.02)
 
 
+def test_the_decayed_fit_settles_on_the_label_means_where_a_constant_lr_keeps_jittering():
+    # Two observations with noisy labels, a large lr and small batches: the best fit is each one's label mean.
+    rng = np.random.default_rng(0)
+    obs = np.zeros((512, 41), dtype=np.float32)
+    obs[:, 0] = rng.choice([-1.0, 1.0], 512)
+    labels = (np.where(obs[:, :1] > 0, 0.5, -0.5).repeat(2, 1) + rng.normal(0, 0.3, (512, 2))).astype(np.float32)
+    data = Labelled(obs, labels, np.zeros(512, dtype=bool))
+    probe = torch.zeros(2, 41)
+    probe[:, 0] = torch.tensor([1.0, -1.0])
+    best = torch.from_numpy(np.stack([labels[obs[:, 0] > 0].mean(0), labels[obs[:, 0] < 0].mean(0)]))
+    errors = {}
+    for decay in (False, True):
+        torch.manual_seed(0)
+        student = GaussianPolicy()
+        fit(student, data, 40, 1.0, 1e-2, 16, torch.Generator().manual_seed(0), lr_decay=decay)
+        with torch.no_grad():
+            errors[decay] = float((student.mean(probe) - best).abs().max())
+    assert errors[True] < 0.01 < 0.02 < errors[False]
+
+
 def test_a_distillation_run_writes_snapshots_that_export_names_as_distilled(tmp_path):
     out = tmp_path / "run"
     code = main(

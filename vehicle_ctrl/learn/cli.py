@@ -146,6 +146,7 @@ DISTILL_OPTIONS = (
     "label_backup_decel",
     "label_d_safe",
     "junction_labels",
+    "lr_decay",
 )
 
 
@@ -233,6 +234,12 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
         choices=("monitor", "teacher"),
         help="inside the junction the label is the monitor's verdict on the teacher's action (default) or the "
         "teacher's own action: the monitor's braking taught on the approach only",
+    )
+    di.add_argument(
+        "--lr-decay",
+        action="store_true",
+        default=None,
+        help="each round's fit lowers its learning rate to 0 over its epochs (cosine); default: constant",
     )
     di.set_defaults(func=_cmd_distill)
 

@@ -46,6 +46,8 @@ class DistillConfig:
     # its stop ends the episode): the states of the system that ships, beside the student's own
     guarded_share: float = 0.5
     lr: float = 3e-4
+    # the lr of each round's fit falls to 0 over its epochs (cosine): a closer fit than a constant lr leaves
+    lr_decay: bool = False
     batch: int = 256
     seed: int = 0
     # The labelling monitor's margins (the runtime monitor's by default): a gentler assumed stop or a wider distance
@@ -147,10 +149,18 @@ def collect(
 
 
 def fit(
-    student: GaussianPolicy, data: Labelled, epochs: int, weight: float, lr: float, batch: int, gen: torch.Generator
+    student: GaussianPolicy,
+    data: Labelled,
+    epochs: int,
+    weight: float,
+    lr: float,
+    batch: int,
+    gen: torch.Generator,
+    lr_decay: bool = False,
 ) -> float:
     """Regress the student's mean on the labels (squared error, changed labels weighted); the last epoch's loss."""
     opt = torch.optim.Adam(student.net.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs) if lr_decay else None
     obs, labels = torch.from_numpy(data.obs), torch.from_numpy(data.labels)
     w = torch.where(torch.from_numpy(data.changed), weight, 1.0)
     loss_sum = 0.0
@@ -163,6 +173,8 @@ def fit(
             loss.backward()
             opt.step()
             loss_sum += float(loss.detach()) * len(idx)
+        if schedule is not None:
+            schedule.step()
     return loss_sum / len(obs)
 
 
@@ -211,7 +223,8 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
                 student, teacher, env, monitor, cfg.steps_per_round, rng, cfg.guarded_share, cfg.junction_labels
             )
             parts.append(part)
-            loss = fit(student, Labelled.join(parts), cfg.epochs, cfg.intervention_weight, cfg.lr, cfg.batch, gen)
+            data = Labelled.join(parts)
+            loss = fit(student, data, cfg.epochs, cfg.intervention_weight, cfg.lr, cfg.batch, gen, cfg.lr_decay)
             steps = (r + 1) * cfg.steps_per_round
             record = {
                 "round": r,
