@@ -259,3 +259,29 @@ def test_candidates_pairs_released_monitor_results_with_their_snapshot_and_skips
         "failures_behind_monitor",
     ]
     assert not row["ships_on_validation"]
+
+
+def test_cruise_speed_finds_where_a_speed_keeper_turns_to_braking_and_none_for_one_that_never_brakes():
+    import torch
+
+    from bench import cruise_speed
+    from vehicle_ctrl.core.action import SIM_ACTION_SCALING
+
+    scale = cruise_speed.OBS_LAYOUT[cruise_speed.SPEED].scale
+
+    def keeper(obs: torch.Tensor) -> torch.Tensor:  # asks 0.5 m/s^2 per m/s below 5.3 m/s, brakes above it
+        accel = 0.5 * (5.3 - obs[:, cruise_speed.SPEED].double() / scale)
+        physical = torch.stack([torch.zeros_like(accel), accel.clamp(-4.0, 2.0)], dim=-1)
+        return SIM_ACTION_SCALING.to_normalised(physical).float()
+
+    def racer(obs: torch.Tensor) -> torch.Tensor:
+        return (
+            SIM_ACTION_SCALING.to_normalised(torch.tensor([[0.0, 2.0]], dtype=torch.float64))
+            .float()
+            .expand(len(obs), 2)
+        )
+
+    obs = np.zeros(len(cruise_speed.OBS_LAYOUT), dtype=np.float32)
+    speeds = np.arange(2.0, 10.01, 0.5)
+    assert cruise_speed.sweep(keeper, obs, 0.0, speeds)["cruise_speed"] == pytest.approx(5.3, abs=1e-3)
+    assert cruise_speed.sweep(racer, obs, 0.0, speeds)["cruise_speed"] is None
