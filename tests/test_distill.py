@@ -168,3 +168,11 @@ def test_a_teacher_trained_behind_the_shield_is_distilled_in_its_traffic_without
         env_config_of(config), kernels="compile"
     )  # the same traffic and scenarios as the teacher's
     DistillConfig(teacher="models/gcbf_mbpo", env=env)  # accepted: guarded_share puts the student behind the monitor
+
+
+def test_a_teacher_trained_half_behind_the_shield_is_distilled_without_it():
+    # ft29's recipe: half the episodes behind the shield (shield_share 0.5); the student's env has no shield at all.
+    config = teacher_training_config("models/gcbf_mbpo")
+    env = {**config["env"], "shield": True, "shield_share": 0.5, "shield_release_after": 5}
+    student_env = env_config_of({**config, "env": env})
+    assert (student_env.shield, student_env.shield_share) == (False, 1.0)

@@ -192,7 +192,7 @@ def env_config_of(training_config: dict) -> EnvConfig:
     """The teacher's training env, with the traced kernels (one process needs no compiled build) and without a shield
     the teacher trained behind: `guarded_share` decides where the student meets the monitor."""
     known = {k: v for k, v in training_config.items() if k != "distill"}  # a distilled teacher's own settings
-    unshielded = {"shield": False, "intervention_penalty": 0.0, "shield_release_after": 0}
+    unshielded = {"shield": False, "intervention_penalty": 0.0, "shield_release_after": 0, "shield_share": 1.0}
     return dataclasses.replace(train_config(known).env, kernels="trace", **unshielded)
 
 
