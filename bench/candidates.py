@@ -33,11 +33,13 @@ DEFAULT_RESULTS = (
 MONITOR_FILE = re.compile(r"validation_monitor(?:_released)?(?:_ckpt)?_?(\d*)\.json")
 
 
-def _released(path: Path) -> dict | None:
-    """A monitor result of today's suite with its stops released as the controller's, else None."""
-    result = json.loads(path.read_text())
+RECORD_DATE = re.compile(r"^\d{4}-\d{2}-\d{2}-")  # a run record's folder starts with the day it ran
+
+
+def _checked(result: dict, monitor: bool, where: Path) -> dict | None:
+    """The result if it is of today's suite (behind the monitor: stops released as the controller's), else None."""
     try:
-        check_result(result, monitor=True, where=str(path))
+        check_result(result, monitor=monitor, where=str(where))
     except ValueError:
         return None
     return result
@@ -50,13 +52,7 @@ def _alone_of(folder: Path, snapshot: str) -> dict | None:
         return None
     stored = json.loads(path.read_text())
     result = stored.get("snapshots", {}).get(f"ckpt_{snapshot}") if snapshot else stored
-    if result is None:
-        return None
-    try:
-        check_result(result, monitor=False, where=str(path))
-    except ValueError:
-        return None
-    return result
+    return None if result is None else _checked(result, False, path)
 
 
 def candidate_pairs(runs: Path) -> list[tuple[str, dict, dict]]:
@@ -64,11 +60,11 @@ def candidate_pairs(runs: Path) -> list[tuple[str, dict, dict]]:
     pairs = []
     for path in sorted(runs.glob("**/validation_monitor*.json")):
         match = MONITOR_FILE.fullmatch(path.name)
-        monitor = _released(path) if match else None
+        monitor = _checked(json.loads(path.read_text()), True, path) if match else None
         alone = _alone_of(path.parent, match.group(1)) if monitor else None
         if alone is None:
             continue
-        run = path.parent.name.removeprefix("2026-12-24-").removeprefix("2026-12-18-")
+        run = RECORD_DATE.sub("", path.parent.name)
         snapshot = int(match.group(1) or 0)
         pairs.append((run, snapshot, f"{run} at {snapshot:,}" if snapshot else run, alone, monitor))
     return [(name, alone, monitor) for _, _, name, alone, monitor in sorted(pairs, key=lambda p: p[:2])]

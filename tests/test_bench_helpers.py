@@ -239,13 +239,13 @@ def test_candidates_pairs_released_monitor_results_with_their_snapshot_and_skips
 
     alone, monitor = (json.loads(p.read_text()) for p in candidates.DEFAULT_RESULTS)
     ended = dict(monitor, monitor_release_after=0)  # a stop ended the episode: not today's part 3
-    run = tmp_path / "2026-12-24-ftX"
+    run = tmp_path / "ftX"
     run.mkdir()
     (run / "validation.json").write_text(json.dumps({"snapshots": {"ckpt_50000": alone, "ckpt_25000": alone}}))
     (run / "validation_monitor_50000.json").write_text(json.dumps(monitor))
     (run / "validation_monitor_25000.json").write_text(json.dumps(ended))
     (run / "validation_monitor_75000.json").write_text(json.dumps(monitor))  # no alone result of 75,000
-    student = tmp_path / "2026-12-24-distill" / "dgX"
+    student = tmp_path / "distill" / "dgX"
     student.mkdir(parents=True)
     (student / "validation.json").write_text(json.dumps(dict(alone, suite_version=3)))  # another suite version
     (student / "validation_monitor_released.json").write_text(json.dumps(monitor))
