@@ -103,13 +103,15 @@ def test_a_distillation_run_writes_snapshots_that_export_names_as_distilled(tmp_
     out = tmp_path / "run"
     code = main(
         ["distill", "models/gcbf_mbpo", "--out", str(out), "--rounds", "2", "--steps-per-round", "60", "--epochs", "1"]
+        + ["--empty-share", "0.5"]
     )
     assert code == 0
     rounds = [json.loads(line) for line in (out / "rounds.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in rounds] == [60, 120]
     assert all(0.0 <= r["changed_share"] <= 1.0 and math.isfinite(r["loss"]) for r in rounds)
     assert sorted(p.name for p in (out / "snapshots").iterdir()) == ["ckpt_120.pt", "ckpt_60.pt"]
-    assert json.loads((out / "config.json").read_text())["distill"]["teacher"] == "models/gcbf_mbpo"
+    saved = json.loads((out / "config.json").read_text())["distill"]
+    assert saved["teacher"] == "models/gcbf_mbpo" and saved["env"]["empty_share"] == 0.5
     assert main(["export", str(out / "snapshots" / "ckpt_120.pt"), "--out", str(tmp_path / "student")]) == 0
     meta = load_policy(tmp_path / "student").metadata
     assert meta.algorithm == "GCBF-MBPO, distilled behind the monitor"
@@ -129,6 +131,8 @@ def test_a_teacher_without_a_training_configuration_stops_with_a_message(tmp_pat
 def test_a_bad_setting_stops_with_a_message_naming_it(tmp_path, capsys):
     assert main(["distill", "models/gcbf_mbpo", "--out", str(tmp_path / "run"), "--rounds", "0"]) == 2
     assert "rounds" in capsys.readouterr().err
+    assert main(["distill", "models/gcbf_mbpo", "--out", str(tmp_path / "run"), "--empty-share", "2"]) == 2
+    assert "empty_share" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 

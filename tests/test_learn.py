@@ -122,6 +122,23 @@ def test_a_flow_range_loads_new_traffic_every_few_episodes_and_an_option_sets_it
             EnvConfig(flow_range=bad)
 
 
+def test_an_empty_share_of_the_traffic_loads_has_no_random_traffic():
+    config = dataclasses.replace(FAST, flow_range=(300.0, 600.0), flow_redraw_every=1, empty_share=0.5, warmup_s=10.0)
+    e = IntersectionEnv(config)
+    try:
+        loads = []
+        for k in range(8):
+            _, info = e.reset(seed=3 if k == 0 else None)
+            loads.append((info["flow_vph"], len(e.world.traffic_arrays())))
+    finally:
+        e.close()
+    empty = [n for flow, n in loads if flow == 0.0]
+    assert 0 < len(empty) < len(loads) and set(empty) == {0}
+    assert all(300.0 <= flow <= 600.0 and n > 0 for flow, n in loads if flow != 0.0)
+    with pytest.raises(ValueError, match="empty_share"):
+        EnvConfig(empty_share=1.5)
+
+
 def test_constructed_collision_costs_and_ends_the_episode(env):
     env.reset(seed=2, options={"route": ("straight", 1)})
     y = float(env.state[4])

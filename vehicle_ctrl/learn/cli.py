@@ -6,6 +6,7 @@ Their heavy imports (torch, libsumo) happen inside each command, so building the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -156,6 +157,8 @@ def _cmd_distill(args: argparse.Namespace) -> int:
 
     try:
         env = env_config_of(teacher_training_config(args.teacher))
+        if args.empty_share is not None:
+            env = dataclasses.replace(env, empty_share=args.empty_share)
         given = {k: getattr(args, k) for k in DISTILL_OPTIONS if getattr(args, k) is not None}
         cfg = DistillConfig(teacher=args.teacher, env=env, **given)
     except (PolicyError, ValueError) as exc:
@@ -240,6 +243,12 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         default=None,
         help="each round's fit lowers its learning rate to 0 over its epochs (cosine); default: constant",
+    )
+    di.add_argument(
+        "--empty-share",
+        type=float,
+        metavar="P",
+        help="share of the student's traffic loads with no random traffic (default: the teacher's training env's)",
     )
     di.set_defaults(func=_cmd_distill)
 

@@ -8,23 +8,23 @@ cost. `info` carries the safety-gymnasium `cost` (1 on a step with any violation
 the constraint values `h`, the `outcome`, and `model_state`: what the model-based learners need to roll the
 differentiable model out from this state (ego, route, relevant vehicles and their predictor routes).
 
-Episodes end on collision, leaving the road, running a red light, reaching the exit (25 m past the junction), or
-after `max_steps` (200) steps. Each starts with the ego's lane cleared around its start point
-(`SumoWorld.clear_start`): no episode begins in a collision it cannot avoid. The reward is negative at every step,
-so an episode that ends early, in a collision too, loses less of it than one that drives on: `failure_penalty`
-(ours, 0 as in the paper) takes that incentive away. With `conflicts` > 0, that share of the episodes also gets one
-vehicle that cuts across the ego's path without yielding, as in the typical cases (`conflicts.py`);
-`info["conflict"]` at reset names its stream. With `slow_leaders` > 0, that share gets a slow vehicle just ahead in
-the ego's lane, as three of the cases do; `info["slow_leader"]` at reset is its speed. With `flow_range`, every
-`flow_redraw_every` episodes SUMO is loaded anew with traffic drawn from that range; `reset(options={"flow_vph":
-...})` loads it with the given traffic; `info["flow_vph"]` at reset is the episode's. `reset(options={"scenario":
-...})` (one of `SCENARIOS`) sets what an episode gets instead of the shares: random traffic alone, a conflict, a
-slow leader, or a stopped queue ahead that moves off as the ego comes near (the fixed evaluation suites,
-`suites.py`); `info["queue"]` is its length. With `shield` (ours), every action goes through the runtime GCBF
-monitor and limiter chain first (`shield.py`); `info["monitor"]` is the monitor's verdict, a monitor stop ends the
-episode as the failure `monitor_fallback` (or is driven and released as the controller's: `shield_release_after`),
-and `intervention_penalty` is taken off each step whose action the monitor changed; with `shield_share` < 1 only that
-share of the episodes is driven behind it (`info["monitor"]` is "off" in the others).
+Episodes end on collision, leaving the road, running a red light, reaching the exit (25 m past the junction), or after
+`max_steps` (200) steps. Each starts with the ego's lane cleared around its start point (`SumoWorld.clear_start`): no
+episode begins in a collision it cannot avoid. The reward is negative at every step, so an episode that ends early, in
+a collision too, loses less of it than one that drives on: `failure_penalty` (ours, 0 as in the paper) takes that
+incentive away. With `conflicts` > 0, that share of the episodes also gets one vehicle that cuts across the ego's path
+without yielding, as in the typical cases (`conflicts.py`); `info["conflict"]` at reset names its stream. With
+`slow_leaders` > 0, that share gets a slow vehicle just ahead in the ego's lane, as three of the cases do;
+`info["slow_leader"]` at reset is its speed. With `flow_range`, every `flow_redraw_every` episodes SUMO is loaded anew
+with traffic drawn from that range (none in `empty_share` of the loads); `reset(options={"flow_vph": ...})` loads it
+with the given traffic; `info["flow_vph"]` at reset is the episode's. `reset(options={"scenario": ...})` (one of
+`SCENARIOS`) sets what an episode gets instead of the shares: random traffic alone, a conflict, a slow leader, or a
+stopped queue ahead that moves off as the ego comes near (the fixed evaluation suites, `suites.py`); `info["queue"]`
+is its length. With `shield` (ours), every action goes through the runtime GCBF monitor and limiter chain first
+(`shield.py`); `info["monitor"]` is the monitor's verdict, a monitor stop ends the episode as the failure
+`monitor_fallback` (or is driven and released as the controller's: `shield_release_after`), and `intervention_penalty`
+is taken off each step whose action the monitor changed; with `shield_share` < 1 only that share of the episodes is
+driven behind it (`info["monitor"]` is "off" in the others).
 """
 
 from __future__ import annotations
@@ -68,6 +68,8 @@ class EnvConfig:
     # ours: the traffic instead drawn uniformly from this range (veh/h), anew every `flow_redraw_every` episodes
     flow_range: tuple[float, float] | None = None
     flow_redraw_every: int = 10
+    # ours: share of the SUMO loads with no random traffic at all (a range's low draws still leave vehicles in view)
+    empty_share: float = 0.0
     # Share of that traffic that ignores right of way (the typical cases' aggressive vehicles)
     non_yielding: float = 0.0
     conflicts: float = 0.0  # share of episodes with one vehicle timed to cut across the ego's path (learn/conflicts.py)
@@ -103,10 +105,9 @@ class EnvConfig:
             raise ValueError(f"shield_share must be a share of episodes in [0, 1], got {self.shield_share}")
         if (self.intervention_penalty or self.shield_release_after or self.shield_share < 1.0) and not self.shield:
             raise ValueError("intervention_penalty, shield_release_after and shield_share need shield")
-        if not 0.0 <= self.conflicts <= 1.0:
-            raise ValueError(f"conflicts must be a share of episodes in [0, 1], got {self.conflicts}")
-        if not 0.0 <= self.slow_leaders <= 1.0:
-            raise ValueError(f"slow_leaders must be a share of episodes in [0, 1], got {self.slow_leaders}")
+        for share in ("conflicts", "slow_leaders", "empty_share"):
+            if not 0.0 <= getattr(self, share) <= 1.0:
+                raise ValueError(f"{share} must be a share in [0, 1], got {getattr(self, share)}")
         if self.flow_range is not None:
             lo, hi = self.flow_range
             if not 0.0 <= lo <= hi:
@@ -334,7 +335,9 @@ class IntersectionEnv(gym.Env):
         }
 
     def _draw_flow(self) -> float:
-        """The random traffic of a new SUMO load: the config's, or a draw from its range."""
+        """The random traffic of a new SUMO load: none in `empty_share` of them, else the config's or a range's draw."""
+        if self.config.empty_share > 0.0 and self.np_random.random() < self.config.empty_share:
+            return 0.0
         if self.config.flow_range is None:
             return self.config.flow_vph
         return float(self.np_random.uniform(*self.config.flow_range))

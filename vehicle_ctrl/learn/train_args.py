@@ -35,6 +35,9 @@ class TrainArgs:
     flow_range: tuple[float, float] | None = _opt(
         None, "random traffic drawn in LO-HI veh/h per O-D pair every 10 episodes (default: 800)", metavar=("LO", "HI")
     )
+    empty_share: float = _opt(
+        0.0, "share of the traffic loads (each 10 episodes with --flow-range) with no random traffic", metavar="SHARE"
+    )
     non_yielding: float = _opt(0.0, "share of random traffic that ignores right of way", metavar="SHARE")
     conflicts: float = _opt(
         0.0, "share of episodes with a vehicle timed to cut across without yielding", metavar="SHARE"
@@ -144,6 +147,7 @@ class TrainArgs:
         }
         env = EnvConfig(
             flow_range=tuple(self.flow_range) if self.flow_range else None,
+            empty_share=self.empty_share,
             non_yielding=self.non_yielding,
             conflicts=self.conflicts,
             slow_leaders=self.slow_leaders,
