@@ -124,6 +124,7 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
         rts = torch.tensor([route] + [[0.0, 0.0]] * 15, dtype=torch.float64)
         with torch.inference_mode():
             full, clear = monitor.margins(ego, monitor.grid, veh, rts)
+        hard, road = full[:, :-2].amax(dim=-1).numpy(), clear[:, -4:-2].amax(dim=-1).numpy()
         margins, clear = full.amax(dim=-1).numpy(), clear.amax(dim=-1).numpy()
         verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
         seen[verdict.verdict] += 1
@@ -142,7 +143,7 @@ def test_choice_made_in_the_graph_is_the_closest_passing_the_clear_brake_or_the_
                 YIELDED,
             )
         else:
-            want, verdict_want = int(brake[margins[brake].argmin()]), FALLBACK
+            want, verdict_want = _fallback_row(brake, hard, road), FALLBACK
         assert verdict.verdict == verdict_want
         assert verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
         assert verdict.margin == pytest.approx(float((clear if verdict_want == YIELDED else margins)[want]), abs=1e-9)
@@ -166,6 +167,7 @@ def test_a_latched_stop_steers_by_the_braking_candidate_that_stays_clear_nearest
         with torch.inference_mode():
             full, clear = monitor.margins(ego, monitor.grid, veh, rts)
         hard = full[:, :-2].amax(dim=-1).numpy()  # the centre line (the last two columns) is soft
+        road = clear[:, -4:-2].amax(dim=-1).numpy()  # the road edge: the two columns before
         clear = clear[:, :-2].amax(dim=-1).numpy()
         verdict = monitor.brake(ego.tolist(), steer, veh[:1].numpy(), rts[:1].numpy())
         seen[verdict.verdict] += 1
@@ -175,7 +177,7 @@ def test_a_latched_stop_steers_by_the_braking_candidate_that_stays_clear_nearest
                 YIELDED,
             )
         else:
-            want, kind = int(brake[hard[brake].argmin()]), FALLBACK
+            want, kind = _fallback_row(brake, hard, road), FALLBACK
         assert verdict.verdict == kind and verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
     assert min(seen.values()) >= 3, seen
 
@@ -299,6 +301,35 @@ def test_the_braking_stop_must_stay_on_the_road_too(monitor):
         monitor.check([8.0, 0.0, 0.0, 8.5, -60.0, NORTH], (0.0, 0.0), np.zeros((0, 4)), np.zeros((0, 2))).verdict
         == PASSED
     )
+
+
+def _fallback_row(brake, hard, road):
+    """The fallback's braking candidate: the least hard violation among those whose stop keeps the road (all when none
+    does)."""
+    keeps = road[brake] <= 0.0
+    return int(brake[np.where(keeps | ~keeps.any(), hard[brake], np.inf).argmin()])
+
+
+def test_a_fallback_keeps_the_road_while_a_braking_candidate_can(monitor):
+    # 6 m/s near the right road edge, heading 0.1 rad towards it; a car closes from behind-left at 9 m/s across the
+    # lane. No braking candidate stays clear of it; the least violating one steers right, and its stop would cross the
+    # road edge's margin. The fallback takes the least violating of those whose stop keeps the road.
+    ego = [6.0, 0.0, 0.0, 9.0, -60.0, NORTH - 0.1]
+    closing = np.array([[4.0, -64.0, 9.0, NORTH - 1.3]])
+    route = np.array([[0.0, NORTH - 1.3]])
+    grid = monitor.grid.numpy()
+    brake = np.flatnonzero(grid[:, 1] == monitor.scaling.accel_range[0])
+    veh = torch.tensor(np.vstack([closing, [[1e4, 1e4, 0.0, 0.0]] * 15]), dtype=torch.float64)
+    rts = torch.tensor(np.vstack([route, [[0.0, 0.0]] * 15]), dtype=torch.float64)
+    with torch.inference_mode():
+        full, clear = monitor.margins(torch.tensor(ego, dtype=torch.float64), monitor.grid, veh, rts)
+    hard, road = full[:, :-2].amax(dim=-1).numpy(), clear[:, -4:-2].amax(dim=-1).numpy()
+    assert road[brake[hard[brake].argmin()]] > 0.0  # the least violating candidate leaves the road's margin
+    verdict = monitor.check(ego, (0.0, 1.0), closing, route)
+    want = _fallback_row(brake, hard, road)
+    assert verdict.verdict == FALLBACK and verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
+    assert road[want] <= 0.0 and verdict.worst_constraint.startswith("veh0/")
+    assert monitor.brake(ego, 0.0, closing, route).action == verdict.action  # a latched stop chooses the same
 
 
 def test_road_constraint_replaces_steering_off_the_road(monitor):

@@ -40,8 +40,8 @@ class ControlledStop(StopRelease):
 
         A monitor stop steers by the monitor: at each decision of the stop it chooses again among its braking
         candidates (`GcbfMonitor.brake`: of those that stay clear, the one nearest the steering now, else the least
-        violating), starting from the candidate of the decision that latched it: a held steering or a held candidate
-        goes stale as the scene changes, and steering back into the lane undoes the choice
+        violating that keeps the road), starting from the candidate of the decision that latched it: a held steering
+        or a held candidate goes stale as the scene changes, and steering back into the lane undoes the choice
         (docs/decisions/stops-and-links.md). Every other stop (stale or invalid traffic, missed deadline, an unusable
         policy output, route complete, a refused command) comes without a checked scene, and there the stop follows the
         route (`LaneKeepingSteer`) while the pose is valid and the car moves, through the same limiter chain as any

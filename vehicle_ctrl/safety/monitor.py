@@ -32,7 +32,7 @@ candidate stays clear (their path term on the m steps and the braking
 tail, the GCBF rate term left out), the monitor yields: it brakes, steering
 as close to the policy as it can, without the latched fallback. Only if no
 braking candidate stays clear is the one with the least hard violation the
-fallback.
+fallback, among those whose stop keeps the road while any does.
 
 The single check and the grid pass are fixed-shape graphs, traced or compiled ahead of time
 (`backend = "compile"`, see `vehicle_ctrl/compiled.py`). Compiled, the
@@ -429,7 +429,7 @@ class GcbfMonitor:
 
         Among the braking candidates: of those that stay clear, the one
         steering closest to `steer` (the steering now; YIELDED), else the one
-        with the least hard violation (FALLBACK), from the same grid pass as
+        with the least hard violation that keeps the road (FALLBACK), from the same grid pass as
         `check`: the scene moves on during a stop, so a steering chosen once
         goes stale (the drives that showed it: docs/decisions/stops-and-links.md).
         """

@@ -86,7 +86,8 @@ class GridEvaluation(torch.nn.Module):
     replacement (the same three, with the centre-line margin): of those, the
     one closest to the target within `SOFT_SLACK` of the least centre-line
     violation; the fallback (the same three): the braking candidate with the
-    least hard violation; the yield (the same three, with the hard clearance
+    least hard violation among those whose stop stays clear of the road edge
+    (among all when none does); the yield (the same three, with the hard clearance
     margin): of the braking candidates that stay clear, the one steering
     closest to the target (its margin > 0 when none stays clear). Ties go to
     the lowest grid index.
@@ -119,7 +120,12 @@ class GridEvaluation(torch.nn.Module):
         best_soft = torch.where(hard_ok, soft_margin, torch.full_like(grid_margin, math.inf)).min()
         near_best = hard_ok & (soft_margin <= best_soft + SOFT_SLACK)
         ks = torch.where(near_best, gap, torch.full_like(grid_margin, math.inf)).argmin()
-        fb = m.brake_rows[hard_margin[m.brake_rows].argmin()]
+        # The fallback keeps the road while a braking candidate can: the edge is known, a vehicle's overlap predicted.
+        brake_hard = hard_margin[m.brake_rows]
+        if soft:  # the road edge: the two hard columns before the centre line's
+            keeps_road = clear[m.brake_rows, n_hard - 2 : n_hard].max(dim=-1).values <= 0.0
+            brake_hard = torch.where(keeps_road | ~keeps_road.any(), brake_hard, torch.full_like(brake_hard, math.inf))
+        fb = m.brake_rows[brake_hard.argmin()]
         return torch.stack(
             [
                 passing.sum().to(grid_margin.dtype),
