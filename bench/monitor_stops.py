@@ -53,7 +53,7 @@ def scene_at_stop(monitor: GcbfMonitor, short: GcbfMonitor, ego: list[float], ac
     vehicles, routes = all_vehicles(traffic)
     ego_t, veh, rts = monitor.scene_inputs(ego, vehicles, routes)
     with torch.inference_mode():
-        _, clear = monitor.margins(ego_t, monitor.grid, veh, rts)
+        _, clear = monitor.margins(ego_t, monitor.grid, veh, rts, monitor.ego_route)
     hard = clear[:, : clear.shape[1] - monitor.soft_columns]
     best = int(hard.amax(dim=-1).argmin())
     worst = monitor.names[int(hard[best].argmax())]

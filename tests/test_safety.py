@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vehicle_ctrl import compiled as compiled_module
-from vehicle_ctrl.core import constraints, dynamics, predictor
+from vehicle_ctrl.core import backup, constraints, dynamics, predictor
 from vehicle_ctrl.core.action import STEER_ENVELOPE
 from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.policy.format import load_policy
@@ -330,6 +330,29 @@ def test_a_fallback_keeps_the_road_while_a_braking_candidate_can(monitor):
     assert verdict.verdict == FALLBACK and verdict.action == pytest.approx(tuple(grid[want]), abs=1e-12)
     assert road[want] <= 0.0 and verdict.worst_constraint.startswith("veh0/")
     assert monitor.brake(ego, 0.0, closing, route).action == verdict.action  # a latched stop chooses the same
+
+
+def test_a_car_turning_after_the_ego_on_its_movement_is_a_follower_for_the_braking_tail():
+    # Validation 26's scene: the ego has turned right (east, 6 m/s); a car 15 m behind, still in its own right turn
+    # from the south at 7.3 m/s (heading 70 degrees off the ego's), would run into a car that stops. It follows the
+    # ego's movement: its distance to keep, so the stop need not stay clear of it. Told another movement, or none,
+    # the monitor still counts it.
+    mon = GcbfMonitor()
+    ego = [6.03, 0.0, 0.0, 21.3, -9.2, 0.16]
+    turner, route = np.array([[10.2, -20.0, 7.3, 1.4]]), np.array([predictor.route_descriptor("south", "right")])
+    assert mon.check(ego, (0.0, 0.0), turner, route).verdict == FALLBACK  # no ego route known
+    mon.drive_route("straight")
+    assert mon.check(ego, (0.0, 0.0), turner, route).verdict == FALLBACK
+    mon.drive_route("right")
+    assert mon.check(ego, (0.0, 0.0), turner, route).verdict == PASSED
+    # Not a follower: ahead of the ego on its movement, or behind on another one.
+    ahead = torch.tensor([[30.0, -9.0, 7.3, 0.0]], dtype=torch.float64)
+    e = torch.tensor(ego, dtype=torch.float64)
+    rts = torch.tensor(route, dtype=torch.float64)
+    assert not backup.followers(e, ahead, rts, mon.ego_route).any()
+    left_turner = torch.tensor([predictor.route_descriptor("west", "left")], dtype=torch.float64)
+    assert not backup.followers(e, torch.tensor(turner, dtype=torch.float64), left_turner, mon.ego_route).any()
+    assert backup.followers(e, torch.tensor(turner, dtype=torch.float64), rts, mon.ego_route).all()
 
 
 def test_road_constraint_replaces_steering_off_the_road(monitor):

@@ -47,9 +47,23 @@ def braking_poses(
     return s_m[:, 3:4] + torch.cos(phi) * travel, s_m[:, 4:5] + torch.sin(phi) * travel, phi.expand_as(travel)
 
 
-def followers(ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
-    """[..., N]: vehicles [..., N, 4] behind the ego [..., 6] heading within 60 degrees of it."""
+def followers(
+    ego: torch.Tensor,
+    vehicles: torch.Tensor,
+    routes: torch.Tensor | None = None,
+    ego_route: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """[..., N]: vehicles [..., N, 4] behind the ego [..., 6] heading within 60 degrees of it, or, given their routes
+    [..., N, 2] and the ego's [2], on the ego's own movement (a car turning after it is not yet aligned with it)."""
     rel_x, rel_y = vehicles[..., 0] - ego[..., 3, None], vehicles[..., 1] - ego[..., 4, None]
     phi = ego[..., 5, None]
     behind = rel_x * torch.cos(phi) + rel_y * torch.sin(phi) < 0
-    return behind & (torch.cos(vehicles[..., 3] - phi) > 0.5)
+    along = torch.cos(vehicles[..., 3] - phi) > 0.5
+    if routes is not None and ego_route is not None:
+        along = along | same_movement(routes, ego_route)
+    return behind & along
+
+
+def same_movement(routes: torch.Tensor, ego_route: torch.Tensor) -> torch.Tensor:
+    """[..., N]: route descriptors [..., N, 2] equal to the ego's [2] (one per approach and movement); none for NaN."""
+    return ((routes[..., 0] - ego_route[0]).abs() < 1e-9) & (torch.cos(routes[..., 1] - ego_route[1]) > 0.999)

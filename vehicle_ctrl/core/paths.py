@@ -16,6 +16,7 @@ import torch
 
 from .geometry import JUNCTION_HALF, LANE_OFFSETS, MOVEMENTS, wrap_angle
 
+EGO_APPROACH = "south"  # every reference path enters from there
 SPACING = 0.1
 STRAIGHT_LENGTH = 40.0
 TARGET_SPEED = 8.0  # m/s, the paper's v_target

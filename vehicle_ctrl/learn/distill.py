@@ -87,6 +87,13 @@ class Labelled:
         return Labelled(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Labelled)))
 
 
+def _next_episode(env: IntersectionEnv, monitor: GcbfMonitor, rng: np.random.Generator) -> np.ndarray:
+    """A new episode's observation, the labelling monitor told the ego's movement (as the controller's is)."""
+    obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    monitor.drive_route(env.route[0])
+    return obs
+
+
 def monitor_label(
     monitor: GcbfMonitor, state: torch.Tensor, action: torch.Tensor, vehicles, routes
 ) -> tuple[torch.Tensor, str]:
@@ -121,7 +128,7 @@ def collect(
     """`steps` states of the student's mean policy driving (alone, or in a share of the episodes behind the
     monitor), labelled (in the junction by `junction_labels`); the outcomes of its episodes."""
     obs_rows, labels, changed, outcomes = [], [], [], {}
-    obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    obs = _next_episode(env, monitor, rng)
     guarded = rng.random() < guarded_share
     for _ in range(steps):
         o = torch.from_numpy(obs).unsqueeze(0)
@@ -140,7 +147,7 @@ def collect(
         if terminated or truncated:
             outcome = ("guarded " if guarded else "") + info["outcome"]
             outcomes[outcome] = outcomes.get(outcome, 0) + 1
-            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+            obs = _next_episode(env, monitor, rng)
             guarded = rng.random() < guarded_share
     data = Labelled(
         np.asarray(obs_rows, dtype=np.float32), np.asarray(labels, dtype=np.float32), np.asarray(changed, dtype=bool)

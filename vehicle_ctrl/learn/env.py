@@ -313,7 +313,7 @@ class IntersectionEnv(gym.Env):
         share = self.config.shield_share  # drawn only below 1: the suites' episodes keep their draws
         self.shielded = self.shield is not None and (share >= 1.0 or self._wanted(share, None))
         if self.shielded:
-            self.shield.reset()
+            self.shield.reset(self.route[0])
         self.world.clear_start(x, y, phi, float(self.state[0]))
         scenario = options.get("scenario")
         if scenario is not None and scenario not in SCENARIOS:

@@ -72,8 +72,11 @@ class TrainingShield:
     def releases(self) -> bool:
         return self.release.release_after > 0
 
-    def reset(self, steer: float = 0.0, accel: float = 0.0) -> None:
-        """The last applied command: at an episode's start the car's own (straight wheels, no acceleration)."""
+    def reset(self, movement: str | None = None, steer: float = 0.0, accel: float = 0.0) -> None:
+        """The episode's ego movement, and the last applied command: at an episode's start the car's own (straight
+        wheels, no acceleration)."""
+        if movement is not None:
+            self.monitor.drive_route(movement)
         self.last = (steer, accel)
         self.stopping = False
         self.release.passes = 0

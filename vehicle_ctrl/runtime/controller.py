@@ -87,7 +87,9 @@ def build_monitor(
         n_vehicles=mcfg.n_vehicles,
         backend=mcfg.backend,
     )
-    return GcbfMonitor(monitor_config, scaling=meta.scaling, on_build=on_build)
+    monitor = GcbfMonitor(monitor_config, scaling=meta.scaling, on_build=on_build)
+    monitor.drive_route(config.route.movement)
+    return monitor
 
 
 class Controller:

@@ -103,10 +103,12 @@ from .. import compiled
 from ..core import backup, constraints, dynamics, predictor
 from ..core.action import SIM_ACTION_SCALING, ActionScaling
 from ..core.example import example_ego, example_vehicles
+from ..core.paths import EGO_APPROACH
 from . import MONITOR_BACKENDS
 from .monitor_graphs import ActionCheck, GridChoice, GridEvaluation
 
 PASSED, REPLACED, YIELDED, FALLBACK = "passed", "replaced", "yielded", "fallback"
+NO_ROUTE = torch.full((2,), math.nan, dtype=torch.float64)  # no ego route known: no vehicle is on the ego's movement
 log = logging.getLogger(__name__)
 
 
@@ -202,12 +204,18 @@ class GcbfMonitor:
         self._taus_from_now = config.m * config.dt + self.taus  # the tail's instants counted from the check's start
         self.names = _constraint_names(config.n_vehicles, config.check_road)
         self.soft_columns = 2 if config.check_road else 0  # the centre line: the last two constraint columns
+        self.ego_route = NO_ROUTE  # the ego's route descriptor, a graph input (`drive_route`)
         if config.backend == "compile":
             _, self.backend = compiled.compiled_or(
                 "monitor backend", lambda: self._ready("compile"), "trace", lambda: self._ready("trace"), log
             )
         else:
             self._ready(config.backend)
+
+    def drive_route(self, movement: str) -> None:
+        """The ego's movement for this drive: a vehicle behind the ego on the same one is a follower for the
+        braking tail (its distance to keep), aligned with it yet or not."""
+        self.ego_route = torch.tensor(predictor.route_descriptor(EGO_APPROACH, movement), dtype=torch.float64)
 
     def _ready(self, backend: str) -> None:
         """The graphs for `backend`, built and warmed up."""
@@ -219,12 +227,10 @@ class GcbfMonitor:
         """Two fixed-shape graphs for the chosen backend: the policy's action alone; the whole grid and the choice."""
         n = self.config.n_vehicles
         ego, veh, rts = example_ego(), example_vehicles(n), torch.zeros(n, 2, dtype=torch.float64)
-        self._evaluate_one = self._graph(
-            "monitor_one", ActionCheck(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts)
-        )
-        self._evaluate = self._graph(
-            "monitor", GridEvaluation(self), (ego, torch.tensor([[0.1, 1.0]], dtype=torch.float64), veh, rts)
-        )
+        route = torch.tensor(predictor.route_descriptor(EGO_APPROACH, "right"), dtype=torch.float64)
+        action = torch.tensor([[0.1, 1.0]], dtype=torch.float64)
+        self._evaluate_one = self._graph("monitor_one", ActionCheck(self), (ego, action, veh, rts, route))
+        self._evaluate = self._graph("monitor", GridEvaluation(self), (ego, action, veh, rts, route))
 
     def _graph(
         self, name: str, module: torch.nn.Module, example: tuple[torch.Tensor, ...]
@@ -283,16 +289,26 @@ class GcbfMonitor:
         return torch.from_numpy(veh), torch.from_numpy(rts)
 
     def evaluate(
-        self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+        self,
+        ego: torch.Tensor,
+        actions: torch.Tensor,
+        vehicles: torch.Tensor,
+        routes: torch.Tensor,
+        ego_route: torch.Tensor = NO_ROUTE,
     ) -> torch.Tensor:
-        """Worst margin per constraint [K, 4 N (+ 4 road)] for ego [6], actions [K, 2], vehicles [N, 4], routes [N,
-        2]."""
-        return self.margins(ego, actions, vehicles, routes)[0]
+        """Worst margin per constraint [K, 4 N (+ 4 road)]: `margins`' full check."""
+        return self.margins(ego, actions, vehicles, routes, ego_route)[0]
 
     def margins(
-        self, ego: torch.Tensor, actions: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+        self,
+        ego: torch.Tensor,
+        actions: torch.Tensor,
+        vehicles: torch.Tensor,
+        routes: torch.Tensor,
+        ego_route: torch.Tensor = NO_ROUTE,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 4 road)].
+        """(The full check's worst margin, the clearance's alone) per constraint, each [K, 4 N (+ 4 road)], for ego
+        [6], actions [K, 2], vehicles [N, 4], their routes [N, 2] and the ego's route descriptor [2] (NaN: none).
 
         The full check is the GCBF condition and the path term (h <= max(h
         now, 0)) on the m steps and the braking tail; the clearance drops the
@@ -323,7 +339,7 @@ class GcbfMonitor:
         h_veh = c.d_safe - constraints.pair_distances_xy(*poses, veh)  # [K, 1 + m (+ T), 4 N]
         worst, clear = self._gcbf_worst(h_veh[:, : c.m + 1])
         if c.backup_horizon > 0:
-            follower = backup.followers(ego, future_veh[-1]).repeat(4)  # pair-major, as the constraints
+            follower = backup.followers(ego, future_veh[-1], routes, ego_route).repeat(4)  # pair-major
             tail_h = torch.where(
                 follower, torch.full_like(worst, -1e3), constraints.path_term(h_veh[:, 0], h_veh[:, c.m + 1 :])
             )
@@ -398,7 +414,7 @@ class GcbfMonitor:
         proposed_margin = math.nan
         if valid:  # the policy's action alone first: most decisions pass and need no grid
             proposed_margin, w0 = self._evaluate_one(
-                ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts
+                ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts, self.ego_route
             ).tolist()
             if proposed_margin <= 0.0:
                 return self._verdict(
@@ -411,7 +427,7 @@ class GcbfMonitor:
                 proposed_margin=proposed_margin,
                 elapsed_ms=(time.perf_counter() - t0) * 1000.0,
             )
-        g = GridChoice.of(self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts))
+        g = GridChoice.of(self._evaluate(ego, torch.tensor([target], dtype=torch.float64), veh, rts, self.ego_route))
         if g.n_pass:
             verdict, (k, margin, worst) = REPLACED, g.replacement
         elif g.n_hard:
@@ -438,7 +454,7 @@ class GcbfMonitor:
         with torch.inference_mode():
             ego, veh, rts = self.scene_inputs(ego_state, vehicles, routes)
             target = torch.tensor([[self._clamped_steer(float(steer)), lo]], dtype=torch.float64)
-            g = GridChoice.of(self._evaluate(ego, target, veh, rts))
+            g = GridChoice.of(self._evaluate(ego, target, veh, rts, self.ego_route))
         verdict, (k, margin, worst) = (YIELDED, g.yielding) if g.yield_margin <= 0.0 else (FALLBACK, g.fallback)
         return self._verdict(
             verdict, self._grid_list[int(k)], (steer, lo), margin, math.nan, int(worst), int(g.n_pass), t0

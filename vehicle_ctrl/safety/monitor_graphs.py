@@ -22,6 +22,8 @@ SOFT_SLACK = 0.05
 class ActionCheck(torch.nn.Module):
     """The monitor's `evaluate` of one action [1, 2]: its worst margin and worst constraint index [2].
 
+    Inputs as `GcbfMonitor.margins`, the ego's route descriptor [2] included (NaN: none).
+
     The pass most decisions take; only when it fails is the grid evaluated
     (`GridEvaluation`), so a replaced decision costs both (bench/decision.py).
     """
@@ -31,9 +33,14 @@ class ActionCheck(torch.nn.Module):
         self.monitor = monitor
 
     def forward(
-        self, ego: torch.Tensor, action: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+        self,
+        ego: torch.Tensor,
+        action: torch.Tensor,
+        vehicles: torch.Tensor,
+        routes: torch.Tensor,
+        ego_route: torch.Tensor,
     ) -> torch.Tensor:
-        worst, which = self.monitor.evaluate(ego, action, vehicles, routes)[0].max(dim=-1)
+        worst, which = self.monitor.evaluate(ego, action, vehicles, routes, ego_route)[0].max(dim=-1)
         return torch.stack([worst, which.to(worst.dtype)])
 
 
@@ -80,7 +87,7 @@ class GridEvaluation(torch.nn.Module):
     """The grid's evaluation and the choice in one unit, traced or compiled: the loop reads fourteen numbers back.
 
     Input `target` [1, 2]: the action a replacement should be closest to (in
-    normalised action units). Output [14]: grid candidates passing; the
+    normalised action units); the others as `GcbfMonitor.margins`. Output [14]: grid candidates passing; the
     replacement (grid index, margin, worst constraint): the passing candidate
     closest to the target; candidates keeping every hard constraint; the soft
     replacement (the same three, with the centre-line margin): of those, the
@@ -98,10 +105,15 @@ class GridEvaluation(torch.nn.Module):
         self.monitor = monitor
 
     def forward(
-        self, ego: torch.Tensor, target: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor
+        self,
+        ego: torch.Tensor,
+        target: torch.Tensor,
+        vehicles: torch.Tensor,
+        routes: torch.Tensor,
+        ego_route: torch.Tensor,
     ) -> torch.Tensor:
         m = self.monitor
-        full, clear = m.margins(ego, m.grid, vehicles, routes)
+        full, clear = m.margins(ego, m.grid, vehicles, routes, ego_route)
         soft = m.soft_columns
         grid_margin, which = full.max(dim=-1)
         grid_which = which.to(grid_margin.dtype)
