@@ -89,7 +89,7 @@ def test_batched_pass_judges_the_policy_action_as_it_alone(monitor, speed, gap, 
     veh = torch.tensor([[5.625, -40.0 + gap, lead_speed, NORTH]] + [[1e4, 1e4, 0.0, 0.0]] * 15, dtype=torch.float64)
     rts = torch.tensor([STRAIGHT_N] + [[0.0, 0.0]] * 15, dtype=torch.float64)
     with torch.inference_mode():
-        alone = float(monitor.evaluate(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts).max())
+        alone = float(monitor.margins(ego, torch.tensor([[steer, accel]], dtype=torch.float64), veh, rts)[0].max())
     verdict = monitor.check(ego.tolist(), (steer, accel), veh[:1].numpy(), rts[:1].numpy())
     assert verdict.proposed_margin == pytest.approx(alone, abs=1e-9)
     assert (verdict.verdict == PASSED) == (alone <= 0.0)

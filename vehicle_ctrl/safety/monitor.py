@@ -288,17 +288,6 @@ class GcbfMonitor:
             rts[: len(idx)] = routes[idx]
         return torch.from_numpy(veh), torch.from_numpy(rts)
 
-    def evaluate(
-        self,
-        ego: torch.Tensor,
-        actions: torch.Tensor,
-        vehicles: torch.Tensor,
-        routes: torch.Tensor,
-        ego_route: torch.Tensor = NO_ROUTE,
-    ) -> torch.Tensor:
-        """Worst margin per constraint [K, 4 N (+ 4 road)]: `margins`' full check."""
-        return self.margins(ego, actions, vehicles, routes, ego_route)[0]
-
     def margins(
         self,
         ego: torch.Tensor,

@@ -20,7 +20,7 @@ SOFT_SLACK = 0.05
 
 
 class ActionCheck(torch.nn.Module):
-    """The monitor's `evaluate` of one action [1, 2]: its worst margin and worst constraint index [2].
+    """The monitor's full check of one action [1, 2]: its worst margin and worst constraint index [2].
 
     Inputs as `GcbfMonitor.margins`, the ego's route descriptor [2] included (NaN: none).
 
@@ -40,7 +40,7 @@ class ActionCheck(torch.nn.Module):
         routes: torch.Tensor,
         ego_route: torch.Tensor,
     ) -> torch.Tensor:
-        worst, which = self.monitor.evaluate(ego, action, vehicles, routes, ego_route)[0].max(dim=-1)
+        worst, which = self.monitor.margins(ego, action, vehicles, routes, ego_route)[0][0].max(dim=-1)
         return torch.stack([worst, which.to(worst.dtype)])
 
 
