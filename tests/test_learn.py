@@ -18,6 +18,7 @@ from vehicle_ctrl.cli import main
 from vehicle_ctrl.core import dynamics
 from vehicle_ctrl.core.action import SIM_ACTION_SCALING, STEER_ENVELOPE
 from vehicle_ctrl.core.predictor import predict_step as predictor_step
+from vehicle_ctrl.core.predictor import route_descriptor
 from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
 from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
@@ -746,6 +747,19 @@ def test_a_resumed_run_drops_the_rows_logged_after_its_checkpoint(tmp_path):
     with open_metrics(path, resume=False, iteration=0):
         pass
     assert path.read_text() == ""
+
+
+def test_the_shield_tells_its_monitor_each_episodes_movement():
+    # The braking tail's followers include a car behind on the ego's own movement: the training shield's
+    # monitor must know which one the episode drives, as the controller's knows its [route].
+    env = IntersectionEnv(dataclasses.replace(FAST, shield=True))
+    try:
+        for movement in ("right", "left", "straight"):
+            env.reset(seed=5, options={"route": (movement, 0)})
+            want = torch.tensor(route_descriptor("south", movement), dtype=torch.float64)
+            assert torch.equal(env.shield.monitor.ego_route, want)
+    finally:
+        env.close()
 
 
 def test_a_shield_share_drives_that_share_of_the_episodes_behind_the_monitor_and_the_rest_alone():

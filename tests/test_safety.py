@@ -19,7 +19,7 @@ from vehicle_ctrl.core import backup, constraints, dynamics, predictor
 from vehicle_ctrl.core.action import STEER_ENVELOPE
 from vehicle_ctrl.core.paths import get_path
 from vehicle_ctrl.policy.format import load_policy
-from vehicle_ctrl.runtime.config import load_config
+from vehicle_ctrl.runtime.config import ControllerConfig, RouteSection, load_config
 from vehicle_ctrl.runtime.controller import build_monitor
 from vehicle_ctrl.safety.lane_keep import LaneKeepingSteer
 from vehicle_ctrl.safety.limiter import LIMITER_ORDER, LimiterChain, LimiterConfig
@@ -353,6 +353,15 @@ def test_a_car_turning_after_the_ego_on_its_movement_is_a_follower_for_the_braki
     left_turner = torch.tensor([predictor.route_descriptor("west", "left")], dtype=torch.float64)
     assert not backup.followers(e, torch.tensor(turner, dtype=torch.float64), left_turner, mon.ego_route).any()
     assert backup.followers(e, torch.tensor(turner, dtype=torch.float64), rts, mon.ego_route).all()
+
+
+def test_the_controllers_monitor_knows_the_configured_movement():
+    for movement in ("right", "straight"):
+        cfg = ControllerConfig(route=RouteSection(movement, 0))
+        built = build_monitor(cfg, load_policy(REPO / "models" / "gcbf_mbpo"))
+        assert torch.equal(
+            built.ego_route, torch.tensor(predictor.route_descriptor("south", movement), dtype=torch.float64)
+        )
 
 
 def test_road_constraint_replaces_steering_off_the_road(monitor):
