@@ -48,3 +48,34 @@ def test_the_curves_are_smoothed_over_a_fortieth_of_the_shortest_run_and_never_f
     assert compare.plot_window({"gcbf": [run(2000), run(2000)], "mbpo": [run(2000)]}) == 50
     assert compare.plot_window({"gcbf": [run(2000)], "cpo": [run(400)]}) == 10
     assert compare.plot_window({"gcbf": [run(100)]}) == 5
+
+
+def _finished_run(seed: int, metrics: list[dict], test: dict) -> dict:
+    return {"seed": seed, "config": {"steps": 2000}, "metrics": metrics, "test": test}
+
+
+def test_the_report_shows_how_episodes_end_and_skips_updates_in_which_none_ended():
+    test = {"episodes": 4, "collided": 1, "off_road": 2, "timeouts": 1, "reached": 0, "ep_violation": 1.0}
+    update = {"ep_violation": 2.0, "ep_length": 40, "collision_rate": 0.5, "left_road_rate": 0.25, "success_rate": 0.0}
+    metrics = [{"env_steps": 1000, "case": 1, **update}, {"env_steps": 2000, "case": 3}]  # no episode ended in the 2nd
+    lines = compare.episode_end_lines({"cpo": [_finished_run(0, metrics, test)]})
+    assert "| CPO | 50.0% | 40 | 0.0500 | 50.0% | 25.0% | 0.0% | 25.0% | 50.0% | 25.0% | 0.0% |" in lines
+
+
+def test_the_report_says_whether_each_of_the_papers_figures_is_met():
+    rates = {"collision_rate": 0.0, "left_road_rate": 0.0, "success_rate": 1.0}
+
+    def run(violation: float, returns: list[float]) -> dict:
+        metrics = [
+            {"env_steps": 1000 * (i + 1), "ep_return": r, "ep_violation": violation, "ep_length": 100, **rates}
+            for i, r in enumerate(returns)
+        ]
+        test = {"episodes": 1, "collided": 0, "off_road": 0, "timeouts": 0, "reached": 1, "ep_violation": 0.0}
+        return _finished_run(0, metrics, test)
+
+    slow, fast = [-6.0] * 20 + [-1.0] * 30, [-6.0] * 10 + [-1.0] * 40  # MBPO about twice as many interactions
+    text = "\n".join(compare.report_lines({"gcbf": [run(0.5, fast)], "mbpo": [run(1.0, slow)]}, "figures"))
+    assert "50.0 % lower (the paper: 24.1 % lower; met)" in text
+    assert "(the paper: 3.36; not met)" in text
+    assert f"({compare.WHY_NOTE})" in text
+    assert "| GCBF-MBPO | - | 100 | 0.0050 |" in text  # metrics without the step's case

@@ -7,6 +7,7 @@ with two figures: violation and return against environment interactions, mean an
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
@@ -32,6 +33,7 @@ PAPER_TARGETS = {"ada_vs_cpo": 73.8, "gcbf_vs_mbpo": 24.1, "mbpo_over_gcbf_inter
 # waiting. (The paper's -20, -10, -5 are on its own scale.)
 STAND_STILL_RETURN = -6.4
 THRESHOLDS = (STAND_STILL_RETURN / 2, STAND_STILL_RETURN / 4, STAND_STILL_RETURN / 6)
+WHY_NOTE = "decisions/comparison.md"  # the argument for each difference, relative to the report
 FINAL_SHARE = 0.1  # "final" training figures: the mean over the last tenth of the updates
 
 
@@ -107,6 +109,73 @@ def _change(ours: float, base: float) -> float:
     return 100.0 * (1.0 - ours / base) if base > 0 else 0.0
 
 
+def _violation_per_step(m: dict) -> float | None:
+    return m["ep_violation"] / m["ep_length"] if m.get("ep_length") else None
+
+
+def _constraint_violated(m: dict) -> float | None:
+    """1 where the update began with its batch violating the constraint (the step's case 0 or 1), 0 where not."""
+    return float(m["case"] <= 1) if m.get("case", -1) >= 0 else None
+
+
+def _training_mean(runs: list[dict], figure: Callable[[dict], float | None], fmt: str) -> str:
+    """Mean over seeds (± std) of a per-update figure's mean over the run's updates that have it (an update in which
+    no episode ended has none); "-" where a run's metrics do not hold it."""
+    values = [[y for m in run["metrics"] if (y := figure(m)) is not None] for run in runs]
+    return _mean_std([float(np.mean(v)) for v in values], fmt) if all(values) else "-"
+
+
+def episode_end_lines(study: dict[str, list[dict]]) -> list[str]:
+    """How episodes end in training and on the test suite: the violation is a sum over an episode, so a policy whose
+    episodes end early, off the road, collects less of it than one that drives on through the traffic."""
+    lines = [
+        "",
+        "## How the episodes end",
+        "",
+        "Training: mean over seeds (± std) of the mean over all updates. An update with the constraint violated began"
+        " with its batch outside the constraint (the step's case 0 or 1: it must trade return for the constraint)."
+        " The violation is summed over an episode, so it depends on how long the episodes last; per step: the"
+        " episode violation over the episode length. Test: the shares of the test suite's episodes, mean over seeds.",
+        "",
+        "| algorithm | updates with the constraint violated | episode length (steps) | violation per step | collided |"
+        " left the road | reached | test collided | test off road | test timeouts | test reached |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for algo, runs in study.items():
+        tests = [run["test"] for run in runs]
+        shares = " | ".join(
+            f"{np.mean([t[k] / t['episodes'] for t in tests]):.1%}"
+            for k in ("collided", "off_road", "timeouts", "reached")
+        )
+        training = " | ".join(
+            _training_mean(runs, figure, fmt)
+            for figure, fmt in (
+                (_constraint_violated, "{:.1%}"),
+                (lambda m: m.get("ep_length"), "{:.0f}"),
+                (_violation_per_step, "{:.4f}"),
+                (lambda m: m.get("collision_rate"), "{:.1%}"),
+                (lambda m: m.get("left_road_rate"), "{:.1%}"),
+                (lambda m: m.get("success_rate"), "{:.1%}"),
+            )
+        )
+        lines.append(f"| {ALGORITHM_NAMES[algo]} | {training} | {shares} |")
+    return lines
+
+
+def against_baseline_lines(during: dict[str, float]) -> list[str]:
+    """Each GCBF variant's violation during training against its baseline's, beside the paper's figure."""
+    lines = ["", "## Violation during training against the baselines", ""]
+    for ours, base, target in (("ada-gcbf", "cpo", "ada_vs_cpo"), ("gcbf", "mbpo", "gcbf_vs_mbpo")):
+        if ours in during and base in during:
+            change = _change(during[ours], during[base])
+            lines.append(
+                f"- {ALGORITHM_NAMES[ours]} against {ALGORITHM_NAMES[base]}: {abs(change):.1f} % "
+                f"{'lower' if change >= 0 else 'higher'} (the paper: {PAPER_TARGETS[target]} % lower; "
+                f"{'met' if change >= PAPER_TARGETS[target] else 'not met'})"
+            )
+    return lines
+
+
 def report_lines(study: dict[str, list[dict]], figures: str) -> list[str]:
     steps = sorted({run["config"]["steps"] for runs in study.values() for run in runs})
     seeds = sorted({run["seed"] for runs in study.values() for run in runs})
@@ -142,14 +211,8 @@ def report_lines(study: dict[str, list[dict]], figures: str) -> list[str]:
             f"{_mean_std([t['reached'] / t['episodes'] for t in tests], '{:.1%}')} | "
             f"{_mean_std([t['ep_violation'] for t in tests])} | {PAPER[algo]['violation']} | {PAPER[algo]['return']} |"
         )
-    lines += ["", "## Violation during training against the baselines", ""]
-    for ours, base, target in (("ada-gcbf", "cpo", "ada_vs_cpo"), ("gcbf", "mbpo", "gcbf_vs_mbpo")):
-        if ours in during and base in during:
-            change = _change(during[ours], during[base])
-            lines.append(
-                f"- {ALGORITHM_NAMES[ours]} against {ALGORITHM_NAMES[base]}: {abs(change):.1f} % "
-                f"{'lower' if change >= 0 else 'higher'} (the paper: {PAPER_TARGETS[target]} % lower)"
-            )
+    lines += episode_end_lines(study)
+    lines += against_baseline_lines(during)
     lines += [
         "",
         "## Sample efficiency: interactions to reach a return",
@@ -173,8 +236,10 @@ def report_lines(study: dict[str, list[dict]], figures: str) -> list[str]:
         lines += [
             "",
             f"MBPO's interactions over GCBF-MBPO's, over the thresholds both reach: {mean_ratio} "
-            f"(the paper: {PAPER_TARGETS['mbpo_over_gcbf_interactions']}).",
+            f"(the paper: {PAPER_TARGETS['mbpo_over_gcbf_interactions']}; "
+            f"{'met' if ratios and np.mean(ratios) >= PAPER_TARGETS['mbpo_over_gcbf_interactions'] else 'not met'}).",
         ]
+    lines += ["", f"Why ours differ from the paper, with the evidence: [{WHY_NOTE}]({WHY_NOTE})."]
     lines += [
         "",
         "## Curves",

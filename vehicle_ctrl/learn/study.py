@@ -20,7 +20,7 @@ from .export import deviations_from_paper
 from .train import ALGORITHMS, SUMMARY_KEYS, TrainConfig, train
 
 # What metrics.jsonl keeps of each update: what the report reads, and the outcome rates behind it.
-METRIC_KEYS = ("iteration", *SUMMARY_KEYS)
+METRIC_KEYS = ("iteration", *SUMMARY_KEYS, "ep_length", "left_road_rate", "case")
 FILES = ("config.json", "metrics.jsonl", "test.json")
 
 
