@@ -520,6 +520,20 @@ def test_cpo_improves_its_objective_on_a_small_problem():
     assert errors[-1] < 0.5 * errors[0]
 
 
+def test_cpo_samples_safety_starter_agents_batch_and_fits_its_critics_on_the_whole_batch():
+    # The CPO baseline's set-up: 4,000 interactions per update, 80 full-batch critic steps (safety-starter-agents).
+    assert TrainConfig(algo="cpo").steps_per_iter == 4000 and TrainConfig(algo="gcbf").steps_per_iter == 1000
+    assert TrainConfig(algo="cpo", steps_per_iter=200).steps_per_iter == 200
+    learner = CpoLearner(CpoConfig(), TrustRegionConfig(), seed=0)
+    steps, step = [], learner.critic_opt.step
+    learner.critic_opt.step = lambda *a, **k: (steps.append(1), step(*a, **k))[1]
+    obs = torch.randn(700, 41)
+    before = float((learner.critic(obs).squeeze(-1) - 1.0).pow(2).mean())
+    learner._fit(obs, torch.ones(700), torch.zeros(700), CpoConfig().critic_lr_start)
+    assert len(steps) == 80
+    assert float((learner.critic(obs).squeeze(-1) - 1.0).pow(2).mean()) < 0.1 * before
+
+
 def test_backup_constraint_is_the_monitors_backup_check():
     """Training's backup constraint and the monitor's clearance agree pair by pair, so the policy learns what the
     monitor asks.

@@ -12,7 +12,17 @@ from vehicle_ctrl.learn.study import FILES, run_study
 @pytest.mark.slow
 def test_a_tiny_study_on_local_ray_lands_in_the_study_layout_and_reports_reproducibly(tmp_path):
     study, work = tmp_path / "study", tmp_path / "work"
-    ran = run_study(["gcbf", "cpo"], [0, 1], 2000, study, work, use_ray=True, test_episodes=2, log=lambda _: None)
+    ran = run_study(
+        ["gcbf", "cpo"],
+        [0, 1],
+        2000,
+        study,
+        work,
+        use_ray=True,
+        test_episodes=2,
+        steps_per_iter=1000,
+        log=lambda _: None,
+    )
     assert sorted(r.name for r in ran) == ["cpo/seed0", "cpo/seed1", "gcbf/seed0", "gcbf/seed1"]
     for name in ("cpo/seed0", "cpo/seed1", "gcbf/seed0", "gcbf/seed1"):
         assert all((study / name / f).is_file() for f in FILES)

@@ -18,13 +18,16 @@ from .update import TrustRegionConfig, constrained_update
 
 @dataclass(frozen=True)
 class CpoConfig:
+    """The paper gives CPO no settings of its own: these are safety-starter-agents' (its CPO baseline's repository)
+    where they exist; the batch per update is `train.STEPS_PER_ITER`."""
+
     cost_limit: float = 2.0  # violating steps per episode (ours: the paper gives none)
     gamma: float = 0.99
-    lam: float = 0.95  # GAE
-    critic_lr_start: float = 8e-5  # paper's critic schedule, for the same footing as GCBF-MBPO
-    critic_lr_end: float = 8e-6
-    critic_epochs: int = 20
-    critic_batch: int = 256
+    lam: float = 0.97  # GAE of return and cost (safety-starter-agents' lam and cost_lam)
+    critic_lr_start: float = 1e-3  # safety-starter-agents' vf_lr, held over the run
+    critic_lr_end: float = 1e-3
+    critic_epochs: int = 80  # critic steps per update (safety-starter-agents' vf_iters)
+    critic_batch: int = 0  # states per critic step; 0: the whole batch, as safety-starter-agents
     episode_length: float = 200.0
 
 
@@ -85,10 +88,11 @@ class CpoLearner:
         for group in self.critic_opt.param_groups:
             group["lr"] = lr
         n, loss = obs.shape[0], torch.tensor(0.0)
+        size = self.cfg.critic_batch or n
         for _ in range(self.cfg.critic_epochs):
             perm = torch.randperm(n)
-            for i in range(0, n, self.cfg.critic_batch):
-                idx = perm[i : i + self.cfg.critic_batch]
+            for i in range(0, n, size):
+                idx = perm[i : i + size]
                 loss = (self.critic(obs[idx]).squeeze(-1) - ret[idx]).pow(2).mean() + (
                     self.cost_critic(obs[idx]).squeeze(-1) - cret[idx]
                 ).pow(2).mean()

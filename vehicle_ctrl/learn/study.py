@@ -31,13 +31,14 @@ class StudyRun:
     steps: int
     work: str  # the run folder's parent (checkpoints)
     test_episodes: int | None = None  # the first N test-suite episodes only (smoke runs); None: all of them
+    steps_per_iter: int = 0  # interactions per update (smoke runs); 0: the algorithm's (train.STEPS_PER_ITER)
 
     @property
     def name(self) -> str:
         return f"{self.algo}/seed{self.seed}"
 
     def config(self) -> TrainConfig:
-        return TrainConfig(algo=self.algo, steps=self.steps, seed=self.seed)
+        return TrainConfig(algo=self.algo, steps=self.steps, seed=self.seed, steps_per_iter=self.steps_per_iter)
 
 
 def slim_metrics(lines: Iterable[str]) -> str:
@@ -84,13 +85,14 @@ def run_study(
     ray_address: str | None = None,
     use_ray: bool = False,
     test_episodes: int | None = None,
+    steps_per_iter: int = 0,
     log: Callable[[str], None] = print,
 ) -> list[StudyRun]:
     """Every (algorithm, seed) not done yet, one after the other here or as Ray tasks; the runs it ran."""
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
         raise ValueError(f"unknown algorithm {', '.join(unknown)}; choose from {', '.join(ALGORITHMS)}")
-    runs = [StudyRun(a, s, steps, str(work.resolve()), test_episodes) for a in algos for s in seeds]
+    runs = [StudyRun(a, s, steps, str(work.resolve()), test_episodes, steps_per_iter) for a in algos for s in seeds]
     todo = pending(runs, study)
     for run in runs:
         if run not in todo:

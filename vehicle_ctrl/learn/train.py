@@ -50,6 +50,9 @@ from .update import TrustRegionConfig
 
 ALGORITHMS = ("gcbf", "ada-gcbf", "mbpo", "cpo")
 # What a run's last update record is summed up by (the train command's output, the study's metrics).
+# Interactions per policy update where a run names none: CPO takes safety-starter-agents' steps_per_epoch, the
+# model-based learners 1,000.
+STEPS_PER_ITER = {"gcbf": 1000, "ada-gcbf": 1000, "mbpo": 1000, "cpo": 4000}
 SUMMARY_KEYS = ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")
 
 
@@ -59,7 +62,7 @@ class TrainConfig:
     steps: int = 100_000  # environment interactions (the paper: 2 M)
     seed: int = 0
     envs: int = 2  # worker processes
-    steps_per_iter: int = 1000  # interactions per policy update (all workers)
+    steps_per_iter: int = 0  # interactions per policy update (all workers); 0: the algorithm's STEPS_PER_ITER
     checkpoint_every: int = 10  # iterations
     snapshot_every: int = 0  # interactions between policy snapshots (OUT/snapshots/ckpt_N.pt) to select from; 0: none
     init_policy: str | None = None  # an exported policy to start a fresh run from (export.import_policy)
@@ -74,6 +77,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
+        if self.steps_per_iter == 0:
+            object.__setattr__(self, "steps_per_iter", STEPS_PER_ITER[self.algo])  # frozen: set once, here
         if self.steps_per_iter % self.envs:
             raise ValueError("steps_per_iter must be a multiple of envs")
         if self.snapshot_every < 0 or self.snapshot_every % self.steps_per_iter:

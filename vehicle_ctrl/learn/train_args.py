@@ -30,7 +30,9 @@ class TrainArgs:
     steps: int = _opt(100_000, "environment interactions (the paper: 2,000,000)")
     seed: int = _opt(0, "seed of the networks, the noise and the episodes")
     envs: int = _opt(2, "environment worker processes")
-    steps_per_iter: int = _opt(1000, "interactions per policy update (all workers)")
+    steps_per_iter: int = _opt(
+        0, "interactions per policy update (all workers); default: 4,000 for cpo (safety-starter-agents'), else 1,000"
+    )
     start_v: tuple[float, float] | None = _opt(None, "ego start speed range in m/s (default 2 8)", metavar=("LO", "HI"))
     flow_range: tuple[float, float] | None = _opt(
         None, "random traffic drawn in LO-HI veh/h per O-D pair every 10 episodes (default: 800)", metavar=("LO", "HI")
