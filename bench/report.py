@@ -245,18 +245,19 @@ def training(d: dict) -> list[str]:
     out = [
         "## Training speed per algorithm",
         "",
-        f"{d['steps_per_iter']} interactions per iteration over {d['workers']} workers, end to end as a run does them, "
+        f"Each algorithm's interactions per update over {d['workers']} workers, end to end as a run does them, "
         "sampling then updating (sequential) and with the next batch sampled during the update (`--overlap`), side "
         "by side. `.venv/bin/python -m bench.training`",
         "",
-        "| algorithm | interactions/s, sequential | interactions/s, overlap | overlap speed-up | update s | "
-        "wait for a batch s (overlap) |",
-        "|---|---|---|---|---|---|",
+        "| algorithm | interactions per update | interactions/s, sequential | interactions/s, overlap |"
+        " overlap speed-up | update s | wait for a batch s (overlap) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for algo, v in d["algorithms"].items():
         seq, ovl = v["sequential"], v["overlap"]
         out.append(
-            f"| {algo} | {spread(seq['interactions_per_s'], '{:.0f}')} | {spread(ovl['interactions_per_s'], '{:.0f}')} "
+            f"| {algo} | {d['steps_per_iter'][algo]:,} | {spread(seq['interactions_per_s'], '{:.0f}')} | "
+            f"{spread(ovl['interactions_per_s'], '{:.0f}')} "
             f"| x{v['overlap_speedup']:.2f} | {spread(seq['update_s'])} | {spread(ovl['sample_s'])} |"
         )
     return out + ["", "Target: >= 1000 interactions/s for every algorithm.", "", provenance(d)]

@@ -1,6 +1,7 @@
 """Training speed per algorithm: interactions per second end to end, with and without `--overlap` (JSON).
 
-Runs each algorithm for --iters iterations of 1,000 interactions (2 worker
+Runs each algorithm for --iters iterations of as many interactions as its run
+takes per update (`train.STEPS_PER_ITER`: 1,000, CPO 4,000; 2 worker
 processes) as a run does them, once sampling then updating and once with the
 next batch sampled during the update, side by side, and reports medians over
 the iterations (the first left out: start-up): `interactions_per_s` from the
@@ -17,20 +18,19 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicle_ctrl.learn.train import ALGORITHMS, TrainConfig, train
+from vehicle_ctrl.learn.train import ALGORITHMS, STEPS_PER_ITER, TrainConfig, train
 
 from ._common import emit, median_spread
 
 
 def _measure(algo: str, iters: int, overlap: bool) -> dict:
+    per_update = STEPS_PER_ITER[algo]
     with tempfile.TemporaryDirectory() as tmp:
-        train(
-            TrainConfig(algo=algo, steps=1000 * iters, steps_per_iter=1000, overlap=overlap), Path(tmp), progress=False
-        )
+        train(TrainConfig(algo=algo, steps=per_update * iters, overlap=overlap), Path(tmp), progress=False)
         rows = [json.loads(line) for line in (Path(tmp) / "metrics.jsonl").read_text().splitlines()]
     walls = np.diff([r["wall_s"] for r in rows])
     return {
-        "interactions_per_s": median_spread([1000 / w for w in walls]),
+        "interactions_per_s": median_spread([per_update / w for w in walls]),
         "sample_s": median_spread([r["sample_s"] for r in rows[1:]]),
         "update_s": median_spread([r["update_s"] for r in rows[1:]]),
     }
@@ -41,7 +41,8 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=6)
     ap.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
     args = ap.parse_args()
-    out = {"benchmark": "training", "steps_per_iter": 1000, "workers": 2, "algorithms": {}}
+    out = {"benchmark": "training", "steps_per_iter": {a: STEPS_PER_ITER[a] for a in args.algos}, "workers": 2}
+    out["algorithms"] = {}
     for algo in args.algos:
         plain, overlapped = _measure(algo, args.iters, False), _measure(algo, args.iters, True)
         out["algorithms"][algo] = {
