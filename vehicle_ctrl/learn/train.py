@@ -49,10 +49,10 @@ from .sampler import Sampler
 from .update import TrustRegionConfig
 
 ALGORITHMS = ("gcbf", "ada-gcbf", "mbpo", "cpo")
-# What a run's last update record is summed up by (the train command's output, the study's metrics).
 # Interactions per policy update where a run names none: CPO takes safety-starter-agents' steps_per_epoch, the
 # model-based learners 1,000.
 STEPS_PER_ITER = {"gcbf": 1000, "ada-gcbf": 1000, "mbpo": 1000, "cpo": 4000}
+# What a run's last update record is summed up by (the train command's output, the study's metrics).
 SUMMARY_KEYS = ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")
 
 
