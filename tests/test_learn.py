@@ -23,12 +23,12 @@ from vehicle_ctrl.learn import model
 from vehicle_ctrl.learn.cpo import CpoConfig, CpoLearner
 from vehicle_ctrl.learn.env import ROUTES, EnvConfig, IntersectionEnv, make_vector_env
 from vehicle_ctrl.learn.export import export
-from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, adapt_alpha
+from vehicle_ctrl.learn.gcbf_mbpo import ModelBasedConfig, ModelBasedLearner, adapt_alpha
 from vehicle_ctrl.learn.networks import GaussianPolicy
 from vehicle_ctrl.learn.rollout import RolloutWorkers
 from vehicle_ctrl.learn.sampler import Batch
 from vehicle_ctrl.learn.shield import STOPPING, TrainingShield
-from vehicle_ctrl.learn.train import TrainConfig, open_metrics, train
+from vehicle_ctrl.learn.train import DEFAULT_THREADS, TrainConfig, open_metrics, train
 from vehicle_ctrl.learn.update import TrustRegionConfig
 from vehicle_ctrl.policy.format import load_policy, weights_digest
 from vehicle_ctrl.safety.monitor import FALLBACK, GcbfMonitor, MonitorConfig
@@ -678,6 +678,22 @@ def test_overlapped_training_takes_one_batch_per_update_and_resumes(tmp_path):
     assert [r["env_steps"] for r in rows] == [200, 400, 600] and last["iteration"] == 3
     resumed = train(dataclasses.replace(cfg, steps=800), tmp_path, resume=True, progress=False)
     assert resumed["env_steps"] == 800
+
+
+def test_the_update_takes_every_core_only_while_the_workers_wait(tmp_path, monkeypatch):
+    # Sequential sampling leaves the cores idle during the update (CPO's critic fit: 5.5 s on one, 4 s on two).
+    seen: dict[bool, int] = {}
+    real_update = ModelBasedLearner.update
+
+    def recording_update(self, batch, progress, actor=True):
+        seen[overlap] = torch.get_num_threads()
+        return real_update(self, batch, progress, actor=actor)
+
+    monkeypatch.setattr(ModelBasedLearner, "update", recording_update)
+    for overlap in (False, True):
+        cfg = TrainConfig(algo="gcbf", steps=200, steps_per_iter=200, env=FAST, overlap=overlap)
+        train(cfg, tmp_path / str(overlap), progress=False)
+    assert DEFAULT_THREADS > 1 and seen == {False: DEFAULT_THREADS, True: 1}
 
 
 def test_snapshots_hold_the_policy_average_which_resumes_with_the_run(tmp_path):

@@ -23,7 +23,9 @@ run has converged to. Training itself goes on with the policy.
 With `overlap` the workers sample the next batch while the update runs, with
 the policy from before that update: one iteration of policy lag for the use
 of the cores that otherwise wait (CPO's surrogate weighs the samples by
-their recorded behaviour log-probabilities, so it stays correct).
+their recorded behaviour log-probabilities, so it stays correct). Without
+it the workers wait during the update, which then takes every core torch
+would use (`OMP_NUM_THREADS`, a Ray task's CPUs); with it, one.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ ALGORITHMS = ("gcbf", "ada-gcbf", "mbpo", "cpo")
 STEPS_PER_ITER = {"gcbf": 1000, "ada-gcbf": 1000, "mbpo": 1000, "cpo": 4000}
 # What a run's last update record is summed up by (the train command's output, the study's metrics).
 SUMMARY_KEYS = ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")
+DEFAULT_THREADS = torch.get_num_threads()
 
 
 @dataclass(frozen=True)
@@ -224,7 +227,7 @@ def open_metrics(path: Path, resume: bool, iteration: int):
 
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(1)
+    torch.set_num_threads(1 if cfg.overlap else DEFAULT_THREADS)
     seed_everything(cfg.seed)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
     learner = make_learner(cfg)
