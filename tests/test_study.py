@@ -51,6 +51,26 @@ def test_an_unknown_algorithm_is_refused_before_anything_runs(tmp_path):
     assert not (tmp_path / "s").exists()
 
 
+def _write_run(study, algo: str, seed: int, config: dict) -> None:
+    folder = study / algo / f"seed{seed}"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({"seed": seed, **config}))
+    (folder / "metrics.jsonl").write_text(json.dumps({"env_steps": 1000, "ep_return": -1.0}) + "\n")
+    (folder / "test.json").write_text("{}")
+
+
+def test_an_algorithms_seeds_of_different_set_ups_are_refused_and_a_setting_added_later_is_not_a_difference(
+    tmp_path,
+):
+    # The report averages seeds update by update: 1,000 and 4,000 interactions per update do not line up.
+    _write_run(tmp_path, "cpo", 0, {"steps_per_iter": 4000, "cpo": {"lam": 0.97}, "env": {"empty_share": 0.0}})
+    _write_run(tmp_path, "cpo", 1, {"steps_per_iter": 4000, "cpo": {"lam": 0.97}})
+    assert [run["seed"] for run in compare.read_study(tmp_path)["cpo"]] == [0, 1]
+    _write_run(tmp_path, "cpo", 2, {"steps_per_iter": 1000, "cpo": {"lam": 0.95}})
+    with pytest.raises(ValueError, match=r"cpo: its seeds' config.json differ in cpo.lam, steps_per_iter"):
+        compare.read_study(tmp_path)
+
+
 def test_the_curves_are_smoothed_over_a_fortieth_of_the_shortest_run_and_never_fewer_than_5_updates():
     def run(updates: int) -> dict:
         return {"metrics": [{"env_steps": 1000 * (i + 1), "ep_return": -1.0} for i in range(updates)]}

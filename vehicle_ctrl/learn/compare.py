@@ -37,8 +37,24 @@ WHY_NOTE = "decisions/comparison.md"  # the argument for each difference, relati
 FINAL_SHARE = 0.1  # "final" training figures: the mean over the last tenth of the updates
 
 
+def _flat(config: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in config.items():
+        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key: value})
+    return out
+
+
+def differing_settings(configs: list[dict]) -> list[str]:
+    """The settings in which one algorithm's runs differ, the seed aside. A setting only some config.json files
+    hold is an option added after the others ran (at its default then), not a difference."""
+    flat = [_flat(c) for c in configs]
+    shared = set.intersection(*(set(f) for f in flat)) - {"seed", "deviations_from_paper"}
+    return sorted(k for k in shared if len({json.dumps(f[k]) for f in flat}) > 1)
+
+
 def read_study(study: Path) -> dict[str, list[dict]]:
-    """{algo: [run, ...]} in seed order; a run is {seed, config, metrics, test}. Only finished runs (test.json)."""
+    """{algo: [run, ...]} in seed order; a run is {seed, config, metrics, test}. Only finished runs (test.json).
+    An algorithm's seeds must share their set-up: the report averages them update by update."""
     out: dict[str, list[dict]] = {}
     for algo in ORDER:
         runs = []
@@ -54,6 +70,9 @@ def read_study(study: Path) -> dict[str, list[dict]]:
                     "test": json.loads((folder / "test.json").read_text()),
                 }
             )
+        differ = differing_settings([run["config"] for run in runs]) if runs else []
+        if differ:
+            raise ValueError(f"{study / algo}: its seeds' config.json differ in {', '.join(differ)}")
         if runs:
             out[algo] = runs
     return out
