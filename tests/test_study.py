@@ -71,13 +71,13 @@ def test_an_algorithms_seeds_of_different_set_ups_are_refused_and_a_setting_adde
         compare.read_study(tmp_path)
 
 
-def test_the_curves_are_smoothed_over_a_fortieth_of_the_shortest_run_and_never_fewer_than_5_updates():
+def test_each_algorithms_curve_is_smoothed_over_a_fortieth_of_its_updates_and_never_fewer_than_5():
     def run(updates: int) -> dict:
         return {"metrics": [{"env_steps": 1000 * (i + 1), "ep_return": -1.0} for i in range(updates)]}
 
-    assert compare.plot_window({"gcbf": [run(2000), run(2000)], "mbpo": [run(2000)]}) == 50
-    assert compare.plot_window({"gcbf": [run(2000)], "cpo": [run(400)]}) == 10
-    assert compare.plot_window({"gcbf": [run(100)]}) == 5
+    assert compare.plot_window([run(2000), run(2000)]) == 50
+    assert compare.plot_window([run(500), run(600)]) == 12  # CPO's 4,000 per update: the same 50,000 interactions
+    assert compare.plot_window([run(100)]) == 5
 
 
 def _finished_run(seed: int, metrics: list[dict], test: dict) -> dict:

@@ -101,16 +101,17 @@ def _mean_std(values: list[float], fmt: str = "{:.3f}") -> str:
     return fmt.format(np.mean(values)) + (" ± " + fmt.format(np.std(values)) if len(values) > 1 else "")
 
 
-def plot_window(study: dict[str, list[dict]]) -> int:
-    """Updates each plotted curve is averaged over: a 40th of the shortest run, so that a 2 M run's curve is legible."""
-    return max(5, min(len(curves(runs, "ep_return")[0]) for runs in study.values()) // 40)
+def plot_window(runs: list[dict]) -> int:
+    """Updates an algorithm's plotted curve is averaged over: a 40th of its run, so that a 2 M run's curve is legible
+    and spans as many interactions as the others' whatever its interactions per update."""
+    return max(5, len(curves(runs, "ep_return")[0]) // 40)
 
 
 def _plot(study: dict[str, list[dict]], key: str, ylabel: str, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
-    k = plot_window(study)
     for algo, runs in study.items():
         x, ys = curves(runs, key)
+        k = plot_window(runs)
         seeds = f"{len(runs)} seed{'s' if len(runs) > 1 else ''}"
         ax.plot(x, _smooth(ys.mean(0), k), label=f"{ALGORITHM_NAMES[algo]} ({seeds})")
         if len(runs) > 1:
@@ -263,7 +264,9 @@ def report_lines(study: dict[str, list[dict]], figures: str) -> list[str]:
         "",
         "## Curves",
         "",
-        f"The mean over seeds, smoothed over {plot_window(study)} updates; the band: the lowest to the highest seed.",
+        "The mean over seeds, smoothed over a fortieth of each algorithm's updates ("
+        + ", ".join(f"{ALGORITHM_NAMES[algo]} {plot_window(runs)}" for algo, runs in study.items())
+        + "); the band: the lowest to the highest seed.",
         "",
         f"![violation]({figures}/study_violation.png)",
         "",
