@@ -246,21 +246,30 @@ def training(d: dict) -> list[str]:
         "## Training speed per algorithm",
         "",
         f"Each algorithm's interactions per update over {d['workers']} workers, end to end as a run does them, "
-        "sampling then updating (sequential) and with the next batch sampled during the update (`--overlap`), side "
-        "by side. `.venv/bin/python -m bench.training`",
+        "sampling then updating, with the update on one core and on every core (sequential, the default), and with "
+        "the next batch sampled during the update, which then keeps one core (`--overlap`), side by side. "
+        "`.venv/bin/python -m bench.training`",
         "",
-        "| algorithm | interactions per update | interactions/s, sequential | interactions/s, overlap |"
-        " overlap speed-up | update s | wait for a batch s (overlap) |",
-        "|---|---|---|---|---|---|---|",
+        "| algorithm | interactions per update | interactions/s, sequential, update on one core | sequential |"
+        " overlap | every core / one | overlap / sequential | sampling s (sequential) | update s, one core / every"
+        " core | wait for a batch s (overlap) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for algo, v in d["algorithms"].items():
-        seq, ovl = v["sequential"], v["overlap"]
+        one, seq, ovl = v["sequential_one_core"], v["sequential"], v["overlap"]
         out.append(
-            f"| {algo} | {d['steps_per_iter'][algo]:,} | {spread(seq['interactions_per_s'], '{:.0f}')} | "
-            f"{spread(ovl['interactions_per_s'], '{:.0f}')} "
-            f"| x{v['overlap_speedup']:.2f} | {spread(seq['update_s'])} | {spread(ovl['sample_s'])} |"
+            f"| {algo} | {d['steps_per_iter'][algo]:,} | {spread(one['interactions_per_s'], '{:.0f}')} "
+            f"| {spread(seq['interactions_per_s'], '{:.0f}')} | {spread(ovl['interactions_per_s'], '{:.0f}')} "
+            f"| x{v['every_core_speedup']:.2f} | x{v['overlap_speedup']:.2f} | {spread(seq['sample_s'])} "
+            f"| {spread(one['update_s'])} / {spread(seq['update_s'])} | {spread(ovl['sample_s'])} |"
         )
-    return out + ["", "Target: >= 1000 interactions/s for every algorithm.", "", provenance(d)]
+    best = {
+        a: max(v[m]["interactions_per_s"]["median"] for m in ("sequential", "overlap"))
+        for a, v in d["algorithms"].items()
+    }
+    short = [f"{a} {b:.0f}" for a, b in best.items() if b < 1000]
+    verdict = f"not met by {', '.join(short)} (the faster of sequential and overlap)" if short else "met"
+    return out + ["", f"Target: >= 1000 interactions/s for every algorithm: {verdict}.", "", provenance(d)]
 
 
 def case_runs(d: dict) -> list[str]:

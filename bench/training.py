@@ -6,7 +6,8 @@ processes) as a run does them, once sampling then updating and once with the
 next batch sampled during the update, side by side, and reports medians over
 the iterations (the first left out: start-up): `interactions_per_s` from the
 wall time between iterations, the wait for a batch (`sample_s`) and the
-update (`update_s`).
+update (`update_s`). `sequential_one_core` is the sequential run with the
+update held to one thread, as before it took the cores the workers leave.
 """
 
 from __future__ import annotations
@@ -18,15 +19,21 @@ from pathlib import Path
 
 import numpy as np
 
+from vehicle_ctrl.learn import train as training
 from vehicle_ctrl.learn.train import ALGORITHMS, STEPS_PER_ITER, TrainConfig, train
 
 from ._common import emit, median_spread
 
 
-def _measure(algo: str, iters: int, overlap: bool) -> dict:
+def _measure(algo: str, iters: int, overlap: bool, one_core: bool = False) -> dict:
     per_update = STEPS_PER_ITER[algo]
+    every_core = training.DEFAULT_THREADS
     with tempfile.TemporaryDirectory() as tmp:
-        train(TrainConfig(algo=algo, steps=per_update * iters, overlap=overlap), Path(tmp), progress=False)
+        training.DEFAULT_THREADS = 1 if one_core else every_core
+        try:
+            train(TrainConfig(algo=algo, steps=per_update * iters, overlap=overlap), Path(tmp), progress=False)
+        finally:
+            training.DEFAULT_THREADS = every_core
         rows = [json.loads(line) for line in (Path(tmp) / "metrics.jsonl").read_text().splitlines()]
     walls = np.diff([r["wall_s"] for r in rows])
     return {
@@ -44,11 +51,16 @@ def main() -> None:
     out = {"benchmark": "training", "steps_per_iter": {a: STEPS_PER_ITER[a] for a in args.algos}, "workers": 2}
     out["algorithms"] = {}
     for algo in args.algos:
+        one_core = _measure(algo, args.iters, False, one_core=True)
         plain, overlapped = _measure(algo, args.iters, False), _measure(algo, args.iters, True)
+        speed = {"one_core": one_core, "plain": plain, "overlap": overlapped}
+        speed = {k: v["interactions_per_s"]["median"] for k, v in speed.items()}
         out["algorithms"][algo] = {
+            "sequential_one_core": one_core,
             "sequential": plain,
             "overlap": overlapped,
-            "overlap_speedup": overlapped["interactions_per_s"]["median"] / plain["interactions_per_s"]["median"],
+            "every_core_speedup": speed["plain"] / speed["one_core"],
+            "overlap_speedup": speed["overlap"] / speed["plain"],
         }
     emit(out)
 
