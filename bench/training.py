@@ -6,8 +6,8 @@ processes) as a run does them, once sampling then updating and once with the
 next batch sampled during the update, side by side, and reports medians over
 the iterations (the first left out: start-up): `interactions_per_s` from the
 wall time between iterations, the wait for a batch (`sample_s`) and the
-update (`update_s`). `sequential_one_core` is the sequential run with the
-update held to one thread, as before it took the cores the workers leave.
+update (`update_s`). `sequential_one_core` holds the sequential run's update
+to one thread: the baseline for what taking every core gains.
 """
 
 from __future__ import annotations
@@ -53,8 +53,8 @@ def main() -> None:
     for algo in args.algos:
         one_core = _measure(algo, args.iters, False, one_core=True)
         plain, overlapped = _measure(algo, args.iters, False), _measure(algo, args.iters, True)
-        speed = {"one_core": one_core, "plain": plain, "overlap": overlapped}
-        speed = {k: v["interactions_per_s"]["median"] for k, v in speed.items()}
+        runs = {"one_core": one_core, "plain": plain, "overlap": overlapped}
+        speed = {k: v["interactions_per_s"]["median"] for k, v in runs.items()}
         out["algorithms"][algo] = {
             "sequential_one_core": one_core,
             "sequential": plain,

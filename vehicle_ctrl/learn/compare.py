@@ -70,11 +70,12 @@ def read_study(study: Path) -> dict[str, list[dict]]:
                     "test": json.loads((folder / "test.json").read_text()),
                 }
             )
-        differ = differing_settings([run["config"] for run in runs]) if runs else []
+        if not runs:
+            continue
+        differ = differing_settings([run["config"] for run in runs])
         if differ:
             raise ValueError(f"{study / algo}: its seeds' config.json differ in {', '.join(differ)}")
-        if runs:
-            out[algo] = runs
+        out[algo] = runs
     return out
 
 

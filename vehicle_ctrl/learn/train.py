@@ -56,6 +56,7 @@ ALGORITHMS = ("gcbf", "ada-gcbf", "mbpo", "cpo")
 STEPS_PER_ITER = {"gcbf": 1000, "ada-gcbf": 1000, "mbpo": 1000, "cpo": 4000}
 # What a run's last update record is summed up by (the train command's output, the study's metrics).
 SUMMARY_KEYS = ("env_steps", "ep_return", "ep_violation", "ep_cost", "collision_rate", "success_rate", "wall_s")
+# The threads an update takes while the workers wait: torch's at import (OMP_NUM_THREADS, a Ray task's CPUs).
 DEFAULT_THREADS = torch.get_num_threads()
 
 
