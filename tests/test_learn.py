@@ -681,7 +681,7 @@ def test_overlapped_training_takes_one_batch_per_update_and_resumes(tmp_path):
 
 
 def test_the_update_takes_every_core_only_while_the_workers_wait(tmp_path, monkeypatch):
-    # Sequential sampling leaves the cores idle during the update (CPO's critic fit: 5.5 s on one, 4 s on two).
+    # Sequential sampling leaves the cores idle during the update; overlapped, the workers need them.
     seen: dict[bool, int] = {}
     real_update = ModelBasedLearner.update
 
