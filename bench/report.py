@@ -269,7 +269,28 @@ def training(d: dict) -> list[str]:
     }
     short = [f"{a} {b:.0f}" for a, b in best.items() if b < 1000]
     verdict = f"not met by {', '.join(short)} (the faster of sequential and overlap)" if short else "met"
-    return out + ["", f"Target: >= 1000 interactions/s for every algorithm: {verdict}.", "", provenance(d)]
+    return out + [
+        "",
+        f"Target: >= 1000 interactions/s for every algorithm: {verdict}.",
+        "",
+        part_ceilings(d),
+        "",
+        provenance(d),
+    ]
+
+
+def part_ceilings(d: dict) -> str:
+    """What bounds each algorithm's speed: its sampling and its update, each as if it were all of an iteration."""
+    parts = []
+    for algo, v in d["algorithms"].items():
+        per_update, seq = d["steps_per_iter"][algo], v["sequential"]
+        sampling, update = per_update / seq["sample_s"]["median"], per_update / seq["update_s"]["median"]
+        parts.append(f"{algo} {sampling:.0f} / {update:.0f}")
+    return (
+        "Each part alone, interactions/s (interactions per update over the sequential run's median seconds), "
+        f"sampling / update: {', '.join(parts)}. Sequentially their times add; overlapped they share the two "
+        "cores: an algorithm reaches 1000 only where both parts are well above it."
+    )
 
 
 def case_runs(d: dict) -> list[str]:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from bench import soak
+from bench.report import part_ceilings
 from vehicle_ctrl.harness.hil import Hil, Transport
 from vehicle_ctrl.runtime.config import load_config
 
@@ -285,3 +286,14 @@ def test_cruise_speed_finds_where_a_speed_keeper_turns_to_braking_and_none_for_o
     speeds = np.arange(2.0, 10.01, 0.5)
     assert cruise_speed.sweep(keeper, obs, 0.0, speeds)["cruise_speed"] == pytest.approx(5.3, abs=1e-3)
     assert cruise_speed.sweep(racer, obs, 0.0, speeds)["cruise_speed"] is None
+
+
+def test_the_training_report_names_the_part_that_holds_an_algorithm_under_its_target():
+    def timed(sample_s: float, update_s: float) -> dict:
+        return {"sample_s": {"median": sample_s}, "update_s": {"median": update_s}}
+
+    d = {
+        "steps_per_iter": {"gcbf": 1000, "cpo": 4000},
+        "algorithms": {"gcbf": {"sequential": timed(0.5, 0.25)}, "cpo": {"sequential": timed(2.0, 5.0)}},
+    }
+    assert "gcbf 2000 / 4000, cpo 2000 / 800." in part_ceilings(d)
