@@ -43,6 +43,10 @@ def _measure(algo: str, iters: int, overlap: bool, one_core: bool = False) -> di
     }
 
 
+def _speed(measured: dict) -> float:
+    return measured["interactions_per_s"]["median"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--iters", type=int, default=6)
@@ -53,14 +57,12 @@ def main() -> None:
     for algo in args.algos:
         one_core = _measure(algo, args.iters, False, one_core=True)
         plain, overlapped = _measure(algo, args.iters, False), _measure(algo, args.iters, True)
-        runs = {"one_core": one_core, "plain": plain, "overlap": overlapped}
-        speed = {k: v["interactions_per_s"]["median"] for k, v in runs.items()}
         out["algorithms"][algo] = {
             "sequential_one_core": one_core,
             "sequential": plain,
             "overlap": overlapped,
-            "every_core_speedup": speed["plain"] / speed["one_core"],
-            "overlap_speedup": speed["overlap"] / speed["plain"],
+            "every_core_speedup": _speed(plain) / _speed(one_core),
+            "overlap_speedup": _speed(overlapped) / _speed(plain),
         }
     emit(out)
 
