@@ -26,6 +26,7 @@ from vehicle_ctrl.learn.distill import (
 )
 from vehicle_ctrl.learn.env import IntersectionEnv
 from vehicle_ctrl.learn.networks import GaussianPolicy
+from vehicle_ctrl.learn.shield import TrainingShield
 from vehicle_ctrl.policy.format import load_policy
 from vehicle_ctrl.safety.monitor import PASSED, GcbfMonitor, MonitorConfig
 
@@ -133,6 +134,8 @@ def test_a_bad_setting_stops_with_a_message_naming_it(tmp_path, capsys):
     assert "rounds" in capsys.readouterr().err
     assert main(["distill", "models/gcbf_mbpo", "--out", str(tmp_path / "run"), "--empty-share", "2"]) == 2
     assert "empty_share" in capsys.readouterr().err
+    assert main(["distill", "models/gcbf_mbpo", "--out", str(tmp_path / "run"), "--guarded-release-after", "-1"]) == 2
+    assert "guarded_release_after" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 
@@ -160,6 +163,26 @@ def test_guarded_episodes_drive_behind_the_monitor_and_keep_the_teachers_labels(
     assert guarded_outcomes and all(k.startswith("guarded ") for k in guarded_outcomes)
     assert "guarded collision" not in guarded_outcomes and "guarded left_road" not in guarded_outcomes
     assert np.array_equal(alone.obs[0], guarded.obs[0]) and np.array_equal(alone.labels[0], guarded.labels[0])
+
+
+def test_guarded_episodes_behind_the_shield_drive_a_monitor_stop_on_instead_of_ending_there(monitor):
+    # A full-throttle student behind the monitor in conflict episodes: with the stop ending the episode it ends at
+    # the monitor's fallback; behind the training shield (stops released after 5 passing decisions, as evaluate
+    # --monitor drives them) the same episodes go on past the stop, so the student meets the states after it.
+    config = env_config_of(teacher_training_config("models/gcbf_mbpo"))
+    env = IntersectionEnv(dataclasses.replace(config, conflicts=1.0, empty_share=0.0))
+    try:
+        ends, released = (
+            collect(_FullThrottle(), GaussianPolicy(), env, monitor, 300, np.random.default_rng(2), 1.0, shield=shield)[
+                1
+            ]
+            for shield in (None, TrainingShield("trace", 5))
+        )
+    finally:
+        env.close()
+    assert "guarded monitor_fallback" in ends
+    assert "guarded monitor_fallback" not in released and "guarded collision" not in released
+    assert released.get("guarded reached", 0) >= 1
 
 
 def test_a_teacher_trained_behind_the_shield_is_distilled_in_its_traffic_without_the_shield():

@@ -143,6 +143,7 @@ DISTILL_OPTIONS = (
     "epochs",
     "intervention_weight",
     "guarded_share",
+    "guarded_release_after",
     "seed",
     "label_backup_decel",
     "label_d_safe",
@@ -218,6 +219,13 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
         type=float,
         metavar="P",
         help="share of the student's episodes driven behind the monitor, its stop ending one (default 0.5; 0: alone)",
+    )
+    di.add_argument(
+        "--guarded-release-after",
+        type=int,
+        metavar="N",
+        help="the guarded episodes behind the training shield as evaluate --monitor drives them: the limiter chain, "
+        "a stop driven and released after N passing decisions (default 0: the stop ends the episode)",
     )
     di.add_argument("--seed", type=int, help="default 0")
     di.add_argument(

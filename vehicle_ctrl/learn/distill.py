@@ -30,6 +30,7 @@ from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
 from .env import EnvConfig, IntersectionEnv
 from .export import import_policy
 from .networks import GaussianPolicy
+from .shield import TrainingShield
 from .train import train_config, write_snapshot
 
 JUNCTION_LABELS = ("monitor", "teacher")
@@ -45,6 +46,9 @@ class DistillConfig:
     # share of the student's episodes driven behind the labelling monitor (its choice applied as is, no limiter chain;
     # its stop ends the episode): the states of the system that ships, beside the student's own
     guarded_share: float = 0.5
+    # > 0: the guarded episodes drive behind the training shield as `evaluate --monitor` does (the limiter chain, a
+    # stop driven and released after that many passing decisions), so the student meets the states after a stop too
+    guarded_release_after: int = 0
     lr: float = 3e-4
     # the lr of each round's fit falls to 0 over its epochs (cosine): a closer fit than a constant lr leaves
     lr_decay: bool = False
@@ -66,6 +70,8 @@ class DistillConfig:
             raise ValueError("intervention_weight and lr must be > 0")
         if not 0.0 <= self.guarded_share <= 1.0:
             raise ValueError(f"guarded_share must be in [0, 1], got {self.guarded_share}")
+        if not 0 <= self.guarded_release_after <= 100:
+            raise ValueError(f"guarded_release_after must be in 0..100 decisions, got {self.guarded_release_after}")
         if not 0.5 <= self.label_backup_decel <= 10.0 or not 2.0 <= self.label_d_safe <= 10.0:
             raise ValueError("label_backup_decel must be in [0.5, 10] m/s^2 and label_d_safe in [2, 10] m")
         if self.junction_labels not in JUNCTION_LABELS:
@@ -87,10 +93,15 @@ class Labelled:
         return Labelled(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Labelled)))
 
 
-def _next_episode(env: IntersectionEnv, monitor: GcbfMonitor, rng: np.random.Generator) -> np.ndarray:
-    """A new episode's observation, the labelling monitor told the ego's movement (as the controller's is)."""
+def _next_episode(
+    env: IntersectionEnv, monitor: GcbfMonitor, rng: np.random.Generator, shield: TrainingShield | None = None
+) -> np.ndarray:
+    """A new episode's observation, the labelling monitor (and the shield) told the ego's movement (as the
+    controller's is)."""
     obs, _ = env.reset(seed=int(rng.integers(2**31)))
     monitor.drive_route(env.route[0])
+    if shield is not None:
+        shield.reset(env.route[0])
     return obs
 
 
@@ -124,11 +135,13 @@ def collect(
     rng: np.random.Generator,
     guarded_share: float = 0.0,
     junction_labels: str = "monitor",
+    shield: TrainingShield | None = None,
 ) -> tuple[Labelled, dict[str, int]]:
     """`steps` states of the student's mean policy driving (alone, or in a share of the episodes behind the
-    monitor), labelled (in the junction by `junction_labels`); the outcomes of its episodes."""
+    monitor, or with `shield` behind it), labelled (in the junction by `junction_labels`); the outcomes of its
+    episodes."""
     obs_rows, labels, changed, outcomes = [], [], [], {}
-    obs = _next_episode(env, monitor, rng)
+    obs = _next_episode(env, monitor, rng, shield)
     guarded = rng.random() < guarded_share
     for _ in range(steps):
         o = torch.from_numpy(obs).unsqueeze(0)
@@ -138,16 +151,18 @@ def collect(
         labels.append(label.numpy())
         changed.append(verdict != PASSED)
         action = student.mean(o)[0].double()
-        if guarded:
+        if guarded and shield is not None:
+            action, verdict = shield.guard(env.state, action, env.traffic)
+        elif guarded:
             action, verdict = monitor_label(monitor, env.state, action, *scene)
-        if guarded and verdict == FALLBACK:
+        if guarded and verdict == FALLBACK and shield is None:
             terminated, truncated, info = True, False, {"outcome": "monitor_fallback"}
         else:
             obs, _, terminated, truncated, info = env.step(action.numpy())
         if terminated or truncated:
             outcome = ("guarded " if guarded else "") + info["outcome"]
             outcomes[outcome] = outcomes.get(outcome, 0) + 1
-            obs = _next_episode(env, monitor, rng)
+            obs = _next_episode(env, monitor, rng, shield)
             guarded = rng.random() < guarded_share
     data = Labelled(
         np.asarray(obs_rows, dtype=np.float32), np.asarray(labels, dtype=np.float32), np.asarray(changed, dtype=bool)
@@ -220,6 +235,7 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
         MonitorConfig(backend="trace", backup_decel=cfg.label_backup_decel, d_safe=cfg.label_d_safe),
         scaling=SIM_ACTION_SCALING,
     )
+    shield = TrainingShield("trace", cfg.guarded_release_after) if cfg.guarded_release_after else None
     env = IntersectionEnv(cfg.env)
     parts: list[Labelled] = []
     records: list[dict] = []
@@ -227,7 +243,7 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True) -> list[dict]:
         for r in tqdm(range(cfg.rounds), desc="distil", unit="round", disable=not progress):
             t0 = time.perf_counter()
             part, outcomes = collect(
-                student, teacher, env, monitor, cfg.steps_per_round, rng, cfg.guarded_share, cfg.junction_labels
+                student, teacher, env, monitor, cfg.steps_per_round, rng, cfg.guarded_share, cfg.junction_labels, shield
             )
             parts.append(part)
             data = Labelled.join(parts)
