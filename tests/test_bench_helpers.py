@@ -297,3 +297,18 @@ def test_the_training_report_names_the_part_that_holds_an_algorithm_under_its_ta
         "algorithms": {"gcbf": {"sequential": timed(0.5, 0.25)}, "cpo": {"sequential": timed(2.0, 5.0)}},
     }
     assert "gcbf 2000 / 4000, cpo 2000 / 800." in part_ceilings(d)
+
+
+def test_every_run_records_monitor_result_of_todays_suite_has_the_alone_result_it_is_judged_with():
+    # A record whose alone results sit where candidate_pairs does not look drops out of the candidates figure
+    # silently; alone results of a run's snapshots go in validation.json under "snapshots".
+    from bench import candidates
+
+    runs = candidates.REPO / "docs/runs"
+    unpaired = []
+    for path in sorted(runs.glob("**/validation_monitor*.json")):
+        match = candidates.MONITOR_FILE.fullmatch(path.name)
+        if match and candidates._checked(json.loads(path.read_text()), True, path):
+            if candidates._alone_of(path.parent, match.group(1)) is None:
+                unpaired.append(str(path.relative_to(runs)))
+    assert unpaired == []
