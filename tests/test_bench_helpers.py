@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from bench import soak
 from bench.report import part_ceilings
@@ -312,3 +313,18 @@ def test_every_run_records_monitor_result_of_todays_suite_has_the_alone_result_i
             if candidates._alone_of(path.parent, match.group(1)) is None:
                 unpaired.append(str(path.relative_to(runs)))
     assert unpaired == []
+
+
+def test_criterion_noise_changes_every_network_weight_by_its_relative_scale_and_nothing_else():
+    from bench.criterion_noise import perturbed, policy_weights
+
+    weights = policy_weights("models/gcbf_mbpo")
+    assert all(torch.equal(weights[k], v) for k, v in perturbed(weights, 0.0, 100).items())
+    copy, again, other = perturbed(weights, 1e-3, 100), perturbed(weights, 1e-3, 100), perturbed(weights, 1e-3, 101)
+    assert torch.equal(copy["log_std"], weights["log_std"])
+    for name in (k for k in weights if k.startswith("net.")):
+        relative = (copy[name] / weights[name] - 1.0)[weights[name] != 0]
+        assert 0.0 < relative.abs().max() < 6e-3
+        if relative.numel() >= 100:  # the output bias has two
+            assert abs(float(relative.std()) - 1e-3) < 2e-4
+        assert torch.equal(copy[name], again[name]) and not torch.equal(copy[name], other[name])
