@@ -47,7 +47,7 @@ def perturbed(weights: dict[str, torch.Tensor], scale: float, seed: int) -> dict
 
 
 def figures(alone: dict, monitor: dict) -> dict:
-    """The criterion's figures of one policy (docs/evaluation.md), from its two validation results."""
+    """Parts 1 and 3 of the criterion (docs/evaluation.md), reach alone and stops, from two validation results."""
     return {
         "failures_alone": suite_failures(alone),
         "reached_rate_reachable_alone": alone["reached_rate_reachable"],
