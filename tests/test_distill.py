@@ -65,6 +65,20 @@ def test_junction_labels_teacher_keeps_the_teachers_action_in_the_junction_and_t
             assert verdict != PASSED and torch.equal(label, braked)
 
 
+def test_junction_labels_teacher_but_leaders_keep_the_monitors_braking_for_a_car_ahead_only(monitor):
+    # In the junction, 3.6 m/s behind a car at 2.2 m/s 5 m ahead on the ego's movement (how the students rear-end
+    # slow leaders on validation), and the same ego with a car crossing from the west instead.
+    monitor.drive_route("straight")
+    ego = torch.tensor([3.6, 0.0, 0.0, 5.625, -15.0, NORTH], dtype=torch.float64)
+    leader = np.array([[5.625, -10.0, 2.2, NORTH]])
+    label, verdict = state_label(monitor, ego, FULL_THROTTLE, leader, STRAIGHT_N, "teacher-but-leaders")
+    assert verdict != PASSED and SIM_ACTION_SCALING.to_physical(label)[1] < 0.0
+    crossing, west = np.array([[-8.0, -9.0, 8.0, 0.0]]), np.array([predictor.route_descriptor("west", "straight")])
+    assert state_label(monitor, ego, FULL_THROTTLE, crossing, west, "monitor")[1] != PASSED
+    label, verdict = state_label(monitor, ego, FULL_THROTTLE, crossing, west, "teacher-but-leaders")
+    assert verdict == PASSED and torch.allclose(label, FULL_THROTTLE.clamp(-1, 1))
+
+
 def test_the_fit_weighs_a_changed_label_by_the_intervention_weight():
     # One observation, labelled 0.5 where the monitor changed it and -0.5 where it passed: the weighted mean of the
     # squared error is least at (w * 0.5 - 0.5) / (w + 1).

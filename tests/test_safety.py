@@ -182,6 +182,16 @@ def test_a_latched_stop_steers_by_the_braking_candidate_that_stays_clear_nearest
     assert min(seen.values()) >= 3, seen
 
 
+def test_the_worst_vehicle_of_a_verdict_is_its_row_in_the_callers_vehicles(monitor):
+    # The constraint names count the monitor's nearest-first order; the caller's rows are in any order.
+    vehicles = np.array([[5.625, 30.0, 8.0, NORTH], [1e3, 1e3, 0.0, 0.0], [5.625, -35.0, 0.0, NORTH]])
+    rts = np.array([STRAIGHT_N] * 3)
+    verdict = monitor.check(_ego(6.0), (0.0, 1.0), vehicles, rts)
+    assert verdict.worst_constraint.startswith("veh0/") and monitor.worst_vehicle(verdict, _ego(6.0), vehicles) == 2
+    road = dataclasses.replace(verdict, worst_constraint="road/front")
+    assert monitor.worst_vehicle(road, _ego(6.0), vehicles) is None
+
+
 def test_during_a_stop_a_refused_action_gets_the_stops_choice_not_a_grid_search(monitor):
     # In a monitor stop only the braking choice is sent: the policy's action is checked alone, and
     # when it fails it is answered by the stop's verdict (one grid pass per decision, not two).

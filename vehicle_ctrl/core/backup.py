@@ -55,13 +55,30 @@ def followers(
 ) -> torch.Tensor:
     """[..., N]: vehicles [..., N, 4] behind the ego [..., 6] heading within 60 degrees of it, or, given their routes
     [..., N, 2] and the ego's [2], on the ego's own movement (a car turning after it is not yet aligned with it)."""
+    return (_ahead_by(ego, vehicles) < 0) & _along(ego, vehicles, routes, ego_route)
+
+
+def leaders(
+    ego: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor | None = None, ego_route: torch.Tensor | None = None
+) -> torch.Tensor:
+    """[..., N]: the mirror of `followers`, vehicles ahead of the ego that head its way or drive its movement."""
+    return (_ahead_by(ego, vehicles) > 0) & _along(ego, vehicles, routes, ego_route)
+
+
+def _ahead_by(ego: torch.Tensor, vehicles: torch.Tensor) -> torch.Tensor:
+    """[..., N]: how far each vehicle is ahead of the ego along its heading (m; < 0 behind)."""
     rel_x, rel_y = vehicles[..., 0] - ego[..., 3, None], vehicles[..., 1] - ego[..., 4, None]
     phi = ego[..., 5, None]
-    behind = rel_x * torch.cos(phi) + rel_y * torch.sin(phi) < 0
-    along = torch.cos(vehicles[..., 3] - phi) > 0.5
+    return rel_x * torch.cos(phi) + rel_y * torch.sin(phi)
+
+
+def _along(
+    ego: torch.Tensor, vehicles: torch.Tensor, routes: torch.Tensor | None, ego_route: torch.Tensor | None
+) -> torch.Tensor:
+    along = torch.cos(vehicles[..., 3] - ego[..., 5, None]) > 0.5
     if routes is not None and ego_route is not None:
         along = along | same_movement(routes, ego_route)
-    return behind & along
+    return along
 
 
 def same_movement(routes: torch.Tensor, ego_route: torch.Tensor) -> torch.Tensor:

@@ -242,9 +242,10 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
     )
     di.add_argument(
         "--junction-labels",
-        choices=("monitor", "teacher"),
+        choices=("monitor", "teacher", "teacher-but-leaders"),
         help="inside the junction the label is the monitor's verdict on the teacher's action (default) or the "
-        "teacher's own action: the monitor's braking taught on the approach only",
+        "teacher's own action: the monitor's braking taught on the approach only; teacher-but-leaders: the "
+        "teacher's own action but where the monitor changes it for a car ahead on the ego's way",
     )
     di.add_argument(
         "--lr-decay",

@@ -26,14 +26,14 @@ from ..core.action import SIM_ACTION_SCALING
 from ..core.geometry import in_junction
 from ..core.observation import all_vehicles
 from ..policy.format import load_policy
-from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig
+from ..safety.monitor import FALLBACK, PASSED, GcbfMonitor, MonitorConfig, Verdict
 from .env import EnvConfig, IntersectionEnv
 from .export import import_policy
 from .networks import GaussianPolicy
 from .shield import TrainingShield
 from .train import train_config, write_snapshot
 
-JUNCTION_LABELS = ("monitor", "teacher")
+JUNCTION_LABELS = ("monitor", "teacher", "teacher-but-leaders")
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,8 @@ class DistillConfig:
     label_backup_decel: float = backup.BackupStop.decel  # m/s^2
     label_d_safe: float = constraints.D_SAFE_TRAIN  # m
     # Inside the junction square the label is the monitor's verdict on the teacher's action ("monitor") or the
-    # teacher's own action ("teacher"): the student then learns the monitor's braking on the approach only.
+    # teacher's own action ("teacher"): the student then learns the monitor's braking on the approach only; or the
+    # teacher's own action but where the monitor changes it for a car ahead on the ego's way ("teacher-but-leaders").
     junction_labels: str = "monitor"
     env: EnvConfig = field(default_factory=EnvConfig)
 
@@ -109,20 +110,43 @@ def monitor_label(
     monitor: GcbfMonitor, state: torch.Tensor, action: torch.Tensor, vehicles, routes
 ) -> tuple[torch.Tensor, str]:
     """The normalised action the monitor lets through for a (normalised) action, and its verdict."""
+    label, verdict = _monitor_choice(monitor, state, action, vehicles, routes)
+    return label, verdict.verdict
+
+
+def _monitor_choice(
+    monitor: GcbfMonitor, state: torch.Tensor, action: torch.Tensor, vehicles, routes
+) -> tuple[torch.Tensor, Verdict]:
     scaling = SIM_ACTION_SCALING
     verdict = monitor.check(state.tolist(), scaling.to_physical(action).tolist(), vehicles, routes)
     chosen = scaling.to_normalised(torch.tensor(verdict.action, dtype=torch.float64)).clamp(-1.0, 1.0)
-    return chosen, verdict.verdict
+    return chosen, verdict
+
+
+def _bound_by_leader(monitor: GcbfMonitor, state: torch.Tensor, verdict: Verdict, vehicles, routes) -> bool:
+    """Whether the vehicle whose constraint bounds `verdict` is ahead of the ego on its way."""
+    row = monitor.worst_vehicle(verdict, state.tolist(), vehicles)
+    if row is None:
+        return False
+    other = torch.as_tensor(np.asarray(vehicles, dtype=np.float64)[row : row + 1])
+    route = torch.as_tensor(np.asarray(routes, dtype=np.float64)[row : row + 1])
+    return bool(backup.leaders(state.double(), other, route, monitor.ego_route)[0])
 
 
 def state_label(
     monitor: GcbfMonitor, state: torch.Tensor, taught: torch.Tensor, vehicles, routes, junction_labels: str = "monitor"
 ) -> tuple[torch.Tensor, str]:
     """One state's label and verdict: the monitor's on the teacher's action, or in the junction with
-    `junction_labels` "teacher" the teacher's own action (counted as passed)."""
-    if junction_labels == "teacher" and bool(in_junction(state[3], state[4])):
-        return taught.clamp(-1.0, 1.0), PASSED
-    return monitor_label(monitor, state, taught, vehicles, routes)
+    `junction_labels` "teacher" the teacher's own action (counted as passed); with "teacher-but-leaders" the monitor's
+    there too where the vehicle that bounds its verdict is a leader (`backup.leaders`): a teacher that drives into a
+    slow car ahead in the junction must not teach it."""
+    if junction_labels == "monitor" or not bool(in_junction(state[3], state[4])):
+        return monitor_label(monitor, state, taught, vehicles, routes)
+    if junction_labels == "teacher-but-leaders":
+        label, verdict = _monitor_choice(monitor, state, taught, vehicles, routes)
+        if verdict.verdict != PASSED and _bound_by_leader(monitor, state, verdict, vehicles, routes):
+            return label, verdict.verdict
+    return taught.clamp(-1.0, 1.0), PASSED
 
 
 @torch.no_grad()

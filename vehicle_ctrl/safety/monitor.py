@@ -282,11 +282,23 @@ class GcbfMonitor:
         veh[:, :2] = ego_x + 1e4, ego_y + 1e4  # far away, stationary
         veh[:, 2:] = 0.0
         rts = np.zeros((n, 2))
-        if len(vehicles):
-            idx = np.argsort(np.hypot(vehicles[:, 0] - ego_x, vehicles[:, 1] - ego_y), kind="stable")[:n]
-            veh[: len(idx)] = vehicles[idx]
-            rts[: len(idx)] = routes[idx]
+        idx = self._nearest_rows(ego_x, ego_y, vehicles)
+        veh[: len(idx)] = vehicles[idx]
+        rts[: len(idx)] = routes[idx]
         return torch.from_numpy(veh), torch.from_numpy(rts)
+
+    def _nearest_rows(self, ego_x: float, ego_y: float, vehicles: np.ndarray) -> np.ndarray:
+        """The rows of the n nearest vehicles [N, 4], nearest first: the order of the constraint names' vehicles."""
+        distance = np.hypot(vehicles[:, 0] - ego_x, vehicles[:, 1] - ego_y)
+        return np.argsort(distance, kind="stable")[: self.config.n_vehicles]
+
+    def worst_vehicle(self, verdict: Verdict, ego_state, vehicles: np.ndarray) -> int | None:
+        """The row of `vehicles` [N, 4] whose constraint bounds `verdict` (None: the road, or no real vehicle)."""
+        if not verdict.worst_constraint.startswith("veh"):
+            return None
+        slot = int(verdict.worst_constraint[3:].split("/")[0])
+        rows = self._nearest_rows(float(ego_state[3]), float(ego_state[4]), np.asarray(vehicles).reshape(-1, 4))
+        return int(rows[slot]) if slot < len(rows) else None
 
     def margins(
         self,
